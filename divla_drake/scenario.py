@@ -1,0 +1,219 @@
+"""Typed scenario configuration, loaded from YAML with `pydrake.common.yaml.yaml_load_typed`.
+
+Named scenarios live in `divla_drake/scenarios/*.yaml`; each top-level key is one scenario and
+they share parts through YAML anchors. Every field has a comment saying what it is.
+"""
+
+
+
+import dataclasses
+import difflib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+SORTING_SETTINGS: tuple[str, ...] = ("seen", "mixed", "cluttered_seen", "cluttered_mixed")
+
+
+class ScenarioError(ValueError):
+    """A scenario file or field is wrong; the message names the field and the fix."""
+
+
+def nearest(name: str, choices) -> str:
+    """Returns ' (did you mean X?)' for the closest of choices, or ''."""
+    match = difflib.get_close_matches(name, list(choices), n=1, cutoff=0.4)
+    return f" (did you mean {match[0]!r}?)" if match else ""
+
+
+@dataclass
+class CameraSpec:
+    # Camera name; it names the policy's image input port f"{name}_image" and the MCAP topic.
+    name: str = "front"
+    # "world" for a fixed camera, or a robot body name (e.g. "panda_hand") for a wrist camera.
+    parent: str = "world"
+    # Camera position in the parent frame, metres.
+    xyz: list[float] = field(default_factory=lambda: [1.2, 0.0, 0.7])
+    # For world cameras: the world point the camera looks at. Ignored when rpy is given.
+    look_at: list[float] = field(default_factory=lambda: [0.45, 0.0, 0.0])
+    # Roll-pitch-yaw (degrees) of the camera frame (+z forward, +y down) in the parent frame.
+    # Empty means "use look_at".
+    rpy_deg: list[float] = field(default_factory=list)
+    # Image width and height in pixels.
+    width: int = 224
+    height: int = 224
+    # Vertical field of view in degrees.
+    fov_y_deg: float = 55.0
+    # Frame rate at which the recorder and policies sample this camera, Hz.
+    rate_hz: float = 10.0
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self):
+        if self.width <= 0 or self.height <= 0:
+            raise ScenarioError(f"camera {self.name!r}: {self.width=} and {self.height=} must be > 0")
+        if not 1.0 < self.fov_y_deg < 179.0:
+            raise ScenarioError(f"camera {self.name!r}: {self.fov_y_deg=} must be in (1, 179)")
+        if self.rate_hz <= 0:
+            raise ScenarioError(f"camera {self.name!r}: {self.rate_hz=} must be > 0")
+        if len(self.xyz) != 3 or len(self.look_at) != 3 or len(self.rpy_deg) not in (0, 3):
+            raise ScenarioError(f"camera {self.name!r}: xyz and look_at need 3 numbers, "
+                                f"rpy_deg 0 or 3 (got {self.xyz=}, {self.look_at=}, {self.rpy_deg=})")
+
+
+def _default_cameras() -> list[CameraSpec]:
+    return [
+        CameraSpec(name="front", xyz=[1.0, 0.05, 0.55], look_at=[0.48, -0.05, 0.0]),
+        CameraSpec(name="side", xyz=[0.5, 0.72, 0.55], look_at=[0.5, -0.02, 0.0]),
+        CameraSpec(name="wrist", parent="panda_hand", xyz=[0.06, 0.0, 0.03],
+                   rpy_deg=[0.0, -15.0, -90.0], fov_y_deg=75.0),
+    ]
+
+
+@dataclass
+class PhysicsSpec:
+    # Plant time step, seconds. 2 ms with SAP gives RTF ~7.7 without cameras (FACTS.md).
+    time_step: float = 0.002
+    # SAP near-rigid threshold; 0.1 keeps the fingers from sinking 3-6 mm into grasped objects.
+    sap_near_rigid_threshold: float = 0.1
+    # Coulomb friction of objects, fingers and surfaces (static = dynamic).
+    friction: float = 1.0
+    # Point-contact stiffness of objects, N/m. 1e5 simulates ~3x faster than 2e4 under SAP.
+    point_stiffness: float = 1.0e5
+    # Hunt-Crossley dissipation time scale, s.
+    dissipation: float = 0.05
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self):
+        if not 1e-4 <= self.time_step <= 0.01:
+            raise ScenarioError(f"physics: {self.time_step=} must be within [1e-4, 0.01] s")
+        if self.friction <= 0:
+            raise ScenarioError(f"physics: {self.friction=} must be > 0")
+
+
+@dataclass
+class SortingScenario:
+    """The factory-sorting station (paper §4.3)."""
+
+    # Task name, selecting the scene builder and success rule.
+    task: str = "sorting"
+    # One of SORTING_SETTINGS: which objects, how many, and how they are placed.
+    setting: str = "seen"
+    # The instruction given to the policy (paper §4.3).
+    instruction: str = "Sort all items into corresponding areas"
+    # Plant and contact settings.
+    physics: PhysicsSpec = field(default_factory=PhysicsSpec)
+    # Cameras; the policy sees them in this order.
+    cameras: list[CameraSpec] = field(default_factory=_default_cameras)
+    # Objects on the table per setting [min, max], inclusive.
+    n_objects_easy: list[int] = field(default_factory=lambda: [1, 4])
+    n_objects_cluttered: list[int] = field(default_factory=lambda: [6, 11])
+    # Object placement area on the table, world x and y ranges, metres.
+    area_x: list[float] = field(default_factory=lambda: [0.38, 0.66])
+    area_y: list[float] = field(default_factory=lambda: [-0.02, 0.32])
+    # Cluttered settings sample in this smaller area, so objects touch and overlap.
+    clutter_area_x: list[float] = field(default_factory=lambda: [0.42, 0.62])
+    clutter_area_y: list[float] = field(default_factory=lambda: [0.04, 0.26])
+    # Centre of the sorting box (x, y) and its inner side length, metres; 4 sectors of 2x2.
+    box_center: list[float] = field(default_factory=lambda: [0.47, -0.33])
+    box_size: float = 0.36
+    # Height of the box walls and of the dividers between sectors.
+    box_wall_height: float = 0.05
+    # Time during which objects settle before the policy acts, s.
+    settle_time: float = 0.6
+    # Episode time limit: base + per_object * number of objects, simulated seconds.
+    time_limit_base: float = 8.0
+    time_limit_per_object: float = 9.0
+    # Rate at which the policy is queried, Hz, and action-step period of its chunk, s.
+    policy_rate_hz: float = 10.0
+    # Period of the Ruckig interpolator's update, s.
+    interpolator_period: float = 0.01
+    # Fractions of the Franka's velocity, acceleration and jerk limits the interpolator enforces.
+    velocity_scale: float = 0.8
+    acceleration_scale: float = 0.3
+    jerk_scale: float = 0.1
+    # Period of the task monitor's update, s.
+    monitor_period: float = 0.05
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self):
+        if self.task != "sorting":
+            raise ScenarioError(f"{self.task=} is not a sorting scenario")
+        if self.setting not in SORTING_SETTINGS:
+            raise ScenarioError(f"unknown setting {self.setting!r}{nearest(self.setting, SORTING_SETTINGS)}; "
+                                f"choose one of {', '.join(SORTING_SETTINGS)}")
+        for name in ("n_objects_easy", "n_objects_cluttered"):
+            lo, hi = getattr(self, name)
+            if not 1 <= lo <= hi <= 12:
+                raise ScenarioError(f"{name}={[lo, hi]} must satisfy 1 <= min <= max <= 12")
+        self.physics.validate()
+        for c in self.cameras:
+            c.validate()
+        names = [c.name for c in self.cameras]
+        if len(set(names)) != len(names):
+            raise ScenarioError(f"camera names must be unique, got {names}")
+        for name in ("velocity_scale", "acceleration_scale", "jerk_scale"):
+            if not 0 < getattr(self, name) <= 1:
+                raise ScenarioError(f"{name}={getattr(self, name)} must be in (0, 1]")
+        if self.policy_rate_hz <= 0:
+            raise ScenarioError(f"{self.policy_rate_hz=} must be > 0")
+
+    @property
+    def cluttered(self) -> bool:
+        return self.setting.startswith("cluttered")
+
+    @property
+    def split(self) -> str:
+        """Which objects the setting draws from: 'seen' only, or 'all' (seen and unseen)."""
+        return "seen" if self.setting in ("seen", "cluttered_seen") else "all"
+
+    def time_limit(self, n_objects: int) -> float:
+        return self.settle_time + self.time_limit_base + self.time_limit_per_object * n_objects
+
+    def replace(self, **changes) -> "SortingScenario":
+        return dataclasses.replace(self, **changes)
+
+
+def _load_yaml_typed(schema, *, filename=None, data=None, child_name=None):
+    from pydrake.common.yaml import yaml_load_typed
+
+    try:
+        return yaml_load_typed(schema=schema, filename=filename, data=data, child_name=child_name)
+    except ScenarioError:
+        raise
+    except (RuntimeError, ValueError, TypeError, KeyError) as e:
+        where = filename or "scenario data"
+        msg = " ".join(str(e).split())
+        raise ScenarioError(f"{where}: bad scenario field: {msg}. Fix the field name or value "
+                            f"(see SortingScenario in divla_drake/scenario.py)") from None
+
+
+def builtin_scenario_file(task: str) -> Path:
+    return Path(str(resources.files("divla_drake.scenarios").joinpath(f"{task}.yaml")))
+
+
+def load_scenario(task: str = "sorting", *, name: str | None = None,
+                  filename: str | Path | None = None) -> SortingScenario:
+    """Loads scenario `name` (default: the task's name) from `filename` or the built-in file."""
+    import yaml
+
+    path = Path(filename) if filename is not None else builtin_scenario_file(task)
+    if not path.is_file():
+        raise ScenarioError(f"scenario file {str(path)!r} does not exist; pass an existing YAML "
+                            f"file to --scenario-file")
+    try:
+        keys = list((yaml.safe_load(path.read_text()) or {}).keys())
+    except yaml.YAMLError as e:
+        raise ScenarioError(f"{path}: not valid YAML ({' '.join(str(e).split())})") from None
+    name = name or (keys[0] if filename is not None and keys else task)
+    if name not in keys:
+        raise ScenarioError(f"{path}: no scenario named {name!r}{nearest(name, keys)}; "
+                            f"it has {', '.join(keys)}")
+    scenario = _load_yaml_typed(SortingScenario, filename=str(path), child_name=name)
+    # yaml_load_typed assigns fields after construction, so __post_init__ saw only defaults.
+    scenario.validate()
+    return scenario

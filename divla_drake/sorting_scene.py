@@ -1,0 +1,252 @@
+"""The factory-sorting scene (paper §4.3): table, a four-sector box, and seeded object layouts.
+
+`sample_layout(scenario, seed)` is pure numpy: the same seed and setting give the same objects
+and poses on every machine and in every worker process. `add_sorting_scene` puts a layout into
+a MultibodyPlant.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from divla_drake.objects import CATEGORIES, CATEGORY_NAMES, ObjectSpec, Part, library
+from divla_drake.scenario import SORTING_SETTINGS, SortingScenario
+
+TABLE_TOP_Z = 0.0
+# Sector layout of the box, (sign of x offset, sign of y offset) from the box centre.
+SECTOR_SIGNS: dict[str, tuple[int, int]] = {
+    "toy_car": (1, 1),
+    "knit_glove": (1, -1),
+    "stuffed_toy": (-1, 1),
+    "hex_key": (-1, -1),
+}
+SECTOR_TINTS: dict[str, tuple[float, float, float, float]] = {
+    "toy_car": (0.78, 0.62, 0.45, 1.0),
+    "knit_glove": (0.70, 0.55, 0.40, 1.0),
+    "stuffed_toy": (0.74, 0.58, 0.42, 1.0),
+    "hex_key": (0.66, 0.52, 0.37, 1.0),
+}
+
+
+@dataclass(frozen=True)
+class SortingBox:
+    """The box's geometry, shared by the scene builder, the expert and the monitor."""
+
+    center: tuple[float, float]
+    size: float
+    wall_height: float
+    floor_thickness: float = 0.008
+
+    def sector_center(self, category: str) -> np.ndarray:
+        sx, sy = SECTOR_SIGNS[category]
+        q = self.size / 4
+        return np.array([self.center[0] + sx * q, self.center[1] + sy * q,
+                         TABLE_TOP_Z + self.floor_thickness])
+
+    def sector_at(self, p_WO: np.ndarray, *, z_margin: float = 0.03) -> str | None:
+        """Returns the sector whose interior holds point p_WO, or None if it is not in the box.
+
+        A point above the walls (say, in the gripper over the box) is not in the box.
+        """
+        dx, dy = p_WO[0] - self.center[0], p_WO[1] - self.center[1]
+        half = self.size / 2
+        if abs(dx) > half or abs(dy) > half:
+            return None
+        if not TABLE_TOP_Z - 0.01 <= p_WO[2] <= TABLE_TOP_Z + self.wall_height + z_margin:
+            return None
+        signs = (1 if dx >= 0 else -1, 1 if dy >= 0 else -1)
+        for category, s in SECTOR_SIGNS.items():
+            if s == signs:
+                return category
+        raise AssertionError("unreachable")
+
+
+def sorting_box(scenario: SortingScenario) -> SortingBox:
+    return SortingBox(tuple(scenario.box_center), scenario.box_size, scenario.box_wall_height)
+
+
+@dataclass(frozen=True)
+class PlacedObject:
+    """One object of a layout: what it is, where it starts, and its unique body name."""
+
+    spec: ObjectSpec
+    body_name: str
+    xyz: tuple[float, float, float]
+    yaw: float
+
+
+@dataclass(frozen=True)
+class Layout:
+    setting: str
+    seed: int
+    objects: tuple[PlacedObject, ...]
+
+
+def sample_layout(scenario: SortingScenario, seed: int) -> Layout:
+    """Draws the episode's objects and initial poses from its seed and setting."""
+    setting_index = SORTING_SETTINGS.index(scenario.setting)
+    rng = np.random.default_rng([int(seed), setting_index, 7])
+    lo, hi = scenario.n_objects_cluttered if scenario.cluttered else scenario.n_objects_easy
+    n = int(rng.integers(lo, hi + 1))
+    seen, unseen = list(library("seen")), list(library("unseen"))
+    if scenario.split == "seen":
+        picks = [seen[i] for i in rng.choice(len(seen), size=min(n, len(seen)), replace=False)]
+    else:
+        # "Mixed" always holds at least one unseen object; the rest come from the whole library.
+        first = unseen[int(rng.integers(len(unseen)))]
+        rest_pool = [o for o in seen + unseen if o is not first]
+        rest = [rest_pool[i] for i in rng.choice(len(rest_pool), size=n - 1, replace=False)]
+        picks = [first] + rest
+        rng.shuffle(picks)
+    if scenario.cluttered:
+        poses = _place_cluttered(rng, picks, scenario)
+    else:
+        poses = _place_apart(rng, picks, scenario)
+    objects = tuple(PlacedObject(spec, f"{spec.name}_{i}", xyz, yaw)
+                    for i, (spec, (xyz, yaw)) in enumerate(zip(picks, poses)))
+    return Layout(scenario.setting, int(seed), objects)
+
+
+def _place_apart(rng, picks, scenario, *, gap=0.015, tries=2000):
+    """Rejection-samples footprints that do not touch (the paper's easy setting)."""
+    placed: list[tuple[np.ndarray, float]] = []
+    out = []
+    for spec in picks:
+        r = spec.half_extent
+        for _ in range(tries):
+            xy = np.array([rng.uniform(*scenario.area_x), rng.uniform(*scenario.area_y)])
+            if all(np.linalg.norm(xy - q) > r + rq + gap for q, rq in placed):
+                break
+        else:
+            raise RuntimeError(f"could not place {spec.name} apart from the others; "
+                               f"enlarge area_x/area_y in the scenario")
+        placed.append((xy, r))
+        out.append(((float(xy[0]), float(xy[1]), TABLE_TOP_Z + 0.001), float(rng.uniform(-np.pi, np.pi))))
+    return out
+
+
+def _place_cluttered(rng, picks, scenario):
+    """Samples in a small area; overlapping objects start stacked and settle onto each other."""
+    placed: list[tuple[np.ndarray, float, float]] = []  # xy, radius, top z
+    out = []
+    for spec in picks:
+        r = spec.half_extent
+        xy = np.array([rng.uniform(*scenario.clutter_area_x), rng.uniform(*scenario.clutter_area_y)])
+        z = TABLE_TOP_Z + 0.001
+        for q, rq, top in placed:
+            # Footprint circles are conservative: start above anything they might intersect.
+            if np.linalg.norm(xy - q) < r + rq:
+                z = max(z, top + 0.004)
+        placed.append((xy, r, z + spec.height))
+        out.append(((float(xy[0]), float(xy[1]), float(z)), float(rng.uniform(-np.pi, np.pi))))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Plant construction.
+# ---------------------------------------------------------------------------------------------
+
+
+def _shape(part: Part):
+    from pydrake.geometry import Box, Cylinder, Ellipsoid, Sphere
+
+    if part.shape == "box":
+        return Box(*part.size)
+    if part.shape == "cylinder":
+        return Cylinder(*part.size)
+    if part.shape == "sphere":
+        return Sphere(part.size[0])
+    if part.shape == "ellipsoid":
+        return Ellipsoid(*part.size)
+    raise ValueError(f"unknown part shape {part.shape!r}")
+
+
+def contact_properties(scenario: SortingScenario, *, stiffness: float | None = None):
+    from pydrake.geometry import AddContactMaterial, ProximityProperties
+    from pydrake.multibody.plant import CoulombFriction
+
+    props = ProximityProperties()
+    mu = scenario.physics.friction
+    AddContactMaterial(scenario.physics.dissipation,
+                       stiffness if stiffness is not None else scenario.physics.point_stiffness,
+                       CoulombFriction(mu, mu), props)
+    return props
+
+
+def _add_fixed_box(plant, name, size, xyz, rgba, props, *, collide=True):
+    from pydrake.geometry import Box
+    from pydrake.math import RigidTransform
+
+    X = RigidTransform(np.asarray(xyz, float))
+    body = plant.world_body()
+    plant.RegisterVisualGeometry(body, X, Box(*size), f"{name}_visual", np.asarray(rgba))
+    if collide:
+        plant.RegisterCollisionGeometry(body, X, Box(*size), f"{name}_collision", props)
+
+
+def add_table_and_box(plant, scenario: SortingScenario) -> SortingBox:
+    """Adds the table, the floor and the four-sector box, welded to the world."""
+    from pydrake.geometry import Box, HalfSpace
+    from pydrake.math import RigidTransform
+
+    props = contact_properties(scenario, stiffness=1e5)
+    _add_fixed_box(plant, "table", (1.3, 1.5, 0.05), (0.4, 0.0, TABLE_TOP_Z - 0.025),
+                   (0.55, 0.45, 0.35, 1.0), props)
+    plant.RegisterCollisionGeometry(plant.world_body(), RigidTransform([0, 0, -0.75]), HalfSpace(),
+                                    "floor_collision", props)
+    plant.RegisterVisualGeometry(plant.world_body(), RigidTransform([0.4, 0, -0.76]),
+                                 Box(4, 4, 0.02),
+                                 "floor_visual", np.array([0.3, 0.3, 0.32, 1.0]))
+    box = sorting_box(scenario)
+    cx, cy = box.center
+    s, h, t, w = box.size, box.wall_height, box.floor_thickness, 0.01
+    wall_rgba = (0.62, 0.48, 0.33, 1.0)
+    # Sector floors in slightly different tints, so sectors are visible to a camera.
+    for category in CATEGORIES:
+        sx, sy = SECTOR_SIGNS[category]
+        _add_fixed_box(plant, f"box_floor_{category}", (s / 2, s / 2, t),
+                       (cx + sx * s / 4, cy + sy * s / 4, TABLE_TOP_Z + t / 2),
+                       SECTOR_TINTS[category], props)
+    for i, (dx, dy, lx, ly) in enumerate([(s / 2 + w / 2, 0, w, s + 2 * w), (-s / 2 - w / 2, 0, w, s + 2 * w),
+                                          (0, s / 2 + w / 2, s, w), (0, -s / 2 - w / 2, s, w)]):
+        _add_fixed_box(plant, f"box_wall_{i}", (lx, ly, h), (cx + dx, cy + dy, TABLE_TOP_Z + h / 2),
+                       wall_rgba, props)
+    # Dividers are lower than the walls, so a released object never lands on top of one.
+    dh = 0.6 * h
+    _add_fixed_box(plant, "box_divider_x", (s, 0.006, dh), (cx, cy, TABLE_TOP_Z + dh / 2), wall_rgba, props)
+    _add_fixed_box(plant, "box_divider_y", (0.006, s, dh), (cx, cy, TABLE_TOP_Z + dh / 2), wall_rgba, props)
+    return box
+
+
+def add_object(plant, placed: PlacedObject, scenario: SortingScenario):
+    """Adds one free rigid body built from the spec's parts. Returns the body."""
+    from pydrake.math import RigidTransform, RollPitchYaw
+    from pydrake.multibody.tree import SpatialInertia
+
+    spec = placed.spec
+    instance = plant.AddModelInstance(placed.body_name)
+    # Inertia of a solid box over the collision parts' bounds, about the body origin: close
+    # enough for grasping, and always physically valid.
+    ext = np.array([spec.half_extent * 1.2, spec.half_extent * 0.8, max(spec.height, 0.01)])
+    inertia = SpatialInertia.SolidBoxWithMass(spec.mass, *ext)
+    body = plant.AddRigidBody(placed.body_name, instance, inertia)
+    props = contact_properties(scenario)
+    for k, part in enumerate(spec.parts):
+        X_BP = RigidTransform(RollPitchYaw(part.rpy), np.asarray(part.xyz, float))
+        shape = _shape(part)
+        plant.RegisterVisualGeometry(body, X_BP, shape, f"{placed.body_name}_v{k}", np.asarray(part.rgba))
+        if part.collide:
+            plant.RegisterCollisionGeometry(body, X_BP, shape, f"{placed.body_name}_c{k}", props)
+    return body
+
+
+def initial_pose(placed: PlacedObject):
+    from pydrake.math import RigidTransform, RollPitchYaw
+
+    return RigidTransform(RollPitchYaw(0.0, 0.0, placed.yaw), np.asarray(placed.xyz, float))
+
+
+def category_phrase(category: str) -> str:
+    return CATEGORY_NAMES[category]

@@ -1,0 +1,256 @@
+"""Builds the sorting station and the full evaluation diagram.
+
+`make_sorting_diagram(scenario, layout, policy)` returns a `SortingDiagram` holding a Drake
+Diagram with a Panda `MultibodyPlant` (SAP, PD actuators), the scene of `layout`, three
+RenderEngineVtk cameras, a Ruckig interpolator, the policy system, the task monitor and
+(optionally) the MCAP recorder. The policy is an argument: "expert" builds the privileged
+ScriptedExpert; anything with `infer(obs)` is wrapped in `PolicySystem`; a ready
+`PolicyAdapterBase` system is used as is.
+
+Exported diagram ports: "{camera}_image", "joint_state", "reasoning", "action", "outcomes",
+"done", "body_poses".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.geometry import (ClippingRange, ColorRenderCamera, DepthRange, DepthRenderCamera,
+                              MakeRenderEngineVtk, RenderCameraCore, RenderEngineVtkParams)
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantValueSource, MatrixGain, Multiplexer
+from pydrake.systems.sensors import CameraInfo, RgbdSensor
+
+from divla_drake.robots import panda as panda_robot
+from divla_drake.scenario import CameraSpec, SortingScenario
+from divla_drake.sorting_scene import (Layout, add_object, add_table_and_box, category_phrase,
+                                       initial_pose)
+from divla_drake.systems.policy_system import PolicyAdapterBase, PolicySystem
+from divla_drake.systems.ruckig_interpolator import RuckigInterpolator
+from divla_drake.systems.task_monitor import TaskMonitor
+
+RENDERER = "vtk"
+# The 8-D robot interface: 7 arm joints and the gripper's finger gap.
+ACTION_DIM = 8
+
+
+def action_limits() -> tuple[np.ndarray, np.ndarray]:
+    lim = panda_robot.PANDA_LIMITS
+    return (np.append(lim.q_lower, 0.0), np.append(lim.q_upper, lim.gripper_max_width))
+
+
+def home_action() -> np.ndarray:
+    return np.append(panda_robot.Q_HOME, 0.08)
+
+
+def _fingers_to_width() -> np.ndarray:
+    """(16 x 18): plant state [q7, f1, f2, v7, vf1, vf2] -> [q7, w, v7, w_dot], w = f1 + f2."""
+    M = np.zeros((16, 18))
+    for blk in range(2):
+        r, c = 8 * blk, 9 * blk
+        M[r:r + 7, c:c + 7] = np.eye(7)
+        M[r + 7, c + 7] = M[r + 7, c + 8] = 1.0
+    return M
+
+
+def _width_to_fingers() -> np.ndarray:
+    """(18 x 16): desired [q7, w, v7, w_dot] -> plant desired state, each finger at w / 2."""
+    M = np.zeros((18, 16))
+    for blk in range(2):
+        r, c = 9 * blk, 8 * blk
+        M[r:r + 7, c:c + 7] = np.eye(7)
+        M[r + 7, c + 7] = M[r + 8, c + 7] = 0.5
+    return M
+
+
+def camera_pose(spec: CameraSpec) -> RigidTransform:
+    """X_PC of a camera: from rpy if given, else looking from xyz at look_at (+z forward, +y down)."""
+    p = np.asarray(spec.xyz, float)
+    if spec.rpy_deg:
+        return RigidTransform(RollPitchYaw(np.deg2rad(spec.rpy_deg)), p)
+    f = np.asarray(spec.look_at, float) - p
+    if np.linalg.norm(f) < 1e-9:
+        raise ValueError(f"camera {spec.name!r}: look_at equals xyz")
+    z = f / np.linalg.norm(f)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    if np.linalg.norm(x) < 1e-6:  # looking straight down: any right vector will do
+        x = np.array([0.0, -1.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return RigidTransform(RotationMatrix(np.column_stack([x, y, z])), p)
+
+
+def _add_camera(builder, plant, scene_graph, spec: CameraSpec) -> RgbdSensor:
+    if spec.parent == "world":
+        parent = scene_graph.world_frame_id()
+    else:
+        parent = plant.GetBodyFrameIdOrThrow(plant.GetBodyByName(spec.parent).index())
+    core = RenderCameraCore(RENDERER, CameraInfo(spec.width, spec.height, np.deg2rad(spec.fov_y_deg)),
+                            ClippingRange(0.01, 5.0), RigidTransform())
+    sensor = builder.AddNamedSystem(
+        f"camera_{spec.name}",
+        RgbdSensor(parent, camera_pose(spec), ColorRenderCamera(core, False),
+                   DepthRenderCamera(core, DepthRange(0.02, 4.5))))
+    builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
+    return sensor
+
+
+@dataclass
+class SortingDiagram:
+    """The built diagram and handles to its parts."""
+
+    diagram: object
+    plant: object
+    scene_graph: object
+    panda: object
+    interpolator: RuckigInterpolator
+    policy: PolicyAdapterBase
+    monitor: TaskMonitor
+    recorder: object | None
+    layout: Layout
+    scenario: SortingScenario
+    object_bodies: list
+
+    def initialize(self, context, *, q_arm: np.ndarray | None = None) -> None:
+        """Puts robot and objects at their start and primes the interpolator and policy."""
+        q_arm = panda_robot.Q_HOME if q_arm is None else np.asarray(q_arm, float)
+        plant_ctx = self.plant.GetMyMutableContextFromRoot(context)
+        panda_robot.set_panda_positions(self.plant, plant_ctx, self.panda, q_arm, 0.08)
+        for body, placed in zip(self.object_bodies, self.layout.objects):
+            self.plant.SetFreeBodyPose(plant_ctx, body, initial_pose(placed))
+        q0 = np.append(q_arm, 0.08)
+        self.interpolator.set_initial_position(self.interpolator.GetMyMutableContextFromRoot(context), q0)
+        self.policy.set_initial_action(self.policy.GetMyMutableContextFromRoot(context), q0)
+
+
+def make_sorting_diagram(scenario: SortingScenario, layout: Layout, policy="expert", *,
+                         record: bool = False, n_action_steps: int = 8) -> SortingDiagram:
+    """Builds the evaluation diagram for one episode layout.
+
+    Args:
+        scenario: the station's settings.
+        layout: the episode's objects and poses (`sample_layout`).
+        policy: "expert", an object with `infer(obs)`/`reset(seed)`, or a PolicyAdapterBase.
+        record: add an McapRecorder (call `recorder.open(path)` before simulating).
+        n_action_steps: rows of each chunk executed per query (PolicySystem only).
+    """
+    builder = DiagramBuilder()
+    physics = scenario.physics
+    plant, scene_graph = AddMultibodyPlant(
+        MultibodyPlantConfig(time_step=physics.time_step, discrete_contact_approximation="sap",
+                             sap_near_rigid_threshold=physics.sap_near_rigid_threshold), builder)
+    panda = panda_robot.add_panda(plant)
+    box = add_table_and_box(plant, scenario)
+    bodies = [add_object(plant, placed, scenario) for placed in layout.objects]
+    plant.Finalize()
+    scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams()))
+
+    cameras = {spec.name: _add_camera(builder, plant, scene_graph, spec) for spec in scenario.cameras}
+    camera_names = list(cameras)
+
+    to_width = builder.AddNamedSystem("joint_state_adapter", MatrixGain(_fingers_to_width()))
+    builder.Connect(plant.get_state_output_port(panda), to_width.get_input_port())
+    to_fingers = builder.AddNamedSystem("desired_state_adapter", MatrixGain(_width_to_fingers()))
+    builder.Connect(to_fingers.get_output_port(), plant.get_desired_state_input_port(panda))
+
+    lower, upper = action_limits()
+    lim = panda_robot.PANDA_LIMITS
+    interpolator = builder.AddNamedSystem("interpolator", RuckigInterpolator(
+        q_lower=lower, q_upper=upper,
+        v_max=np.append(lim.v_max * scenario.velocity_scale, lim.gripper_v_max),
+        a_max=np.append(lim.a_max * scenario.acceleration_scale, 1.0),
+        j_max=np.append(lim.j_max * scenario.jerk_scale, 20.0),
+        update_period=scenario.interpolator_period))
+    builder.Connect(interpolator.get_output_port(), to_fingers.get_input_port())
+
+    start_time = scenario.settle_time
+    common = dict(camera_names=camera_names, state_dim=16, action_lower=lower, action_upper=upper,
+                  initial_action=home_action(), period=1.0 / scenario.policy_rate_hz,
+                  start_time=start_time)
+    if isinstance(policy, str) and policy == "expert":
+        from divla_drake.kinematics import PandaKinematics
+        from divla_drake.systems.scripted_expert import ExpertTarget, ScriptedExpert
+
+        targets = [ExpertTarget(int(b.index()), p.spec.category, p.spec.display,
+                                category_phrase(p.spec.category), p.spec.grasp_xyz)
+                   for b, p in zip(bodies, layout.objects)]
+        policy_system = ScriptedExpert(kinematics=PandaKinematics(), targets=targets,
+                                       sector_center=box.sector_center, sector_at=box.sector_at, **common)
+    elif isinstance(policy, PolicyAdapterBase):
+        policy_system = policy
+    elif hasattr(policy, "infer"):
+        policy_system = PolicySystem(policy, n_action_steps=n_action_steps, **common)
+    else:
+        raise TypeError(f"policy must be 'expert', an object with infer(obs), or a PolicyAdapterBase; "
+                        f"got {type(policy).__name__}")
+    builder.AddNamedSystem("policy", policy_system)
+    for name, sensor in cameras.items():
+        builder.Connect(sensor.color_image_output_port(), policy_system.GetInputPort(f"{name}_image"))
+    builder.Connect(to_width.get_output_port(), policy_system.GetInputPort("joint_state"))
+    instruction = builder.AddNamedSystem("instruction", ConstantValueSource(AbstractValue.Make(scenario.instruction)))
+    builder.Connect(instruction.get_output_port(), policy_system.GetInputPort("instruction"))
+    builder.Connect(policy_system.GetOutputPort("action"), interpolator.GetInputPort("target"))
+    if policy_system.HasInputPort("body_poses"):
+        builder.Connect(plant.get_body_poses_output_port(), policy_system.GetInputPort("body_poses"))
+
+    monitor = builder.AddNamedSystem("monitor", TaskMonitor(
+        body_indices=[int(b.index()) for b in bodies], categories=[p.spec.category for p in layout.objects],
+        sector_at=box.sector_at, start_time=start_time, time_limit=scenario.time_limit(len(bodies)),
+        period=scenario.monitor_period))
+    builder.Connect(plant.get_body_poses_output_port(), monitor.GetInputPort("body_poses"))
+
+    recorder = None
+    if record:
+        recorder = _add_recorder(builder, plant, bodies, layout, cameras, to_width, interpolator,
+                                 policy_system, instruction, scenario)
+
+    for name, sensor in cameras.items():
+        builder.ExportOutput(sensor.color_image_output_port(), f"{name}_image")
+    builder.ExportOutput(to_width.get_output_port(), "joint_state")
+    builder.ExportOutput(policy_system.GetOutputPort("reasoning"), "reasoning")
+    builder.ExportOutput(policy_system.GetOutputPort("action"), "action")
+    builder.ExportOutput(monitor.GetOutputPort("outcomes"), "outcomes")
+    builder.ExportOutput(monitor.GetOutputPort("done"), "done")
+    builder.ExportOutput(plant.get_body_poses_output_port(), "body_poses")
+    diagram = builder.Build()
+    diagram.set_name("sorting_station")
+    return SortingDiagram(diagram, plant, scene_graph, panda, interpolator, policy_system, monitor,
+                          recorder, layout, scenario, bodies)
+
+
+def _object_pose_selector() -> np.ndarray:
+    """(7 x 13): a free body's state [quat wxyz, xyz, w, v] -> [xyz, quat wxyz]."""
+    M = np.zeros((7, 13))
+    M[0:3, 4:7] = np.eye(3)
+    M[3:7, 0:4] = np.eye(4)
+    return M
+
+
+def _add_recorder(builder, plant, bodies, layout, cameras, to_width, interpolator, policy_system,
+                  instruction, scenario):
+    from divla_drake.systems.mcap_recorder import McapRecorder
+
+    names = [p.body_name for p in layout.objects]
+    recorder = builder.AddNamedSystem("recorder", McapRecorder(
+        camera_names=list(cameras), joint_names=list(panda_robot.ARM_JOINTS) + ["gripper_width"],
+        action_dim=ACTION_DIM, object_names=names,
+        image_period=1.0 / scenario.cameras[0].rate_hz))
+    for name, sensor in cameras.items():
+        builder.Connect(sensor.color_image_output_port(), recorder.GetInputPort(f"{name}_image"))
+    builder.Connect(to_width.get_output_port(), recorder.GetInputPort("joint_state"))
+    builder.Connect(interpolator.get_output_port(), recorder.GetInputPort("desired_state"))
+    builder.Connect(policy_system.GetOutputPort("action"), recorder.GetInputPort("action"))
+    builder.Connect(policy_system.GetOutputPort("reasoning"), recorder.GetInputPort("reasoning"))
+    builder.Connect(instruction.get_output_port(), recorder.GetInputPort("instruction"))
+    if bodies:
+        mux = builder.AddNamedSystem("object_pose_mux", Multiplexer([7] * len(bodies)))
+        for k, body in enumerate(bodies):
+            sel = builder.AddNamedSystem(f"pose_of_{names[k]}", MatrixGain(_object_pose_selector()))
+            builder.Connect(plant.get_state_output_port(body.model_instance()), sel.get_input_port())
+            builder.Connect(sel.get_output_port(), mux.get_input_port(k))
+        builder.Connect(mux.get_output_port(), recorder.GetInputPort("object_poses"))
+    return recorder

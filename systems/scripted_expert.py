@@ -1,0 +1,246 @@
+"""ScriptedExpert: a privileged sorting policy behind the policy adapter's ports.
+
+It reads ground-truth object poses, plans top-down grasps with pinocchio IK, and streams joint
+targets at the policy rate, with one reasoning phrase per subtask ("grabbing the red toy car",
+then "placing the red toy car in the toy car sector"). Its targets follow minimum-jerk profiles
+(joint space for transit, straight Cartesian lines near objects), so demonstrations are smooth.
+Each subtask is planned when the previous one ends, from the objects' poses at that moment, so
+the expert reacts to objects that moved (clutter, a slipped grasp).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+
+from divla_drake.systems.policy_system import AdapterState, PolicyAdapterBase
+
+OPEN_WIDTH = 0.08
+CLOSED_WIDTH = 0.0
+# The fingertips reach ~1 cm below the TCP: grasps never put the TCP lower than this above the
+# table, so thin objects (hex keys) are pinched by the pads without hitting the table.
+MIN_TCP_HEIGHT = 0.011
+PREGRASP_HEIGHT = 0.10
+LIFT_HEIGHT = 0.16
+CARRY_Z = 0.20  # TCP height above the box while moving to the sector
+RELEASE_Z = 0.11  # TCP height above the table when opening over the sector
+MAX_ATTEMPTS = 3
+
+
+@dataclass(frozen=True)
+class ExpertTarget:
+    """What the expert knows about one object (fixed for the episode)."""
+
+    body_index: int
+    category: str
+    display: str  # the phrase in reasoning, e.g. "red toy car"
+    category_phrase: str  # e.g. "toy car"
+    grasp_xyz: tuple[float, float, float]  # grasp point in the object frame
+
+
+@dataclass(frozen=True)
+class ExpertMemory:
+    """The expert's plan, kept in the adapter's abstract state."""
+
+    queue: tuple = ()  # ((action (8,), reasoning), ...) left in the current subtask
+    phase: str = "select"
+    current: int = -1  # index of the object being handled
+    attempts: tuple = ()  # per object
+    finished: tuple = ()  # per object: True once placed or given up
+    z_before_lift: float = 0.0
+
+
+def min_jerk(s: np.ndarray) -> np.ndarray:
+    """Minimum-jerk time scaling of s in [0, 1]: zero velocity and acceleration at both ends."""
+    return 10 * s**3 - 15 * s**4 + 6 * s**5
+
+
+class ScriptedExpert(PolicyAdapterBase):
+    """Privileged expert with the policy adapter's ports plus a `body_poses` input.
+
+    .. pydrake_system::
+
+        name: ScriptedExpert
+        input_ports:
+        - <camera>_image (one per camera, unused)
+        - joint_state
+        - instruction
+        - body_poses
+        output_ports:
+        - reasoning
+        - action
+    """
+
+    def __init__(self, *, kinematics, targets: Sequence[ExpertTarget],
+                 sector_center: Callable[[str], np.ndarray], sector_at: Callable[[np.ndarray], str | None],
+                 X_WBase: RigidTransform = RigidTransform(), v_nominal: float = 0.9,
+                 cartesian_speed: float = 0.18, **kwargs):
+        super().__init__(**kwargs)
+        self._kin = kinematics
+        self._targets = list(targets)
+        self._sector_center = sector_center
+        self._sector_at = sector_at
+        self._X_BaseW = X_WBase.inverse()
+        self._v_nominal = float(v_nominal)
+        self._cart_speed = float(cartesian_speed)
+        self.body_poses_port = self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))
+
+    # -- geometry ---------------------------------------------------------------------------------
+    def _poses(self, context):
+        return self.body_poses_port.Eval(context)
+
+    def _grasp(self, X_WO: RigidTransform, target: ExpertTarget) -> tuple[np.ndarray, float]:
+        """Grasp point (world) and yaw of the gripper's closing axis for a top-down grasp."""
+        p = X_WO.multiply(np.asarray(target.grasp_xyz))
+        # The closing axis is the object's y axis, projected on the table plane (objects in a pile
+        # may be tilted).
+        y = X_WO.rotation().matrix()[:, 1]
+        yaw = float(np.arctan2(y[1], y[0])) - np.pi / 2
+        p = p.copy()
+        p[2] = max(p[2], MIN_TCP_HEIGHT)
+        return p, yaw
+
+    def _ik(self, p_W: np.ndarray, yaw: float, q_seed: np.ndarray) -> np.ndarray | None:
+        p_B = self._X_BaseW.multiply(np.asarray(p_W, float))
+        q, ok = self._kin.ik_top_down(p_B, yaw, q_seed)
+        return q if ok else None
+
+    def _hand_yaw(self, q: np.ndarray) -> float:
+        X = self._kin.fk(q)
+        x = X[:3, 1]  # the TCP's y axis is the fingers' closing axis
+        return float(np.arctan2(x[1], x[0])) - np.pi / 2
+
+    # -- trajectory pieces ------------------------------------------------------------------------
+    def _ticks(self, duration: float) -> np.ndarray:
+        n = max(2, int(np.ceil(duration / self._period)))
+        return min_jerk(np.arange(1, n + 1) / n)
+
+    def _joint_move(self, q0, q1, width0, width1, reasoning, min_duration=0.6):
+        dq = np.abs(np.asarray(q1) - np.asarray(q0))
+        duration = max(min_duration, float(dq.max()) / self._v_nominal * 1.4)
+        return tuple((np.append(q0 + s * (q1 - q0), width0 + s * (width1 - width0)), reasoning)
+                     for s in self._ticks(duration))
+
+    def _cartesian_move(self, q0, p0, p1, yaw, width, reasoning):
+        """Straight TCP line p0 -> p1 (world), IK solved at each tick from the previous one."""
+        duration = max(0.4, float(np.linalg.norm(np.asarray(p1) - p0)) / self._cart_speed * 1.4)
+        steps, q = [], np.asarray(q0, float)
+        for s in self._ticks(duration):
+            qi = self._ik(p0 + s * (np.asarray(p1) - p0), yaw, q)
+            if qi is None:
+                return None
+            q = qi
+            steps.append((np.append(q, width), reasoning))
+        return tuple(steps)
+
+    def _gripper(self, q, width0, width1, reasoning, duration=0.5):
+        return tuple((np.append(q, width0 + s * (width1 - width0)), reasoning) for s in self._ticks(duration))
+
+    # -- the state machine ------------------------------------------------------------------------
+    def _select(self, poses, mem: ExpertMemory) -> int:
+        """Next object: the highest one left on the table (the top of a pile comes off first)."""
+        best, best_key = -1, None
+        for i, t in enumerate(self._targets):
+            if mem.finished[i]:
+                continue
+            p = poses[t.body_index].translation()
+            if self._sector_at(p) is not None or p[2] < -0.05:
+                continue
+            key = (-round(float(p[2]), 3), float(p[0]), float(p[1]))
+            if best_key is None or key < best_key:
+                best, best_key = i, key
+        return best
+
+    def _plan(self, context, mem: ExpertMemory, q: np.ndarray, width: float) -> ExpertMemory:
+        """Plans the next subtask into mem.queue."""
+        poses = self._poses(context)
+        n = len(self._targets)
+        if not mem.attempts:
+            mem = dataclasses.replace(mem, attempts=(0,) * n, finished=(False,) * n)
+        if mem.phase == "select":
+            i = self._select(poses, mem)
+            if i < 0:
+                return dataclasses.replace(mem, queue=((np.append(q, width), "all items are sorted"),),
+                                           phase="select", current=-1)
+            t = self._targets[i]
+            p, yaw = self._grasp(poses[t.body_index], t)
+            reasoning = f"grabbing the {t.display}"
+            q_pre = self._ik(p + [0, 0, PREGRASP_HEIGHT], yaw, q)
+            q_grasp = None if q_pre is None else self._ik(p, yaw, q_pre)
+            if q_pre is None or q_grasp is None:
+                return self._give_up(mem, i, q, width)
+            approach = self._joint_move(q, q_pre, width, OPEN_WIDTH, reasoning)
+            descend = self._cartesian_move(q_pre, p + [0, 0, PREGRASP_HEIGHT], p, yaw, OPEN_WIDTH, reasoning)
+            if descend is None:
+                return self._give_up(mem, i, q, width)
+            close = self._gripper(descend[-1][0][:7], OPEN_WIDTH, CLOSED_WIDTH, reasoning, 0.5)
+            hold = close[-1:] * 2  # let the grip force build up before lifting
+            return dataclasses.replace(mem, queue=approach + descend + close + hold, phase="lift",
+                                       current=i, z_before_lift=float(poses[t.body_index].translation()[2]))
+        t = self._targets[mem.current]
+        p_obj = poses[t.body_index].translation()
+        X_tcp = self._kin.fk(q)
+        p_tcp = np.asarray(self._X_BaseW.inverse().multiply(X_tcp[:3, 3]))
+        yaw = self._hand_yaw(q)
+        grab = f"grabbing the {t.display}"
+        place = f"placing the {t.display} in the {t.category_phrase} sector"
+        if mem.phase == "lift":
+            lift = self._cartesian_move(q, p_tcp, p_tcp + [0, 0, LIFT_HEIGHT], yaw, CLOSED_WIDTH, grab)
+            if lift is None:
+                return self._give_up(mem, mem.current, q, width)
+            return dataclasses.replace(mem, queue=lift, phase="check")
+        if mem.phase == "check":
+            if p_obj[2] < mem.z_before_lift + 0.5 * LIFT_HEIGHT:
+                # The grasp slipped: open, and try this object again (or another one).
+                attempts = list(mem.attempts)
+                attempts[mem.current] += 1
+                finished = list(mem.finished)
+                finished[mem.current] = attempts[mem.current] >= MAX_ATTEMPTS
+                return dataclasses.replace(mem, queue=self._gripper(q, width, OPEN_WIDTH, grab, 0.3),
+                                           phase="select", attempts=tuple(attempts), finished=tuple(finished))
+            c = self._sector_center(t.category)
+            above = np.array([c[0], c[1], CARRY_Z])
+            q_above = self._ik(above, self._sector_yaw(t.category), q)
+            if q_above is None:
+                return self._give_up(mem, mem.current, q, width)
+            transit = self._joint_move(q, q_above, CLOSED_WIDTH, CLOSED_WIDTH, place)
+            lower = self._cartesian_move(q_above, above, np.array([c[0], c[1], RELEASE_Z]),
+                                         self._sector_yaw(t.category), CLOSED_WIDTH, place)
+            if lower is None:
+                return self._give_up(mem, mem.current, q, width)
+            release = self._gripper(lower[-1][0][:7], CLOSED_WIDTH, OPEN_WIDTH, place, 0.4)
+            return dataclasses.replace(mem, queue=transit + lower + release, phase="retreat")
+        if mem.phase == "retreat":
+            finished = list(mem.finished)
+            finished[mem.current] = True
+            up = self._cartesian_move(q, p_tcp, p_tcp + [0, 0, 0.08], yaw, OPEN_WIDTH, place)
+            return dataclasses.replace(mem, queue=up or (), phase="select", finished=tuple(finished))
+        raise AssertionError(f"unknown expert phase {mem.phase!r}")
+
+    def _sector_yaw(self, category: str) -> float:
+        # Carry objects with the closing axis along world x, which keeps joint 7 near its middle.
+        return 0.0
+
+    def _give_up(self, mem: ExpertMemory, i: int, q, width) -> ExpertMemory:
+        finished = list(mem.finished)
+        finished[i] = True
+        return dataclasses.replace(mem, queue=((np.append(q, width), "skipping an unreachable item"),),
+                                   phase="select", current=-1, finished=tuple(finished))
+
+    def _step(self, context, state: AdapterState):
+        mem = state.memory or ExpertMemory()
+        previous = context.get_discrete_state(self._action_state).get_value()
+        q, width = previous[:7].copy(), float(previous[7])
+        guard = 0
+        while not mem.queue:
+            mem = self._plan(context, mem, q, width)
+            guard += 1
+            if guard > 8:
+                raise RuntimeError("ScriptedExpert planned 8 empty subtasks in a row; this is a bug")
+        (action, reasoning), rest = mem.queue[0], mem.queue[1:]
+        return action, dataclasses.replace(state, reasoning=reasoning, memory=dataclasses.replace(mem, queue=rest))
