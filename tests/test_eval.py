@@ -1,0 +1,85 @@
+"""End to end: real expert episodes, the eval command's files, parallel determinism, bad input."""
+
+import json
+
+import numpy as np
+import pytest
+
+from divla_drake import eval as divla_eval
+from divla_drake.episode import run_episode
+from divla_drake.robots.panda import PANDA_LIMITS
+from divla_drake.scenario import SortingScenario
+from divla_drake.systems.mcap_recorder import read_episode
+
+
+@pytest.mark.slow
+def test_expert_episode_sorts_its_object():
+    record = run_episode(SortingScenario(setting="seen"), seed=1)
+    assert record["error"] is None
+    assert record["n_objects"] >= 1 and record["n_correct"] == record["n_objects"]
+    texts = [t for _, t in record["reasoning_trace"]]
+    name = record["objects"][0]["name"].replace("_", " ")
+    assert texts[0] == f"grabbing the {name}"
+    assert texts[1].startswith(f"placing the {name} in the")
+    assert record["sim_time_s"] < SortingScenario().time_limit(1)  # ended by the monitor, not the clock
+
+
+@pytest.mark.slow
+def test_eval_files_parallel_determinism_and_recording(tmp_path):
+    kw = dict(setting="seen", episodes=2, seed=1, progress=False, quiet=True)
+    serial = divla_eval.run("sorting", workers=1, out=tmp_path / "serial", record=True, **kw)
+    parallel = divla_eval.run("sorting", workers=2, out=tmp_path / "parallel", **kw)
+
+    def key(ep):
+        return (ep["seed"], ep["objects"], ep["reasoning_trace"], ep["sim_time_s"])
+
+    assert [key(e) for e in serial["episodes"]] == [key(e) for e in parallel["episodes"]]
+    out = tmp_path / "serial"
+    lines = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert sorted(e["seed"] for e in lines) == [1, 2]
+    summary = json.loads((out / "summary.json").read_text())
+    row = summary["rows"][0]
+    assert row["setting"] == "seen" and row["objects"] == sum(e["n_objects"] for e in lines)
+    assert 0.0 <= row["wilson95"][0] <= row["success_rate"] <= row["wilson95"][1] <= 1.0
+    assert (out / "success.png").stat().st_size > 1000
+
+    episode = read_episode(out / "mcap" / "seen_seed1.mcap")
+    assert set(episode["images"]) == {"front", "side", "wrist"}
+    sim_time = serial["episodes"][0]["sim_time_s"]
+    for cam in episode["images"].values():
+        t = np.asarray(cam["t"])
+        assert abs(len(t) - sim_time * 10) <= 2  # 10 Hz
+        np.testing.assert_allclose(np.diff(t), 0.1, atol=1e-6)
+        assert cam["frames"].shape[1:] == (224, 224, 3)
+    v = np.asarray(episode["joint_state"]["velocity"])[:, :7]
+    assert v.shape[0] > 100
+    # Measured joint velocities stay within the interpolator's limits (with PD tracking slack).
+    v_limit = PANDA_LIMITS.v_max * SortingScenario().velocity_scale
+    assert np.all(np.abs(v) <= v_limit * 1.05)
+    assert episode["outcomes"] and set(episode["outcomes"].values()) <= {"correct", "wrong_sector", "dropped",
+                                                                        "untouched"}
+    assert any("grabbing" in text for _, text in episode["reasoning"])
+    assert episode["instruction"] == "Sort all items into corresponding areas"
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["sortin"], "did you mean 'sorting'"),
+    (["sorting", "--setting", "clutered_seen"], "did you mean 'cluttered_seen'"),
+    (["sorting", "--episodes", "0"], "--episodes must be a positive"),
+    (["sorting", "--out", "/proc/no_such_dir/out"], "cannot be written"),
+    (["sorting", "--policy", "/no/such/checkpoint"], "does not exist"),
+])
+def test_bad_input_is_one_line_and_exit_2(argv, message, capsys, tmp_path):
+    if "--out" not in argv:
+        argv = argv + ["--out", str(tmp_path)]
+    assert divla_eval.main(argv + ["--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err
+
+
+def test_bad_scenario_field_exit_2(tmp_path, capsys):
+    bad = tmp_path / "s.yaml"
+    bad.write_text("sorting:\n  physics: {time_stp: 0.002}\n")
+    assert divla_eval.main(["sorting", "--scenario-file", str(bad), "--out", str(tmp_path), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "time_stp" in err
