@@ -130,7 +130,11 @@ def toy_car(name, split, display, color, rgba, *, length=0.09, width=0.045, heig
     wheel_r = 0.011
     body_z = wheel_r + height / 2 - 0.004
     black = (0.08, 0.08, 0.08, 1.0)
-    parts = [Part("box", (length, width, height), (0, 0, body_z), rgba)]
+    parts = [Part("box", (length, width, height), (0, 0, body_z), rgba, collide=False),
+             # One collision box from the wheels' bottom to the roof of the chassis: fewer contact
+             # pairs than chassis + four wheel pads, which matters in clutter (SAP cost).
+             Part("box", (length * 0.8, width, body_z + height / 2), (0, 0, (body_z + height / 2) / 2),
+                  rgba, collide=True)]
     if cabin:
         cab_len = length * (0.35 if truck else 0.5)
         cab_x = length * (0.2 if truck else -0.05)
@@ -139,13 +143,9 @@ def toy_car(name, split, display, color, rgba, *, length=0.09, width=0.045, heig
                           (0.75, 0.85, 0.95, 1.0) if not truck else rgba))
     for sx in (-1, 1):
         for sy in (-1, 1):
-            # Wheels are visual-only cylinders; the chassis box carries the contact, a few
-            # millimetres above the table, on four small collision pads under the wheels.
             parts.append(Part("cylinder", (wheel_r, 0.008),
                               (sx * length * 0.32, sy * (width / 2 + 0.002), wheel_r),
                               black, rpy=(1.5708, 0, 0), collide=False))
-            parts.append(Part("box", (0.012, 0.008, 0.004),
-                              (sx * length * 0.32, sy * (width / 2 - 0.004), 0.002), black))
     return ObjectSpec(name, "toy_car", split, display, color, tuple(parts), 0.08,
                       grasp_xyz=(0.0, 0.0, body_z + 0.004))
 
@@ -158,7 +158,10 @@ def knit_glove(name, split, display, color, rgba, *, length=0.085, width=0.052,
     for i in range(4):
         y = -width / 2 + width * (i + 0.5) / 4
         parts.append(Part("box", (finger_len, width / 4 - 0.003, t * 0.8),
-                          (length / 2 + finger_len / 2 - 0.004, y, t * 0.4), rgba))
+                          (length / 2 + finger_len / 2 - 0.004, y, t * 0.4), rgba, collide=False))
+    # The four fingers collide as one slab (fewer contact pairs in clutter).
+    parts.append(Part("box", (finger_len, width - 0.003, t * 0.8),
+                      (length / 2 + finger_len / 2 - 0.004, 0, t * 0.4), rgba, collide=True))
     parts.append(Part("box", (0.03, 0.014, t * 0.8), (0.01, width / 2 + 0.006, t * 0.4), rgba))
     parts.append(Part("box", (0.022, width + 0.004, t + 0.002), (-length / 2 - 0.008, 0, t / 2 + 0.001),
                       cuff_rgba or rgba))

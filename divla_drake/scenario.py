@@ -125,7 +125,7 @@ class SortingScenario:
     settle_time: float = 0.6
     # Episode time limit: base + per_object * number of objects, simulated seconds.
     time_limit_base: float = 8.0
-    time_limit_per_object: float = 9.0
+    time_limit_per_object: float = 12.0
     # Rate at which the policy is queried, Hz, and action-step period of its chunk, s.
     policy_rate_hz: float = 10.0
     # Period of the Ruckig interpolator's update, s.

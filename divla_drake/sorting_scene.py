@@ -54,7 +54,7 @@ class SortingBox:
         half = self.size / 2
         if abs(dx) > half or abs(dy) > half:
             return None
-        if not TABLE_TOP_Z - 0.01 <= p_WO[2] <= TABLE_TOP_Z + self.wall_height + z_margin:
+        if not TABLE_TOP_Z - 0.03 <= p_WO[2] <= TABLE_TOP_Z + self.wall_height + z_margin:
             return None
         signs = (1 if dx >= 0 else -1, 1 if dy >= 0 else -1)
         for category, s in SECTOR_SIGNS.items():
@@ -201,13 +201,16 @@ def add_table_and_box(plant, scenario: SortingScenario) -> SortingBox:
                                  "floor_visual", np.array([0.3, 0.3, 0.32, 1.0]))
     box = sorting_box(scenario)
     cx, cy = box.center
-    s, h, t, w = box.size, box.wall_height, box.floor_thickness, 0.01
+    # Thick floor and walls: a thin plate lets point contact push objects through it once they
+    # penetrate past its mid-plane. The floor slab reaches down into the (welded) table.
+    s, h, t, w = box.size, box.wall_height, box.floor_thickness, 0.02
+    slab = t + 0.03
     wall_rgba = (0.62, 0.48, 0.33, 1.0)
     # Sector floors in slightly different tints, so sectors are visible to a camera.
     for category in CATEGORIES:
         sx, sy = SECTOR_SIGNS[category]
-        _add_fixed_box(plant, f"box_floor_{category}", (s / 2, s / 2, t),
-                       (cx + sx * s / 4, cy + sy * s / 4, TABLE_TOP_Z + t / 2),
+        _add_fixed_box(plant, f"box_floor_{category}", (s / 2, s / 2, slab),
+                       (cx + sx * s / 4, cy + sy * s / 4, TABLE_TOP_Z + t - slab / 2),
                        SECTOR_TINTS[category], props)
     for i, (dx, dy, lx, ly) in enumerate([(s / 2 + w / 2, 0, w, s + 2 * w), (-s / 2 - w / 2, 0, w, s + 2 * w),
                                           (0, s / 2 + w / 2, s, w), (0, -s / 2 - w / 2, s, w)]):
@@ -215,8 +218,8 @@ def add_table_and_box(plant, scenario: SortingScenario) -> SortingBox:
                        wall_rgba, props)
     # Dividers are lower than the walls, so a released object never lands on top of one.
     dh = 0.6 * h
-    _add_fixed_box(plant, "box_divider_x", (s, 0.006, dh), (cx, cy, TABLE_TOP_Z + dh / 2), wall_rgba, props)
-    _add_fixed_box(plant, "box_divider_y", (0.006, s, dh), (cx, cy, TABLE_TOP_Z + dh / 2), wall_rgba, props)
+    _add_fixed_box(plant, "box_divider_x", (s, 0.012, dh), (cx, cy, TABLE_TOP_Z + dh / 2), wall_rgba, props)
+    _add_fixed_box(plant, "box_divider_y", (0.012, s, dh), (cx, cy, TABLE_TOP_Z + dh / 2), wall_rgba, props)
     return box
 
 

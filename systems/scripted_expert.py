@@ -25,11 +25,12 @@ CLOSED_WIDTH = 0.0
 # The fingertips reach ~1 cm below the TCP: grasps never put the TCP lower than this above the
 # table, so thin objects (hex keys) are pinched by the pads without hitting the table.
 MIN_TCP_HEIGHT = 0.011
-PREGRASP_HEIGHT = 0.10
-LIFT_HEIGHT = 0.16
-CARRY_Z = 0.20  # TCP height above the box while moving to the sector
-RELEASE_Z = 0.11  # TCP height above the table when opening over the sector
+PREGRASP_HEIGHT = 0.08
+LIFT_HEIGHT = 0.13
+CARRY_Z = 0.17  # TCP height above the box while moving to the sector
+RELEASE_Z = 0.12  # TCP height above the table when opening over the sector
 MAX_ATTEMPTS = 3
+CLOSE_TIME = 0.9  # s; the Franka Hand closes 8 cm at 0.1 m/s
 
 
 @dataclass(frozen=True)
@@ -78,8 +79,8 @@ class ScriptedExpert(PolicyAdapterBase):
 
     def __init__(self, *, kinematics, targets: Sequence[ExpertTarget],
                  sector_center: Callable[[str], np.ndarray], sector_at: Callable[[np.ndarray], str | None],
-                 X_WBase: RigidTransform = RigidTransform(), v_nominal: float = 0.9,
-                 cartesian_speed: float = 0.18, **kwargs):
+                 X_WBase: RigidTransform = RigidTransform(), v_nominal: float = 1.0,
+                 cartesian_speed: float = 0.2, **kwargs):
         super().__init__(**kwargs)
         self._kin = kinematics
         self._targets = list(targets)
@@ -143,7 +144,10 @@ class ScriptedExpert(PolicyAdapterBase):
 
     # -- the state machine ------------------------------------------------------------------------
     def _select(self, poses, mem: ExpertMemory) -> int:
-        """Next object: the highest one left on the table (the top of a pile comes off first)."""
+        """Next object: the highest one left on the table (the top of a pile comes off first).
+
+        Objects whose grasp already failed go last: what blocked them is usually gone by then.
+        """
         best, best_key = -1, None
         for i, t in enumerate(self._targets):
             if mem.finished[i]:
@@ -151,7 +155,7 @@ class ScriptedExpert(PolicyAdapterBase):
             p = poses[t.body_index].translation()
             if self._sector_at(p) is not None or p[2] < -0.05:
                 continue
-            key = (-round(float(p[2]), 3), float(p[0]), float(p[1]))
+            key = (mem.attempts[i], -round(float(p[2]), 3), float(p[0]), float(p[1]))
             if best_key is None or key < best_key:
                 best, best_key = i, key
         return best
@@ -178,8 +182,10 @@ class ScriptedExpert(PolicyAdapterBase):
             descend = self._cartesian_move(q_pre, p + [0, 0, PREGRASP_HEIGHT], p, yaw, OPEN_WIDTH, reasoning)
             if descend is None:
                 return self._give_up(mem, i, q, width)
-            close = self._gripper(descend[-1][0][:7], OPEN_WIDTH, CLOSED_WIDTH, reasoning, 0.5)
-            hold = close[-1:] * 2  # let the grip force build up before lifting
+            # The interpolator limits the finger gap to the Franka Hand's speed, so the close takes
+            # as long as the hand needs; then hold while the grip force builds up.
+            close = self._gripper(descend[-1][0][:7], OPEN_WIDTH, CLOSED_WIDTH, reasoning, CLOSE_TIME)
+            hold = close[-1:] * 3
             return dataclasses.replace(mem, queue=approach + descend + close + hold, phase="lift",
                                        current=i, z_before_lift=float(poses[t.body_index].translation()[2]))
         t = self._targets[mem.current]
@@ -216,10 +222,16 @@ class ScriptedExpert(PolicyAdapterBase):
             release = self._gripper(lower[-1][0][:7], CLOSED_WIDTH, OPEN_WIDTH, place, 0.4)
             return dataclasses.replace(mem, queue=transit + lower + release, phase="retreat")
         if mem.phase == "retreat":
-            finished = list(mem.finished)
-            finished[mem.current] = True
             up = self._cartesian_move(q, p_tcp, p_tcp + [0, 0, 0.08], yaw, OPEN_WIDTH, place)
-            return dataclasses.replace(mem, queue=up or (), phase="select", finished=tuple(finished))
+            return dataclasses.replace(mem, queue=up or (), phase="placed")
+        if mem.phase == "placed":
+            # Done with it only once it rests in the box; an object that bounced out is retried.
+            attempts, finished = list(mem.attempts), list(mem.finished)
+            if self._sector_at(p_obj) is None:
+                attempts[mem.current] += 1
+            finished[mem.current] = self._sector_at(p_obj) is not None or attempts[mem.current] >= MAX_ATTEMPTS
+            return dataclasses.replace(mem, queue=((np.append(q, width), place),), phase="select",
+                                       attempts=tuple(attempts), finished=tuple(finished))
         raise AssertionError(f"unknown expert phase {mem.phase!r}")
 
     def _sector_yaw(self, category: str) -> float:
