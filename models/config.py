@@ -1,0 +1,450 @@
+"""Typed configs for DiVLA: the vision-language backbone, the action decoder and the whole model.
+
+Configs are flat-ish dataclasses (lerobot style) validated in ``__post_init__``. Named sizes live in
+``CONFIGS`` and are looked up with :func:`get_config`, which suggests the nearest name on a typo.
+
+JSON round trip: see ``config_io.py``.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import difflib
+from dataclasses import dataclass, field
+from typing import Any
+
+BACKBONE_KINDS = ("builtin", "qwen2vl", "vision_only")
+NORM_MODES = ("min_max", "mean_std")
+
+
+class ConfigError(ValueError):
+    """A config is invalid, or a serialized config does not match the dataclass."""
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ConfigError(msg)
+
+
+@dataclass
+class Qwen2VLArch:
+    """Qwen2-VL architecture numbers, as in the released ``config.json`` files.
+
+    Only used when ``BackboneConfig.kind == "qwen2vl"`` and no local ``qwen_path`` is given, in
+    which case the network is built with random weights (tests, benchmarks).
+    """
+
+    hidden_size: int  # LM width; also the vision merger's output width.
+    intermediate_size: int  # LM MLP width.
+    num_hidden_layers: int
+    num_attention_heads: int
+    num_key_value_heads: int  # grouped-query attention.
+    vocab_size: int
+    tie_word_embeddings: bool  # True for 2B only.
+    vision_depth: int = 32
+    vision_embed_dim: int = 1280
+    vision_num_heads: int = 16
+    vision_mlp_ratio: int = 4
+    patch_size: int = 14
+    spatial_merge_size: int = 2  # 2x2 patches merge into one LM token.
+    temporal_patch_size: int = 2  # a still image is repeated twice along time.
+    rope_theta: float = 1_000_000.0
+    mrope_section: tuple[int, ...] = (16, 24, 24)  # (t, h, w) halves of the rotary dims.
+    rms_norm_eps: float = 1e-6
+    max_position_embeddings: int = 32768
+    image_token_id: int = 151655
+    video_token_id: int = 151656
+    vision_start_token_id: int = 151652
+    vision_end_token_id: int = 151653
+
+    def __post_init__(self):
+        self.mrope_section = tuple(self.mrope_section)
+        _check(
+            self.hidden_size % self.num_attention_heads == 0,
+            f"{self.hidden_size=} must be divisible by {self.num_attention_heads=}",
+        )
+        head_dim = self.hidden_size // self.num_attention_heads
+        _check(
+            sum(self.mrope_section) * 2 == head_dim,
+            f"sum({self.mrope_section=}) * 2 must equal head_dim={head_dim}",
+        )
+        _check(
+            self.num_attention_heads % self.num_key_value_heads == 0,
+            f"{self.num_attention_heads=} must be a multiple of {self.num_key_value_heads=}",
+        )
+        _check(
+            self.vision_embed_dim % self.vision_num_heads == 0,
+            f"{self.vision_embed_dim=} must be divisible by {self.vision_num_heads=}",
+        )
+        special = (
+            self.image_token_id,
+            self.video_token_id,
+            self.vision_start_token_id,
+            self.vision_end_token_id,
+        )
+        _check(
+            max(special) < self.vocab_size,
+            f"special token ids {special} must be < {self.vocab_size=}",
+        )
+
+
+@dataclass
+class BackboneConfig:
+    """The vision-language backbone (paper §3.1).
+
+    ``builtin`` is a small ViT + perceiver resampler + causal LM trained from scratch; ``qwen2vl``
+    wraps transformers' Qwen2-VL with LoRA; ``vision_only`` is the Diffusion Policy baseline (image
+    encoder, no LM, no reasoning).
+    """
+
+    kind: str = "builtin"  # one of BACKBONE_KINDS.
+    # Images are resized to this square size inside the network (the policy accepts
+    # DiVLAConfig.image_size). Tiny uses 96 px so a query fits a 2-core CPU budget.
+    internal_image_size: int = 96
+    # --- builtin ViT, shared across camera views (paper: one SigLIP applied to every view).
+    # 16 px patches: 36 per view. With 12 px (64 per view) the ViT cost as much as the LM in a
+    # CPU training step.
+    vit_patch_size: int = 16
+    vit_width: int = 128
+    vit_depth: int = 3
+    vit_heads: int = 2
+    # --- perceiver resampler: learned queries cross-attend to each view's patches and give a
+    # fixed number N of visual embeddings per view (paper §3.1: "a fixed number of N visual
+    # embeddings through a Transformer").
+    num_visual_tokens: int = 16
+    resampler_depth: int = 1
+    # --- builtin causal LM (nanoGPT-like, pre-LN, learned absolute positions).
+    lm_width: int = 256
+    lm_depth: int = 4
+    lm_heads: int = 4
+    lm_max_seq_len: int = 256  # visual + text + action tokens must fit.
+    mlp_ratio: int = 4
+    dropout: float = 0.0
+    # --- Qwen2-VL: a local directory with weights + processor, or None for random weights built
+    # from ``qwen``. Hub ids are rejected: nothing is ever downloaded.
+    qwen_path: str | None = None
+    qwen: Qwen2VLArch | None = None
+    lora_rank: int = 16
+    lora_alpha: int = 32
+    lora_dropout: float = 0.0
+    lora_target_modules: tuple[str, ...] = (
+        "q_proj",
+        "k_proj",
+        "v_proj",
+        "o_proj",
+        "gate_proj",
+        "up_proj",
+        "down_proj",
+    )
+    dtype: str = "float32"  # Qwen weights dtype ("bfloat16" on GPU); heads stay float32.
+
+    def __post_init__(self):
+        self.lora_target_modules = tuple(self.lora_target_modules)
+        _check(self.kind in BACKBONE_KINDS, f"{self.kind=} must be one of {BACKBONE_KINDS}")
+        _check(self.dtype in ("float32", "bfloat16", "float16"), f"{self.dtype=} is not supported")
+        _check(0.0 <= self.dropout < 1.0, f"{self.dropout=} must be in [0, 1)")
+        if self.kind == "qwen2vl":
+            _check(
+                self.qwen is not None or self.qwen_path is not None,
+                "kind='qwen2vl' needs either qwen (architecture, random weights) or qwen_path "
+                f"(local directory); got {self.qwen=}, {self.qwen_path=}",
+            )
+            factor = (
+                28 if self.qwen is None else self.qwen.patch_size * self.qwen.spatial_merge_size
+            )
+            _check(
+                self.internal_image_size % factor == 0,
+                f"{self.internal_image_size=} must be a multiple of Qwen's patch*merge={factor}",
+            )
+            _check(self.lora_rank >= 0, f"{self.lora_rank=} must be >= 0 (0 disables LoRA)")
+        else:
+            _check(
+                self.internal_image_size % self.vit_patch_size == 0,
+                f"{self.internal_image_size=} must be divisible by {self.vit_patch_size=}",
+            )
+            _check(
+                self.vit_width % self.vit_heads == 0,
+                f"{self.vit_width=} must be divisible by {self.vit_heads=}",
+            )
+            _check(
+                self.lm_width % self.lm_heads == 0,
+                f"{self.lm_width=} must be divisible by {self.lm_heads=}",
+            )
+            _check(self.num_visual_tokens >= 1, f"{self.num_visual_tokens=} must be >= 1")
+
+
+@dataclass
+class DecoderConfig:
+    """The diffusion action decoder: Diffusion Policy's ConditionalUnet1D (paper §3.1)."""
+
+    horizon: int = 16  # action chunk length H.
+    latent_action_dim: int = 32  # shared U-Net channel width; embodiment adapters map to/from it.
+    # Diffusion Policy uses (256, 512, 1024). On a CPU at batch 1 the U-Net is bound by per-op
+    # overhead and slow small convolutions; (48, 96, 192) costs ~7 ms per DDIM step on one core.
+    down_dims: tuple[int, ...] = (48, 96, 192)
+    kernel_size: int = 5
+    n_groups: int = 8  # GroupNorm groups.
+    diffusion_step_embed_dim: int = 64
+    cond_predict_scale: bool = True  # FiLM (scale and bias) from the global condition.
+    state_embed_dim: int = 32  # per-embodiment state encoder output width.
+    head_hidden_dim: int = 64  # per-embodiment output MLP hidden width.
+    injection_hidden_dim: int = 64  # reasoning-injection trunk width.
+    # Schedules (diffusers). Training: DDPM, 100 steps; inference: DDIM, 10 steps.
+    num_train_timesteps: int = 100
+    num_inference_steps: int = 10
+    beta_schedule: str = "squaredcos_cap_v2"
+    prediction_type: str = "epsilon"
+    clip_sample: bool = True
+    clip_sample_range: float = 1.0
+    # The last DDIM step goes to t = -1, whose alpha_cumprod is 1 with set_alpha_to_one. Keeping it
+    # True (and the scheduler math in float32) avoids a degenerate final step.
+    set_alpha_to_one: bool = True
+    # "trailing" makes the first DDIM step t = 99, which matches the pure noise we start from;
+    # "leading" (diffusers' default) would start at t = 90.
+    timestep_spacing: str = "trailing"
+
+    def __post_init__(self):
+        self.down_dims = tuple(self.down_dims)
+        _check(self.horizon >= 1, f"{self.horizon=} must be >= 1")
+        _check(len(self.down_dims) >= 1, f"{self.down_dims=} must not be empty")
+        n_down = len(self.down_dims) - 1
+        _check(
+            self.horizon % (2**n_down) == 0,
+            f"{self.horizon=} must be divisible by 2**(len(down_dims)-1)={2**n_down} "
+            f"({self.down_dims=})",
+        )
+        for d in (*self.down_dims, self.latent_action_dim):
+            _check(
+                d % self.n_groups == 0, f"channel width {d} must be divisible by {self.n_groups=}"
+            )
+        _check(self.kernel_size % 2 == 1, f"{self.kernel_size=} must be odd")
+        _check(
+            1 <= self.num_inference_steps <= self.num_train_timesteps,
+            f"{self.num_inference_steps=} must be in [1, {self.num_train_timesteps=}]",
+        )
+        _check(
+            self.prediction_type in ("epsilon", "sample"),
+            f"{self.prediction_type=} must be 'epsilon' or 'sample'",
+        )
+        _check(
+            self.timestep_spacing in ("leading", "trailing", "linspace"),
+            f"{self.timestep_spacing=} is not a diffusers spacing",
+        )
+        _check(self.clip_sample_range > 0, f"{self.clip_sample_range=} must be > 0")
+
+
+@dataclass
+class EmbodimentConfig:
+    """One robot: its action and state widths (paper §3.1: one output MLP per embodiment)."""
+
+    name: str
+    action_dim: int
+    state_dim: int
+
+    def __post_init__(self):
+        _check(bool(self.name), f"{self.name=} must be non-empty")
+        _check(self.action_dim >= 1, f"{self.action_dim=} must be >= 1")
+        _check(self.state_dim >= 1, f"{self.state_dim=} must be >= 1")
+
+
+def _default_embodiments() -> tuple[EmbodimentConfig, ...]:
+    return (
+        EmbodimentConfig("franka", action_dim=8, state_dim=8),  # 7 joints + gripper width.
+        EmbodimentConfig("bimanual", action_dim=14, state_dim=14),  # 2 x (6 joints + gripper).
+    )
+
+
+@dataclass
+class DiVLAConfig:
+    """The whole DiVLA model, and its baselines (a different backbone kind or injection off)."""
+
+    name: str = "tiny"
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    embodiments: tuple[EmbodimentConfig, ...] = field(default_factory=_default_embodiments)
+    camera_names: tuple[str, ...] = ("front", "side", "wrist")
+    image_size: int = 224  # square input size the policy accepts from every camera.
+    num_action_tokens: int = 8  # K learnable action tokens appended after the reasoning.
+    projection_dim: int = 64  # per-token width after the 2-layer MLP projection.
+    cond_pooling: str = "flatten"  # "flatten" (K*projection_dim) or "mean" (projection_dim).
+    reasoning_injection: bool = True  # FiLM from the end-of-reasoning embedding (Table 8 ablation).
+    ntp_weight: float = 10.0  # alpha in L = L_diff + alpha * L_ntp (paper §3.2).
+    max_text_len: int = 96  # instruction + reasoning tokens, incl. specials.
+    max_reasoning_tokens: int = 32  # greedy-generation cap.
+    n_action_steps: int = 8  # of the H predicted steps, how many the robot executes per query.
+    action_norm: str = "min_max"  # actions to [-1, 1], which matches clip_sample.
+    state_norm: str = "min_max"
+
+    def __post_init__(self):
+        self.embodiments = tuple(
+            EmbodimentConfig(**e) if isinstance(e, dict) else e for e in self.embodiments
+        )
+        self.camera_names = tuple(self.camera_names)
+        names = [e.name for e in self.embodiments]
+        _check(len(names) >= 1, f"{self.embodiments=} must not be empty")
+        _check(len(set(names)) == len(names), f"embodiment names must be unique, got {names}")
+        _check(len(self.camera_names) >= 1, f"{self.camera_names=} must not be empty")
+        _check(
+            len(set(self.camera_names)) == len(self.camera_names),
+            f"{self.camera_names=} must be unique",
+        )
+        _check(self.image_size >= 8, f"{self.image_size=} must be >= 8")
+        _check(self.num_action_tokens >= 1, f"{self.num_action_tokens=} must be >= 1")
+        _check(self.cond_pooling in ("flatten", "mean"), f"{self.cond_pooling=} is not known")
+        _check(self.ntp_weight >= 0, f"{self.ntp_weight=} must be >= 0")
+        _check(
+            1 <= self.n_action_steps <= self.decoder.horizon,
+            f"{self.n_action_steps=} must be in [1, {self.decoder.horizon=}]",
+        )
+        _check(self.action_norm in NORM_MODES, f"{self.action_norm=} must be one of {NORM_MODES}")
+        _check(self.state_norm in NORM_MODES, f"{self.state_norm=} must be one of {NORM_MODES}")
+        if self.action_norm == "mean_std" and self.decoder.clip_sample:
+            _check(
+                self.decoder.clip_sample_range >= 3.0,
+                f"{self.action_norm=} with clip_sample needs clip_sample_range >= 3, got "
+                f"{self.decoder.clip_sample_range=}",
+            )
+        _check(self.max_reasoning_tokens >= 1, f"{self.max_reasoning_tokens=} must be >= 1")
+        _check(self.max_text_len >= 4, f"{self.max_text_len=} must be >= 4")
+        if self.backbone.kind == "builtin":
+            n_seq = (
+                len(self.camera_names) * self.backbone.num_visual_tokens
+                + self.max_text_len
+                + self.max_reasoning_tokens
+                + self.num_action_tokens
+                + 1
+            )
+            _check(
+                n_seq <= self.backbone.lm_max_seq_len,
+                f"views*N + max_text_len + max_reasoning_tokens + K + 1 = {n_seq} exceeds "
+                f"{self.backbone.lm_max_seq_len=}",
+            )
+
+    @property
+    def has_lm(self) -> bool:
+        """Whether the model has a language model (and so reasoning and L_ntp)."""
+        return self.backbone.kind != "vision_only"
+
+    def embodiment(self, name: str) -> EmbodimentConfig:
+        """Returns the embodiment called ``name``; raises KeyError listing the known ones."""
+        for e in self.embodiments:
+            if e.name == name:
+                return e
+        raise KeyError(f"unknown embodiment {name!r}; known: {[e.name for e in self.embodiments]}")
+
+
+# --------------------------------------------------------------------------- named sizes
+# Real Qwen2-VL numbers (Qwen/Qwen2-VL-{2B,7B,72B}-Instruct config.json). Positional order:
+# hidden, intermediate, layers, heads, kv heads, vocab.
+QWEN2VL_ARCHS: dict[str, Qwen2VLArch] = {
+    "2b": Qwen2VLArch(1536, 8960, 28, 12, 2, 151936, tie_word_embeddings=True),
+    "7b": Qwen2VLArch(3584, 18944, 28, 28, 4, 152064, tie_word_embeddings=False),
+    "72b": Qwen2VLArch(8192, 29568, 80, 64, 8, 152064, tie_word_embeddings=False),
+    # A random-weights toy with the same structure, for tests; special ids moved into its vocab.
+    "tiny": Qwen2VLArch(
+        hidden_size=64,
+        intermediate_size=128,
+        num_hidden_layers=2,
+        num_attention_heads=4,
+        num_key_value_heads=2,
+        vocab_size=512,
+        tie_word_embeddings=True,
+        vision_depth=2,
+        vision_embed_dim=32,
+        vision_num_heads=2,
+        mrope_section=(2, 3, 3),
+        max_position_embeddings=1024,
+        image_token_id=508,
+        video_token_id=509,
+        vision_start_token_id=510,
+        vision_end_token_id=511,
+    ),
+}
+
+
+def _gpu_decoder() -> DecoderConfig:
+    # Diffusion Policy's own U-Net widths, for the GPU-sized models.
+    return DecoderConfig(
+        latent_action_dim=64, down_dims=(256, 512, 1024), diffusion_step_embed_dim=128,
+        state_embed_dim=64, head_hidden_dim=256, injection_hidden_dim=256,
+    )  # fmt: skip
+
+
+def _tiny() -> DiVLAConfig:
+    # ~9M parameters, sized for 2 CPU cores (see bench.py for the measured query latency).
+    return DiVLAConfig(name="tiny")
+
+
+def _small() -> DiVLAConfig:
+    # A larger built-in model for a GPU: 160 px internal, 8-layer 512-wide LM, DP-sized U-Net.
+    backbone = BackboneConfig(
+        internal_image_size=160, vit_patch_size=16, vit_width=384, vit_depth=6, vit_heads=6,
+        num_visual_tokens=32, resampler_depth=2, lm_width=512, lm_depth=8, lm_heads=8,
+        lm_max_seq_len=384,
+    )  # fmt: skip
+    return DiVLAConfig(
+        name="small", backbone=backbone, decoder=_gpu_decoder(), num_action_tokens=16,
+        projection_dim=128, max_text_len=128, max_reasoning_tokens=64,
+    )  # fmt: skip
+
+
+def _qwen(size: str) -> DiVLAConfig:
+    # Qwen2-VL at 224 px gives (224/28)^2 = 64 visual tokens per view, so N is fixed by the size.
+    # The toy runs at 56 px (4 tokens per view) with the tiny decoder, to keep tests fast.
+    toy = size == "tiny"
+    backbone = BackboneConfig(
+        kind="qwen2vl", internal_image_size=56 if toy else 224,
+        qwen=copy.deepcopy(QWEN2VL_ARCHS[size]), dtype="float32" if toy else "bfloat16",
+    )  # fmt: skip
+    return DiVLAConfig(
+        name=f"qwen2vl-{size}", backbone=backbone,
+        decoder=DecoderConfig() if toy else _gpu_decoder(), projection_dim=64 if toy else 128,
+        max_text_len=128, max_reasoning_tokens=16 if toy else 64,
+    )  # fmt: skip
+
+
+def _no_injection(cfg: DiVLAConfig) -> DiVLAConfig:
+    # Paper Table 8: same model and training, reasoning still generated, but not injected.
+    return dataclasses.replace(cfg, name=cfg.name + "-no-injection", reasoning_injection=False)
+
+
+def _diffusion_policy(cfg: DiVLAConfig) -> DiVLAConfig:
+    # The paper's DP column: image encoder + U-Net, no LM (so L_ntp = 0), no reasoning.
+    backbone = dataclasses.replace(cfg.backbone, kind="vision_only")
+    return dataclasses.replace(
+        cfg, name=cfg.name + "-dp", backbone=backbone, reasoning_injection=False, ntp_weight=0.0
+    )
+
+
+_BASES = {
+    "tiny": _tiny,
+    "small": _small,
+    "qwen2vl-tiny": lambda: _qwen("tiny"),
+    "qwen2vl-2b": lambda: _qwen("2b"),
+    "qwen2vl-7b": lambda: _qwen("7b"),
+    "qwen2vl-72b": lambda: _qwen("72b"),
+}
+
+CONFIGS: dict[str, Any] = {}
+for _name, _factory in _BASES.items():
+    CONFIGS[_name] = _factory
+    CONFIGS[_name + "-no-injection"] = lambda f=_factory: _no_injection(f())
+    if not _name.startswith("qwen"):
+        CONFIGS[_name + "-dp"] = lambda f=_factory: _diffusion_policy(f())
+
+
+def get_config(name: str) -> DiVLAConfig:
+    """Returns a fresh copy of the named config.
+
+    Args:
+        name: one of ``CONFIGS`` (e.g. "tiny", "tiny-dp", "tiny-no-injection", "qwen2vl-2b").
+
+    Raises:
+        KeyError: unknown name; the message suggests the closest known names.
+    """
+    if name not in CONFIGS:
+        close = difflib.get_close_matches(name, list(CONFIGS), n=3, cutoff=0.4)
+        hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+        raise KeyError(f"unknown config {name!r}.{hint} Known: {sorted(CONFIGS)}")
+    return CONFIGS[name]()

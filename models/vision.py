@@ -1,0 +1,170 @@
+"""Built-in image encoder: a ViT shared across camera views plus a perceiver resampler.
+
+Paper §3.1: "we applied the shared SigLIP visual backbone to each view and subsequently
+concatenated the resulting visual tokens", after "a Transformer" turns each view's dense features
+into a fixed number N of visual embeddings. Here the ViT is small and trained from scratch (no
+download), and the resampler is a few layers of N learned queries cross-attending to the patches.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .config import BackboneConfig
+
+
+def images_to_float(images: torch.Tensor) -> torch.Tensor:
+    """uint8 images in [0, 255] or float images in [0, 1] -> float32 in [0, 1]; shape kept."""
+    if images.dtype == torch.uint8:
+        return images.float() / 255.0
+    if not images.is_floating_point():
+        raise TypeError(f"images must be uint8 or float, got {images.dtype}")
+    return images.float()
+
+
+def resize_views(images: torch.Tensor, size: int) -> torch.Tensor:
+    """Resizes every view to ``size`` x ``size``.
+
+    Args:
+        images: (B, V, 3, H, W) float in [0, 1].
+        size: output side length.
+
+    Returns:
+        (B * V, 3, size, size) float.
+    """
+    b, v, c, h, w = images.shape
+    flat = images.reshape(b * v, c, h, w)
+    if (h, w) == (size, size):
+        return flat
+    # antialias avoids aliasing when a 224 px render is shrunk to the tiny model's 96 px.
+    return F.interpolate(
+        flat, size=(size, size), mode="bilinear", align_corners=False, antialias=True
+    )
+
+
+class ViT(nn.Module):
+    """A plain pre-LN Vision Transformer without a class token (all patch tokens are kept)."""
+
+    def __init__(
+        self,
+        image_size: int,
+        patch_size: int,
+        width: int,
+        depth: int,
+        heads: int,
+        mlp_ratio: int,
+        dropout: float,
+    ):
+        super().__init__()
+        self.patch_embed = nn.Conv2d(3, width, kernel_size=patch_size, stride=patch_size)
+        n_patches = (image_size // patch_size) ** 2
+        self.pos_embed = nn.Parameter(torch.randn(1, n_patches, width) * 0.02)
+        layer = nn.TransformerEncoderLayer(
+            width,
+            heads,
+            width * mlp_ratio,
+            dropout,
+            activation="gelu",
+            batch_first=True,
+            norm_first=True,
+        )
+        self.blocks = nn.TransformerEncoder(layer, depth, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(width)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (N, 3, S, S) normalized images -> (N, P, width) patch features."""
+        x = self.patch_embed(x).flatten(2).transpose(1, 2)  # (N, P, width)
+        return self.norm(self.blocks(x + self.pos_embed))
+
+
+class PerceiverResampler(nn.Module):
+    """N learned queries cross-attend to a view's patch features (Flamingo/Perceiver style)."""
+
+    def __init__(
+        self,
+        num_queries: int,
+        in_dim: int,
+        width: int,
+        depth: int,
+        heads: int,
+        mlp_ratio: int,
+        dropout: float,
+    ):
+        super().__init__()
+        self.queries = nn.Parameter(torch.randn(1, num_queries, width) * 0.02)
+        self.in_proj = nn.Linear(in_dim, width)
+        layer = nn.TransformerDecoderLayer(
+            width,
+            heads,
+            width * mlp_ratio,
+            dropout,
+            activation="gelu",
+            batch_first=True,
+            norm_first=True,
+        )
+        self.layers = nn.TransformerDecoder(layer, depth)
+        self.norm = nn.LayerNorm(width)
+
+    def forward(self, feats: torch.Tensor) -> torch.Tensor:
+        """feats: (N, P, in_dim) -> (N, num_queries, width)."""
+        memory = self.in_proj(feats)
+        q = self.queries.expand(feats.shape[0], -1, -1)
+        return self.norm(self.layers(q, memory))
+
+
+class VisionEncoder(nn.Module):
+    """Multi-view encoder: shared ViT -> resampler -> N tokens per view, concatenated.
+
+    A learned per-view embedding is added so the LM can tell the cameras apart after
+    concatenation (the views share all encoder weights).
+    """
+
+    # SigLIP's normalization (mean = std = 0.5): maps [0, 1] to [-1, 1].
+    MEAN = 0.5
+    STD = 0.5
+
+    def __init__(self, cfg: BackboneConfig, num_views: int, out_dim: int):
+        super().__init__()
+        self.image_size = cfg.internal_image_size
+        self.num_views = num_views
+        self.num_tokens = cfg.num_visual_tokens
+        self.vit = ViT(
+            cfg.internal_image_size,
+            cfg.vit_patch_size,
+            cfg.vit_width,
+            cfg.vit_depth,
+            cfg.vit_heads,
+            cfg.mlp_ratio,
+            cfg.dropout,
+        )
+        heads = max(1, out_dim // 64)
+        self.resampler = PerceiverResampler(
+            cfg.num_visual_tokens,
+            cfg.vit_width,
+            out_dim,
+            cfg.resampler_depth,
+            heads,
+            cfg.mlp_ratio,
+            cfg.dropout,
+        )
+        self.view_embed = nn.Parameter(torch.randn(1, num_views, 1, out_dim) * 0.02)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """Encodes all views.
+
+        Args:
+            images: (B, V, 3, H, W) uint8 or float in [0, 1]; any H, W (resized internally).
+
+        Returns:
+            (B, V * N, out_dim) visual tokens, view-major (all of view 0, then view 1, ...).
+        """
+        b, v = images.shape[:2]
+        if v != self.num_views:
+            raise ValueError(f"expected {self.num_views} camera views, got {v}")
+        x = resize_views(images_to_float(images), self.image_size)
+        x = (x - self.MEAN) / self.STD
+        tokens = self.resampler(self.vit(x))  # (B * V, N, out_dim)
+        tokens = tokens.reshape(b, v, self.num_tokens, -1) + self.view_embed
+        return tokens.reshape(b, v * self.num_tokens, -1)

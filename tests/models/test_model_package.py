@@ -1,0 +1,27 @@
+"""Package rules: models/ is torch + numpy only (never pydrake); the bench runs."""
+
+import ast
+from pathlib import Path
+
+from divla_drake import models
+from divla_drake.bench import BENCHMARKS, bench_policy
+
+
+def test_models_never_import_pydrake():
+    root = Path(models.__file__).parent
+    for path in sorted(root.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                names = [node.module or ""]
+            assert not any(n.split(".")[0] == "pydrake" for n in names), f"{path.name}: {names}"
+
+
+def test_policy_bench_smoke():
+    assert "policy" in BENCHMARKS
+    rows = bench_policy("tiny", queries=1, warmup=0, reasoning_tokens=2, progress=False)
+    assert [r["mode"] for r in rows] == ["reasoning (2 tok)", "cached reasoning", "no reasoning"]
+    assert rows[0]["reasoning_tokens"] == 2.0 and rows[2]["reasoning_tokens"] == 0.0
+    assert all(r["median_ms"] > 0 and r["actions_per_s"] > 0 for r in rows)

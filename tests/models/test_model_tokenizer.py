@@ -1,0 +1,42 @@
+"""Word tokenizer and the left-padded text batch."""
+
+from divla_drake.models.tokenizer import (
+    IGNORE_INDEX,
+    WordTokenizer,
+    collate_text,
+    load_tokenizer,
+)
+
+TEXTS = ["Pick up the red cube.", "the cube is grasped, move to bin 2.5"]
+
+
+def test_build_is_deterministic_and_round_trips(tmp_path):
+    tok = WordTokenizer.build(TEXTS)
+    assert tok.itos == WordTokenizer.build(list(reversed(TEXTS))).itos
+    ids = tok.encode_reasoning("the cube is grasped, move to bin 2.5")
+    assert tok.decode(ids) == "the cube is grasped, move to bin 2.5"
+    assert tok.encode_reasoning("a purple cube")[:2] == [tok.unk_id, tok.unk_id]
+    tok.save(tmp_path)
+    assert load_tokenizer(tmp_path).itos == tok.itos
+
+
+def test_collate_left_pads_and_labels_reasoning_only():
+    tok = WordTokenizer.build(TEXTS)
+    batch = collate_text(tok, ["pick up the cube", "pick"], ["move to bin", None], max_len=32)
+    ids, mask, labels = batch["input_ids"], batch["attention_mask"], batch["labels"]
+    assert ids.shape == mask.shape == labels.shape
+    assert (ids[:, -1] == tok.eos_id).all()  # eos is the last column of every row
+    # row 1 is shorter: padded on the left
+    assert ids[1, 0] == tok.pad_id and mask[1, 0] == 0
+    prompt_len = len(tok.encode_prompt("pick up the cube"))
+    assert (labels[0, :prompt_len] == IGNORE_INDEX).all()
+    assert labels[0, prompt_len:].tolist() == tok.encode_reasoning("move to bin") + [tok.eos_id]
+    # no reasoning: only the eos is predicted
+    assert (labels[1] != IGNORE_INDEX).sum() == 1
+
+
+def test_truncation_keeps_eos():
+    tok = WordTokenizer.build(TEXTS)
+    batch = collate_text(tok, ["pick"], ["the cube " * 50], max_len=10)
+    assert batch["input_ids"].shape == (1, 10)
+    assert batch["input_ids"][0, -1] == tok.eos_id
