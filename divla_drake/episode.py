@@ -33,7 +33,7 @@ def resolve_policy(spec: str):
 
 
 def run_episode(scenario: SortingScenario, seed: int, policy: str = "expert", *,
-                record_path: Path | None = None, n_action_steps: int = 8) -> dict:
+                record_path: Path | None = None, n_action_steps: int | None = None) -> dict:
     """Runs one episode and returns its JSON-ready record (also when the policy fails)."""
     from pydrake.systems.analysis import Simulator
 

@@ -56,7 +56,7 @@ def _check_out_dir(out: Path) -> None:
 def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "all", episodes: int = 10,
         seed: int = 0, workers: int = 1, out: str | Path = "out/eval", record: bool = False,
         scenario_file: str | Path | None = None, scenario_name: str | None = None,
-        n_action_steps: int = 8, progress: bool = True, quiet: bool = False) -> dict:
+        n_action_steps: int | None = None, progress: bool = True, quiet: bool = False) -> dict:
     """Evaluates `policy` on `episodes` seeded episodes of each selected setting.
 
     Episode i of a setting uses seed `seed + i`; its result does not depend on `workers`.
@@ -142,7 +142,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", action="store_true", help="write one MCAP file per episode")
     p.add_argument("--scenario-file", default=None, help="YAML file of named scenarios")
     p.add_argument("--scenario", default=None, help="scenario name in the file (default: the task's)")
-    p.add_argument("--n-action-steps", type=int, default=8, help="chunk rows executed per policy query")
+    p.add_argument("--n-action-steps", type=int, default=None,
+                   help="chunk rows executed per policy query (default: the checkpoint's)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return p
 

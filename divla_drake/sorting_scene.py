@@ -188,17 +188,12 @@ def _add_fixed_box(plant, name, size, xyz, rgba, props, *, collide=True):
 
 def add_table_and_box(plant, scenario: SortingScenario) -> SortingBox:
     """Adds the table, the floor and the four-sector box, welded to the world."""
-    from pydrake.geometry import Box, HalfSpace
-    from pydrake.math import RigidTransform
-
     props = contact_properties(scenario, stiffness=1e5)
     _add_fixed_box(plant, "table", (1.3, 1.5, 0.05), (0.4, 0.0, TABLE_TOP_Z - 0.025),
                    (0.55, 0.45, 0.35, 1.0), props)
-    plant.RegisterCollisionGeometry(plant.world_body(), RigidTransform([0, 0, -0.75]), HalfSpace(),
-                                    "floor_collision", props)
-    plant.RegisterVisualGeometry(plant.world_body(), RigidTransform([0.4, 0, -0.76]),
-                                 Box(4, 4, 0.02),
-                                 "floor_visual", np.array([0.3, 0.3, 0.32, 1.0]))
+    # The floor is a thick box, not a HalfSpace: Drake warns that half spaces do not support
+    # deformable contact.
+    _add_fixed_box(plant, "floor", (4.0, 4.0, 0.1), (0.4, 0.0, -0.80), (0.3, 0.3, 0.32, 1.0), props)
     box = sorting_box(scenario)
     cx, cy = box.center
     # Thick floor and walls: a thin plate lets point contact push objects through it once they

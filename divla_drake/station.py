@@ -128,7 +128,7 @@ class SortingDiagram:
 
 
 def make_sorting_diagram(scenario: SortingScenario, layout: Layout, policy="expert", *,
-                         record: bool = False, n_action_steps: int = 8) -> SortingDiagram:
+                         record: bool = False, n_action_steps: int | None = None) -> SortingDiagram:
     """Builds the evaluation diagram for one episode layout.
 
     Args:
@@ -136,7 +136,7 @@ def make_sorting_diagram(scenario: SortingScenario, layout: Layout, policy="expe
         layout: the episode's objects and poses (`sample_layout`).
         policy: "expert", an object with `infer(obs)`/`reset(seed)`, or a PolicyAdapterBase.
         record: add an McapRecorder (call `recorder.open(path)` before simulating).
-        n_action_steps: rows of each chunk executed per query (PolicySystem only).
+        n_action_steps: rows of each chunk executed per query (default: the checkpoint's, else 8).
     """
     builder = DiagramBuilder()
     physics = scenario.physics
@@ -182,8 +182,12 @@ def make_sorting_diagram(scenario: SortingScenario, layout: Layout, policy="expe
                                        sector_center=box.sector_center, sector_at=box.sector_at, **common)
     elif isinstance(policy, PolicyAdapterBase):
         policy_system = policy
+    elif type(policy).__name__ == "DiVLAPolicy":  # by name: keeps torch out of expert-only runs
+        from divla_drake.systems.divla_policy_system import DiVLAPolicySystem
+
+        policy_system = DiVLAPolicySystem(policy, n_action_steps=n_action_steps, **common)
     elif hasattr(policy, "infer"):
-        policy_system = PolicySystem(policy, n_action_steps=n_action_steps, **common)
+        policy_system = PolicySystem(policy, n_action_steps=n_action_steps or 8, **common)
     else:
         raise TypeError(f"policy must be 'expert', an object with infer(obs), or a PolicyAdapterBase; "
                         f"got {type(policy).__name__}")
