@@ -17,8 +17,15 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.geometry import (ClippingRange, ColorRenderCamera, DepthRange, DepthRenderCamera,
-                              MakeRenderEngineVtk, RenderCameraCore, RenderEngineVtkParams)
+from pydrake.geometry import (
+    ClippingRange,
+    ColorRenderCamera,
+    DepthRange,
+    DepthRenderCamera,
+    MakeRenderEngineVtk,
+    RenderCameraCore,
+    RenderEngineVtkParams,
+)
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.systems.framework import DiagramBuilder
@@ -27,8 +34,13 @@ from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
 from divla_drake.robots import panda as panda_robot
 from divla_drake.scenario import CameraSpec, SortingScenario
-from divla_drake.sorting_scene import (Layout, add_object, add_table_and_box, category_phrase,
-                                       initial_pose)
+from divla_drake.sorting_scene import (
+    Layout,
+    add_object,
+    add_table_and_box,
+    category_phrase,
+    initial_pose,
+)
 from divla_drake.systems.policy_system import PolicyAdapterBase, PolicySystem
 from divla_drake.systems.ruckig_interpolator import RuckigInterpolator
 from divla_drake.systems.task_monitor import TaskMonitor

@@ -79,14 +79,14 @@ class ScriptedExpert(PolicyAdapterBase):
 
     def __init__(self, *, kinematics, targets: Sequence[ExpertTarget],
                  sector_center: Callable[[str], np.ndarray], sector_at: Callable[[np.ndarray], str | None],
-                 X_WBase: RigidTransform = RigidTransform(), v_nominal: float = 1.0,
+                 X_WBase: RigidTransform | None = None, v_nominal: float = 1.0,
                  cartesian_speed: float = 0.2, **kwargs):
         super().__init__(**kwargs)
         self._kin = kinematics
         self._targets = list(targets)
         self._sector_center = sector_center
         self._sector_at = sector_at
-        self._X_BaseW = X_WBase.inverse()
+        self._X_BaseW = (X_WBase or RigidTransform()).inverse()
         self._v_nominal = float(v_nominal)
         self._cart_speed = float(cartesian_speed)
         self.body_poses_port = self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))

@@ -51,11 +51,13 @@ def test_eval_files_parallel_determinism_and_recording(tmp_path):
         assert abs(len(t) - sim_time * 10) <= 2  # 10 Hz
         np.testing.assert_allclose(np.diff(t), 0.1, atol=1e-6)
         assert cam["frames"].shape[1:] == (224, 224, 3)
-    v = np.asarray(episode["joint_state"]["velocity"])[:, :7]
-    assert v.shape[0] > 100
-    # Measured joint velocities stay within the interpolator's limits (with PD tracking slack).
     v_limit = PANDA_LIMITS.v_max * SortingScenario().velocity_scale
-    assert np.all(np.abs(v) <= v_limit * 1.05)
+    commanded = np.asarray(episode["desired_state"]["velocity"])[:, :7]
+    measured = np.asarray(episode["joint_state"]["velocity"])[:, :7]
+    assert commanded.shape[0] > 100 and measured.shape == commanded.shape
+    # The interpolator's commands respect its limits exactly; the PD-tracked robot within 5%.
+    assert np.all(np.abs(commanded) <= v_limit * (1 + 1e-6))
+    assert np.all(np.abs(measured) <= v_limit * 1.05)
     assert episode["outcomes"] and set(episode["outcomes"].values()) <= {"correct", "wrong_sector", "dropped",
                                                                         "untouched"}
     assert any("grabbing" in text for _, text in episode["reasoning"])

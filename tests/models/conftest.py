@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+
 from divla_drake.models.testing import make_untrained_model, micro_config
 
 

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 import torch
+
 from divla_drake.models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from divla_drake.models.config import ConfigError
 from divla_drake.models.normalization import MissingStatisticsError

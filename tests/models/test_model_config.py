@@ -3,6 +3,7 @@
 import json
 
 import pytest
+
 from divla_drake.models.config import (
     CONFIGS,
     ConfigError,

@@ -1,6 +1,7 @@
 """The diffusion decoder learns a two-mode action distribution and samples both modes."""
 
 import torch
+
 from divla_drake.models.action_decoder import ActionDecoder
 from divla_drake.models.config import DecoderConfig, EmbodimentConfig
 

@@ -1,6 +1,7 @@
 """add_embodiment: a fresh head and adapters, every other weight unchanged (paper §3.1)."""
 
 import torch
+
 from divla_drake.models.checkpoint import load_checkpoint, save_checkpoint
 from divla_drake.models.testing import dummy_stats, fake_batch
 

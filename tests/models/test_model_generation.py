@@ -3,6 +3,7 @@
 import copy
 
 import torch
+
 from divla_drake.models.testing import fake_batch
 from divla_drake.models.tokenizer import collate_text
 

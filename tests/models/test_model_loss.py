@@ -4,6 +4,7 @@ import dataclasses
 
 import torch
 import torch.nn.functional as F
+
 from divla_drake.models.testing import fake_batch, make_untrained_model, micro_config
 from divla_drake.models.tokenizer import IGNORE_INDEX
 

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+
 from divla_drake.models.policy import DiVLAPolicy
 from divla_drake.models.testing import fake_obs
 

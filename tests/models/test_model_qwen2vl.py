@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+
 from divla_drake.models.checkpoint import load_checkpoint, save_checkpoint
 from divla_drake.models.config import get_config
 from divla_drake.models.divla import build_model

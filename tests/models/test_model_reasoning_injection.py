@@ -3,6 +3,7 @@
 import copy
 
 import torch
+
 from divla_drake.models.reasoning_injection import ReasoningInjection
 from divla_drake.models.testing import fake_batch
 

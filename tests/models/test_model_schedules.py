@@ -1,6 +1,7 @@
 """Diffusion schedules: the paper's DDPM/DDIM settings, and no NaN at the extreme steps."""
 
 import torch
+
 from divla_drake.models.action_decoder import make_schedulers
 from divla_drake.models.config import DecoderConfig
 

@@ -1,6 +1,7 @@
 """Shapes of every part of the network, on the `tiny` config."""
 
 import torch
+
 from divla_drake.models.action_decoder import ActionDecoder
 from divla_drake.models.divla import ActionTokenProjection
 from divla_drake.models.reasoning_injection import ReasoningInjection
