@@ -1,0 +1,255 @@
+"""Expert demonstrations for training: `python -m divla_drake.collect sorting [...]`, or `run(...)`.
+
+Runs the privileged scripted expert (systems/scripted_expert.py) over seeded episodes of the
+seen-object sorting settings and records one MCAP per episode (``run_episode(...,
+record_path=...)``). Training uses SEEN objects only: the unseen ones are held out for the
+"mixed" evaluation settings (paper §4.3), so those settings are refused here.
+
+Seeds: episode i of a setting uses seed ``seed + i``. The default first seed, 100000
+(``DEFAULT_SEED``), keeps training layouts disjoint from evaluation, which uses seeds 0..999 for
+the expert check and 1000+ for held-out model evaluation.
+
+Writes to --out:
+
+* ``{setting}_seed{seed}.mcap``, one per episode (written as ``.part`` and renamed when
+  finished, so an interrupted episode never looks finished);
+* ``index.jsonl``, one line per finished episode, appended as each finishes: ``file`` (relative to
+  --out), ``seed``, ``setting``, ``objects``, ``outcomes``, ``n_correct``, ``n_objects``,
+  ``sim_time``, ``wall_time``, ``error`` and ``ok`` (no error and every object correct). Failed
+  episodes keep their file for inspection (Foxglove), but ``ok=false`` excludes them from training
+  (divla_drake/dataset.py reads only ``ok`` lines).
+
+Resumable: an episode whose (setting, seed) already has an index line and whose file exists is
+skipped, so re-running the same command continues an interrupted collection (an episode that
+raised before its file was finished has ``file: null`` and runs again). Episodes are
+deterministic per (setting, seed), whatever --workers is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from pathlib import Path
+
+from divla_drake.scenario import SORTING_SETTINGS, ScenarioError, load_scenario, nearest
+
+# Settings whose objects are all from the seen split (SortingScenario.split == "seen").
+TRAIN_SETTINGS: dict[str, tuple[str, ...]] = {"sorting": ("seen", "cluttered_seen")}
+DEFAULT_SEED = 100_000
+INDEX_FILE = "index.jsonl"
+
+
+class UsageError(ValueError):
+    """A bad command-line value; main() prints it on one line and exits with status 2."""
+
+
+def read_index(out: str | Path) -> dict[tuple[str, int], dict]:
+    """Reads ``index.jsonl``; the last line of each (setting, seed) wins.
+
+    Lines are appended, so a re-recorded episode's newer line replaces the older one. A truncated
+    last line (the process was killed while writing it) is ignored: that episode runs again.
+    """
+    path = Path(out) / INDEX_FILE
+    entries: dict[tuple[str, int], dict] = {}
+    if not path.is_file():
+        return entries
+    for line in path.read_text().splitlines():
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        entries[(entry["setting"], int(entry["seed"]))] = entry
+    return entries
+
+
+def episode_filename(setting: str, seed: int) -> str:
+    return f"{setting}_seed{seed}.mcap"
+
+
+def _index_entry(rec: dict, file: str) -> dict:
+    ok = rec["error"] is None and rec["n_objects"] > 0 and rec["n_correct"] == rec["n_objects"]
+    return {
+        "file": file, "seed": rec["seed"], "setting": rec["setting"],
+        "objects": [{k: o[k] for k in ("name", "body", "category")} for o in rec["objects"]],
+        "outcomes": {o["body"]: o["outcome"] for o in rec["objects"]},
+        "n_correct": rec["n_correct"], "n_objects": rec["n_objects"],
+        "sim_time": rec["sim_time_s"], "wall_time": rec["wall_time_s"], "error": rec["error"],
+        "ok": bool(ok),
+    }
+
+
+def _collect_job(job: tuple) -> dict:
+    """Runs one expert episode into ``{out}/{file}``; returns its index entry (never raises)."""
+    scenario, seed, out, file = job
+    final = Path(out) / file
+    part = final.with_name(final.name + ".part")
+    t0 = time.perf_counter()
+    try:
+        from divla_drake.episode import run_episode
+
+        rec = run_episode(scenario, seed, "expert", record_path=part)
+        os.replace(part, final)
+    except Exception as e:  # noqa: BLE001 - a crashing episode is one failed demo, not the run
+        rec = {"seed": int(seed), "setting": scenario.setting, "objects": [], "n_objects": 0,
+               "n_correct": 0, "sim_time_s": 0.0, "error": f"{type(e).__name__}: {e}",
+               "wall_time_s": round(time.perf_counter() - t0, 3)}
+        part.unlink(missing_ok=True)
+        file = None
+    return _index_entry(rec, file)
+
+
+def _worker_init():
+    # Each worker runs one episode at a time on one core; torch and OpenMP must not oversubscribe.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+
+
+def _check_out_dir(out: Path) -> None:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise UsageError(f"--out {str(out)!r} cannot be written ({e.strerror or e}); choose a writable "
+                         f"directory") from None
+
+
+def parse_settings(task: str, settings: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """Validates the comma-separated (or listed) settings against the task's seen-only ones."""
+    names = [s.strip() for s in settings.split(",")] if isinstance(settings, str) else list(settings)
+    names = [s for s in names if s]
+    allowed = TRAIN_SETTINGS[task]
+    if not names:
+        raise UsageError(f"--settings is empty; choose from {', '.join(allowed)}")
+    for s in names:
+        if s in SORTING_SETTINGS and s not in allowed:
+            raise UsageError(f"setting {s!r} contains unseen objects, which are held out for evaluation "
+                             f"(paper §4.3); training data uses {', '.join(allowed)} only")
+        if s not in allowed:
+            raise UsageError(f"unknown setting {s!r}{nearest(s, allowed)}; choose from {', '.join(allowed)}")
+    if len(set(names)) != len(names):
+        raise UsageError(f"--settings lists a setting twice: {','.join(names)}")
+    return tuple(names)
+
+
+def run(task: str = "sorting", *, episodes: int = 10, workers: int = 1, out: str | Path = "data/sorting",
+        settings: str | tuple[str, ...] = ("seen", "cluttered_seen"), seed: int = DEFAULT_SEED,
+        scenario_file: str | Path | None = None, scenario_name: str | None = None,
+        progress: bool = True, quiet: bool = False) -> dict:
+    """Collects `episodes` expert episodes per setting into `out`, skipping finished ones.
+
+    Returns:
+        A summary dict: ``planned``, ``skipped`` (finished before this call), ``ran``, ``ok`` and
+        ``failed`` (over all planned episodes, and per setting in ``by_setting``), and the timing
+        ``wall_time_s`` and ``wall_per_episode_s`` (mean over the episodes run now).
+    """
+    if task not in TRAIN_SETTINGS:
+        raise UsageError(f"unknown task {task!r}{nearest(task, TRAIN_SETTINGS)}; tasks: "
+                         f"{', '.join(TRAIN_SETTINGS)}")
+    settings = parse_settings(task, settings)
+    if episodes <= 0:
+        raise UsageError(f"--episodes must be a positive number of episodes, got {episodes}")
+    if workers <= 0:
+        raise UsageError(f"--workers must be >= 1, got {workers}")
+    if seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {seed}")
+    base = load_scenario(task, name=scenario_name, filename=scenario_file)
+    out = Path(out)
+    _check_out_dir(out)
+    done = read_index(out)
+    jobs, skipped = [], 0
+    for s in settings:
+        scenario = base.replace(setting=s)
+        for i in range(episodes):
+            entry = done.get((s, seed + i))
+            if entry is not None and entry["file"] is not None and (out / entry["file"]).is_file():
+                skipped += 1
+                continue
+            jobs.append((scenario, seed + i, out, episode_filename(s, seed + i)))
+
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    ran: list[dict] = []
+    with (out / INDEX_FILE).open("a") as f, tqdm(total=len(jobs), desc=f"collect {task}", unit="ep",
+                                                 disable=not progress, file=sys.stderr) as bar:
+        def finish(entry):
+            ran.append(entry)
+            done[(entry["setting"], entry["seed"])] = entry
+            f.write(json.dumps(entry) + "\n")
+            f.flush()
+            bar.update(1)
+            bar.set_postfix_str(f"{entry['setting']} seed {entry['seed']}: "
+                                f"{entry['n_correct']}/{entry['n_objects']}"
+                                f"{'' if entry['ok'] else ' FAILED'}")
+
+        if workers == 1 or len(jobs) <= 1:
+            for job in jobs:
+                finish(_collect_job(job))
+        else:
+            # spawn: a fresh interpreter per worker, no forked Drake/torch state (as eval.py).
+            with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
+                for entry in pool.imap_unordered(_collect_job, jobs):
+                    finish(entry)
+    wall = time.perf_counter() - t0
+    planned = [done[(s, seed + i)] for s in settings for i in range(episodes)]
+    by_setting = {s: {"ok": sum(e["ok"] for e in planned if e["setting"] == s),
+                      "failed": sum(not e["ok"] for e in planned if e["setting"] == s)}
+                  for s in settings}
+    summary = {
+        "task": task, "out": str(out), "settings": list(settings), "seeds": [seed, seed + episodes - 1],
+        "planned": len(planned), "skipped": skipped, "ran": len(ran),
+        "ok": sum(e["ok"] for e in planned), "failed": sum(not e["ok"] for e in planned),
+        "by_setting": by_setting, "wall_time_s": round(wall, 2),
+        "wall_per_episode_s": round(sum(e["wall_time"] for e in ran) / len(ran), 2) if ran else None,
+        "sim_time_s": round(sum(e["sim_time"] for e in ran), 2),
+    }
+    if not quiet:
+        rows = ", ".join(f"{s}: {v['ok']} ok / {v['failed']} failed" for s, v in by_setting.items())
+        print(f"collected {summary['ran']} episodes ({summary['skipped']} already done) in {wall:.1f} s"
+              + (f", {summary['wall_per_episode_s']} s per episode" if ran else "")
+              + f"; {rows}. Failed expert episodes are excluded from training. Index: {out / INDEX_FILE}")
+    return summary
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m divla_drake.collect", description=__doc__.splitlines()[0])
+    p.add_argument("task", help=f"task: {', '.join(TRAIN_SETTINGS)}")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per setting")
+    p.add_argument("--workers", type=int, default=1, help="episodes run in this many processes")
+    p.add_argument("--out", default="data/sorting", help="output directory (MCAP files + index.jsonl)")
+    p.add_argument("--settings", default="seen,cluttered_seen",
+                   help="comma-separated seen-object settings (default: seen,cluttered_seen)")
+    p.add_argument("--seed", type=int, default=DEFAULT_SEED,
+                   help=f"seed of each setting's first episode (default {DEFAULT_SEED}, disjoint from "
+                        f"the evaluation seeds 0..999 and 1000+)")
+    p.add_argument("--scenario-file", default=None, help="YAML file of named scenarios")
+    p.add_argument("--scenario", default=None, help="scenario name in the file (default: the task's)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        run(args.task, episodes=args.episodes, workers=args.workers, out=args.out, settings=args.settings,
+            seed=args.seed, scenario_file=args.scenario_file, scenario_name=args.scenario,
+            progress=not args.no_progress)
+    except (UsageError, ScenarioError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,424 @@
+"""Training: `python -m divla_drake.train --data DIR --config tiny --steps N --out CKPT`, or `run(...)`.
+
+Trains DiVLA (or a baseline) on episodes collected by divla_drake.collect with
+``L = L_diff + alpha * L_ntp`` (paper §3.2; models/divla.py). AdamW with a warmup + cosine
+learning-rate schedule and an exponential moving average (EMA) of the weights, as Diffusion
+Policy trains its U-Net. The model is chosen by ``--config`` plus ``--no-reasoning-injection``
+(the Table 8 ablation, ``{config}-no-injection``) or ``--baseline dp`` (Diffusion Policy,
+``{config}-dp``).
+
+--out is a checkpoint directory (models/checkpoint.py) that holds the EMA weights: that is what
+``DiVLAPolicy.from_checkpoint`` and ``python -m divla_drake.eval --policy CKPT`` load. Beside the
+checkpoint files it holds:
+
+* ``train_state.pt``: the raw (non-EMA) weights, optimizer, scheduler, EMA weights, step, RNG
+  states (torch, numpy, python, diffusion noise) and the data-sampler position, so that
+  ``--resume`` continues exactly as if training had not stopped (same thread count assumed);
+* ``train_log.csv``: step, loss, diffusion_loss, ntp_loss, lr, wall_time (means over each
+  ``--log-every`` window; wall_time is cumulative training seconds);
+* ``loss.png``: L_diff and L_ntp against the step.
+
+Checkpoints are written every ``--ckpt-every`` steps, at the end, at ``--stop-at`` and on Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import math
+import os
+import random
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from divla_drake.dataset import CACHE_FORMATS, DatasetError, load_index
+
+STATE_FILE = "train_state.pt"
+LOG_FILE = "train_log.csv"
+PLOT_FILE = "loss.png"
+LOG_FIELDS = ("step", "loss", "diffusion_loss", "ntp_loss", "lr", "wall_time")
+BASELINES = ("divla", "dp")
+# Options a resumed run must share with the run it continues (anything else may change).
+# The cache format is not among them: both formats give the same pixels.
+_FIXED = ("config", "batch_size", "steps", "lr", "weight_decay", "warmup_steps", "seed",
+          "grad_clip", "ema_power", "augment")
+
+
+class UsageError(ValueError):
+    """A bad command-line value; main() prints it on one line and exits with status 2."""
+
+
+def resolve_config(name, *, no_injection: bool = False, baseline: str = "divla"):
+    """The model config: a named base plus the ablation/baseline flags, or a DiVLAConfig as is.
+
+    Raises:
+        UsageError: unknown name (with the nearest known names), or contradictory flags.
+    """
+    from divla_drake.models.config import DiVLAConfig, get_config
+
+    if baseline not in BASELINES:
+        raise UsageError(f"--baseline must be one of {', '.join(BASELINES)}, got {baseline!r}")
+    if baseline == "dp" and no_injection:
+        raise UsageError("--baseline dp has no reasoning to inject; drop --no-reasoning-injection")
+    if isinstance(name, DiVLAConfig):
+        if no_injection or baseline != "divla":
+            raise UsageError("pass a config name (not a DiVLAConfig) with --no-reasoning-injection or "
+                             "--baseline")
+        return copy.deepcopy(name)
+    full = name + ("-no-injection" if no_injection else "") + ("-dp" if baseline == "dp" else "")
+    try:
+        return get_config(full)
+    except KeyError as e:
+        raise UsageError(f"--config: {e.args[0]}") from None
+
+
+def ema_decay(step: int, power: float, max_decay: float = 0.9999) -> float:
+    """Diffusion Policy's EMA warmup: 1 - (1 + step)^-power, so early weights fade out quickly."""
+    return 0.0 if step <= 0 else min(max_decay, 1.0 - (1.0 + step) ** -power)
+
+
+def lr_factor(step: int, warmup: int, total: int) -> float:
+    """Linear warmup to 1, then cosine decay to 0 at ``total`` (scheduler step = optimizer step)."""
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = (step - warmup) / max(1, total - warmup)
+    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+def _check_out_dir(out: Path) -> None:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise UsageError(f"--out {str(out)!r} cannot be written ({e.strerror or e}); choose a writable "
+                         f"directory") from None
+
+
+def _read_log(path: Path, up_to_step: int) -> list[dict]:
+    if not path.is_file():
+        return []
+    with path.open() as f:
+        return [r for r in csv.DictReader(f) if int(r["step"]) <= up_to_step]
+
+
+def _log_window(path: Path, step: int, window: list[list[float]], wall: float) -> None:
+    """Appends one CSV row: the means of [loss, diffusion_loss, ntp_loss, lr] over the window."""
+    mean = np.mean(window, axis=0)
+    row = dict(zip(LOG_FIELDS, [step, *(f"{m:.6g}" for m in mean), f"{wall:.3f}"]))
+    with path.open("a", newline="") as f:
+        csv.DictWriter(f, LOG_FIELDS).writerow(row)
+
+
+def plot_losses(log_path: Path, png_path: Path) -> None:
+    """L_diff and L_ntp of ``train_log.csv`` against the step (log scale) into a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = _read_log(log_path, sys.maxsize)
+    if not rows:
+        return
+    step = [int(r["step"]) for r in rows]
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    for ax, key, title in zip(axes, ("diffusion_loss", "ntp_loss"), ("L_diff", "L_ntp")):
+        values = [float(r[key]) for r in rows]
+        ax.plot(step, values)
+        if min(values) > 0:
+            ax.set_yscale("log")
+        ax.set_title(title)
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=100)
+    plt.close(fig)
+
+
+class _StopOnInterrupt:
+    """Turns the first Ctrl-C into a request to stop after the current step.
+
+    A step interrupted half-way (noise drawn, weights half-updated) cannot be saved and resumed
+    exactly; the loop finishes the step, then saves. A second Ctrl-C interrupts at once.
+    """
+
+    def __init__(self):
+        self.requested = False
+        try:
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        except ValueError:  # not the main thread: no graceful stop
+            self._previous = None
+
+    def _handle(self, signum, frame):
+        self.requested = True
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+    def restore(self) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+
+def _save(out: Path, model, ema_model, optimizer, scheduler, noise_gen, step: int, options: dict,
+          fingerprint: dict, wall: float, extra_meta: dict) -> None:
+    """Writes the EMA checkpoint, then the training state (atomically, last: it is what resumes)."""
+    import torch
+
+    from divla_drake.models.checkpoint import save_checkpoint
+
+    save_checkpoint(ema_model, out, metadata={"step": step, "weights": "ema", **extra_meta})
+    state = {
+        "step": step, "samples_seen": step * options["batch_size"], "wall_time": wall,
+        "model": model.state_dict(), "ema": ema_model.state_dict(),
+        "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+        "normalizer": model.normalizer.to_dict(), "options": options, "data": fingerprint,
+        "tokenizer_words": getattr(model.tokenizer, "itos", None),
+        "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
+                "python": random.getstate(), "noise": noise_gen.get_state()},
+    }
+    tmp = out / f"{STATE_FILE}.tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, out / STATE_FILE)
+
+
+def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume: bool = False,
+        batch_size: int = 16, lr: float = 1e-4, weight_decay: float = 1e-6,
+        warmup_steps: int | None = None, no_injection: bool = False, baseline: str = "divla",
+        seed: int = 0, ckpt_every: int = 1000, log_every: int = 10, threads: int = 1,
+        num_workers: int = 0, device: str | None = None, cache: str = "frames", augment: bool = True,
+        grad_clip: float = 1.0, ema_power: float = 0.75, stop_at: int | None = None,
+        progress: bool = True, quiet: bool = False) -> dict:
+    """Trains a model on ``data`` and writes the checkpoint directory ``out`` (module docstring).
+
+    Returns:
+        A summary: ``step`` reached, ``first``/``last`` logged losses, ``s_per_step`` of this call,
+        ``n_samples``, ``n_episodes``, ``out``.
+    """
+    if steps <= 0 or batch_size <= 0 or ckpt_every <= 0 or log_every <= 0 or threads <= 0:
+        raise UsageError(f"--steps, --batch-size, --ckpt-every, --log-every and --threads must be >= 1 "
+                         f"(got {steps=}, {batch_size=}, {ckpt_every=}, {log_every=}, {threads=})")
+    if not lr > 0:
+        raise UsageError(f"--lr must be > 0, got {lr}")
+    if stop_at is not None and not 0 < stop_at <= steps:
+        raise UsageError(f"--stop-at must be in [1, --steps={steps}], got {stop_at}")
+    if cache not in CACHE_FORMATS:
+        raise UsageError(f"--cache must be one of {', '.join(CACHE_FORMATS)}, got {cache!r}")
+    cfg = resolve_config(config, no_injection=no_injection, baseline=baseline)
+    try:
+        load_index(data)  # fail on bad data before anything is written to --out
+    except DatasetError as e:
+        raise UsageError(f"--data: {e}") from None
+    out = Path(out)
+    if resume and not (out / STATE_FILE).is_file():
+        raise UsageError(f"--resume: {out / STATE_FILE} does not exist; train without --resume first")
+    if not resume and (out / STATE_FILE).is_file():
+        raise UsageError(f"{out} already holds a training run ({STATE_FILE}); pass --resume to continue "
+                         f"it or choose another --out")
+    _check_out_dir(out)
+    import torch
+    from tqdm import tqdm
+
+    from divla_drake.dataset import Collate, EpisodeDataset, StreamSampler
+    from divla_drake.models.config_io import config_to_dict
+    from divla_drake.models.divla import build_model
+    from divla_drake.models.normalization import Normalizer
+
+    # One thread by default: on a shared 2-core machine, 2 spin-waiting OpenMP threads made a
+    # step ~16x slower (tests/models/conftest.py).
+    torch.set_num_threads(threads)
+    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    try:
+        dataset = EpisodeDataset(data, image_size=cfg.image_size, camera_names=cfg.camera_names,
+                                 horizon=cfg.decoder.horizon, augment=augment, cache=cache,
+                                 progress=progress)
+    except DatasetError as e:
+        raise UsageError(f"--data: {e}") from None
+    emb = cfg.embodiments[0]
+    sample = dataset[(0, 0)]  # a seeded key: the global RNG stays untouched
+    if sample["state"].shape[0] != emb.state_dim or sample["actions"].shape[1] != emb.action_dim:
+        raise UsageError(f"data has state {sample['state'].shape[0]}-D and actions "
+                         f"{sample['actions'].shape[1]}-D, but embodiment {emb.name!r} of config "
+                         f"{cfg.name!r} wants {emb.state_dim} and {emb.action_dim}")
+    warmup = min(500, steps // 20) if warmup_steps is None else int(warmup_steps)
+    options = {"config": config_to_dict(cfg), "batch_size": batch_size, "steps": steps, "lr": lr,
+               "weight_decay": weight_decay, "warmup_steps": warmup, "seed": seed,
+               "grad_clip": grad_clip, "ema_power": ema_power, "augment": augment, "cache": cache}
+    saved = torch.load(out / STATE_FILE, weights_only=False) if resume else None
+    if saved is not None:
+        changed = [k for k in _FIXED if saved["options"][k] != options[k]]
+        if changed:
+            was = ", ".join(f"{k}={saved['options'][k]!r}" for k in changed if k != "config")
+            raise UsageError(f"--resume: {', '.join(changed)} differ from the run in {out}"
+                             + (f" (it used {was})" if was else "") + "; pass the same values")
+        if saved["data"] != dataset.fingerprint():
+            raise UsageError(f"--resume: the data in {data} changed since {out} was trained (episodes or "
+                             f"samples differ); resume with the same data or start a new --out")
+
+    torch.manual_seed(seed)
+    random.seed(seed)
+    np.random.seed(seed)
+    model = build_model(cfg, vocab_texts=dataset.texts()).to(device)
+    if saved is not None and saved["tokenizer_words"] != getattr(model.tokenizer, "itos", None):
+        raise UsageError(f"--resume: the tokenizer built from {data} differs from the saved one")
+    stats = dataset.normalization_stats(cfg.action_norm, cfg.state_norm)
+    model.set_normalization(emb.name, action=stats["action"], state=stats["state"])
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            # Norms, biases and embeddings are not weight-decayed (Diffusion Policy / nanoGPT).
+            (no_decay if p.ndim < 2 or "embed" in name or "norm" in name else decay).append(p)
+    optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": weight_decay},
+                                   {"params": no_decay, "weight_decay": 0.0}],
+                                  lr=lr, betas=(0.95, 0.999), eps=1e-8)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, warmup, steps))
+    ema_model = copy.deepcopy(model).eval().requires_grad_(False)
+    noise_gen = torch.Generator(device=device).manual_seed(seed + 1)
+    step, wall = 0, 0.0
+    if saved is not None:
+        model.load_state_dict(saved["model"])
+        ema_model.load_state_dict(saved["ema"])
+        model.normalizer = Normalizer.from_dict(saved["normalizer"])
+        ema_model.normalizer = Normalizer.from_dict(saved["normalizer"])
+        optimizer.load_state_dict(saved["optimizer"])
+        scheduler.load_state_dict(saved["scheduler"])
+        step, wall = int(saved["step"]), float(saved["wall_time"])
+        torch.set_rng_state(saved["rng"]["torch"])
+        np.random.set_state(saved["rng"]["numpy"])
+        random.setstate(saved["rng"]["python"])
+        noise_gen.set_state(saved["rng"]["noise"])
+    fingerprint = dataset.fingerprint()
+    meta = {"config_name": cfg.name, "data": str(data), "n_episodes": len(dataset.episodes),
+            "n_samples": len(dataset), "batch_size": batch_size, "steps": steps, "lr": lr,
+            "seed": seed, "ema_power": ema_power}
+    sampler = StreamSampler(len(dataset), batch_size, seed=seed, start=step * batch_size)
+    loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=num_workers,
+                                         collate_fn=Collate(model.tokenizer, cfg.max_text_len, emb.name),
+                                         persistent_workers=num_workers > 0)
+
+    log_path = out / LOG_FILE
+    kept = _read_log(log_path, step)  # drop rows logged after the checkpoint we resume from
+    with log_path.open("w", newline="") as f:
+        csv.DictWriter(f, LOG_FIELDS).writeheader()
+        csv.DictWriter(f, LOG_FIELDS).writerows(kept)
+    end = steps if stop_at is None else stop_at
+    window: list[list[float]] = []
+    start_step, wall_start = step, wall
+    model.train()
+    bar = tqdm(total=end, initial=step, desc=f"train {cfg.name}", unit="step", disable=not progress,
+               file=sys.stderr)
+    stop = _StopOnInterrupt()
+    t_last = time.perf_counter()  # wall_time counts data loading and steps, not checkpoint writes
+    try:
+        for batch in loader:
+            if step >= end or stop.requested:
+                break
+            batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
+            losses = model.compute_loss(batch, generator=noise_gen)
+            lr_now = optimizer.param_groups[0]["lr"]
+            optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            if grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+            optimizer.step()
+            scheduler.step()
+            step += 1
+            d = ema_decay(step, ema_power)
+            with torch.no_grad():
+                for p_ema, p in zip(ema_model.parameters(), model.parameters()):
+                    p_ema.mul_(d).add_(p.detach(), alpha=1.0 - d)
+                for b_ema, b in zip(ema_model.buffers(), model.buffers()):
+                    b_ema.copy_(b)
+            now = time.perf_counter()
+            wall, t_last = wall + now - t_last, now
+            window.append([losses[k].item() for k in ("loss", "diffusion_loss", "ntp_loss")] + [lr_now])
+            bar.update(1)
+            if step % log_every == 0 or step == end:
+                _log_window(log_path, step, window, wall)
+                bar.set_postfix_str(f"loss {window[-1][0]:.4f} diff {window[-1][1]:.4f} "
+                                    f"ntp {window[-1][2]:.4f} lr {lr_now:.2e}")
+                window = []
+            if step % ckpt_every == 0 and step != end:
+                _save(out, model, ema_model, optimizer, scheduler, noise_gen, step, options,
+                      fingerprint, wall, meta)
+                plot_losses(log_path, out / PLOT_FILE)
+                t_last = time.perf_counter()
+    finally:
+        stop.restore()
+        bar.close()
+    if window:  # steps since the last row (an interrupted run)
+        _log_window(log_path, step, window, wall)
+    if stop.requested:
+        print(f"\ninterrupted: saving step {step}; continue with --resume", file=sys.stderr)
+    _save(out, model, ema_model, optimizer, scheduler, noise_gen, step, options, fingerprint, wall, meta)
+    plot_losses(log_path, out / PLOT_FILE)
+    rows = _read_log(log_path, step)
+    ran = step - start_step
+    summary = {"step": step, "steps": steps, "out": str(out), "n_samples": len(dataset),
+               "n_episodes": len(dataset.episodes), "first": rows[0] if rows else None,
+               "last": rows[-1] if rows else None,
+               "s_per_step": round((wall - wall_start) / ran, 4) if ran else None}
+    if not quiet:
+        last = summary["last"]
+        print(f"trained {cfg.name} to step {step}/{steps} on {len(dataset)} samples from "
+              f"{len(dataset.episodes)} episodes"
+              + (f", {summary['s_per_step']} s/step" if ran else "")
+              + (f"; loss {last['loss']} (L_diff {last['diffusion_loss']}, L_ntp {last['ntp_loss']})"
+                 if last else "")
+              + f". EMA checkpoint: {out}; log: {log_path}; plot: {out / PLOT_FILE}")
+    return summary
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m divla_drake.train", description=__doc__.splitlines()[0])
+    p.add_argument("--data", required=True, help="directory written by divla_drake.collect")
+    p.add_argument("--config", default="tiny", help="model config name (models/config.py CONFIGS)")
+    p.add_argument("--steps", type=int, required=True, help="total optimizer steps (sets the LR schedule)")
+    p.add_argument("--out", required=True, help="checkpoint directory (EMA weights + training state)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out exactly")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--lr", type=float, default=1e-4, help="peak learning rate (Diffusion Policy's 1e-4)")
+    p.add_argument("--weight-decay", type=float, default=1e-6)
+    p.add_argument("--warmup-steps", type=int, default=None, help="default: min(500, steps / 20)")
+    p.add_argument("--no-reasoning-injection", action="store_true",
+                   help="ablation without reasoning injection (config {name}-no-injection, Table 8)")
+    p.add_argument("--baseline", default="divla", choices=BASELINES,
+                   help="'dp' trains the Diffusion Policy baseline (config {name}-dp)")
+    p.add_argument("--seed", type=int, default=0, help="weights, sampling order, augmentation, noise")
+    p.add_argument("--ckpt-every", type=int, default=1000, help="checkpoint every K steps")
+    p.add_argument("--log-every", type=int, default=10, help="CSV row every K steps (window means)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (1 suits a shared CPU)")
+    p.add_argument("--num-workers", type=int, default=0, help="DataLoader worker processes")
+    p.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
+    p.add_argument("--cache", default="frames", choices=CACHE_FORMATS,
+                   help="frame cache: decoded uint8 'frames' (fast, ~450 KiB per tick) or 'jpeg'")
+    p.add_argument("--no-augment", action="store_true", help="no random crop / colour jitter")
+    p.add_argument("--grad-clip", type=float, default=1.0, help="gradient-norm clip (0: off)")
+    p.add_argument("--stop-at", type=int, default=None,
+                   help="stop with a checkpoint at this step (continue later with --resume)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        run(args.data, config=args.config, steps=args.steps, out=args.out, resume=args.resume,
+            batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
+            warmup_steps=args.warmup_steps, no_injection=args.no_reasoning_injection,
+            baseline=args.baseline, seed=args.seed, ckpt_every=args.ckpt_every,
+            log_every=args.log_every, threads=args.threads, num_workers=args.num_workers,
+            device=args.device, cache=args.cache, augment=not args.no_augment,
+            grad_clip=args.grad_clip, stop_at=args.stop_at, progress=not args.no_progress)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

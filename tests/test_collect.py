@@ -1,0 +1,86 @@
+"""Expert data collection: a real one-object episode, its index line, resumability, bad input."""
+
+import json
+
+import pytest
+
+from divla_drake import collect
+from divla_drake.scenario import SortingScenario
+from divla_drake.sorting_scene import sample_layout
+
+# A training seed whose "seen" layout holds a single object (a red toy car): a ~10 s episode.
+ONE_OBJECT_SEED = 100_001
+
+
+@pytest.fixture(scope="module")
+def expert_dir(tmp_path_factory):
+    # Shared by test_collect/test_dataset/test_train through the session's base temp directory;
+    # collect is resumable, so whichever module runs first records the episode, once.
+    assert len(sample_layout(SortingScenario(setting="seen"), ONE_OBJECT_SEED).objects) == 1
+    out = tmp_path_factory.getbasetemp() / "expert_seen_one_object"
+    summary = collect.run("sorting", episodes=1, settings="seen", seed=ONE_OBJECT_SEED, out=out,
+                          progress=False, quiet=True)
+    assert summary["ok"] == 1 and summary["failed"] == 0
+    return out
+
+
+@pytest.mark.slow
+def test_index_line_and_resume_skips_finished(expert_dir):
+    lines = (expert_dir / "index.jsonl").read_text().splitlines()
+    assert len(lines) == 1
+    entry = json.loads(lines[0])
+    assert entry["file"] == f"seen_seed{ONE_OBJECT_SEED}.mcap" and (expert_dir / entry["file"]).is_file()
+    assert entry["seed"] == ONE_OBJECT_SEED and entry["setting"] == "seen" and entry["ok"] is True
+    assert entry["n_objects"] == entry["n_correct"] == 1 and entry["error"] is None
+    assert [o["name"] for o in entry["objects"]] == ["red_toy_car"]
+    assert entry["outcomes"] == {"red_toy_car_0": "correct"}
+    assert 1.0 < entry["sim_time"] < SortingScenario().time_limit(1)
+    assert not list(expert_dir.glob("*.part"))
+    mtime = (expert_dir / entry["file"]).stat().st_mtime_ns
+
+    again = collect.run("sorting", episodes=1, settings="seen", seed=ONE_OBJECT_SEED, out=expert_dir,
+                        progress=False, quiet=True)
+    assert again["skipped"] == 1 and again["ran"] == 0 and again["ok"] == 1
+    assert len((expert_dir / "index.jsonl").read_text().splitlines()) == 1
+    assert (expert_dir / entry["file"]).stat().st_mtime_ns == mtime
+
+
+def test_ok_needs_every_object_correct_and_no_error():
+    rec = {"seed": 5, "setting": "seen", "n_objects": 2, "n_correct": 2, "sim_time_s": 9.0,
+           "wall_time_s": 1.0, "error": None,
+           "objects": [{"name": n, "body": f"{n}_{i}", "category": "toy_car", "outcome": "correct"}
+                       for i, n in enumerate(["red_toy_car", "blue_toy_car"])]}
+    assert collect._index_entry(rec, "f.mcap")["ok"] is True
+    assert collect._index_entry({**rec, "n_correct": 1}, "f.mcap")["ok"] is False
+    assert collect._index_entry({**rec, "error": "RuntimeError: x"}, "f.mcap")["ok"] is False
+
+
+def test_read_index_last_line_wins_and_ignores_a_torn_line(tmp_path):
+    lines = [{"file": "a.mcap", "seed": 1, "setting": "seen", "ok": False},
+             {"file": "a.mcap", "seed": 1, "setting": "seen", "ok": True}]
+    (tmp_path / "index.jsonl").write_text("\n".join(json.dumps(x) for x in lines) + '\n{"file": "b')
+    entries = collect.read_index(tmp_path)
+    assert list(entries) == [("seen", 1)] and entries[("seen", 1)]["ok"] is True
+
+
+def test_default_seed_is_disjoint_from_evaluation():
+    assert collect.DEFAULT_SEED >= 100_000  # eval: 0..999 (expert check), 1000+ (held-out models)
+    assert collect.build_parser().parse_args(["sorting"]).seed == collect.DEFAULT_SEED
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["sortin"], "did you mean 'sorting'"),
+    (["sorting", "--settings", "mixed"], "held out for evaluation"),
+    (["sorting", "--settings", "seen,cluttered_mixed"], "held out for evaluation"),
+    (["sorting", "--settings", "clutered_seen"], "did you mean 'cluttered_seen'"),
+    (["sorting", "--episodes", "0"], "--episodes must be a positive"),
+    (["sorting", "--workers", "0"], "--workers must be >= 1"),
+    (["sorting", "--out", "/proc/no_such_dir/out"], "cannot be written"),
+])
+def test_bad_input_is_one_line_and_exit_2(argv, message, capsys, tmp_path):
+    if "--out" not in argv:
+        argv = argv + ["--out", str(tmp_path)]
+    assert collect.main(argv + ["--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err
+    assert not (tmp_path / "index.jsonl").exists()

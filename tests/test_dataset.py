@@ -1,0 +1,162 @@
+"""The training dataset on a real recorded expert episode: labels, timing, caches, augmentation."""
+
+import json
+from itertools import islice
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from divla_drake import collect
+from divla_drake.dataset import (
+    Collate,
+    DatasetError,
+    EpisodeDataset,
+    StreamSampler,
+    augment_views,
+    cache_paths,
+    load_index,
+)
+from divla_drake.models.tokenizer import IGNORE_INDEX, WordTokenizer
+from divla_drake.systems.mcap_recorder import read_episode
+
+ONE_OBJECT_SEED = 100_001  # see tests/test_collect.py
+SIZE = 64  # micro models' image size; the recording is 224 px, so resizing is exercised too
+pytestmark = pytest.mark.slow  # the fixture records a real episode (when no other module did)
+
+
+@pytest.fixture(scope="module")
+def expert_dir(tmp_path_factory):
+    out = tmp_path_factory.getbasetemp() / "expert_seen_one_object"
+    summary = collect.run("sorting", episodes=1, settings="seen", seed=ONE_OBJECT_SEED, out=out,
+                          progress=False, quiet=True)
+    assert summary["ok"] == 1
+    return out
+
+
+@pytest.fixture(scope="module")
+def recorded(expert_dir):
+    return read_episode(expert_dir / f"seen_seed{ONE_OBJECT_SEED}.mcap")
+
+
+@pytest.fixture(scope="module")
+def dataset(expert_dir):
+    return EpisodeDataset(expert_dir, image_size=SIZE, progress=False)
+
+
+def _at(times, values, t):
+    """The last recorded value at or before t."""
+    return values[np.searchsorted(times, t + 1e-9, side="right") - 1]
+
+
+def test_sample_shapes_and_dtypes(dataset):
+    s = dataset[0]
+    assert s["images"].shape == (3, 3, SIZE, SIZE) and s["images"].dtype == torch.uint8
+    assert s["state"].shape == (8,) and s["state"].dtype == torch.float32
+    assert s["actions"].shape == (16, 8) and s["actions"].dtype == torch.float32
+    assert s["action_is_pad"].shape == (16,) and s["action_is_pad"].dtype == torch.bool
+    assert s["instruction"] == "Sort all items into corresponding areas"
+
+
+def test_settle_skipped_and_labels_match_the_recording(dataset, recorded):
+    first = dataset[0]
+    # The policy starts after the 0.6 s settle; its first tick is the first sample.
+    assert first["t"] == pytest.approx(0.6) and first["reasoning"] == "grabbing the red toy car"
+    assert len(dataset) == len(recorded["images"]["front"]["t"]) - 6
+    act_t, act = recorded["action"]["t"], recorded["action"]["action"]
+    js = recorded["joint_state"]
+    for i in (0, 17, len(dataset) // 2):
+        s = dataset[i]
+        np.testing.assert_array_equal(s["state"], _at(js["t"], js["position"], s["t"]).astype(np.float32))
+        for j in range(4):  # the chunk is the 10 Hz command stream: what tick t + 0.1 j sent
+            want = _at(act_t, act, s["t"] + 0.1 * j + 0.05).astype(np.float32)
+            np.testing.assert_array_equal(s["actions"][j], want)
+    # Each reasoning change is logged 10 ms after the tick that produced it; that tick has it.
+    changes = [(t, text) for t, text in recorded["reasoning"] if t > 0.65]
+    assert [text for _, text in changes] == ["placing the red toy car in the toy car sector",
+                                             "all items are sorted"]
+    by_time = {round(dataset[i]["t"], 2): dataset[i]["reasoning"] for i in range(len(dataset))}
+    for t_change, text in changes:
+        tick = round(t_change - 0.01, 2)
+        assert by_time[tick] == text and by_time[round(tick - 0.1, 2)] != text
+
+
+def test_pad_mask_repeats_the_last_action(dataset):
+    last, before = dataset[len(dataset) - 1], dataset[len(dataset) - 4]
+    assert last["action_is_pad"].tolist() == [False] + [True] * 15
+    assert torch.equal(last["actions"], last["actions"][:1].expand(16, 8))
+    assert before["action_is_pad"].tolist() == [False] * 4 + [True] * 12
+    assert torch.equal(before["actions"][4:], before["actions"][3:4].expand(12, 8))
+    assert not dataset[0]["action_is_pad"].any()
+
+
+def test_frames_cache_is_the_resized_recording_and_jpeg_cache_agrees(expert_dir, dataset, recorded):
+    k = dataset[5]["frame"]
+    for v, cam in enumerate(("front", "side", "wrist")):
+        want = cv2.resize(recorded["images"][cam]["frames"][k], (SIZE, SIZE), interpolation=cv2.INTER_AREA)
+        np.testing.assert_array_equal(dataset[5]["images"][v].numpy().transpose(1, 2, 0), want)
+    jpeg = EpisodeDataset(expert_dir, image_size=SIZE, cache="jpeg", progress=False)
+    assert torch.equal(jpeg[5]["images"], dataset[5]["images"])
+    # Built once: a second dataset reuses the cache files.
+    _, meta = cache_paths(expert_dir / "cache", f"seen_seed{ONE_OBJECT_SEED}.mcap", SIZE, "frames")
+    mtime = meta.stat().st_mtime_ns
+    EpisodeDataset(expert_dir, image_size=SIZE, progress=False)
+    assert meta.stat().st_mtime_ns == mtime
+
+
+def test_augmentation_changes_pixels_keeps_shape_and_is_seeded(expert_dir):
+    train = EpisodeDataset(expert_dir, image_size=SIZE, augment=True, progress=False)
+    plain = EpisodeDataset(expert_dir, image_size=SIZE, progress=False)[3]["images"]
+    a, b, c = train[(3, 7)]["images"], train[(3, 7)]["images"], train[(3, 8)]["images"]
+    assert a.shape == plain.shape and a.dtype == torch.uint8
+    assert torch.equal(a, b) and not torch.equal(a, c) and not torch.equal(a, plain)
+    # A crop of ~95 % resized back stays close to the original (same scene, small shift).
+    assert (a.float() - plain.float()).abs().mean() < 40
+    out = augment_views(plain, torch.Generator().manual_seed(0))
+    assert out.shape == plain.shape and out.dtype == torch.uint8
+
+
+def test_collate_builds_the_model_batch(dataset):
+    tok = WordTokenizer.build(dataset.texts())
+    batch = Collate(tok, max_text_len=96)([dataset[0], dataset[len(dataset) - 1]])
+    assert batch["images"].shape == (2, 3, 3, SIZE, SIZE) and batch["images"].dtype == torch.uint8
+    assert batch["actions"].shape == (2, 16, 8) and batch["action_is_pad"].shape == (2, 16)
+    assert batch["embodiment"] == "franka"
+    assert (batch["input_ids"][:, -1] == tok.eos_id).all()
+    predicted = batch["labels"][0][batch["labels"][0] != IGNORE_INDEX].tolist()
+    assert tok.decode(predicted) == "grabbing the red toy car"
+
+
+def test_normalization_stats_cover_the_samples(dataset):
+    stats = dataset.normalization_stats("min_max", "mean_std")
+    assert stats["action"]["min"].shape == (8,) and stats["state"]["std"].shape == (8,)
+    actions = torch.stack([dataset[i]["actions"][0] for i in range(len(dataset))]).numpy()
+    np.testing.assert_array_equal(stats["action"]["min"], actions.min(0))
+    np.testing.assert_array_equal(stats["action"]["max"], actions.max(0))
+    assert stats["action"]["max"][7] == pytest.approx(0.08) and stats["action"]["min"][7] == 0.0
+
+
+def test_stream_sampler_resumes_the_same_stream():
+    def flat(sampler, n_batches):
+        return [x for batch in islice(iter(sampler), n_batches) for x in batch]
+
+    full = flat(StreamSampler(10, 4, seed=3), 6)
+    assert sorted(i for i, _ in full[:10]) == list(range(10))  # an epoch is a permutation
+    assert flat(StreamSampler(10, 4, seed=3, start=8), 4) == full[8:24]
+    assert len({seed for _, seed in full}) == len(full)  # every position its own augmentation
+    assert flat(StreamSampler(10, 4, seed=4), 1) != full[:4]
+
+
+def test_index_errors_and_failed_episodes_are_excluded(tmp_path, expert_dir):
+    with pytest.raises(DatasetError, match="does not exist"):
+        load_index(tmp_path / "nope")
+    with pytest.raises(DatasetError, match="no episodes"):
+        load_index(tmp_path)
+    line = json.loads((expert_dir / "index.jsonl").read_text())
+    (tmp_path / "index.jsonl").write_text(json.dumps({**line, "ok": False}) + "\n")
+    with pytest.raises(DatasetError, match="none of the 1 indexed episodes is ok"):
+        load_index(tmp_path)
+    good = {**line, "file": "../" + expert_dir.name + "/" + line["file"], "seed": 1}
+    (tmp_path / "index.jsonl").write_text("\n".join(json.dumps(x) for x in [{**line, "ok": False}, good]))
+    assert [e["seed"] for e in load_index(tmp_path)] == [1]

@@ -1,0 +1,147 @@
+"""Training on a real recorded episode with micro models: logs, EMA checkpoint, exact resume, CLI."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from divla_drake import collect, train
+from divla_drake.models.checkpoint import load_checkpoint, read_metadata
+from divla_drake.models.policy import DiVLAPolicy
+from divla_drake.models.testing import micro_config
+
+ONE_OBJECT_SEED = 100_001  # see tests/test_collect.py
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # As tests/models/conftest.py: one thread is fast and predictable on a shared 2-core machine.
+    torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def expert_dir(tmp_path_factory):
+    out = tmp_path_factory.getbasetemp() / "expert_seen_one_object"
+    summary = collect.run("sorting", episodes=1, settings="seen", seed=ONE_OBJECT_SEED, out=out,
+                          progress=False, quiet=True)
+    assert summary["ok"] == 1
+    return out
+
+
+def _train(data, out, **kw):
+    args = dict(config=micro_config(), steps=4, batch_size=4, log_every=1, progress=False, quiet=True)
+    return train.run(data, out=out, **{**args, **kw})
+
+
+@pytest.mark.slow
+def test_train_logs_and_exports_a_loadable_ema_checkpoint(expert_dir, tmp_path):
+    out = tmp_path / "ckpt"
+    summary = _train(expert_dir, out, ckpt_every=2)
+    assert summary["step"] == 4 and summary["n_episodes"] == 1
+    with (out / "train_log.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4]
+    assert list(rows[0]) == ["step", "loss", "diffusion_loss", "ntp_loss", "lr", "wall_time"]
+    for r in rows:
+        assert np.isfinite([float(r[k]) for k in ("loss", "diffusion_loss", "ntp_loss")]).all()
+        assert float(r["ntp_loss"]) > 0 and float(r["lr"]) > 0
+    assert (out / "loss.png").stat().st_size > 1000
+    assert read_metadata(out)["weights"] == "ema" and read_metadata(out)["step"] == 4
+
+    model = load_checkpoint(out)
+    state = torch.load(out / train.STATE_FILE, weights_only=False)
+    exported = load_file(str(out / "model.safetensors"))
+    assert all(torch.equal(exported[k], v) for k, v in state["ema"].items())
+    assert any(not torch.equal(exported[k], v) for k, v in state["model"].items())
+    assert model.normalizer.has_stats("franka", "action")
+
+    policy = DiVLAPolicy.from_checkpoint(out, seed=0)
+    s = policy.image_size
+    obs = {"images": {c: np.zeros((s, s, 3), np.uint8) for c in policy.camera_names},
+           "state": np.full(8, 0.1), "instruction": "Sort all items into corresponding areas"}
+    result = policy.infer(obs)
+    assert result["actions"].shape == (16, 8) and np.isfinite(result["actions"]).all()
+
+
+@pytest.mark.slow
+def test_resume_is_exact(expert_dir, tmp_path):
+    _train(expert_dir, tmp_path / "straight", steps=6)
+    _train(expert_dir, tmp_path / "resumed", steps=6, stop_at=3)
+    assert torch.load(tmp_path / "resumed" / train.STATE_FILE, weights_only=False)["step"] == 3
+    _train(expert_dir, tmp_path / "resumed", steps=6, resume=True)
+    a, b = (torch.load(tmp_path / d / train.STATE_FILE, weights_only=False) for d in ("straight", "resumed"))
+    assert b["step"] == 6
+    for key in ("model", "ema"):
+        assert all(torch.equal(a[key][k], b[key][k]) for k in a[key])
+    logs = [(tmp_path / d / "train_log.csv").read_text().splitlines() for d in ("straight", "resumed")]
+    strip = [[line.rsplit(",", 1)[0] for line in log] for log in logs]  # wall_time differs
+    assert strip[0] == strip[1] and len(strip[0]) == 7
+
+    with pytest.raises(train.UsageError, match="batch_size"):
+        _train(expert_dir, tmp_path / "resumed", steps=6, resume=True, batch_size=2)
+
+
+@pytest.mark.slow
+def test_dp_baseline_trains_without_ntp(expert_dir, tmp_path):
+    out = tmp_path / "dp"
+    _train(expert_dir, out, config=micro_config("tiny-dp"), steps=2)
+    with (out / "train_log.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert all(float(r["ntp_loss"]) == 0.0 for r in rows)
+    assert load_checkpoint(out).config.backbone.kind == "vision_only"
+
+
+def test_flags_build_the_right_configs():
+    cfg = train.resolve_config("tiny")
+    assert cfg.name == "tiny" and cfg.reasoning_injection and cfg.has_lm
+    cfg = train.resolve_config("tiny", no_injection=True)
+    assert cfg.name == "tiny-no-injection" and not cfg.reasoning_injection and cfg.has_lm
+    cfg = train.resolve_config("tiny", baseline="dp")
+    assert cfg.name == "tiny-dp" and cfg.backbone.kind == "vision_only" and cfg.ntp_weight == 0
+    with pytest.raises(train.UsageError, match="no reasoning to inject"):
+        train.resolve_config("tiny", no_injection=True, baseline="dp")
+    assert train.build_parser().parse_args(["--data", "d", "--steps", "1", "--out", "o"]).threads == 1
+
+
+def test_schedules():
+    assert train.lr_factor(0, 10, 100) == pytest.approx(0.1)
+    assert train.lr_factor(9, 10, 100) == pytest.approx(1.0)
+    assert train.lr_factor(55, 10, 100) == pytest.approx(0.5)
+    assert train.lr_factor(100, 10, 100) == pytest.approx(0.0)
+    assert train.ema_decay(0, 0.75) == 0.0
+    assert 0.9 < train.ema_decay(1000, 0.75) < train.ema_decay(10_000, 0.75) <= 0.9999
+
+
+def _cli_error(argv, capsys):
+    assert train.main(argv + ["--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    return err
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    out = ["--out", str(tmp_path / "ckpt"), "--steps", "2"]
+    assert "does not exist" in _cli_error(["--data", str(tmp_path / "nope")] + out, capsys)
+    (tmp_path / "empty").mkdir()
+    assert "no episodes" in _cli_error(["--data", str(tmp_path / "empty")] + out, capsys)
+    (tmp_path / "failed").mkdir()
+    (tmp_path / "failed" / "index.jsonl").write_text(json.dumps(
+        {"file": None, "seed": 1, "setting": "seen", "ok": False, "error": "x"}) + "\n")
+    assert "is ok" in _cli_error(["--data", str(tmp_path / "failed")] + out, capsys)
+    assert "did you mean 'tiny'" in _cli_error(
+        ["--data", str(tmp_path / "empty"), "--config", "tiyn"] + out, capsys).lower()
+    assert not (tmp_path / "ckpt").exists()  # bad data is reported before --out is created
+    # Data that passes the index check (the checks below come before any episode is read).
+    (tmp_path / "listed").mkdir()
+    (tmp_path / "listed" / "a.mcap").write_bytes(b"")
+    (tmp_path / "listed" / "index.jsonl").write_text(json.dumps(
+        {"file": "a.mcap", "seed": 1, "setting": "seen", "ok": True, "error": None}) + "\n")
+    data = ["--data", str(tmp_path / "listed")]
+    assert "cannot be written" in _cli_error(data + ["--out", "/proc/nope/ckpt", "--steps", "2"], capsys)
+    assert "--resume" in _cli_error(data + ["--resume"] + out, capsys)
+    (tmp_path / "ckpt").mkdir()
+    (tmp_path / "ckpt" / train.STATE_FILE).write_bytes(b"")
+    assert "pass --resume" in _cli_error(data + out, capsys)
