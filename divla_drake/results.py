@@ -73,8 +73,9 @@ def plot_success(path: Path, summary: dict, *, title: str) -> None:
     rows = summary["rows"]
     names = [r["setting"] for r in rows]
     rates = [100 * r["success_rate"] for r in rows]
-    err = [[100 * (r["success_rate"] - r["wilson95"][0]) for r in rows],
-           [100 * (r["wilson95"][1] - r["success_rate"]) for r in rows]]
+    # Clamped: at 0% or 100% rounding can put the rate a hair outside its own interval.
+    err = [[max(0.0, 100 * (r["success_rate"] - r["wilson95"][0])) for r in rows],
+           [max(0.0, 100 * (r["wilson95"][1] - r["success_rate"])) for r in rows]]
     fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(rows), 3.2))
     ax.bar(names, rates, yerr=err, capsize=4, color="#4c72b0")
     ax.set_ylim(0, 105)
