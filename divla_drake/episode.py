@@ -22,9 +22,21 @@ def _load_checkpoint_policy(path: str):
 
 
 def resolve_policy(spec: str):
-    """'expert' stays a string (the diagram builds the expert); a path loads a DiVLA checkpoint."""
+    """Turns a --policy value into what `make_sorting_diagram` takes.
+
+    'expert' stays a string (the diagram builds the expert); 'ws://HOST:PORT[?timeout_s=N]'
+    becomes a `RemotePolicy` client of `python -m divla_drake.serve` (it connects on first
+    use); a path loads a DiVLA checkpoint.
+    """
     if spec == "expert":
         return "expert"
+    if spec.startswith(("ws://", "wss://")):
+        try:
+            from divla_drake.systems.remote_policy import shared_client
+
+            return shared_client(spec)
+        except (ValueError, ImportError) as e:
+            raise PolicyLoadError(str(e)) from None
     path = Path(spec)
     if not path.exists():
         raise PolicyLoadError(f"policy checkpoint {spec!r} does not exist; pass --policy expert or "

@@ -2,6 +2,14 @@
 
 Writes to --out: `episodes.jsonl` (one line per episode, appended as each finishes, so nothing
 finished is lost), `summary.json`, `success.png`, and with --record one MCAP file per episode.
+
+Episodes run serially, in --workers processes, or as Ray tasks (--ray, on a local instance or a
+cluster); all three give the same per-episode results for the same seeds. --resume reruns only
+the episodes missing from (or failed in) an existing episodes.jsonl. `--policy ws://HOST:PORT`
+queries a policy server (`python -m divla_drake.serve`) instead of loading the network here.
+
+An episode that cannot run (its policy server is gone, its Ray worker died) gets a record with
+"error" set and its objects marked "not_run"; the evaluation goes on.
 """
 
 from __future__ import annotations
@@ -28,7 +36,54 @@ def _episode_job(job: tuple) -> dict:
     scenario, seed, policy, record_path, n_action_steps = job
     from divla_drake.episode import run_episode
 
-    return run_episode(scenario, seed, policy, record_path=record_path, n_action_steps=n_action_steps)
+    try:
+        return run_episode(scenario, seed, policy, record_path=record_path, n_action_steps=n_action_steps)
+    except Exception as e:  # noqa: BLE001 - e.g. reset() on a policy server that is gone
+        return failed_record(job, f"{type(e).__name__}: {e}")
+
+
+def _ray_episode_job(job: tuple) -> dict:
+    # A Ray worker runs many tasks in one process; pin its threads like a Pool worker's.
+    _worker_init()
+    return _episode_job(job)
+
+
+def failed_record(job: tuple, error: str) -> dict:
+    """The record of an episode that did not run: its layout's objects, all "not_run"."""
+    scenario, seed, policy, _, _ = job
+    from divla_drake.sorting_scene import sample_layout
+
+    layout = sample_layout(scenario, seed)
+    objects = [{"name": p.spec.name, "body": p.body_name, "category": p.spec.category,
+                "split": p.spec.split, "outcome": "not_run"} for p in layout.objects]
+    return {"seed": int(seed), "setting": scenario.setting, "policy": str(policy),
+            "n_objects": len(objects), "n_correct": 0, "objects": objects, "reasoning_trace": [],
+            "sim_time_s": 0.0, "wall_time_s": 0.0, "policy_queries": 0, "nan_actions": 0,
+            "clipped_actions": 0, "error": error}
+
+
+def _previous_records(jsonl: Path, policy: str, wanted: set[tuple[str, int]]) -> dict:
+    """--resume: the newest record of each wanted (setting, seed) in an existing episodes.jsonl."""
+    found: dict[tuple[str, int], dict] = {}
+    if not jsonl.exists():
+        return found
+    skipped = 0
+    for line in jsonl.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+            key = (rec["setting"], int(rec["seed"]))
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            skipped += 1  # e.g. the half-written last line of a killed run
+            continue
+        if key not in wanted:
+            continue
+        if rec.get("policy") != str(policy):
+            raise UsageError(f"--resume: {jsonl} holds episodes of policy {rec.get('policy')!r}, not "
+                             f"{str(policy)!r}; pass the same --policy or another --out")
+        found[key] = rec
+    if skipped:
+        print(f"warning: --resume ignored {skipped} unreadable line(s) of {jsonl}", file=sys.stderr)
+    return found
 
 
 def _worker_init():
@@ -53,13 +108,37 @@ def _check_out_dir(out: Path) -> None:
                          f"directory") from None
 
 
+def _check_policy_server(remote, scenario, n_action_steps: int | None) -> int:
+    """Asks a policy server for its metadata; returns the n_action_steps to use."""
+    from divla_drake.systems.remote_policy import RemotePolicyError
+
+    try:
+        meta = remote.metadata
+    except RemotePolicyError as e:
+        raise UsageError(str(e)) from None
+    cameras = [c.name for c in scenario.cameras]
+    if list(meta["camera_names"]) != cameras:
+        raise UsageError(f"the scenario's cameras {cameras} do not match the served policy's "
+                         f"{list(meta['camera_names'])}; use a scenario with those cameras, in that order")
+    return n_action_steps or int(meta["n_action_steps"])
+
+
 def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "all", episodes: int = 10,
         seed: int = 0, workers: int = 1, out: str | Path = "out/eval", record: bool = False,
         scenario_file: str | Path | None = None, scenario_name: str | None = None,
-        n_action_steps: int | None = None, progress: bool = True, quiet: bool = False) -> dict:
+        n_action_steps: int | None = None, progress: bool = True, quiet: bool = False,
+        ray: bool | str = False, resume: bool = False) -> dict:
     """Evaluates `policy` on `episodes` seeded episodes of each selected setting.
 
-    Episode i of a setting uses seed `seed + i`; its result does not depend on `workers`.
+    Episode i of a setting uses seed `seed + i`; its result does not depend on `workers` or `ray`.
+
+    Args:
+        policy: "expert", a checkpoint directory, or "ws://HOST:PORT[?timeout_s=N]" (a policy
+            server; its n_action_steps is the default of `n_action_steps`).
+        workers: processes (or, with `ray=True`, the local Ray instance's CPUs; 1 means all).
+        ray: False; True for a local Ray instance; or a cluster address for `ray.init`.
+        resume: keep the episodes already in out/episodes.jsonl without an error and run only
+            the others, appending their records; the summary covers both.
 
     Returns:
         The summary dict (also written to out/summary.json), with "rows" per setting and
@@ -75,10 +154,19 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
         raise UsageError(f"--episodes must be a positive number of episodes, got {episodes}")
     if workers <= 0:
         raise UsageError(f"--workers must be >= 1, got {workers}")
+    if ray is not False:
+        from divla_drake.distributed import RayUnavailableError, import_ray
+
+        try:
+            import_ray()
+        except RayUnavailableError as e:
+            raise UsageError(str(e)) from None
     from divla_drake.episode import resolve_policy
 
-    resolve_policy(policy)  # fail fast on a missing checkpoint, before any worker starts
+    policy_obj = resolve_policy(policy)  # fail fast on a missing checkpoint, before any worker starts
     base = load_scenario(task, name=scenario_name, filename=scenario_file)
+    if str(policy).startswith(("ws://", "wss://")):
+        n_action_steps = _check_policy_server(policy_obj, base, n_action_steps)
     out = Path(out)
     _check_out_dir(out)
     mcap_dir = out / "mcap"
@@ -96,10 +184,29 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
     from divla_drake.results import format_table, plot_success, summarize, write_summary
 
     t0 = time.perf_counter()
-    records = []
     jsonl = out / "episodes.jsonl"
-    with jsonl.open("w") as f, tqdm(total=len(jobs), desc=f"eval {task}", unit="ep",
-                                    disable=not progress, file=sys.stderr) as bar:
+    previous = {}
+    if resume:
+        found = _previous_records(jsonl, policy, {(j[0].setting, j[1]) for j in jobs})
+        previous = {k: r for k, r in found.items() if r.get("error") is None}
+        jobs = [j for j in jobs if (j[0].setting, j[1]) not in previous]
+        if jsonl.exists() and jsonl.stat().st_size and not jsonl.read_bytes().endswith(b"\n"):
+            with jsonl.open("a") as f:
+                f.write("\n")  # end a half-written line, so the next record starts on its own
+    records = list(previous.values())
+    results = None
+    if ray is not False and jobs:
+        from divla_drake.distributed import RayStartError, ray_imap_unordered
+
+        try:  # starts or joins Ray now, before episodes.jsonl is touched
+            results = ray_imap_unordered(_ray_episode_job, jobs, on_error=failed_record,
+                                         address=None if ray is True else str(ray),
+                                         num_cpus=workers if workers > 1 else os.cpu_count())
+        except RayStartError as e:
+            raise UsageError(f"--ray: {e}") from None
+    with jsonl.open("a" if resume else "w") as f, tqdm(
+            total=len(jobs) + len(previous), initial=len(previous), desc=f"eval {task}", unit="ep",
+            disable=not progress, file=sys.stderr) as bar:
         def finish(rec):
             records.append(rec)
             f.write(json.dumps(rec) + "\n")
@@ -107,10 +214,13 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
             bar.update(1)
             bar.set_postfix_str(f"{rec['setting']} seed {rec['seed']}: {rec['n_correct']}/{rec['n_objects']}")
 
-        if workers == 1:
+        if results is not None:
+            for rec in results:
+                finish(rec)
+        elif workers == 1:
             for job in jobs:
                 finish(_episode_job(job))
-        else:
+        elif jobs:
             # spawn: a fresh interpreter per worker, no forked Drake/torch state.
             with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
                 for rec in pool.imap_unordered(_episode_job, jobs):
@@ -120,9 +230,16 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
     summary = summarize(records, settings)
     title = f"{task}: policy={policy}, seeds {seed}..{seed + episodes - 1}"
     meta = {"task": task, "policy": str(policy), "seed": seed, "episodes_per_setting": episodes,
-            "workers": workers, "wall_time_s": round(time.perf_counter() - t0, 2)}
+            "workers": workers, "ray": ray, "resumed_episodes": len(previous),
+            "wall_time_s": round(time.perf_counter() - t0, 2)}
     write_summary(out / "summary.json", summary, meta)
     plot_success(out / "success.png", summary, title=title)
+    failed = [r for r in records if r.get("error")]
+    if failed and not quiet:
+        # The table counts their objects as not sorted; say why, so a broken setup is not
+        # mistaken for a bad policy.
+        print(f"warning: {len(failed)} of {len(records)} episodes failed (\"error\" in {jsonl}); first: "
+              f"{failed[0]['setting']} seed {failed[0]['seed']}: {failed[0]['error']}", file=sys.stderr)
     if not quiet:
         print(format_table(summary, title=title))
         print(f"wrote {jsonl}, {out / 'summary.json'}, {out / 'success.png'}"
@@ -133,11 +250,21 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m divla_drake.eval", description=__doc__.splitlines()[0])
     p.add_argument("task", help=f"task to evaluate: {', '.join(TASKS)}")
-    p.add_argument("--policy", default=DEFAULT_POLICY, help="'expert' or a DiVLA checkpoint directory")
+    p.add_argument("--policy", default=DEFAULT_POLICY,
+                   help="'expert', a DiVLA checkpoint directory, or ws://HOST:PORT[?timeout_s=N], a "
+                        "`python -m divla_drake.serve` policy server (timeout_s: per reply, default 30)")
     p.add_argument("--setting", default="all", help="a setting of the task, or 'all'")
     p.add_argument("--episodes", type=int, default=10, help="episodes per setting")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
-    p.add_argument("--workers", type=int, default=1, help="episodes run in this many processes")
+    p.add_argument("--workers", type=int, default=1,
+                   help="episodes run in this many processes (with --ray: CPUs of the local Ray "
+                        "instance, where 1 means all cores)")
+    p.add_argument("--ray", nargs="?", const=True, default=False, metavar="ADDRESS",
+                   help="run episodes as Ray tasks: on a new local instance, or on the cluster at "
+                        "ADDRESS (e.g. auto, ray://HOST:10001); needs pip install 'divla_drake[ray]'")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the finished episodes in --out/episodes.jsonl, run only the missing or "
+                        "failed ones")
     p.add_argument("--out", default="out/eval", help="output directory")
     p.add_argument("--record", action="store_true", help="write one MCAP file per episode")
     p.add_argument("--scenario-file", default=None, help="YAML file of named scenarios")
@@ -154,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
         run(args.task, policy=args.policy, setting=args.setting, episodes=args.episodes, seed=args.seed,
             workers=args.workers, out=args.out, record=args.record, scenario_file=args.scenario_file,
             scenario_name=args.scenario, n_action_steps=args.n_action_steps,
-            progress=not args.no_progress)
+            progress=not args.no_progress, ray=args.ray, resume=args.resume)
     except (UsageError, ScenarioError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -1,0 +1,70 @@
+"""The benchmark suite in --quick mode: every figure runs, prints its table and writes its JSON."""
+
+import json
+
+import pytest
+
+from divla_drake import bench
+
+
+def _run(argv, tmp_path, capsys):
+    path = tmp_path / "bench.json"
+    assert bench.main(argv + ["--quick", "--no-progress", "--json", str(path)]) == 0
+    return json.loads(path.read_text()), capsys.readouterr().out
+
+
+def test_sim_reports_rtf_and_overhead_against_bare_drake(tmp_path, capsys):
+    data, out = _run(["sim"], tmp_path, capsys)
+    rows = data["rows"]
+    assert [r["scene"] for r in rows] == ["no cameras", "3 cameras @ 10 Hz"]
+    for r in rows:
+        assert r["bare_rtf"] > 0 and r["project_rtf"] > 0
+        # The overhead is the same run's project wall time over bare Drake's, not a mix of runs.
+        assert r["overhead"] == pytest.approx(r["project_wall_s"][0] / r["bare_wall_s"][0])
+    assert "overhead" in out and "bare RTF" in out and data["machine"]["cores"] >= 1
+
+
+def test_render_reports_each_camera_and_the_tick(tmp_path, capsys):
+    data, out = _run(["render", "--frames", "3"], tmp_path, capsys)
+    cams, tick = data["rows"][:-1], data["rows"][-1]
+    assert [r["camera"] for r in cams] == ["front", "side", "wrist"]
+    assert all(r["frames"] == 3 and r["median_ms"] > 0 for r in cams)
+    assert tick["median_ms"] >= max(r["median_ms"] for r in cams)
+    assert data["first_frame_ms"] > 0 and "one tick" in out
+
+
+def test_policy_quick(tmp_path, capsys):
+    data, out = _run(["policy", "--queries", "1", "--warmup", "0"], tmp_path, capsys)
+    assert {r["mode"] for r in data["rows"]} >= {"no reasoning", "cached reasoning"}
+    assert all(r["median_ms"] > 0 and r["n"] == 1 for r in data["rows"])
+
+
+@pytest.mark.parametrize("name", ["eval", "collect"])
+def test_throughput_serial_and_two_workers(name, tmp_path, capsys):
+    data, out = _run([name, "--episodes", "1"], tmp_path, capsys)
+    assert [r["workers"] for r in data["rows"]] == [1, 2]
+    assert all(r["episodes_per_min"] > 0 and r["episodes"] == 1 for r in data["rows"])
+    if name == "collect":
+        assert all(r["mib_per_episode"] > 0 for r in data["rows"]) and "MiB/ep" in out
+    assert "episodes/min" in out
+
+
+def test_all_runs_every_benchmark_with_every_option(monkeypatch, tmp_path, capsys):
+    calls = []
+    for name in ("sim", "render", "policy", "eval", "collect"):
+        b = bench.BENCHMARKS[name]
+
+        def fake(args, name=name):
+            calls.append(name)
+            return {"benchmark": name, "args": [args.episodes, args.frames, args.queries]}
+
+        monkeypatch.setitem(bench.BENCHMARKS, name, bench.Benchmark(b.help, b.configure, fake))
+    data, _ = _run(["all", "--episodes", "2", "--frames", "4", "--queries", "5"], tmp_path, capsys)
+    assert calls == ["sim", "render", "policy", "eval", "collect"]
+    assert data["results"]["eval"]["args"] == [2, 4, 5]
+
+
+def test_bad_repeats_is_exit_2(capsys):
+    assert bench.main(["sim", "--repeats", "0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--repeats must be >= 1" in err
