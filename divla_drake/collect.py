@@ -35,6 +35,7 @@ import sys
 import time
 from pathlib import Path
 
+from divla_drake.cli import UsageError, check_out_dir, worker_init
 from divla_drake.scenario import SORTING_SETTINGS, ScenarioError, load_scenario, nearest
 
 # Settings whose objects are all from the seen split (SortingScenario.split == "seen").
@@ -43,8 +44,6 @@ DEFAULT_SEED = 100_000
 INDEX_FILE = "index.jsonl"
 
 
-class UsageError(ValueError):
-    """A bad command-line value; main() prints it on one line and exits with status 2."""
 
 
 def read_index(out: str | Path) -> dict[tuple[str, int], dict]:
@@ -102,26 +101,8 @@ def _collect_job(job: tuple) -> dict:
     return _index_entry(rec, file)
 
 
-def _worker_init():
-    # Each worker runs one episode at a time on one core; torch and OpenMP must not oversubscribe.
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-    except ImportError:
-        pass
 
 
-def _check_out_dir(out: Path) -> None:
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write_test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        raise UsageError(f"--out {str(out)!r} cannot be written ({e.strerror or e}); choose a writable "
-                         f"directory") from None
 
 
 def parse_settings(task: str, settings: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
@@ -165,7 +146,7 @@ def run(task: str = "sorting", *, episodes: int = 10, workers: int = 1, out: str
         raise UsageError(f"--seed must be >= 0, got {seed}")
     base = load_scenario(task, name=scenario_name, filename=scenario_file)
     out = Path(out)
-    _check_out_dir(out)
+    check_out_dir(out)
     done = read_index(out)
     jobs, skipped = [], 0
     for s in settings:
@@ -198,7 +179,7 @@ def run(task: str = "sorting", *, episodes: int = 10, workers: int = 1, out: str
                 finish(_collect_job(job))
         else:
             # spawn: a fresh interpreter per worker, no forked Drake/torch state (as eval.py).
-            with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
+            with mp.get_context("spawn").Pool(workers, initializer=worker_init) as pool:
                 for entry in pool.imap_unordered(_collect_job, jobs):
                     finish(entry)
     wall = time.perf_counter() - t0

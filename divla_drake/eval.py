@@ -22,14 +22,13 @@ import sys
 import time
 from pathlib import Path
 
+from divla_drake.cli import UsageError, check_out_dir, worker_init
 from divla_drake.scenario import SORTING_SETTINGS, ScenarioError, load_scenario, nearest
 
 TASKS: dict[str, tuple[str, ...]] = {"sorting": SORTING_SETTINGS}
 DEFAULT_POLICY = "expert"
 
 
-class UsageError(ValueError):
-    """A bad command-line value; main() prints it on one line and exits with status 2."""
 
 
 def _episode_job(job: tuple) -> dict:
@@ -44,7 +43,7 @@ def _episode_job(job: tuple) -> dict:
 
 def _ray_episode_job(job: tuple) -> dict:
     # A Ray worker runs many tasks in one process; pin its threads like a Pool worker's.
-    _worker_init()
+    worker_init()
     return _episode_job(job)
 
 
@@ -86,26 +85,8 @@ def _previous_records(jsonl: Path, policy: str, wanted: set[tuple[str, int]]) ->
     return found
 
 
-def _worker_init():
-    # Each worker runs one episode at a time on one core; torch must not oversubscribe.
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-    except ImportError:
-        pass
 
 
-def _check_out_dir(out: Path) -> None:
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write_test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        raise UsageError(f"--out {str(out)!r} cannot be written ({e.strerror or e}); choose a writable "
-                         f"directory") from None
 
 
 def _check_policy_server(remote, scenario, n_action_steps: int | None) -> int:
@@ -168,7 +149,7 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
     if str(policy).startswith(("ws://", "wss://")):
         n_action_steps = _check_policy_server(policy_obj, base, n_action_steps)
     out = Path(out)
-    _check_out_dir(out)
+    check_out_dir(out)
     mcap_dir = out / "mcap"
     if record:
         mcap_dir.mkdir(exist_ok=True)
@@ -222,7 +203,7 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
                 finish(_episode_job(job))
         elif jobs:
             # spawn: a fresh interpreter per worker, no forked Drake/torch state.
-            with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
+            with mp.get_context("spawn").Pool(workers, initializer=worker_init) as pool:
                 for rec in pool.imap_unordered(_episode_job, jobs):
                     finish(rec)
     order = {s: k for k, s in enumerate(settings)}

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from divla_drake.cli import UsageError, check_out_dir
 from divla_drake.dataset import CACHE_FORMATS, DatasetError, load_index
 
 STATE_FILE = "train_state.pt"
@@ -49,8 +50,6 @@ _FIXED = ("config", "batch_size", "steps", "lr", "weight_decay", "warmup_steps",
           "grad_clip", "ema_power", "augment")
 
 
-class UsageError(ValueError):
-    """A bad command-line value; main() prints it on one line and exits with status 2."""
 
 
 def resolve_config(name, *, no_injection: bool = False, baseline: str = "divla"):
@@ -90,15 +89,6 @@ def lr_factor(step: int, warmup: int, total: int) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
 
 
-def _check_out_dir(out: Path) -> None:
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write_test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        raise UsageError(f"--out {str(out)!r} cannot be written ({e.strerror or e}); choose a writable "
-                         f"directory") from None
 
 
 def _read_log(path: Path, up_to_step: int) -> list[dict]:
@@ -219,7 +209,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
     if not resume and (out / STATE_FILE).is_file():
         raise UsageError(f"{out} already holds a training run ({STATE_FILE}); pass --resume to continue "
                          f"it or choose another --out")
-    _check_out_dir(out)
+    check_out_dir(out)
     import torch
     from tqdm import tqdm
 

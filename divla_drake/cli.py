@@ -1,0 +1,33 @@
+"""Pieces shared by the command-line entry points (eval, collect, train)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+class UsageError(ValueError):
+    """A bad command-line value; main() prints it on one line and exits with status 2."""
+
+
+def check_out_dir(out: Path) -> None:
+    """Creates `out` and proves it writable, or raises UsageError naming it."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise UsageError(f"--out {str(out)!r} cannot be written ({e.strerror or e}); choose a writable "
+                         f"directory") from None
+
+
+def worker_init() -> None:
+    """Each worker runs one episode at a time on one core: torch and OpenMP must not oversubscribe."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
