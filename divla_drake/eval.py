@@ -25,6 +25,9 @@ from pathlib import Path
 from divla_drake.cli import UsageError, check_out_dir, worker_init
 from divla_drake.scenario import SORTING_SETTINGS, ScenarioError, load_scenario, nearest
 
+# Without this, torch's OpenMP threads spin-wait and an in-process DiVLA episode runs ~4x slower.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 TASKS: dict[str, tuple[str, ...]] = {"sorting": SORTING_SETTINGS}
 DEFAULT_POLICY = "expert"
 
