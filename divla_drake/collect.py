@@ -36,10 +36,9 @@ import time
 from pathlib import Path
 
 from divla_drake.cli import UsageError, check_out_dir, worker_init
-from divla_drake.scenario import SORTING_SETTINGS, ScenarioError, load_scenario, nearest
+from divla_drake.scenario import ScenarioError, load_scenario, nearest
+from divla_drake.tasks import TASKS, get_task
 
-# Settings whose objects are all from the seen split (SortingScenario.split == "seen").
-TRAIN_SETTINGS: dict[str, tuple[str, ...]] = {"sorting": ("seen", "cluttered_seen")}
 DEFAULT_SEED = 100_000
 INDEX_FILE = "index.jsonl"
 
@@ -69,11 +68,17 @@ def episode_filename(setting: str, seed: int) -> str:
     return f"{setting}_seed{seed}.mcap"
 
 
+def train_settings(task: str) -> tuple[str, ...]:
+    """The settings of `task` whose demonstrations may be used for training."""
+    return get_task(task).train_settings
+
+
 def _index_entry(rec: dict, file: str) -> dict:
-    ok = rec["error"] is None and rec["n_objects"] > 0 and rec["n_correct"] == rec["n_objects"]
+    success = rec.get("success", rec["n_objects"] > 0 and rec["n_correct"] == rec["n_objects"])
+    ok = rec["error"] is None and bool(success)
     return {
-        "file": file, "seed": rec["seed"], "setting": rec["setting"],
-        "objects": [{k: o[k] for k in ("name", "body", "category")} for o in rec["objects"]],
+        "file": file, "seed": rec["seed"], "setting": rec["setting"], "instruction": rec.get("instruction"),
+        "objects": [{k: o.get(k) for k in ("name", "body", "category", "goal")} for o in rec["objects"]],
         "outcomes": {o["body"]: o["outcome"] for o in rec["objects"]},
         "n_correct": rec["n_correct"], "n_objects": rec["n_objects"],
         "sim_time": rec["sim_time_s"], "wall_time": rec["wall_time_s"], "error": rec["error"],
@@ -93,7 +98,7 @@ def _collect_job(job: tuple) -> dict:
         rec = run_episode(scenario, seed, "expert", record_path=part)
         os.replace(part, final)
     except Exception as e:  # noqa: BLE001 - a crashing episode is one failed demo, not the run
-        rec = {"seed": int(seed), "setting": scenario.setting, "objects": [], "n_objects": 0,
+        rec = {"seed": int(seed), "setting": scenario.setting, "objects": [], "n_objects": 0, "success": False,
                "n_correct": 0, "sim_time_s": 0.0, "error": f"{type(e).__name__}: {e}",
                "wall_time_s": round(time.perf_counter() - t0, 3)}
         part.unlink(missing_ok=True)
@@ -109,11 +114,11 @@ def parse_settings(task: str, settings: str | tuple[str, ...] | list[str]) -> tu
     """Validates the comma-separated (or listed) settings against the task's seen-only ones."""
     names = [s.strip() for s in settings.split(",")] if isinstance(settings, str) else list(settings)
     names = [s for s in names if s]
-    allowed = TRAIN_SETTINGS[task]
+    allowed = train_settings(task)
     if not names:
         raise UsageError(f"--settings is empty; choose from {', '.join(allowed)}")
     for s in names:
-        if s in SORTING_SETTINGS and s not in allowed:
+        if s in get_task(task).settings and s not in allowed:
             raise UsageError(f"setting {s!r} contains unseen objects, which are held out for evaluation "
                              f"(paper §4.3); training data uses {', '.join(allowed)} only")
         if s not in allowed:
@@ -123,23 +128,39 @@ def parse_settings(task: str, settings: str | tuple[str, ...] | list[str]) -> tu
     return tuple(names)
 
 
-def run(task: str = "sorting", *, episodes: int = 10, workers: int = 1, out: str | Path = "data/sorting",
-        settings: str | tuple[str, ...] = ("seen", "cluttered_seen"), seed: int = DEFAULT_SEED,
+def run(task: str = "sorting", *, episodes: int | str = 10, workers: int = 1, out: str | Path = "data/sorting",
+        settings: str | tuple[str, ...] | None = None, seed: int = DEFAULT_SEED,
         scenario_file: str | Path | None = None, scenario_name: str | None = None,
         progress: bool = True, quiet: bool = False) -> dict:
     """Collects `episodes` expert episodes per setting into `out`, skipping finished ones.
+
+    `episodes` is a number per setting, or "paper" for the task's demonstration counts of the
+    paper (multitask: Table 4). `settings` defaults to all of the task's training settings.
 
     Returns:
         A summary dict: ``planned``, ``skipped`` (finished before this call), ``ran``, ``ok`` and
         ``failed`` (over all planned episodes, and per setting in ``by_setting``), and the timing
         ``wall_time_s`` and ``wall_per_episode_s`` (mean over the episodes run now).
     """
-    if task not in TRAIN_SETTINGS:
-        raise UsageError(f"unknown task {task!r}{nearest(task, TRAIN_SETTINGS)}; tasks: "
-                         f"{', '.join(TRAIN_SETTINGS)}")
-    settings = parse_settings(task, settings)
-    if episodes <= 0:
-        raise UsageError(f"--episodes must be a positive number of episodes, got {episodes}")
+    if task not in TASKS or not train_settings(task):
+        trainable = [t for t in TASKS if train_settings(t)]
+        raise UsageError(f"unknown task {task!r}{nearest(task, trainable)}; tasks with training "
+                         f"demonstrations: {', '.join(trainable)} (the others are zero-shot evaluations)")
+    settings = parse_settings(task, train_settings(task) if settings is None else settings)
+    counts = get_task(task).demo_counts
+    if episodes == "paper":
+        if not counts:
+            raise UsageError(f"--episodes paper: {task} has no demonstration counts from the paper; "
+                             f"pass a number")
+        per_setting = {s: int(counts[s]) for s in settings}
+    else:
+        try:
+            episodes = int(episodes)
+        except (TypeError, ValueError):
+            raise UsageError(f"--episodes must be a number or 'paper', got {episodes!r}") from None
+        if episodes <= 0:
+            raise UsageError(f"--episodes must be a positive number of episodes, got {episodes}")
+        per_setting = {s: episodes for s in settings}
     if workers <= 0:
         raise UsageError(f"--workers must be >= 1, got {workers}")
     if seed < 0:
@@ -151,7 +172,7 @@ def run(task: str = "sorting", *, episodes: int = 10, workers: int = 1, out: str
     jobs, skipped = [], 0
     for s in settings:
         scenario = base.replace(setting=s)
-        for i in range(episodes):
+        for i in range(per_setting[s]):
             entry = done.get((s, seed + i))
             if entry is not None and entry["file"] is not None and (out / entry["file"]).is_file():
                 skipped += 1
@@ -183,12 +204,12 @@ def run(task: str = "sorting", *, episodes: int = 10, workers: int = 1, out: str
                 for entry in pool.imap_unordered(_collect_job, jobs):
                     finish(entry)
     wall = time.perf_counter() - t0
-    planned = [done[(s, seed + i)] for s in settings for i in range(episodes)]
+    planned = [done[(s, seed + i)] for s in settings for i in range(per_setting[s])]
     by_setting = {s: {"ok": sum(e["ok"] for e in planned if e["setting"] == s),
                       "failed": sum(not e["ok"] for e in planned if e["setting"] == s)}
                   for s in settings}
     summary = {
-        "task": task, "out": str(out), "settings": list(settings), "seeds": [seed, seed + episodes - 1],
+        "task": task, "out": str(out), "settings": list(settings), "episodes": per_setting,
         "planned": len(planned), "skipped": skipped, "ran": len(ran),
         "ok": sum(e["ok"] for e in planned), "failed": sum(not e["ok"] for e in planned),
         "by_setting": by_setting, "wall_time_s": round(wall, 2),
@@ -205,12 +226,14 @@ def run(task: str = "sorting", *, episodes: int = 10, workers: int = 1, out: str
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m divla_drake.collect", description=__doc__.splitlines()[0])
-    p.add_argument("task", help=f"task: {', '.join(TRAIN_SETTINGS)}")
-    p.add_argument("--episodes", type=int, default=10, help="episodes per setting")
+    p.add_argument("task", help="task: sorting or multitask (the others are zero-shot evaluations)")
+    p.add_argument("--episodes", default="10",
+                   help="episodes per setting, or 'paper' for the paper's counts (multitask: Table 4)")
     p.add_argument("--workers", type=int, default=1, help="episodes run in this many processes")
     p.add_argument("--out", default="data/sorting", help="output directory (MCAP files + index.jsonl)")
-    p.add_argument("--settings", default="seen,cluttered_seen",
-                   help="comma-separated seen-object settings (default: seen,cluttered_seen)")
+    p.add_argument("--settings", default=None,
+                   help="comma-separated training settings (default: all of the task's; sorting: "
+                        "seen,cluttered_seen)")
     p.add_argument("--seed", type=int, default=DEFAULT_SEED,
                    help=f"seed of each setting's first episode (default {DEFAULT_SEED}, disjoint from "
                         f"the evaluation seeds 0..999 and 1000+)")

@@ -6,7 +6,7 @@ import time
 from functools import lru_cache
 from pathlib import Path
 
-from divla_drake.scenario import SortingScenario
+from divla_drake.scenario import StationScenario
 
 
 class PolicyLoadError(ValueError):
@@ -44,20 +44,47 @@ def resolve_policy(spec: str):
     return _load_checkpoint_policy(str(path.resolve()))
 
 
-def run_episode(scenario: SortingScenario, seed: int, policy: str = "expert", *,
+def episode_objects(layout, goals, outcomes) -> list[dict]:
+    """The per-object part of an episode record."""
+    return [{"name": p.spec.name, "body": p.body_name, "category": p.spec.category, "split": p.spec.split,
+             "goal": g, "outcome": o} for p, g, o in zip(layout.objects, goals, outcomes)]
+
+
+def score(objects: list[dict], *, ordered: bool = False, arrivals=None) -> dict:
+    """Per-object counts and the episode's success.
+
+    Goal objects are the trials (n_objects); objects that must stay only decide the episode:
+    it succeeds when every goal object is correct, none of the others was disturbed and, for a
+    sequential instruction, the goal objects arrived in order.
+    """
+    from divla_drake.systems.task_monitor import in_order
+
+    goal = [o for o in objects if o.get("goal", o["category"]) is not None]
+    n_correct = sum(o["outcome"] == "correct" for o in goal)
+    disturbed = sum(o["outcome"] == "disturbed" for o in objects)
+    success = bool(goal) and n_correct == len(goal) and disturbed == 0
+    order_ok = None
+    if ordered:
+        order_ok = in_order([a for a, o in zip(arrivals, objects) if o.get("goal") is not None])
+        success = success and order_ok
+    return {"n_objects": len(goal), "n_correct": n_correct, "n_disturbed": disturbed,
+            "in_order": order_ok, "success": success}
+
+
+def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
                 record_path: Path | None = None, n_action_steps: int | None = None) -> dict:
     """Runs one episode and returns its JSON-ready record (also when the policy fails)."""
     from pydrake.systems.analysis import Simulator
 
-    from divla_drake.sorting_scene import sample_layout
-    from divla_drake.station import make_sorting_diagram
+    from divla_drake.station import make_station
+    from divla_drake.tasks import get_task
 
     t_wall = time.perf_counter()
-    layout = sample_layout(scenario, seed)
+    layout = get_task(scenario.task).sample_layout(scenario, seed)
     policy_obj = resolve_policy(policy)
     if hasattr(policy_obj, "reset"):
         policy_obj.reset(seed)
-    station = make_sorting_diagram(scenario, layout, policy_obj, record=record_path is not None,
+    station = make_station(scenario, layout, policy_obj, record=record_path is not None,
                                    n_action_steps=n_action_steps)
     simulator = Simulator(station.diagram)
     context = simulator.get_mutable_context()
@@ -82,20 +109,24 @@ def run_episode(scenario: SortingScenario, seed: int, policy: str = "expert", *,
         error = f"{type(e).__name__}: {e}"
     outcomes = station.monitor.outcomes(monitor_ctx)
     state = station.policy.adapter_state(station.policy.GetMyContextFromRoot(context))
-    objects = [{"name": p.spec.name, "body": p.body_name, "category": p.spec.category,
-                "split": p.spec.split, "outcome": o} for p, o in zip(layout.objects, outcomes)]
+    objects = episode_objects(layout, station.scene.goals, outcomes)
+    arrivals = station.monitor.arrival_times(monitor_ctx)
     sim_time = context.get_time()
     if station.recorder is not None:
         station.recorder.close(outcomes={o["body"]: o["outcome"] for o in objects},
-                               metadata={"seed": str(seed), "setting": scenario.setting,
-                                         "policy": str(policy), "instruction": scenario.instruction})
+                               metadata={"seed": str(seed), "setting": scenario.setting, "task": scenario.task,
+                                         "policy": str(policy), "instruction": station.instruction})
     return {
         "seed": int(seed),
+        "task": scenario.task,
         "setting": scenario.setting,
         "policy": str(policy),
-        "n_objects": len(objects),
-        "n_correct": sum(o["outcome"] == "correct" for o in objects),
+        "instruction": station.instruction,
+        "visual": scenario.visual.mode,
+        **score(objects, ordered=station.scene.ordered, arrivals=arrivals),
         "objects": objects,
+        "arrival_times": arrivals,
+        "scene": station.scene.info,
         "reasoning_trace": trace,
         "sim_time_s": round(sim_time, 4),
         "wall_time_s": round(time.perf_counter() - t_wall, 3),

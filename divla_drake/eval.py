@@ -23,13 +23,14 @@ import time
 from pathlib import Path
 
 from divla_drake.cli import UsageError, check_out_dir, worker_init
-from divla_drake.scenario import SORTING_SETTINGS, ScenarioError, load_scenario, nearest
+from divla_drake.scenario import ScenarioError, load_scenario, nearest
+from divla_drake.tasks import TASKS, get_task
 
 # Without this, torch's OpenMP threads spin-wait and an in-process DiVLA episode runs ~4x slower.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-TASKS: dict[str, tuple[str, ...]] = {"sorting": SORTING_SETTINGS}
 DEFAULT_POLICY = "expert"
+VISUAL_CHOICES = ("none", "distractors", "background", "lighting")
 
 
 
@@ -53,13 +54,15 @@ def _ray_episode_job(job: tuple) -> dict:
 def failed_record(job: tuple, error: str) -> dict:
     """The record of an episode that did not run: its layout's objects, all "not_run"."""
     scenario, seed, policy, _, _ = job
-    from divla_drake.sorting_scene import sample_layout
+    from divla_drake.episode import episode_objects
+    from divla_drake.tasks.base import layout_goals
 
-    layout = sample_layout(scenario, seed)
-    objects = [{"name": p.spec.name, "body": p.body_name, "category": p.spec.category,
-                "split": p.spec.split, "outcome": "not_run"} for p in layout.objects]
-    return {"seed": int(seed), "setting": scenario.setting, "policy": str(policy),
-            "n_objects": len(objects), "n_correct": 0, "objects": objects, "reasoning_trace": [],
+    layout = get_task(scenario.task).sample_layout(scenario, seed)
+    goals = layout_goals(layout)
+    objects = episode_objects(layout, goals, ["not_run"] * len(goals))
+    return {"seed": int(seed), "task": scenario.task, "setting": scenario.setting, "policy": str(policy),
+            "visual": scenario.visual.mode, "n_objects": sum(g is not None for g in goals), "n_correct": 0,
+            "success": False, "objects": objects, "reasoning_trace": [],
             "sim_time_s": 0.0, "wall_time_s": 0.0, "policy_queries": 0, "nan_actions": 0,
             "clipped_actions": 0, "error": error}
 
@@ -111,7 +114,8 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
         seed: int = 0, workers: int = 1, out: str | Path = "out/eval", record: bool = False,
         scenario_file: str | Path | None = None, scenario_name: str | None = None,
         n_action_steps: int | None = None, progress: bool = True, quiet: bool = False,
-        ray: bool | str = False, resume: bool = False) -> dict:
+        ray: bool | str = False, resume: bool = False, visual: str = "none", camera_shift: bool = False,
+        task_id: int | None = None) -> dict:
     """Evaluates `policy` on `episodes` seeded episodes of each selected setting.
 
     Episode i of a setting uses seed `seed + i`; its result does not depend on `workers` or `ray`.
@@ -123,6 +127,10 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
         ray: False; True for a local Ray instance; or a cluster address for `ray.init`.
         resume: keep the episodes already in out/episodes.jsonl without an error and run only
             the others, appending their records; the summary covers both.
+        visual: visual-generalization variant, applied to every episode: none, distractors,
+            background or lighting (paper §4.2). Objects and poses stay those of the seed.
+        camera_shift: move the cameras to the scenario's `shifted_cameras` (paper Table 7).
+        task_id: run only the task_id-th setting (1-based; multitask's five tasks).
 
     Returns:
         The summary dict (also written to out/summary.json), with "rows" per setting and
@@ -130,10 +138,22 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
     """
     if task not in TASKS:
         raise UsageError(f"unknown task {task!r}{nearest(task, TASKS)}; tasks: {', '.join(TASKS)}")
-    settings = TASKS[task] if setting == "all" else (setting,)
-    if setting != "all" and setting not in TASKS[task]:
-        raise UsageError(f"unknown setting {setting!r}{nearest(setting, TASKS[task])}; choose one of "
-                         f"{', '.join(TASKS[task])} or all")
+    task_def = get_task(task)
+    all_settings = task_def.settings
+    if task_id is not None:
+        if setting != "all":
+            raise UsageError("--task-id and --setting both pick settings; pass one of them")
+        if not 1 <= task_id <= len(all_settings):
+            raise UsageError(f"--task-id must be 1..{len(all_settings)} for {task} "
+                             f"({', '.join(f'{k + 1}={s}' for k, s in enumerate(all_settings))}), got {task_id}")
+        setting = all_settings[task_id - 1]
+    settings = all_settings if setting == "all" else (setting,)
+    if setting != "all" and setting not in all_settings:
+        raise UsageError(f"unknown setting {setting!r}{nearest(setting, all_settings)}; choose one of "
+                         f"{', '.join(all_settings)} or all")
+    if visual not in VISUAL_CHOICES:
+        raise UsageError(f"unknown --visual {visual!r}{nearest(visual, VISUAL_CHOICES)}; choose one of "
+                         f"{', '.join(VISUAL_CHOICES)}")
     if episodes <= 0:
         raise UsageError(f"--episodes must be a positive number of episodes, got {episodes}")
     if workers <= 0:
@@ -149,6 +169,10 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
 
     policy_obj = resolve_policy(policy)  # fail fast on a missing checkpoint, before any worker starts
     base = load_scenario(task, name=scenario_name, filename=scenario_file)
+    if camera_shift:
+        base = base.with_camera_shift()
+    if visual != "none":
+        base = base.with_visual(visual)
     if str(policy).startswith(("ws://", "wss://")):
         n_action_steps = _check_policy_server(policy_obj, base, n_action_steps)
     out = Path(out)
@@ -165,7 +189,13 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
 
     from tqdm import tqdm
 
-    from divla_drake.results import format_table, plot_success, summarize, write_summary
+    from divla_drake.results import (
+        format_table,
+        per_object_report,
+        plot_success,
+        summarize,
+        write_summary,
+    )
 
     t0 = time.perf_counter()
     jsonl = out / "episodes.jsonl"
@@ -212,12 +242,15 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
     order = {s: k for k, s in enumerate(settings)}
     records.sort(key=lambda r: (order[r["setting"]], r["seed"]))
     summary = summarize(records, settings)
-    title = f"{task}: policy={policy}, seeds {seed}..{seed + episodes - 1}"
+    summary["per_object"] = per_object_report(records)
+    variant = "".join([f", visual={visual}" if visual != "none" else "", ", camera shift" if camera_shift else ""])
+    title = f"{task}: policy={policy}, seeds {seed}..{seed + episodes - 1}{variant}"
     meta = {"task": task, "policy": str(policy), "seed": seed, "episodes_per_setting": episodes,
+            "visual": visual, "camera_shift": camera_shift, "metric": task_def.metric,
             "workers": workers, "ray": ray, "resumed_episodes": len(previous),
             "wall_time_s": round(time.perf_counter() - t0, 2)}
     write_summary(out / "summary.json", summary, meta)
-    plot_success(out / "success.png", summary, title=title)
+    plot_success(out / "success.png", summary, title=title, metric=task_def.metric)
     failed = [r for r in records if r.get("error")]
     if failed and not quiet:
         # The table counts their objects as not sorted; say why, so a broken setup is not
@@ -234,6 +267,12 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m divla_drake.eval", description=__doc__.splitlines()[0])
     p.add_argument("task", help=f"task to evaluate: {', '.join(TASKS)}")
+    p.add_argument("--task-id", type=int, default=None,
+                   help="run only the K-th setting (multitask: 1 intent selection, 2 pot flip, 3 lidded "
+                        "box, 4 shelf plate, 5 coloured box); default: all")
+    p.add_argument("--visual", default="none", help=f"visual variant: {', '.join(VISUAL_CHOICES)}")
+    p.add_argument("--camera-shift", action="store_true",
+                   help="move the cameras to the scenario's shifted_cameras (view-shift experiment)")
     p.add_argument("--policy", default=DEFAULT_POLICY,
                    help="'expert', a DiVLA checkpoint directory, or ws://HOST:PORT[?timeout_s=N], a "
                         "`python -m divla_drake.serve` policy server (timeout_s: per reply, default 30)")
@@ -265,7 +304,8 @@ def main(argv: list[str] | None = None) -> int:
         run(args.task, policy=args.policy, setting=args.setting, episodes=args.episodes, seed=args.seed,
             workers=args.workers, out=args.out, record=args.record, scenario_file=args.scenario_file,
             scenario_name=args.scenario, n_action_steps=args.n_action_steps,
-            progress=not args.no_progress, ray=args.ray, resume=args.resume)
+            progress=not args.no_progress, ray=args.ray, resume=args.resume, visual=args.visual,
+            camera_shift=args.camera_shift, task_id=args.task_id)
     except (UsageError, ScenarioError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -53,14 +53,18 @@ class ObjectSpec:
 
     Attributes:
         name: unique identifier, e.g. "red_toy_car".
-        category: one of CATEGORIES; decides the correct sector.
-        split: "seen" or "unseen".
+        category: one of CATEGORIES; decides the correct sector. Objects of other tasks
+            (split "novel") may use any non-empty category, e.g. their shape family.
+        split: "seen" or "unseen" for the sorting library; "novel" for objects of other tasks
+            (divla_drake.object_sets), which are never in any training data.
         display: the phrase the expert's reasoning uses ("red toy car").
         color: the dominant colour's name (VQA ground truth).
         parts: primitives making the body.
         mass: kilograms.
         grasp_xyz: grasp point (TCP target) in the object frame.
         grasp_yaw: yaw of the gripper's closing axis relative to the object's y axis.
+        shape_kind: optional shape family, for reports ("l_shape"); empty for the library.
+        pattern: optional surface pattern, for reports ("striped"); empty for the library.
         half_extent: radius of the object's footprint, for placement without overlap.
         height: height of the object's top above its base.
     """
@@ -74,12 +78,19 @@ class ObjectSpec:
     mass: float
     grasp_xyz: tuple[float, float, float]
     grasp_yaw: float = 0.0
+    shape_kind: str = ""
+    pattern: str = ""
 
     def __post_init__(self):
-        if self.category not in CATEGORIES:
-            raise ValueError(f"{self.name}: {self.category=} is not one of {CATEGORIES}")
-        if self.split not in ("seen", "unseen"):
-            raise ValueError(f"{self.name}: {self.split=} must be 'seen' or 'unseen'")
+        if self.split == "novel":
+            # Other tasks' objects sort into no sector, so their category is free-form.
+            if not self.category:
+                raise ValueError(f"{self.name}: a novel object needs a non-empty category")
+        else:
+            if self.category not in CATEGORIES:
+                raise ValueError(f"{self.name}: {self.category=} is not one of {CATEGORIES}")
+            if self.split not in ("seen", "unseen"):
+                raise ValueError(f"{self.name}: {self.split=} must be 'seen', 'unseen' or 'novel'")
         if not any(p.collide for p in self.parts):
             raise ValueError(f"{self.name}: needs at least one collision part")
 

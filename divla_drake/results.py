@@ -21,13 +21,21 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[f
 
 
 def summarize(episodes: Iterable[dict], settings_order: Iterable[str]) -> dict:
-    """Aggregates per-episode records into per-setting rows (objects are the trials, as in §4.3)."""
+    """Aggregates per-episode records into per-setting rows.
+
+    Each row has both rates: per object (goal objects are the trials, as in §4.3) and per
+    episode (every goal object correct, nothing disturbed, in order where that matters).
+    """
     rows: "OrderedDict[str, dict]" = OrderedDict((s, None) for s in settings_order)
     for ep in episodes:
         row = rows.get(ep["setting"]) or {"setting": ep["setting"], "episodes": 0, "objects": 0,
                                           "sorted": 0, "wall_time_s": 0.0, "sim_time_s": 0.0,
-                                          "failed_episodes": 0, "outcomes": {}}
+                                          "failed_episodes": 0, "succeeded_episodes": 0, "outcomes": {}}
         row["episodes"] += 1
+        success = ep.get("success")
+        if success is None:  # records written before episodes had a success flag
+            success = ep["n_objects"] > 0 and ep["n_correct"] == ep["n_objects"]
+        row["succeeded_episodes"] += int(bool(success))
         row["objects"] += ep["n_objects"]
         row["sorted"] += ep["n_correct"]
         row["wall_time_s"] += ep["wall_time_s"]
@@ -43,20 +51,41 @@ def summarize(episodes: Iterable[dict], settings_order: Iterable[str]) -> dict:
         lo, hi = wilson_interval(row["sorted"], row["objects"])
         row["success_rate"] = row["sorted"] / row["objects"] if row["objects"] else 0.0
         row["wilson95"] = [lo, hi]
+        row["episode_success_rate"] = row["succeeded_episodes"] / row["episodes"]
+        row["episode_wilson95"] = list(wilson_interval(row["succeeded_episodes"], row["episodes"]))
         row["rtf"] = row["sim_time_s"] / row["wall_time_s"] if row["wall_time_s"] > 0 else None
         out.append(row)
     return {"rows": out}
 
 
+def per_object_report(episodes: Iterable[dict]) -> list[dict]:
+    """Per object name (goal objects only): trials, successes and outcomes, to study failures."""
+    by_name: "OrderedDict[str, dict]" = OrderedDict()
+    for ep in episodes:
+        for obj in ep["objects"]:
+            if obj.get("goal", obj["category"]) is None:
+                continue
+            row = by_name.setdefault(obj["name"], {"name": obj["name"], "category": obj["category"],
+                                                   "trials": 0, "correct": 0, "outcomes": {}})
+            row["trials"] += 1
+            row["correct"] += int(obj["outcome"] == "correct")
+            row["outcomes"][obj["outcome"]] = row["outcomes"].get(obj["outcome"], 0) + 1
+    return sorted(by_name.values(), key=lambda r: r["name"])
+
+
 def format_table(summary: dict, *, title: str) -> str:
-    header = (f"{'setting':<16} {'episodes':>8} {'objects':>8} {'sorted':>7} {'success':>8} "
-              f"{'95% Wilson':>15} {'wall s':>8}")
+    """Per setting: objects placed and their rate, then episodes succeeded and theirs."""
+    width = max([16] + [len(r["setting"]) for r in summary["rows"]])
+    header = (f"{'setting':<{width}} {'episodes':>8} {'objects':>8} {'placed':>7} {'success':>8} "
+              f"{'95% Wilson':>15} {'ep. ok':>7} {'ep. rate':>8} {'95% Wilson':>15} {'wall s':>8}")
     lines = [title, header, "-" * len(header)]
     for r in summary["rows"]:
         lo, hi = r["wilson95"]
-        lines.append(f"{r['setting']:<16} {r['episodes']:>8} {r['objects']:>8} {r['sorted']:>7} "
+        elo, ehi = r["episode_wilson95"]
+        lines.append(f"{r['setting']:<{width}} {r['episodes']:>8} {r['objects']:>8} {r['sorted']:>7} "
                      f"{100 * r['success_rate']:>7.1f}% {f'[{100 * lo:.1f}, {100 * hi:.1f}]':>15} "
-                     f"{r['wall_time_s']:>8.1f}")
+                     f"{r['succeeded_episodes']:>7} {100 * r['episode_success_rate']:>7.1f}% "
+                     f"{f'[{100 * elo:.1f}, {100 * ehi:.1f}]':>15} {r['wall_time_s']:>8.1f}")
     return "\n".join(lines)
 
 
@@ -64,7 +93,8 @@ def write_summary(path: Path, summary: dict, meta: dict) -> None:
     path.write_text(json.dumps({**meta, **summary}, indent=2) + "\n")
 
 
-def plot_success(path: Path, summary: dict, *, title: str) -> None:
+def plot_success(path: Path, summary: dict, *, title: str, metric: str = "objects") -> None:
+    """Bar plot of per-object (metric="objects") or per-episode success, with Wilson intervals."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -72,14 +102,17 @@ def plot_success(path: Path, summary: dict, *, title: str) -> None:
 
     rows = summary["rows"]
     names = [r["setting"] for r in rows]
-    rates = [100 * r["success_rate"] for r in rows]
+    rate, ci = ("success_rate", "wilson95") if metric == "objects" else ("episode_success_rate", "episode_wilson95")
+    rates = [100 * r[rate] for r in rows]
     # Clamped: at 0% or 100% rounding can put the rate a hair outside its own interval.
-    err = [[max(0.0, 100 * (r["success_rate"] - r["wilson95"][0])) for r in rows],
-           [max(0.0, 100 * (r["wilson95"][1] - r["success_rate"])) for r in rows]]
+    err = [[max(0.0, 100 * (r[rate] - r[ci][0])) for r in rows],
+           [max(0.0, 100 * (r[ci][1] - r[rate])) for r in rows]]
     fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(rows), 3.2))
     ax.bar(names, rates, yerr=err, capsize=4, color="#4c72b0")
     ax.set_ylim(0, 105)
-    ax.set_ylabel("objects sorted (%)")
+    ax.set_ylabel("objects placed (%)" if metric == "objects" else "episodes succeeded (%)")
+    if len(rows) > 4:
+        ax.tick_params(axis="x", labelrotation=25)
     ax.set_title(title)
     for i, r in enumerate(rates):
         ax.text(i, min(r + 3, 100), f"{r:.0f}", ha="center", fontsize=8)

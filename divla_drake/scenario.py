@@ -7,22 +7,14 @@ they share parts through YAML anchors. Every field has a comment saying what it 
 
 
 import dataclasses
-import difflib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
+from divla_drake.errors import ScenarioError, nearest  # noqa: F401 - re-exported
+from divla_drake.visual import VisualSpec
+
 SORTING_SETTINGS: tuple[str, ...] = ("seen", "mixed", "cluttered_seen", "cluttered_mixed")
-
-
-class ScenarioError(ValueError):
-    """A scenario file or field is wrong; the message names the field and the fix."""
-
-
-def nearest(name: str, choices) -> str:
-    """Returns ' (did you mean X?)' for the closest of choices, or ''."""
-    match = difflib.get_close_matches(name, list(choices), n=1, cutoff=0.4)
-    return f" (did you mean {match[0]!r}?)" if match else ""
 
 
 @dataclass
@@ -94,19 +86,101 @@ class PhysicsSpec:
 
 
 @dataclass
-class SortingScenario:
-    """The factory-sorting station (paper §4.3)."""
+class StationScenario:
+    """What every task's station shares: robot interface, cameras, physics, rates and variants.
 
-    # Task name, selecting the scene builder and success rule.
+    Each task's scenario subclasses this (SortingScenario, BinPickingScenario, ...) and adds its
+    scene's fields; `load_scenario` picks the class from the task name.
+    """
+
+    # Task name, selecting the scene builder, expert and success rule (divla_drake/tasks).
     task: str = "sorting"
-    # One of SORTING_SETTINGS: which objects, how many, and how they are placed.
+    # One of the task's settings (e.g. sorting: seen, mixed, cluttered_seen, cluttered_mixed).
     setting: str = "seen"
-    # The instruction given to the policy (paper §4.3).
-    instruction: str = "Sort all items into corresponding areas"
+    # The instruction given to the policy; tasks whose instruction varies per episode leave it
+    # empty and put it in the layout.
+    instruction: str = ""
     # Plant and contact settings.
     physics: PhysicsSpec = field(default_factory=PhysicsSpec)
     # Cameras; the policy sees them in this order.
     cameras: list[CameraSpec] = field(default_factory=_default_cameras)
+    # View shift (paper appendix, Table 7): with --camera-shift, each camera named here replaces
+    # the camera of the same name in `cameras`.
+    shifted_cameras: list[CameraSpec] = field(default_factory=list)
+    # Visual-generalization variant (paper §4.2): none, distractors, background or lighting.
+    visual: VisualSpec = field(default_factory=VisualSpec)
+    # Time during which objects settle before the policy acts, s.
+    settle_time: float = 0.6
+    # Episode time limit: base + per_object * number of goal objects, simulated seconds.
+    time_limit_base: float = 8.0
+    time_limit_per_object: float = 12.0
+    # Rate at which the policy is queried, Hz, and action-step period of its chunk, s.
+    policy_rate_hz: float = 10.0
+    # Period of the Ruckig interpolator's update, s.
+    interpolator_period: float = 0.01
+    # Fractions of the Franka's velocity, acceleration and jerk limits the interpolator enforces.
+    velocity_scale: float = 0.8
+    acceleration_scale: float = 0.3
+    jerk_scale: float = 0.1
+    # Period of the task monitor's update, s.
+    monitor_period: float = 0.05
+
+    # The settings this scenario class accepts; subclasses override.
+    SETTINGS = ()
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self):
+        if self.SETTINGS and self.setting not in self.SETTINGS:
+            raise ScenarioError(f"{self.task}: unknown setting {self.setting!r}{nearest(self.setting, self.SETTINGS)}; "
+                                f"choose one of {', '.join(self.SETTINGS)}")
+        self.physics.validate()
+        self.visual.validate()
+        for c in list(self.cameras) + list(self.shifted_cameras):
+            c.validate()
+        names = [c.name for c in self.cameras]
+        if len(set(names)) != len(names):
+            raise ScenarioError(f"camera names must be unique, got {names}")
+        for name in ("velocity_scale", "acceleration_scale", "jerk_scale"):
+            if not 0 < getattr(self, name) <= 1:
+                raise ScenarioError(f"{name}={getattr(self, name)} must be in (0, 1]")
+        if self.policy_rate_hz <= 0:
+            raise ScenarioError(f"{self.policy_rate_hz=} must be > 0")
+        if self.settle_time < 0 or self.time_limit_base <= 0 or self.time_limit_per_object < 0:
+            raise ScenarioError(f"time limits must be positive: {self.settle_time=}, "
+                                f"{self.time_limit_base=}, {self.time_limit_per_object=}")
+
+    def time_limit(self, n_objects: int) -> float:
+        return self.settle_time + self.time_limit_base + self.time_limit_per_object * n_objects
+
+    def replace(self, **changes):
+        return dataclasses.replace(self, **changes)
+
+    def with_camera_shift(self):
+        """The scenario with `shifted_cameras` in place of the cameras of the same names."""
+        if not self.shifted_cameras:
+            raise ScenarioError(f"{self.task}: the scenario has no shifted_cameras, so --camera-shift "
+                                f"has nothing to apply; add shifted_cameras to the scenario file")
+        shifted = {c.name: c for c in self.shifted_cameras}
+        names = [c.name for c in self.cameras]
+        for name in shifted:
+            if name not in names:
+                raise ScenarioError(f"shifted_cameras: {name!r} is not one of the cameras {names}; "
+                                    f"a shifted camera replaces the camera of the same name")
+        return self.replace(cameras=[shifted.get(c.name, c) for c in self.cameras])
+
+    def with_visual(self, mode: str):
+        """The scenario with visual variant `mode` (none, distractors, background, lighting)."""
+        return self.replace(visual=dataclasses.replace(self.visual, mode=mode))
+
+
+@dataclass
+class SortingScenario(StationScenario):
+    """The factory-sorting station (paper §4.3)."""
+
+    task: str = "sorting"
+    instruction: str = "Sort all items into corresponding areas"
     # Objects on the table per setting [min, max], inclusive.
     n_objects_easy: list[int] = field(default_factory=lambda: [1, 4])
     n_objects_cluttered: list[int] = field(default_factory=lambda: [6, 11])
@@ -121,46 +195,17 @@ class SortingScenario:
     box_size: float = 0.36
     # Height of the box walls and of the dividers between sectors.
     box_wall_height: float = 0.05
-    # Time during which objects settle before the policy acts, s.
-    settle_time: float = 0.6
-    # Episode time limit: base + per_object * number of objects, simulated seconds.
-    time_limit_base: float = 8.0
-    time_limit_per_object: float = 12.0
-    # Rate at which the policy is queried, Hz, and action-step period of its chunk, s.
-    policy_rate_hz: float = 10.0
-    # Period of the Ruckig interpolator's update, s.
-    interpolator_period: float = 0.01
-    # Fractions of the Franka's velocity, acceleration and jerk limits the interpolator enforces.
-    velocity_scale: float = 0.8
-    acceleration_scale: float = 0.3
-    jerk_scale: float = 0.1
-    # Period of the task monitor's update, s.
-    monitor_period: float = 0.05
 
-    def __post_init__(self):
-        self.validate()
+    SETTINGS = SORTING_SETTINGS
 
     def validate(self):
         if self.task != "sorting":
             raise ScenarioError(f"{self.task=} is not a sorting scenario")
-        if self.setting not in SORTING_SETTINGS:
-            raise ScenarioError(f"unknown setting {self.setting!r}{nearest(self.setting, SORTING_SETTINGS)}; "
-                                f"choose one of {', '.join(SORTING_SETTINGS)}")
+        super().validate()
         for name in ("n_objects_easy", "n_objects_cluttered"):
             lo, hi = getattr(self, name)
             if not 1 <= lo <= hi <= 12:
                 raise ScenarioError(f"{name}={[lo, hi]} must satisfy 1 <= min <= max <= 12")
-        self.physics.validate()
-        for c in self.cameras:
-            c.validate()
-        names = [c.name for c in self.cameras]
-        if len(set(names)) != len(names):
-            raise ScenarioError(f"camera names must be unique, got {names}")
-        for name in ("velocity_scale", "acceleration_scale", "jerk_scale"):
-            if not 0 < getattr(self, name) <= 1:
-                raise ScenarioError(f"{name}={getattr(self, name)} must be in (0, 1]")
-        if self.policy_rate_hz <= 0:
-            raise ScenarioError(f"{self.policy_rate_hz=} must be > 0")
 
     @property
     def cluttered(self) -> bool:
@@ -170,12 +215,6 @@ class SortingScenario:
     def split(self) -> str:
         """Which objects the setting draws from: 'seen' only, or 'all' (seen and unseen)."""
         return "seen" if self.setting in ("seen", "cluttered_seen") else "all"
-
-    def time_limit(self, n_objects: int) -> float:
-        return self.settle_time + self.time_limit_base + self.time_limit_per_object * n_objects
-
-    def replace(self, **changes) -> "SortingScenario":
-        return dataclasses.replace(self, **changes)
 
 
 def _load_yaml_typed(schema, *, filename=None, data=None, child_name=None):
@@ -189,7 +228,7 @@ def _load_yaml_typed(schema, *, filename=None, data=None, child_name=None):
         where = filename or "scenario data"
         msg = " ".join(str(e).split())
         raise ScenarioError(f"{where}: bad scenario field: {msg}. Fix the field name or value "
-                            f"(see SortingScenario in divla_drake/scenario.py)") from None
+                            f"(see {schema.__name__} in divla_drake/)") from None
 
 
 def builtin_scenario_file(task: str) -> Path:
@@ -197,10 +236,16 @@ def builtin_scenario_file(task: str) -> Path:
 
 
 def load_scenario(task: str = "sorting", *, name: str | None = None,
-                  filename: str | Path | None = None) -> SortingScenario:
-    """Loads scenario `name` (default: the task's name) from `filename` or the built-in file."""
+                  filename: str | Path | None = None) -> StationScenario:
+    """Loads scenario `name` (default: the task's name) from `filename` or the built-in file.
+
+    The task's scenario class (divla_drake.tasks) is the YAML schema.
+    """
     import yaml
 
+    from divla_drake.tasks import get_task
+
+    schema = get_task(task).scenario_type
     path = Path(filename) if filename is not None else builtin_scenario_file(task)
     if not path.is_file():
         raise ScenarioError(f"scenario file {str(path)!r} does not exist; pass an existing YAML "
@@ -213,7 +258,9 @@ def load_scenario(task: str = "sorting", *, name: str | None = None,
     if name not in keys:
         raise ScenarioError(f"{path}: no scenario named {name!r}{nearest(name, keys)}; "
                             f"it has {', '.join(keys)}")
-    scenario = _load_yaml_typed(SortingScenario, filename=str(path), child_name=name)
+    scenario = _load_yaml_typed(schema, filename=str(path), child_name=name)
+    if scenario.task != task:
+        raise ScenarioError(f"{path}: scenario {name!r} is for task {scenario.task!r}, not {task!r}")
     # yaml_load_typed assigns fields after construction, so __post_init__ saw only defaults.
     scenario.validate()
     return scenario

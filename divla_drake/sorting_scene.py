@@ -82,6 +82,11 @@ class Layout:
     setting: str
     seed: int
     objects: tuple[PlacedObject, ...]
+    # The episode's instruction; empty means the scenario's (sorting has one for all episodes).
+    instruction: str = ""
+    # Per object, the goal region it must end in, or None if it must stay; empty means each
+    # object's category (sorting's sectors).
+    goals: tuple = ()
 
 
 def sample_layout(scenario: SortingScenario, seed: int) -> Layout:
@@ -175,25 +180,51 @@ def contact_properties(scenario: SortingScenario, *, stiffness: float | None = N
     return props
 
 
-def _add_fixed_box(plant, name, size, xyz, rgba, props, *, collide=True):
+def add_fixed_box(plant, name, size, xyz, rgba, props, *, collide=True):
+    """A box welded to the world: visual in colour rgba, and (with collide) collision geometry."""
+    _add_fixed_box(plant, name, size, xyz, rgba, None, props, collide=collide)
+
+
+def _add_fixed_box(plant, name, size, xyz, rgba, texture, props, *, collide=True):
     from pydrake.geometry import Box
     from pydrake.math import RigidTransform
 
     X = RigidTransform(np.asarray(xyz, float))
     body = plant.world_body()
-    plant.RegisterVisualGeometry(body, X, Box(*size), f"{name}_visual", np.asarray(rgba))
+    if texture is None:
+        plant.RegisterVisualGeometry(body, X, Box(*size), f"{name}_visual", np.asarray(rgba))
+    else:  # a textured background variant: the texture needs the perception role's properties
+        from divla_drake.visual import register_visual
+
+        register_visual(plant, body, X, Box(*size), f"{name}_visual", rgba, texture)
     if collide:
         plant.RegisterCollisionGeometry(body, X, Box(*size), f"{name}_collision", props)
 
 
-def add_table_and_box(plant, scenario: SortingScenario) -> SortingBox:
-    """Adds the table, the floor and the four-sector box, welded to the world."""
+def add_table_and_floor(plant, scenario, variant=None, *, table_size=(1.3, 1.5), table_xy=(0.4, 0.0)):
+    """Adds the table (top at TABLE_TOP_Z) and the floor, with the visual variant's looks."""
     props = contact_properties(scenario, stiffness=1e5)
-    _add_fixed_box(plant, "table", (1.3, 1.5, 0.05), (0.4, 0.0, TABLE_TOP_Z - 0.025),
-                   (0.55, 0.45, 0.35, 1.0), props)
+    looks = background_looks(variant)
+    _add_fixed_box(plant, "table", (*table_size, 0.05), (*table_xy, TABLE_TOP_Z - 0.025), *looks["table"], props)
     # The floor is a thick box, not a HalfSpace: Drake warns that half spaces do not support
     # deformable contact.
-    _add_fixed_box(plant, "floor", (4.0, 4.0, 0.1), (0.4, 0.0, -0.80), (0.3, 0.3, 0.32, 1.0), props)
+    _add_fixed_box(plant, "floor", (4.0, 4.0, 0.1), (0.4, 0.0, -0.80), *looks["floor"], props)
+    return props
+
+
+def background_looks(variant) -> dict:
+    """(rgba, texture PNG or None) of the table and the floor, for a visual variant or None."""
+    looks = {"table": ((0.55, 0.45, 0.35, 1.0), None), "floor": ((0.3, 0.3, 0.32, 1.0), None)}
+    if variant is None:
+        return looks
+    for key, (rgba, _) in list(looks.items()):
+        looks[key] = (getattr(variant, f"{key}_rgba") or rgba, getattr(variant, f"{key}_texture"))
+    return looks
+
+
+def add_table_and_box(plant, scenario: SortingScenario, variant=None) -> SortingBox:
+    """Adds the table, the floor and the four-sector box, welded to the world."""
+    props = add_table_and_floor(plant, scenario, variant)
     box = sorting_box(scenario)
     cx, cy = box.center
     # Thick floor and walls: a thin plate lets point contact push objects through it once they
@@ -204,17 +235,17 @@ def add_table_and_box(plant, scenario: SortingScenario) -> SortingBox:
     # Sector floors in slightly different tints, so sectors are visible to a camera.
     for category in CATEGORIES:
         sx, sy = SECTOR_SIGNS[category]
-        _add_fixed_box(plant, f"box_floor_{category}", (s / 2, s / 2, slab),
+        add_fixed_box(plant, f"box_floor_{category}", (s / 2, s / 2, slab),
                        (cx + sx * s / 4, cy + sy * s / 4, TABLE_TOP_Z + t - slab / 2),
                        SECTOR_TINTS[category], props)
     for i, (dx, dy, lx, ly) in enumerate([(s / 2 + w / 2, 0, w, s + 2 * w), (-s / 2 - w / 2, 0, w, s + 2 * w),
                                           (0, s / 2 + w / 2, s, w), (0, -s / 2 - w / 2, s, w)]):
-        _add_fixed_box(plant, f"box_wall_{i}", (lx, ly, h), (cx + dx, cy + dy, TABLE_TOP_Z + h / 2),
+        add_fixed_box(plant, f"box_wall_{i}", (lx, ly, h), (cx + dx, cy + dy, TABLE_TOP_Z + h / 2),
                        wall_rgba, props)
     # Dividers are lower than the walls, so a released object never lands on top of one.
     dh = 0.6 * h
-    _add_fixed_box(plant, "box_divider_x", (s, 0.012, dh), (cx, cy, TABLE_TOP_Z + dh / 2), wall_rgba, props)
-    _add_fixed_box(plant, "box_divider_y", (0.012, s, dh), (cx, cy, TABLE_TOP_Z + dh / 2), wall_rgba, props)
+    add_fixed_box(plant, "box_divider_x", (s, 0.012, dh), (cx, cy, TABLE_TOP_Z + dh / 2), wall_rgba, props)
+    add_fixed_box(plant, "box_divider_y", (0.012, s, dh), (cx, cy, TABLE_TOP_Z + dh / 2), wall_rgba, props)
     return box
 
 

@@ -1,9 +1,9 @@
-"""Builds the sorting station and the full evaluation diagram.
+"""Builds the station of every Franka task and the full evaluation diagram.
 
-`make_sorting_diagram(scenario, layout, policy)` returns a `SortingDiagram` holding a Drake
-Diagram with a Panda `MultibodyPlant` (SAP, PD actuators), the scene of `layout`, three
+`make_station(scenario, layout, policy)` returns a `Station` holding a Drake Diagram with a
+Panda `MultibodyPlant` (SAP, PD actuators), the task's scene of `layout` (divla_drake/tasks),
 RenderEngineVtk cameras, a Ruckig interpolator, the policy system, the task monitor and
-(optionally) the MCAP recorder. The policy is an argument: "expert" builds the privileged
+(optionally) the MCAP recorder; the visual variant and camera poses come from the scenario. The policy is an argument: "expert" builds the privileged
 ScriptedExpert; anything with `infer(obs)` is wrapped in `PolicySystem`; a ready
 `PolicyAdapterBase` system is used as is.
 
@@ -33,17 +33,12 @@ from pydrake.systems.primitives import ConstantValueSource, MatrixGain, Multiple
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
 from divla_drake.robots import panda as panda_robot
-from divla_drake.scenario import CameraSpec, SortingScenario
-from divla_drake.sorting_scene import (
-    Layout,
-    add_object,
-    add_table_and_box,
-    category_phrase,
-    initial_pose,
-)
+from divla_drake.scenario import CameraSpec, StationScenario
+from divla_drake.sorting_scene import initial_pose
 from divla_drake.systems.policy_system import PolicyAdapterBase, PolicySystem
 from divla_drake.systems.ruckig_interpolator import RuckigInterpolator
 from divla_drake.systems.task_monitor import TaskMonitor
+from divla_drake.tasks.base import TaskScene, footprint_keepout
 
 RENDERER = "vtk"
 # The 8-D robot interface: 7 arm joints and the gripper's finger gap.
@@ -112,7 +107,7 @@ def _add_camera(builder, plant, scene_graph, spec: CameraSpec) -> RgbdSensor:
 
 
 @dataclass
-class SortingDiagram:
+class Station:
     """The built diagram and handles to its parts."""
 
     diagram: object
@@ -123,9 +118,15 @@ class SortingDiagram:
     policy: PolicyAdapterBase
     monitor: TaskMonitor
     recorder: object | None
-    layout: Layout
-    scenario: SortingScenario
+    layout: object
+    scenario: StationScenario
     object_bodies: list
+    scene: TaskScene
+    variant: object | None = None
+
+    @property
+    def instruction(self) -> str:
+        return layout_instruction(self.scenario, self.layout)
 
     def initialize(self, context, *, q_arm: np.ndarray | None = None) -> None:
         """Puts robot and objects at their start and primes the interpolator and policy."""
@@ -134,32 +135,59 @@ class SortingDiagram:
         panda_robot.set_panda_positions(self.plant, plant_ctx, self.panda, q_arm, 0.08)
         for body, placed in zip(self.object_bodies, self.layout.objects):
             self.plant.SetFreeBodyPose(plant_ctx, body, initial_pose(placed))
+        if self.scene.initialize is not None:
+            self.scene.initialize(self.plant, plant_ctx)
         q0 = np.append(q_arm, 0.08)
         self.interpolator.set_initial_position(self.interpolator.GetMyMutableContextFromRoot(context), q0)
         self.policy.set_initial_action(self.policy.GetMyMutableContextFromRoot(context), q0)
 
 
-def make_sorting_diagram(scenario: SortingScenario, layout: Layout, policy="expert", *,
-                         record: bool = False, n_action_steps: int | None = None) -> SortingDiagram:
-    """Builds the evaluation diagram for one episode layout.
+# The sorting-era names, kept for notebooks and scripts.
+SortingDiagram = Station
+
+
+def layout_instruction(scenario: StationScenario, layout) -> str:
+    """The episode's instruction: the layout's when the task varies it, else the scenario's."""
+    return getattr(layout, "instruction", "") or scenario.instruction
+
+
+def make_station(scenario: StationScenario, layout, policy="expert", *, record: bool = False,
+                 n_action_steps: int | None = None) -> Station:
+    """Builds the evaluation diagram of any task for one episode layout.
 
     Args:
-        scenario: the station's settings.
-        layout: the episode's objects and poses (`sample_layout`).
+        scenario: the station's settings; `scenario.task` selects the scene, expert and monitor.
+        layout: the episode's objects and poses (the task's `sample_layout`).
         policy: "expert", an object with `infer(obs)`/`reset(seed)`, or a PolicyAdapterBase.
         record: add an McapRecorder (call `recorder.open(path)` before simulating).
         n_action_steps: rows of each chunk executed per query (default: the checkpoint's, else 8).
     """
+    from divla_drake.tasks import get_task
+
+    task = get_task(scenario.task)
     builder = DiagramBuilder()
     physics = scenario.physics
     plant, scene_graph = AddMultibodyPlant(
         MultibodyPlantConfig(time_step=physics.time_step, discrete_contact_approximation="sap",
                              sap_near_rigid_threshold=physics.sap_near_rigid_threshold), builder)
     panda = panda_robot.add_panda(plant)
-    box = add_table_and_box(plant, scenario)
-    bodies = [add_object(plant, placed, scenario) for placed in layout.objects]
+    variant = None
+    if scenario.visual.mode != "none":
+        from divla_drake.visual import add_distractors, sample_visual
+
+        # Its own random stream: the task's objects and poses are those of the plain episode.
+        variant = sample_visual(scenario.visual, layout.seed, keepout=footprint_keepout(layout))
+        add_distractors(plant, variant)
+    scene = task.build_scene(plant, scenario, layout, variant)
+    bodies = scene.bodies
     plant.Finalize()
-    scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams()))
+    if variant is not None:
+        from divla_drake.visual import render_engine_params
+
+        params = render_engine_params(variant)
+    else:
+        params = RenderEngineVtkParams()
+    scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(params))
 
     cameras = {spec.name: _add_camera(builder, plant, scene_graph, spec) for spec in scenario.cameras}
     camera_names = list(cameras)
@@ -185,13 +213,8 @@ def make_sorting_diagram(scenario: SortingScenario, layout: Layout, policy="expe
                   start_time=start_time)
     if isinstance(policy, str) and policy == "expert":
         from divla_drake.kinematics import PandaKinematics
-        from divla_drake.systems.scripted_expert import ExpertTarget, ScriptedExpert
 
-        targets = [ExpertTarget(int(b.index()), p.spec.category, p.spec.display,
-                                category_phrase(p.spec.category), p.spec.grasp_xyz)
-                   for b, p in zip(bodies, layout.objects)]
-        policy_system = ScriptedExpert(kinematics=PandaKinematics(), targets=targets,
-                                       sector_center=box.sector_center, sector_at=box.sector_at, **common)
+        policy_system = scene.make_expert(PandaKinematics(), **common)
     elif isinstance(policy, PolicyAdapterBase):
         policy_system = policy
     elif type(policy).__name__ == "DiVLAPolicy":  # by name: keeps torch out of expert-only runs
@@ -207,16 +230,17 @@ def make_sorting_diagram(scenario: SortingScenario, layout: Layout, policy="expe
     for name, sensor in cameras.items():
         builder.Connect(sensor.color_image_output_port(), policy_system.GetInputPort(f"{name}_image"))
     builder.Connect(to_width.get_output_port(), policy_system.GetInputPort("joint_state"))
-    instruction = builder.AddNamedSystem("instruction", ConstantValueSource(AbstractValue.Make(scenario.instruction)))
+    instruction = builder.AddNamedSystem(
+        "instruction", ConstantValueSource(AbstractValue.Make(layout_instruction(scenario, layout))))
     builder.Connect(instruction.get_output_port(), policy_system.GetInputPort("instruction"))
     builder.Connect(policy_system.GetOutputPort("action"), interpolator.GetInputPort("target"))
     if policy_system.HasInputPort("body_poses"):
         builder.Connect(plant.get_body_poses_output_port(), policy_system.GetInputPort("body_poses"))
 
+    n_goal = sum(g is not None for g in scene.goals)
     monitor = builder.AddNamedSystem("monitor", TaskMonitor(
-        body_indices=[int(b.index()) for b in bodies], categories=[p.spec.category for p in layout.objects],
-        sector_at=box.sector_at, start_time=start_time, time_limit=scenario.time_limit(len(bodies)),
-        period=scenario.monitor_period))
+        body_indices=[int(b.index()) for b in bodies], goals=scene.goals, region_at=scene.region_at,
+        start_time=start_time, time_limit=scenario.time_limit(n_goal), period=scenario.monitor_period))
     builder.Connect(plant.get_body_poses_output_port(), monitor.GetInputPort("body_poses"))
 
     recorder = None
@@ -233,9 +257,14 @@ def make_sorting_diagram(scenario: SortingScenario, layout: Layout, policy="expe
     builder.ExportOutput(monitor.GetOutputPort("done"), "done")
     builder.ExportOutput(plant.get_body_poses_output_port(), "body_poses")
     diagram = builder.Build()
-    diagram.set_name("sorting_station")
-    return SortingDiagram(diagram, plant, scene_graph, panda, interpolator, policy_system, monitor,
-                          recorder, layout, scenario, bodies)
+    diagram.set_name(f"{scenario.task}_station")
+    return Station(diagram, plant, scene_graph, panda, interpolator, policy_system, monitor,
+                   recorder, layout, scenario, bodies, scene, variant)
+
+
+def make_sorting_diagram(scenario, layout, policy="expert", **kwargs) -> Station:
+    """`make_station` under its sorting-era name."""
+    return make_station(scenario, layout, policy, **kwargs)
 
 
 def _object_pose_selector() -> np.ndarray:

@@ -1,8 +1,10 @@
-"""ScriptedExpert: a privileged sorting policy behind the policy adapter's ports.
+"""ScriptedExpert: a privileged pick-and-place policy behind the policy adapter's ports.
 
 It reads ground-truth object poses, plans top-down grasps with pinocchio IK, and streams joint
-targets at the policy rate, with one reasoning phrase per subtask ("grabbing the red toy car",
-then "placing the red toy car in the toy car sector"). Its targets follow minimum-jerk profiles
+targets at the policy rate, with one reasoning phrase per subtask (sorting: "grabbing the red toy
+car", then "placing the red toy car in the toy car sector"). What to pick, where to put it and
+what to say are the task's (`ExpertTarget`); a task with other motions (opening a lid, flipping a
+pot) subclasses it and adds phases. Its targets follow minimum-jerk profiles
 (joint space for transit, straight Cartesian lines near objects), so demonstrations are smooth.
 Each subtask is planned when the previous one ends, from the objects' poses at that moment, so
 the expert reacts to objects that moved (clutter, a slipped grasp).
@@ -27,8 +29,6 @@ CLOSED_WIDTH = 0.0
 MIN_TCP_HEIGHT = 0.011
 PREGRASP_HEIGHT = 0.08
 LIFT_HEIGHT = 0.13
-CARRY_Z = 0.17  # TCP height above the box while moving to the sector
-RELEASE_Z = 0.12  # TCP height above the table when opening over the sector
 MAX_ATTEMPTS = 3
 CLOSE_TIME = 0.9  # s; the Franka Hand closes 8 cm at 0.1 m/s
 
@@ -38,10 +38,12 @@ class ExpertTarget:
     """What the expert knows about one object (fixed for the episode)."""
 
     body_index: int
-    category: str
-    display: str  # the phrase in reasoning, e.g. "red toy car"
-    category_phrase: str  # e.g. "toy car"
     grasp_xyz: tuple[float, float, float]  # grasp point in the object frame
+    place_xyz: tuple[float, float, float]  # world TCP point where the gripper opens
+    carry_z: float  # world TCP height of the approach above place_xyz
+    grab_phrase: str  # reasoning while picking, e.g. "grabbing the red toy car"
+    place_phrase: str  # reasoning while placing, e.g. "placing the red toy car in the toy car sector"
+    place_yaw: float = 0.0  # yaw of the closing axis when placing; 0 keeps joint 7 near its middle
 
 
 @dataclass(frozen=True)
@@ -78,14 +80,26 @@ class ScriptedExpert(PolicyAdapterBase):
     """
 
     def __init__(self, *, kinematics, targets: Sequence[ExpertTarget],
-                 sector_center: Callable[[str], np.ndarray], sector_at: Callable[[np.ndarray], str | None],
-                 X_WBase: RigidTransform | None = None, v_nominal: float = 1.0,
-                 cartesian_speed: float = 0.2, **kwargs):
+                 region_at: Callable[[RigidTransform], str | None], order: str = "highest",
+                 done_phrase: str = "all items are sorted", X_WBase: RigidTransform | None = None,
+                 v_nominal: float = 1.0, cartesian_speed: float = 0.2, **kwargs):
+        """
+        Args:
+            targets: the objects to move, each with where it goes and what to say.
+            region_at: the task's goal region holding an object pose, or None; an object in
+                any region is not picked again.
+            order: "highest" picks the highest object left first (piles come apart from the
+                top); "listed" keeps the order of `targets` (sequential instructions).
+            done_phrase: the reasoning once nothing is left.
+        """
         super().__init__(**kwargs)
+        if order not in ("highest", "listed"):
+            raise ValueError(f"{order=} must be 'highest' or 'listed'")
         self._kin = kinematics
         self._targets = list(targets)
-        self._sector_center = sector_center
-        self._sector_at = sector_at
+        self._region_at = region_at
+        self._order = order
+        self._done_phrase = done_phrase
         self._X_BaseW = (X_WBase or RigidTransform()).inverse()
         self._v_nominal = float(v_nominal)
         self._cart_speed = float(cartesian_speed)
@@ -152,10 +166,14 @@ class ScriptedExpert(PolicyAdapterBase):
         for i, t in enumerate(self._targets):
             if mem.finished[i]:
                 continue
-            p = poses[t.body_index].translation()
-            if self._sector_at(p) is not None or p[2] < -0.05:
+            X = poses[t.body_index]
+            p = X.translation()
+            if self._region_at(X) is not None or p[2] < -0.05:
                 continue
-            key = (mem.attempts[i], -round(float(p[2]), 3), float(p[0]), float(p[1]))
+            if self._order == "listed":
+                key = (i,)  # retry a slipped object before the next: the order is the task
+            else:
+                key = (mem.attempts[i], -round(float(p[2]), 3), float(p[0]), float(p[1]))
             if best_key is None or key < best_key:
                 best, best_key = i, key
         return best
@@ -169,11 +187,11 @@ class ScriptedExpert(PolicyAdapterBase):
         if mem.phase == "select":
             i = self._select(poses, mem)
             if i < 0:
-                return dataclasses.replace(mem, queue=((np.append(q, width), "all items are sorted"),),
+                return dataclasses.replace(mem, queue=((np.append(q, width), self._done_phrase),),
                                            phase="select", current=-1)
             t = self._targets[i]
             p, yaw = self._grasp(poses[t.body_index], t)
-            reasoning = f"grabbing the {t.display}"
+            reasoning = t.grab_phrase
             q_pre = self._ik(p + [0, 0, PREGRASP_HEIGHT], yaw, q)
             q_grasp = None if q_pre is None else self._ik(p, yaw, q_pre)
             if q_pre is None or q_grasp is None:
@@ -189,12 +207,12 @@ class ScriptedExpert(PolicyAdapterBase):
             return dataclasses.replace(mem, queue=approach + descend + close + hold, phase="lift",
                                        current=i, z_before_lift=float(poses[t.body_index].translation()[2]))
         t = self._targets[mem.current]
-        p_obj = poses[t.body_index].translation()
+        X_obj = poses[t.body_index]
+        p_obj = X_obj.translation()
         X_tcp = self._kin.fk(q)
         p_tcp = np.asarray(self._X_BaseW.inverse().multiply(X_tcp[:3, 3]))
         yaw = self._hand_yaw(q)
-        grab = f"grabbing the {t.display}"
-        place = f"placing the {t.display} in the {t.category_phrase} sector"
+        grab, place = t.grab_phrase, t.place_phrase
         if mem.phase == "lift":
             lift = self._cartesian_move(q, p_tcp, p_tcp + [0, 0, LIFT_HEIGHT], yaw, CLOSED_WIDTH, grab)
             if lift is None:
@@ -209,14 +227,13 @@ class ScriptedExpert(PolicyAdapterBase):
                 finished[mem.current] = attempts[mem.current] >= MAX_ATTEMPTS
                 return dataclasses.replace(mem, queue=self._gripper(q, width, OPEN_WIDTH, grab, 0.3),
                                            phase="select", attempts=tuple(attempts), finished=tuple(finished))
-            c = self._sector_center(t.category)
-            above = np.array([c[0], c[1], CARRY_Z])
-            q_above = self._ik(above, self._sector_yaw(t.category), q)
+            c = np.asarray(t.place_xyz, float)
+            above = np.array([c[0], c[1], t.carry_z])
+            q_above = self._ik(above, t.place_yaw, q)
             if q_above is None:
                 return self._give_up(mem, mem.current, q, width)
             transit = self._joint_move(q, q_above, CLOSED_WIDTH, CLOSED_WIDTH, place)
-            lower = self._cartesian_move(q_above, above, np.array([c[0], c[1], RELEASE_Z]),
-                                         self._sector_yaw(t.category), CLOSED_WIDTH, place)
+            lower = self._cartesian_move(q_above, above, c, t.place_yaw, CLOSED_WIDTH, place)
             if lower is None:
                 return self._give_up(mem, mem.current, q, width)
             release = self._gripper(lower[-1][0][:7], CLOSED_WIDTH, OPEN_WIDTH, place, 0.4)
@@ -227,16 +244,13 @@ class ScriptedExpert(PolicyAdapterBase):
         if mem.phase == "placed":
             # Done with it only once it rests in the box; an object that bounced out is retried.
             attempts, finished = list(mem.attempts), list(mem.finished)
-            if self._sector_at(p_obj) is None:
+            placed = self._region_at(X_obj) is not None
+            if not placed:
                 attempts[mem.current] += 1
-            finished[mem.current] = self._sector_at(p_obj) is not None or attempts[mem.current] >= MAX_ATTEMPTS
+            finished[mem.current] = placed or attempts[mem.current] >= MAX_ATTEMPTS
             return dataclasses.replace(mem, queue=((np.append(q, width), place),), phase="select",
                                        attempts=tuple(attempts), finished=tuple(finished))
         raise AssertionError(f"unknown expert phase {mem.phase!r}")
-
-    def _sector_yaw(self, category: str) -> float:
-        # Carry objects with the closing axis along world x, which keeps joint 7 near its middle.
-        return 0.0
 
     def _give_up(self, mem: ExpertMemory, i: int, q, width) -> ExpertMemory:
         finished = list(mem.finished)

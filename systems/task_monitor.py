@@ -1,4 +1,10 @@
-"""TaskMonitor: decides each object's outcome from plant state, and when the episode is over."""
+"""TaskMonitor: decides each object's outcome from plant state, and when the episode is over.
+
+Every task scores the same way. Each object has a *goal*: the name of the region it must end in
+(a sorting sector, the basket, "upright" for a pot), or None for an object that must stay where
+it is (the objects an instruction does not name). The task supplies `region_at(X_WO)`, the goal
+region holding a pose, or None.
+"""
 
 from __future__ import annotations
 
@@ -9,38 +15,55 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
+# Outcomes of goal objects; "wrong_sector" is "rests in a goal region, but not its own".
 OUTCOMES: tuple[str, ...] = ("correct", "wrong_sector", "dropped", "untouched")
+# Outcomes of objects that must stay.
+STAY_OUTCOMES: tuple[str, ...] = ("stayed", "disturbed")
 
 # An object counts as lifted once it rose this far above where it started.
 LIFT_HEIGHT = 0.04
 # Below this world z an object has fallen off the table.
 OFF_TABLE_Z = -0.05
+# An object that must stay is disturbed once it moved this far (m) from its start.
+DISTURB_DISTANCE = 0.03
+
+RegionAt = Callable[[RigidTransform], "str | None"]
 
 
-def classify(p_WO: np.ndarray, *, category: str, lifted: bool,
-             sector_at: Callable[[np.ndarray], str | None]) -> str:
-    """Classifies one object from its position.
+def classify(X_WO, *, goal: str | None, lifted: bool, region_at: RegionAt,
+             p_start: np.ndarray | None = None) -> str:
+    """Classifies one object from its pose.
 
     Args:
-        p_WO: the object's origin in world, (3,).
-        category: the object's category; the sector of that name is correct.
+        X_WO: the object's pose in world (a RigidTransform, or a position (3,) for tasks whose
+            regions only depend on position).
+        goal: the region the object must end in; None for an object that must stay.
         lifted: whether the object was ever lifted above its start.
-        sector_at: maps a point to the box sector containing it, or None outside the box.
+        region_at: maps a pose to the goal region holding it, or None.
+        p_start: where it started (only used when goal is None).
 
     Returns:
-        "correct" or "wrong_sector" when it rests in the box; "dropped" when it was lifted (or
-        fell off the table) and is not in the box; "untouched" otherwise.
+        For goal objects, "correct" or "wrong_sector" when it rests in a region; "dropped" when it
+        was lifted (or fell off the table) and is in none; "untouched" otherwise. For objects that
+        must stay, "disturbed" when lifted, in a region, off the table or moved more than
+        DISTURB_DISTANCE; "stayed" otherwise.
     """
-    sector = sector_at(p_WO)
-    if sector is not None:
-        return "correct" if sector == category else "wrong_sector"
-    if lifted or p_WO[2] < OFF_TABLE_Z:
+    if not isinstance(X_WO, RigidTransform):
+        X_WO = RigidTransform(np.asarray(X_WO, float))
+    p = X_WO.translation()
+    region = region_at(X_WO)
+    if goal is None:
+        moved = p_start is not None and np.linalg.norm(p - p_start) > DISTURB_DISTANCE
+        return "disturbed" if lifted or moved or region is not None or p[2] < OFF_TABLE_Z else "stayed"
+    if region is not None:
+        return "correct" if region == goal else "wrong_sector"
+    if lifted or p[2] < OFF_TABLE_Z:
         return "dropped"
     return "untouched"
 
 
 class TaskMonitor(LeafSystem):
-    """Tracks objects and ends the episode when every one is settled in the box or off the table.
+    """Tracks objects and ends the episode once every goal object rests in a region or fell off.
 
     .. pydrake_system::
 
@@ -51,28 +74,31 @@ class TaskMonitor(LeafSystem):
         - outcomes
         - done
 
-    State: discrete [initial xyz (3N), lifted flags (N), settled-tick counter (1)]. The initial
-    positions are captured at `start_time`, after the objects have settled. `outcomes` is a list of
-    OUTCOMES strings, one per object; `done` is [1.0] once every object has been finished for
-    `settle_ticks` consecutive updates, or the time limit passed.
+    State: discrete [initial xyz (3N), lifted flags (N), arrival times (N), settled-tick counter,
+    started flag]. The initial positions are captured at `start_time`, after the objects have
+    settled. An object's arrival time is when it was first seen correct (-1 before), which
+    scores sequential instructions. `outcomes` is a list of strings, one per object; `done` is
+    [1.0] once every goal object has been finished for `settle_ticks` consecutive updates, or the
+    time limit passed.
     """
 
-    def __init__(self, *, body_indices: Sequence[int], categories: Sequence[str],
-                 sector_at: Callable[[np.ndarray], str | None], start_time: float,
-                 time_limit: float, period: float = 0.05, settle_ticks: int = 10):
+    def __init__(self, *, body_indices: Sequence[int], goals: Sequence[str | None], region_at: RegionAt,
+                 start_time: float, time_limit: float, period: float = 0.05, settle_ticks: int = 10):
         super().__init__()
-        if len(body_indices) != len(categories):
-            raise ValueError(f"{len(body_indices)=} must equal {len(categories)=}")
+        if len(body_indices) != len(goals):
+            raise ValueError(f"{len(body_indices)=} must equal {len(goals)=}")
         self._bodies = [int(b) for b in body_indices]
-        self._categories = list(categories)
-        self._sector_at = sector_at
+        self._goals = list(goals)
+        self._region_at = region_at
         self._start_time = float(start_time)
         self._time_limit = float(time_limit)
         self._settle_ticks = int(settle_ticks)
         n = len(self._bodies)
         self._n = n
         self._poses = self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))
-        self._state = self.DeclareDiscreteState(4 * n + 2)  # xyz0 | lifted | ticks | started
+        x0 = np.zeros(5 * n + 2)
+        x0[4 * n:5 * n] = -1.0
+        self._state = self.DeclareDiscreteState(x0)
         self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
         self.DeclareAbstractOutputPort("outcomes", lambda: AbstractValue.Make([""] * n),
                                        self._calc_outcomes)
@@ -83,49 +109,74 @@ class TaskMonitor(LeafSystem):
     def time_limit(self) -> float:
         return self._time_limit
 
-    def _positions(self, context) -> np.ndarray:
+    @property
+    def goals(self) -> list[str | None]:
+        return list(self._goals)
+
+    def _body_poses(self, context) -> list[RigidTransform]:
         poses = self._poses.Eval(context)
-        return np.array([poses[b].translation() for b in self._bodies]).reshape(self._n, 3)
+        return [poses[b] for b in self._bodies]
 
     def _split(self, x: np.ndarray):
         n = self._n
-        return x[:3 * n].reshape(n, 3), x[3 * n:4 * n], x[4 * n], x[4 * n + 1]
+        return x[:3 * n].reshape(n, 3), x[3 * n:4 * n], x[4 * n:5 * n], x[5 * n], x[5 * n + 1]
 
     def _update(self, context, discrete_state):
         x = context.get_discrete_state(0).get_value().copy()
-        xyz0, lifted, ticks, started = self._split(x)
+        xyz0, lifted, arrival, ticks, started = self._split(x)
+        n = self._n
         if context.get_time() < self._start_time:
             return EventStatus.DidNothing()
-        p = self._positions(context)
+        X = self._body_poses(context)
+        p = np.array([Xi.translation() for Xi in X]).reshape(n, 3)
         if not started:
-            x[:3 * self._n] = p.reshape(-1)
-            x[4 * self._n + 1] = 1.0
+            x[:3 * n] = p.reshape(-1)
+            x[5 * n + 1] = 1.0
             discrete_state.set_value(0, x)
             return EventStatus.Succeeded()
         lifted = np.maximum(lifted, (p[:, 2] > xyz0[:, 2] + LIFT_HEIGHT).astype(float))
-        finished = all(self._sector_at(pi) is not None or pi[2] < OFF_TABLE_Z for pi in p)
-        x[3 * self._n:4 * self._n] = lifted
-        x[4 * self._n] = ticks + 1 if finished else 0
+        regions = [self._region_at(Xi) for Xi in X]
+        for i, goal in enumerate(self._goals):
+            if goal is not None and arrival[i] < 0 and regions[i] == goal:
+                arrival[i] = context.get_time()
+        finished = all(g is None or regions[i] is not None or p[i, 2] < OFF_TABLE_Z
+                       for i, g in enumerate(self._goals))
+        x[3 * n:4 * n] = lifted
+        x[4 * n:5 * n] = arrival
+        x[5 * n] = ticks + 1 if finished else 0
         discrete_state.set_value(0, x)
         return EventStatus.Succeeded()
 
     def outcomes(self, context) -> list[str]:
         """The current outcome of each object (also the `outcomes` output)."""
         x = context.get_discrete_state(0).get_value()
-        _, lifted, _, started = self._split(x)
+        xyz0, lifted, _, _, started = self._split(x)
         if not started:
-            return ["untouched"] * self._n
-        p = self._positions(context)
-        return [classify(p[i], category=self._categories[i], lifted=bool(lifted[i]),
-                         sector_at=self._sector_at) for i in range(self._n)]
+            return ["untouched" if g is not None else "stayed" for g in self._goals]
+        X = self._body_poses(context)
+        return [classify(X[i], goal=self._goals[i], lifted=bool(lifted[i]), region_at=self._region_at,
+                         p_start=xyz0[i]) for i in range(self._n)]
+
+    def arrival_times(self, context) -> list[float | None]:
+        """When each object was first seen in its goal region (None: never, or no goal)."""
+        x = context.get_discrete_state(0).get_value()
+        arrival = self._split(x)[2]
+        return [float(a) if a >= 0 else None for a in arrival]
 
     def _calc_outcomes(self, context, output):
         output.set_value(self.outcomes(context))
 
     def is_done(self, context) -> bool:
         x = context.get_discrete_state(0).get_value()
-        _, _, ticks, _ = self._split(x)
+        ticks = self._split(x)[3]
         return ticks >= self._settle_ticks or context.get_time() >= self._time_limit
 
     def _calc_done(self, context, output: BasicVector):
         output.SetAtIndex(0, 1.0 if self.is_done(context) else 0.0)
+
+
+def in_order(arrivals: Sequence[float | None]) -> bool:
+    """Whether every object arrived, each strictly after the one before (sequential tasks)."""
+    if any(a is None for a in arrivals):
+        return False
+    return all(a < b for a, b in zip(arrivals, arrivals[1:]))

@@ -53,6 +53,8 @@ def test_ok_needs_every_object_correct_and_no_error():
     assert collect._index_entry(rec, "f.mcap")["ok"] is True
     assert collect._index_entry({**rec, "n_correct": 1}, "f.mcap")["ok"] is False
     assert collect._index_entry({**rec, "error": "RuntimeError: x"}, "f.mcap")["ok"] is False
+    # An episode that moved an object it should have left alone is no demonstration either.
+    assert collect._index_entry({**rec, "success": False}, "f.mcap")["ok"] is False
 
 
 def test_read_index_last_line_wins_and_ignores_a_torn_line(tmp_path):

@@ -12,8 +12,16 @@ sorting: &sorting
     - {name: side, parent: world, xyz: [0.5, 0.72, 0.55], look_at: [0.5, -0.02, 0.0]}
     - {name: wrist, parent: panda_hand, xyz: [0.06, 0.0, 0.03], rpy_deg: [0.0, -15.0, -90.0], fov_y_deg: 75.0}
   policy_rate_hz: 10.0
+  # --camera-shift: the external cameras from clearly different poses (paper appendix, Table 7).
+  shifted_cameras: &shifted
+    - {name: front, parent: world, xyz: [1.0, -0.6, 0.8], look_at: [0.45, -0.05, 0.0]}
+    - {name: side, parent: world, xyz: [0.2, 0.8, 0.9], look_at: [0.5, -0.1, 0.0]}
+  # --visual distractors: extra objects on the table's free strip left of the objects.
+  visual:
+    distractor_area_x: [0.25, 0.75]
+    distractor_area_y: [0.38, 0.62]
 
-# The external cameras moved to clearly different poses (paper appendix, view shift).
+# The view shift as a scenario of its own (the same as `eval sorting --camera-shift`).
 sorting_camera_shift:
   <<: *sorting
   cameras:
