@@ -44,10 +44,20 @@ def resolve_policy(spec: str):
     return _load_checkpoint_policy(str(path.resolve()))
 
 
-def episode_objects(layout, goals, outcomes) -> list[dict]:
-    """The per-object part of an episode record."""
+def episode_objects(placed, goals, outcomes) -> list[dict]:
+    """The per-object part of an episode record (placed: PlacedObjects, or a layout)."""
+    placed = getattr(placed, "objects", placed)
     return [{"name": p.spec.name, "body": p.body_name, "category": p.spec.category, "split": p.spec.split,
-             "goal": g, "outcome": o} for p, g, o in zip(layout.objects, goals, outcomes)]
+             "goal": g, "outcome": o} for p, g, o in zip(placed, goals, outcomes)]
+
+
+def _swap_result(swap, trace, outcomes, station, context):
+    region = None
+    if swap.record and swap.record.get("swapped"):
+        body = station.object_bodies[swap.record["body_index"]]
+        plant_ctx = station.plant.GetMyContextFromRoot(context)
+        region = station.scene.region_at(station.plant.EvalBodyPoseInWorld(plant_ctx, body))
+    return swap.finish(trace, outcomes, region)
 
 
 def score(objects: list[dict], *, ordered: bool = False, arrivals=None) -> dict:
@@ -59,21 +69,27 @@ def score(objects: list[dict], *, ordered: bool = False, arrivals=None) -> dict:
     """
     from divla_drake.systems.task_monitor import in_order
 
-    goal = [o for o in objects if o.get("goal", o["category"]) is not None]
+    goal = [o for o in objects if o.get("goal", o["category"]) is not None and o["outcome"] != "absent"]
     n_correct = sum(o["outcome"] == "correct" for o in goal)
     disturbed = sum(o["outcome"] == "disturbed" for o in objects)
     success = bool(goal) and n_correct == len(goal) and disturbed == 0
     order_ok = None
     if ordered:
-        order_ok = in_order([a for a, o in zip(arrivals, objects) if o.get("goal") is not None])
+        order_ok = in_order([a for a, o in zip(arrivals, objects)
+                             if o.get("goal") is not None and o["outcome"] != "absent"])
         success = success and order_ok
     return {"n_objects": len(goal), "n_correct": n_correct, "n_disturbed": disturbed,
             "in_order": order_ok, "success": success}
 
 
 def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
-                record_path: Path | None = None, n_action_steps: int | None = None) -> dict:
-    """Runs one episode and returns its JSON-ready record (also when the policy fails)."""
+                record_path: Path | None = None, n_action_steps: int | None = None,
+                intervene: str | None = None) -> dict:
+    """Runs one episode and returns its JSON-ready record (also when the policy fails).
+
+    intervene="swap" swaps the carried object for one of another category mid-transport
+    (divla_drake/intervention.py); the record's "intervention" says what happened.
+    """
     from pydrake.systems.analysis import Simulator
 
     from divla_drake.station import make_station
@@ -85,7 +101,12 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
     if hasattr(policy_obj, "reset"):
         policy_obj.reset(seed)
     station = make_station(scenario, layout, policy_obj, record=record_path is not None,
-                                   n_action_steps=n_action_steps)
+                           n_action_steps=n_action_steps, intervene=intervene)
+    swap = None
+    if intervene == "swap":
+        from divla_drake.intervention import SwapIntervention
+
+        swap = SwapIntervention(station)
     simulator = Simulator(station.diagram)
     context = simulator.get_mutable_context()
     station.initialize(context)
@@ -102,6 +123,8 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
         while not station.monitor.is_done(monitor_ctx):
             t = min(t + dt, station.monitor.time_limit)
             simulator.AdvanceTo(t)
+            if swap is not None:
+                swap.step(context)
             text = reasoning_port.Eval(context)
             if text and (not trace or trace[-1][1] != text):
                 trace.append([round(context.get_time(), 3), text])
@@ -109,7 +132,7 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
         error = f"{type(e).__name__}: {e}"
     outcomes = station.monitor.outcomes(monitor_ctx)
     state = station.policy.adapter_state(station.policy.GetMyContextFromRoot(context))
-    objects = episode_objects(layout, station.scene.goals, outcomes)
+    objects = episode_objects(station.placed_objects, station.monitor.goals, outcomes)
     arrivals = station.monitor.arrival_times(monitor_ctx)
     sim_time = context.get_time()
     if station.recorder is not None:
@@ -127,6 +150,7 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
         "objects": objects,
         "arrival_times": arrivals,
         "scene": station.scene.info,
+        **({"intervention": _swap_result(swap, trace, outcomes, station, context)} if swap is not None else {}),
         "reasoning_trace": trace,
         "sim_time_s": round(sim_time, 4),
         "wall_time_s": round(time.perf_counter() - t_wall, 3),

@@ -36,11 +36,18 @@ VISUAL_CHOICES = ("none", "distractors", "background", "lighting")
 
 
 def _episode_job(job: tuple) -> dict:
-    scenario, seed, policy, record_path, n_action_steps = job
+    scenario, seed, policy, record_path, n_action_steps, intervene = job
     from divla_drake.episode import run_episode
 
+    part = None if record_path is None else record_path.with_name(record_path.name + ".part")
     try:
-        return run_episode(scenario, seed, policy, record_path=record_path, n_action_steps=n_action_steps)
+        # Written as .part and renamed when finished, so a killed run leaves no truncated MCAP
+        # under an episode's name.
+        rec = run_episode(scenario, seed, policy, record_path=part, n_action_steps=n_action_steps,
+                          intervene=intervene)
+        if part is not None:
+            os.replace(part, record_path)
+        return rec
     except Exception as e:  # noqa: BLE001 - e.g. reset() on a policy server that is gone
         return failed_record(job, f"{type(e).__name__}: {e}")
 
@@ -53,7 +60,7 @@ def _ray_episode_job(job: tuple) -> dict:
 
 def failed_record(job: tuple, error: str) -> dict:
     """The record of an episode that did not run: its layout's objects, all "not_run"."""
-    scenario, seed, policy, _, _ = job
+    scenario, seed, policy = job[:3]
     from divla_drake.episode import episode_objects
     from divla_drake.tasks.base import layout_goals
 
@@ -115,7 +122,7 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
         scenario_file: str | Path | None = None, scenario_name: str | None = None,
         n_action_steps: int | None = None, progress: bool = True, quiet: bool = False,
         ray: bool | str = False, resume: bool = False, visual: str = "none", camera_shift: bool = False,
-        task_id: int | None = None) -> dict:
+        task_id: int | None = None, intervene: str | None = None) -> dict:
     """Evaluates `policy` on `episodes` seeded episodes of each selected setting.
 
     Episode i of a setting uses seed `seed + i`; its result does not depend on `workers` or `ray`.
@@ -131,6 +138,8 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
             background or lighting (paper §4.2). Objects and poses stay those of the seed.
         camera_shift: move the cameras to the scenario's `shifted_cameras` (paper Table 7).
         task_id: run only the task_id-th setting (1-based; multitask's five tasks).
+        intervene: "swap" replaces the carried object by one of another category mid-transport
+            (sorting, paper §4.4); each record's "intervention" holds the outcome.
 
     Returns:
         The summary dict (also written to out/summary.json), with "rows" per setting and
@@ -151,6 +160,15 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
     if setting != "all" and setting not in all_settings:
         raise UsageError(f"unknown setting {setting!r}{nearest(setting, all_settings)}; choose one of "
                          f"{', '.join(all_settings)} or all")
+    if intervene is not None:
+        from divla_drake.intervention import INTERVENTIONS
+
+        if intervene not in INTERVENTIONS:
+            raise UsageError(f"unknown --intervene {intervene!r}{nearest(intervene, INTERVENTIONS)}; "
+                             f"choose {', '.join(INTERVENTIONS)}")
+        if task != "sorting":
+            raise UsageError(f"--intervene {intervene} swaps objects between sorting categories; "
+                             f"it runs with the sorting task, not {task}")
     if visual not in VISUAL_CHOICES:
         raise UsageError(f"unknown --visual {visual!r}{nearest(visual, VISUAL_CHOICES)}; choose one of "
                          f"{', '.join(VISUAL_CHOICES)}")
@@ -185,7 +203,7 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
         scenario = base.replace(setting=s)
         for i in range(episodes):
             rec = mcap_dir / f"{s}_seed{seed + i}.mcap" if record else None
-            jobs.append((scenario, seed + i, policy, rec, n_action_steps))
+            jobs.append((scenario, seed + i, policy, rec, n_action_steps, intervene))
 
     from tqdm import tqdm
 
@@ -243,12 +261,17 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
     records.sort(key=lambda r: (order[r["setting"]], r["seed"]))
     summary = summarize(records, settings)
     summary["per_object"] = per_object_report(records)
-    variant = "".join([f", visual={visual}" if visual != "none" else "", ", camera shift" if camera_shift else ""])
+    variant = "".join([f", visual={visual}" if visual != "none" else "", ", camera shift" if camera_shift else "",
+                       f", intervene={intervene}" if intervene else ""])
     title = f"{task}: policy={policy}, seeds {seed}..{seed + episodes - 1}{variant}"
     meta = {"task": task, "policy": str(policy), "seed": seed, "episodes_per_setting": episodes,
-            "visual": visual, "camera_shift": camera_shift, "metric": task_def.metric,
+            "visual": visual, "camera_shift": camera_shift, "intervene": intervene, "metric": task_def.metric,
             "workers": workers, "ray": ray, "resumed_episodes": len(previous),
             "wall_time_s": round(time.perf_counter() - t0, 2)}
+    if intervene == "swap":
+        from divla_drake.intervention import summarize_swaps
+
+        summary["intervention"] = summarize_swaps(records)
     write_summary(out / "summary.json", summary, meta)
     plot_success(out / "success.png", summary, title=title, metric=task_def.metric)
     failed = [r for r in records if r.get("error")]
@@ -259,6 +282,10 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
               f"{failed[0]['setting']} seed {failed[0]['seed']}: {failed[0]['error']}", file=sys.stderr)
     if not quiet:
         print(format_table(summary, title=title))
+        if "intervention" in summary:
+            from divla_drake.intervention import format_swaps
+
+            print(format_swaps(summary["intervention"]))
         print(f"wrote {jsonl}, {out / 'summary.json'}, {out / 'success.png'}"
               + (f", {mcap_dir}/*.mcap" if record else ""))
     return {**meta, **summary, "episodes": records}
@@ -271,6 +298,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run only the K-th setting (multitask: 1 intent selection, 2 pot flip, 3 lidded "
                         "box, 4 shelf plate, 5 coloured box); default: all")
     p.add_argument("--visual", default="none", help=f"visual variant: {', '.join(VISUAL_CHOICES)}")
+    p.add_argument("--intervene", default=None, metavar="swap",
+                   help="swap: replace the carried object by one of another category mid-transport "
+                        "(sorting; paper §4.4 interpretability)")
     p.add_argument("--camera-shift", action="store_true",
                    help="move the cameras to the scenario's shifted_cameras (view-shift experiment)")
     p.add_argument("--policy", default=DEFAULT_POLICY,
@@ -305,7 +335,7 @@ def main(argv: list[str] | None = None) -> int:
             workers=args.workers, out=args.out, record=args.record, scenario_file=args.scenario_file,
             scenario_name=args.scenario, n_action_steps=args.n_action_steps,
             progress=not args.no_progress, ray=args.ray, resume=args.resume, visual=args.visual,
-            camera_shift=args.camera_shift, task_id=args.task_id)
+            camera_shift=args.camera_shift, task_id=args.task_id, intervene=args.intervene)
     except (UsageError, ScenarioError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

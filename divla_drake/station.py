@@ -13,6 +13,7 @@ Exported diagram ports: "{camera}_image", "joint_state", "reasoning", "action", 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -123,6 +124,13 @@ class Station:
     object_bodies: list
     scene: TaskScene
     variant: object | None = None
+    # (body, PlacedObject) of objects out of play until an intervention swaps them in.
+    reserve: list = dataclasses.field(default_factory=list)
+
+    @property
+    def placed_objects(self) -> list:
+        """Every scored object's placement, in monitor order: the layout's, then the reserve."""
+        return list(self.layout.objects) + [placed for _, placed in self.reserve]
 
     @property
     def instruction(self) -> str:
@@ -133,7 +141,7 @@ class Station:
         q_arm = panda_robot.Q_HOME if q_arm is None else np.asarray(q_arm, float)
         plant_ctx = self.plant.GetMyMutableContextFromRoot(context)
         panda_robot.set_panda_positions(self.plant, plant_ctx, self.panda, q_arm, 0.08)
-        for body, placed in zip(self.object_bodies, self.layout.objects):
+        for body, placed in zip(self.object_bodies, self.placed_objects):
             self.plant.SetFreeBodyPose(plant_ctx, body, initial_pose(placed))
         if self.scene.initialize is not None:
             self.scene.initialize(self.plant, plant_ctx)
@@ -152,7 +160,7 @@ def layout_instruction(scenario: StationScenario, layout) -> str:
 
 
 def make_station(scenario: StationScenario, layout, policy="expert", *, record: bool = False,
-                 n_action_steps: int | None = None) -> Station:
+                 n_action_steps: int | None = None, intervene: str | None = None) -> Station:
     """Builds the evaluation diagram of any task for one episode layout.
 
     Args:
@@ -161,6 +169,7 @@ def make_station(scenario: StationScenario, layout, policy="expert", *, record: 
         policy: "expert", an object with `infer(obs)`/`reset(seed)`, or a PolicyAdapterBase.
         record: add an McapRecorder (call `recorder.open(path)` before simulating).
         n_action_steps: rows of each chunk executed per query (default: the checkpoint's, else 8).
+        intervene: "swap" adds the reserve objects of the swap intervention (sorting only).
     """
     from divla_drake.tasks import get_task
 
@@ -179,7 +188,17 @@ def make_station(scenario: StationScenario, layout, policy="expert", *, record: 
         variant = sample_visual(scenario.visual, layout.seed, keepout=footprint_keepout(layout))
         add_distractors(plant, variant)
     scene = task.build_scene(plant, scenario, layout, variant)
-    bodies = scene.bodies
+    reserve = []
+    goals, active = list(scene.goals), [True] * len(scene.goals)
+    if intervene == "swap":
+        from divla_drake.intervention import add_swap_reserve
+
+        reserve = add_swap_reserve(plant, scenario)
+        goals += [placed.spec.category for _, placed in reserve]
+        active += [False] * len(reserve)
+    elif intervene is not None:
+        raise ValueError(f"unknown intervention {intervene!r}; the one there is: swap")
+    bodies = list(scene.bodies) + [body for body, _ in reserve]
     plant.Finalize()
     if variant is not None:
         from divla_drake.visual import render_engine_params
@@ -239,14 +258,15 @@ def make_station(scenario: StationScenario, layout, policy="expert", *, record: 
 
     n_goal = sum(g is not None for g in scene.goals)
     monitor = builder.AddNamedSystem("monitor", TaskMonitor(
-        body_indices=[int(b.index()) for b in bodies], goals=scene.goals, region_at=scene.region_at,
-        start_time=start_time, time_limit=scenario.time_limit(n_goal), period=scenario.monitor_period))
+        body_indices=[int(b.index()) for b in bodies], goals=goals, region_at=scene.region_at,
+        start_time=start_time, time_limit=scenario.time_limit(n_goal), period=scenario.monitor_period,
+        active=active))
     builder.Connect(plant.get_body_poses_output_port(), monitor.GetInputPort("body_poses"))
 
     recorder = None
     if record:
-        recorder = _add_recorder(builder, plant, bodies, layout, cameras, to_width, interpolator,
-                                 policy_system, instruction, scenario)
+        recorder = _add_recorder(builder, plant, bodies, list(layout.objects) + [p for _, p in reserve],
+                                 cameras, to_width, interpolator, policy_system, instruction, scenario)
 
     for name, sensor in cameras.items():
         builder.ExportOutput(sensor.color_image_output_port(), f"{name}_image")
@@ -259,7 +279,7 @@ def make_station(scenario: StationScenario, layout, policy="expert", *, record: 
     diagram = builder.Build()
     diagram.set_name(f"{scenario.task}_station")
     return Station(diagram, plant, scene_graph, panda, interpolator, policy_system, monitor,
-                   recorder, layout, scenario, bodies, scene, variant)
+                   recorder, layout, scenario, bodies, scene, variant, reserve)
 
 
 def make_sorting_diagram(scenario, layout, policy="expert", **kwargs) -> Station:
@@ -275,11 +295,11 @@ def _object_pose_selector() -> np.ndarray:
     return M
 
 
-def _add_recorder(builder, plant, bodies, layout, cameras, to_width, interpolator, policy_system,
+def _add_recorder(builder, plant, bodies, placed, cameras, to_width, interpolator, policy_system,
                   instruction, scenario):
     from divla_drake.systems.mcap_recorder import McapRecorder
 
-    names = [p.body_name for p in layout.objects]
+    names = [p.body_name for p in placed]
     recorder = builder.AddNamedSystem("recorder", McapRecorder(
         camera_names=list(cameras), joint_names=list(panda_robot.ARM_JOINTS) + ["gripper_width"],
         action_dim=ACTION_DIM, object_names=names,

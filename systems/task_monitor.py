@@ -19,6 +19,8 @@ from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 OUTCOMES: tuple[str, ...] = ("correct", "wrong_sector", "dropped", "untouched")
 # Outcomes of objects that must stay.
 STAY_OUTCOMES: tuple[str, ...] = ("stayed", "disturbed")
+# An inactive object is not in play (a reserve object of the swap intervention, parked aside).
+ABSENT = "absent"
 
 # An object counts as lifted once it rose this far above where it started.
 LIFT_HEIGHT = 0.04
@@ -74,8 +76,9 @@ class TaskMonitor(LeafSystem):
         - outcomes
         - done
 
-    State: discrete [initial xyz (3N), lifted flags (N), arrival times (N), settled-tick counter,
-    started flag]. The initial positions are captured at `start_time`, after the objects have
+    State: discrete [initial xyz (3N), lifted flags (N), arrival times (N), active flags (N),
+    settled-tick counter, started flag]. Inactive objects (`active` False) are "absent": not
+    scored and not waited for; an intervention may swap them in (`set_active`). The initial positions are captured at `start_time`, after the objects have
     settled. An object's arrival time is when it was first seen correct (-1 before), which
     scores sequential instructions. `outcomes` is a list of strings, one per object; `done` is
     [1.0] once every goal object has been finished for `settle_ticks` consecutive updates, or the
@@ -83,7 +86,8 @@ class TaskMonitor(LeafSystem):
     """
 
     def __init__(self, *, body_indices: Sequence[int], goals: Sequence[str | None], region_at: RegionAt,
-                 start_time: float, time_limit: float, period: float = 0.05, settle_ticks: int = 10):
+                 start_time: float, time_limit: float, period: float = 0.05, settle_ticks: int = 10,
+                 active: Sequence[bool] | None = None):
         super().__init__()
         if len(body_indices) != len(goals):
             raise ValueError(f"{len(body_indices)=} must equal {len(goals)=}")
@@ -96,8 +100,9 @@ class TaskMonitor(LeafSystem):
         n = len(self._bodies)
         self._n = n
         self._poses = self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))
-        x0 = np.zeros(5 * n + 2)
+        x0 = np.zeros(6 * n + 2)
         x0[4 * n:5 * n] = -1.0
+        x0[5 * n:6 * n] = 1.0 if active is None else np.asarray(active, float)
         self._state = self.DeclareDiscreteState(x0)
         self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
         self.DeclareAbstractOutputPort("outcomes", lambda: AbstractValue.Make([""] * n),
@@ -119,11 +124,21 @@ class TaskMonitor(LeafSystem):
 
     def _split(self, x: np.ndarray):
         n = self._n
-        return x[:3 * n].reshape(n, 3), x[3 * n:4 * n], x[4 * n:5 * n], x[5 * n], x[5 * n + 1]
+        return (x[:3 * n].reshape(n, 3), x[3 * n:4 * n], x[4 * n:5 * n], x[5 * n:6 * n], x[6 * n],
+                x[6 * n + 1])
+
+    def set_active(self, context, i: int, active: bool, *, lifted: bool | None = None) -> None:
+        """Swaps object i in or out of play (an intervention between simulation steps)."""
+        state = context.get_mutable_discrete_state(0)
+        x = state.get_value().copy()
+        x[5 * self._n + i] = float(active)
+        if lifted is not None:
+            x[3 * self._n + i] = float(lifted)
+        state.set_value(x)
 
     def _update(self, context, discrete_state):
         x = context.get_discrete_state(0).get_value().copy()
-        xyz0, lifted, arrival, ticks, started = self._split(x)
+        xyz0, lifted, arrival, active, ticks, started = self._split(x)
         n = self._n
         if context.get_time() < self._start_time:
             return EventStatus.DidNothing()
@@ -131,31 +146,32 @@ class TaskMonitor(LeafSystem):
         p = np.array([Xi.translation() for Xi in X]).reshape(n, 3)
         if not started:
             x[:3 * n] = p.reshape(-1)
-            x[5 * n + 1] = 1.0
+            x[6 * n + 1] = 1.0
             discrete_state.set_value(0, x)
             return EventStatus.Succeeded()
         lifted = np.maximum(lifted, (p[:, 2] > xyz0[:, 2] + LIFT_HEIGHT).astype(float))
         regions = [self._region_at(Xi) for Xi in X]
         for i, goal in enumerate(self._goals):
-            if goal is not None and arrival[i] < 0 and regions[i] == goal:
+            if goal is not None and active[i] and arrival[i] < 0 and regions[i] == goal:
                 arrival[i] = context.get_time()
-        finished = all(g is None or regions[i] is not None or p[i, 2] < OFF_TABLE_Z
+        finished = all(g is None or not active[i] or regions[i] is not None or p[i, 2] < OFF_TABLE_Z
                        for i, g in enumerate(self._goals))
         x[3 * n:4 * n] = lifted
         x[4 * n:5 * n] = arrival
-        x[5 * n] = ticks + 1 if finished else 0
+        x[6 * n] = ticks + 1 if finished else 0
         discrete_state.set_value(0, x)
         return EventStatus.Succeeded()
 
     def outcomes(self, context) -> list[str]:
         """The current outcome of each object (also the `outcomes` output)."""
         x = context.get_discrete_state(0).get_value()
-        xyz0, lifted, _, _, started = self._split(x)
+        xyz0, lifted, _, active, _, started = self._split(x)
         if not started:
-            return ["untouched" if g is not None else "stayed" for g in self._goals]
+            return [ABSENT if not a else "untouched" if g is not None else "stayed"
+                    for g, a in zip(self._goals, active)]
         X = self._body_poses(context)
         return [classify(X[i], goal=self._goals[i], lifted=bool(lifted[i]), region_at=self._region_at,
-                         p_start=xyz0[i]) for i in range(self._n)]
+                         p_start=xyz0[i]) if active[i] else ABSENT for i in range(self._n)]
 
     def arrival_times(self, context) -> list[float | None]:
         """When each object was first seen in its goal region (None: never, or no goal)."""
@@ -168,7 +184,7 @@ class TaskMonitor(LeafSystem):
 
     def is_done(self, context) -> bool:
         x = context.get_discrete_state(0).get_value()
-        ticks = self._split(x)[3]
+        ticks = self._split(x)[4]
         return ticks >= self._settle_ticks or context.get_time() >= self._time_limit
 
     def _calc_done(self, context, output: BasicVector):
