@@ -11,7 +11,7 @@ pinch). The arc is planned from the measured pose of the body and the commanded 
 radius matches the real grasp.
 
 After its maneuvers the expert runs the ScriptedExpert's pick-and-place over its `targets`
-(none for the pot; the cube for the lidded box).
+(none for the pot; the cube for the lidded box), optionally lifting objects higher.
 """
 
 from __future__ import annotations
@@ -22,11 +22,12 @@ from typing import Callable, Sequence
 
 import numpy as np
 from pydrake.common.eigen_geometry import AngleAxis
-from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.math import RigidTransform
 
 from divla_drake.systems.scripted_expert import (
     CLOSE_TIME,
     CLOSED_WIDTH,
+    LIFT_HEIGHT,
     OPEN_WIDTH,
     PREGRASP_HEIGHT,
     ExpertMemory,
@@ -54,7 +55,11 @@ class Maneuver:
     retreat: Callable[[RigidTransform], np.ndarray]  # world TCP offset after opening the hand
     grab_phrase: str  # reasoning while grasping
     move_phrase: str  # reasoning while turning
-    speed: float = 0.07  # TCP speed along the arc, m/s
+    speed: float = 0.1  # TCP speed along the arc, m/s
+    clear_z: float = 0.0  # world z the TCP rises to before moving on (clears an opened lid)
+    # Then a straight line at that height to this world (x, y): the next subtask's joint-space
+    # transit could dip into the lid from where the arc ended.
+    leave_xy: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -83,9 +88,17 @@ class ManeuverExpert(ScriptedExpert):
         - action
     """
 
-    def __init__(self, *, maneuvers: Sequence[Maneuver], **kwargs):
+    def __init__(self, *, maneuvers: Sequence[Maneuver] = (), lift_height: float = LIFT_HEIGHT, **kwargs):
+        """
+        Args:
+            maneuvers: done first, in order.
+            lift_height: how far a picked object is lifted before the transit (the
+                ScriptedExpert's LIFT_HEIGHT by default): higher clears tall neighbours.
+            kwargs: the ScriptedExpert's.
+        """
         super().__init__(**kwargs)
         self._maneuvers = list(maneuvers)
+        self._lift_height = float(lift_height)
 
     def _tcp(self, q) -> np.ndarray:
         return np.asarray(self._X_BaseW.inverse().multiply(self._kin.fk(q)[:3, 3]))
@@ -108,6 +121,14 @@ class ManeuverExpert(ScriptedExpert):
     def _plan(self, context, mem: ExpertMemory, q: np.ndarray, width: float) -> ExpertMemory:
         if not isinstance(mem, ManeuverMemory):
             mem = ManeuverMemory(queue=mem.queue, phase="m_grasp" if self._maneuvers else mem.phase)
+        if mem.phase == "lift" and self._lift_height != LIFT_HEIGHT:
+            p = self._tcp(q)
+            t = self._targets[mem.current]
+            lift = self._cartesian_move(q, p, p + [0, 0, self._lift_height], self._hand_yaw(q), CLOSED_WIDTH,
+                                        t.grab_phrase)
+            if lift is None:
+                return self._give_up(mem, mem.current, q, width)
+            return dataclasses.replace(mem, queue=lift, phase="check")
         if not mem.phase.startswith("m_"):
             return super()._plan(context, mem, q, width)
         m = self._maneuvers[mem.maneuver]
@@ -142,8 +163,13 @@ class ManeuverExpert(ScriptedExpert):
             yaw = self._hand_yaw(q)
             back = self._cartesian_move(q, p0, p1, yaw, OPEN_WIDTH, m.move_phrase) or ()
             q1 = back[-1][0][:7] if back else q
-            up = self._cartesian_move(q1, p1, p1 + [0, 0, 0.08], yaw, OPEN_WIDTH, m.move_phrase) or ()
-            return dataclasses.replace(mem, queue=release + back + up, phase="m_check")
+            p2 = np.array([p1[0], p1[1], max(p1[2] + 0.08, m.clear_z)])
+            up = self._cartesian_move(q1, p1, p2, yaw, OPEN_WIDTH, m.move_phrase) or ()
+            leave = ()
+            if m.leave_xy is not None and up:
+                p3 = np.array([m.leave_xy[0], m.leave_xy[1], p2[2]])
+                leave = self._cartesian_move(up[-1][0][:7], p2, p3, yaw, OPEN_WIDTH, m.move_phrase) or ()
+            return dataclasses.replace(mem, queue=release + back + up + leave, phase="m_check")
         if mem.phase == "m_check":
             if m.done(X):
                 return self._next_maneuver(mem, q, width, m.move_phrase)
@@ -160,7 +186,3 @@ class ManeuverExpert(ScriptedExpert):
         return dataclasses.replace(mem, queue=((np.append(q, width), reasoning),), phase=phase,
                                    maneuver=k, maneuver_attempts=0)
 
-
-def rotation_about(axis, angle) -> RotationMatrix:
-    """RotationMatrix of `angle` about `axis` (for tests and scenes)."""
-    return RotationMatrix(_rotation(np.asarray(axis, float), angle))

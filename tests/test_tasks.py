@@ -15,7 +15,7 @@ from divla_drake.tasks import TASKS, UnknownTaskError, get_task
 from divla_drake.tasks.bin_picking import episode_objects
 from divla_drake.tasks.novel_instructions import OBJECTS, instruction_for
 
-FRANKA_TASKS = ("sorting", "bin_picking", "novel_instructions")
+FRANKA_TASKS = ("sorting", "bin_picking", "multitask", "novel_instructions")
 
 
 def _station(task, setting=None, seed=0, scenario=None):
