@@ -174,6 +174,9 @@ def _sample_distractors(rng, spec: VisualSpec, keepout, table_z, *, tries=500):
             if all(np.linalg.norm(xy - q) > radius + rq + spec.distractor_gap for q, rq in circles):
                 break
         else:
+            # A crowded area takes fewer: only below the minimum is the scenario at fault.
+            if len(out) >= spec.n_distractors[0]:
+                break
             raise RuntimeError(f"could not place distractor {i} outside the keepouts; enlarge "
                                f"visual.distractor_area_x/_y or lower visual.n_distractors")
         circles.append((xy, radius))

@@ -15,5 +15,5 @@ bin_picking:
   # --visual distractors: extra objects between the panel and the basket (visual only, so the
   # arm's path through them changes no physics).
   visual:
-    distractor_area_x: [0.32, 0.68]
-    distractor_area_y: [-0.03, 0.11]
+    distractor_area_x: [0.28, 0.72]
+    distractor_area_y: [-0.04, 0.13]
