@@ -154,12 +154,18 @@ def test_task_flags_bad_input(argv, message, capsys, tmp_path):
 
 
 @pytest.mark.slow
-def test_short_bin_picking_episode_succeeds():
+def test_short_bin_picking_episode_succeeds_and_records(tmp_path):
+    from divla_drake.systems.mcap_recorder import read_episode
+
     scenario = load_scenario("bin_picking").replace(objects_per_episode=1)
-    record = run_episode(scenario, seed=2)
+    record = run_episode(scenario, seed=2, record_path=tmp_path / "ep.mcap")
     assert record["error"] is None and record["success"], record["objects"]
     assert record["reasoning_trace"][0][1].startswith("grabbing the ")
     assert "into the left basket" in record["reasoning_trace"][1][1]
+    episode = read_episode(tmp_path / "ep.mcap")  # the same MCAP layout as sorting's
+    assert set(episode["images"]) == {"front", "side", "wrist"}
+    assert episode["instruction"] == "move any object on the right panel to the left basket"
+    assert list(episode["outcomes"].values()) == ["correct"]
 
 
 @pytest.mark.slow
