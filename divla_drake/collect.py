@@ -142,7 +142,11 @@ def run(task: str = "sorting", *, episodes: int | str = 10, workers: int = 1, ou
         ``failed`` (over all planned episodes, and per setting in ``by_setting``), and the timing
         ``wall_time_s`` and ``wall_per_episode_s`` (mean over the episodes run now).
     """
-    if task not in TASKS or not train_settings(task):
+    if task in TASKS and not train_settings(task):
+        trainable = [t for t in TASKS if train_settings(t)]
+        raise UsageError(f"{task} is a zero-shot evaluation: its objects are never in training data, so it "
+                         f"has no demonstrations to collect; tasks with them: {', '.join(trainable)}")
+    if task not in TASKS:
         trainable = [t for t in TASKS if train_settings(t)]
         raise UsageError(f"unknown task {task!r}{nearest(task, trainable)}; tasks with training "
                          f"demonstrations: {', '.join(trainable)} (the others are zero-shot evaluations)")

@@ -72,6 +72,9 @@ def test_default_seed_is_disjoint_from_evaluation():
 
 @pytest.mark.parametrize("argv, message", [
     (["sortin"], "did you mean 'sorting'"),
+    (["bin_picking"], "zero-shot evaluation"),
+    (["sorting", "--episodes", "paper"], "no demonstration counts"),
+    (["multitask", "--settings", "flip_pott"], "did you mean 'flip_pot'"),
     (["sorting", "--settings", "mixed"], "held out for evaluation"),
     (["sorting", "--settings", "seen,cluttered_mixed"], "held out for evaluation"),
     (["sorting", "--settings", "clutered_seen"], "did you mean 'cluttered_seen'"),
