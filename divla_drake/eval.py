@@ -64,9 +64,12 @@ def failed_record(job: tuple, error: str) -> dict:
     from divla_drake.episode import episode_objects
     from divla_drake.tasks.base import layout_goals
 
-    layout = get_task(scenario.task).sample_layout(scenario, seed)
-    goals = layout_goals(layout)
-    objects = episode_objects(layout, goals, ["not_run"] * len(goals))
+    try:
+        layout = get_task(scenario.task).sample_layout(scenario, seed)
+        goals = layout_goals(layout)
+        objects = episode_objects(layout, goals, ["not_run"] * len(goals))
+    except Exception as e:  # noqa: BLE001 - the layout itself failed: the record says why
+        goals, objects, error = [], [], f"{error}; the layout failed too: {type(e).__name__}: {e}"
     return {"seed": int(seed), "task": scenario.task, "setting": scenario.setting, "policy": str(policy),
             "visual": scenario.visual.mode, "n_objects": sum(g is not None for g in goals), "n_correct": 0,
             "success": False, "objects": objects, "reasoning_trace": [],

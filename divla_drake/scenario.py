@@ -125,13 +125,16 @@ class StationScenario:
     # Period of the task monitor's update, s.
     monitor_period: float = 0.05
 
-    # The settings this scenario class accepts; subclasses override.
+    # The task and settings this scenario class is for; subclasses override.
+    TASK = ""
     SETTINGS = ()
 
     def __post_init__(self):
         self.validate()
 
     def validate(self):
+        if self.TASK and self.task != self.TASK:
+            raise ScenarioError(f"{self.task=} is not a {self.TASK} scenario ({type(self).__name__})")
         if self.SETTINGS and self.setting not in self.SETTINGS:
             raise ScenarioError(f"{self.task}: unknown setting {self.setting!r}{nearest(self.setting, self.SETTINGS)}; "
                                 f"choose one of {', '.join(self.SETTINGS)}")
@@ -196,11 +199,10 @@ class SortingScenario(StationScenario):
     # Height of the box walls and of the dividers between sectors.
     box_wall_height: float = 0.05
 
+    TASK = "sorting"
     SETTINGS = SORTING_SETTINGS
 
     def validate(self):
-        if self.task != "sorting":
-            raise ScenarioError(f"{self.task=} is not a sorting scenario")
         super().validate()
         for name in ("n_objects_easy", "n_objects_cluttered"):
             lo, hi = getattr(self, name)

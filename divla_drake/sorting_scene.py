@@ -114,22 +114,12 @@ def sample_layout(scenario: SortingScenario, seed: int) -> Layout:
     return Layout(scenario.setting, int(seed), objects)
 
 
-def _place_apart(rng, picks, scenario, *, gap=0.015, tries=2000):
-    """Rejection-samples footprints that do not touch (the paper's easy setting)."""
-    placed: list[tuple[np.ndarray, float]] = []
-    out = []
-    for spec in picks:
-        r = spec.half_extent
-        for _ in range(tries):
-            xy = np.array([rng.uniform(*scenario.area_x), rng.uniform(*scenario.area_y)])
-            if all(np.linalg.norm(xy - q) > r + rq + gap for q, rq in placed):
-                break
-        else:
-            raise RuntimeError(f"could not place {spec.name} apart from the others; "
-                               f"enlarge area_x/area_y in the scenario")
-        placed.append((xy, r))
-        out.append(((float(xy[0]), float(xy[1]), TABLE_TOP_Z + 0.001), float(rng.uniform(-np.pi, np.pi))))
-    return out
+def _place_apart(rng, picks, scenario):
+    """Non-touching footprints (the paper's easy setting), centres anywhere in the area."""
+    from divla_drake.tasks.fixtures import place_apart
+
+    return place_apart(rng, picks, scenario.area_x, scenario.area_y, TABLE_TOP_Z, gap=0.015, tries=2000,
+                       inset=False)
 
 
 def _place_cluttered(rng, picks, scenario):

@@ -77,3 +77,15 @@ def test_scenario_errors_name_the_problem(tmp_path):
     with pytest.raises(ScenarioError, match="time_step"):
         load_scenario("sorting", filename=bad)
     assert load_scenario("sorting", name="sorting_camera_shift").cameras[0].xyz != BASE.cameras[0].xyz
+
+
+def test_every_easy_seed_places_its_objects_apart():
+    # Greedy placement used to box itself in on ~3 seeds in 1000 (seen 106, 289, 1025; mixed 551).
+    for setting, seeds in (("seen", (106, 289, 460, 1025)), ("mixed", (551, 638, 859))):
+        for seed in seeds:
+            layout = sample_layout(BASE.replace(setting=setting), seed)
+            xy = [np.asarray(p.xyz[:2]) for p in layout.objects]
+            r = [p.spec.half_extent for p in layout.objects]
+            for i in range(len(xy)):
+                for j in range(i):
+                    assert np.linalg.norm(xy[i] - xy[j]) > r[i] + r[j]

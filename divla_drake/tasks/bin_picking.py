@@ -43,11 +43,10 @@ class BinPickingScenario(StationScenario):
     # Episode time limit: base + per object.
     time_limit_per_object: float = 14.0
 
+    TASK = "bin_picking"
     SETTINGS = SETTINGS
 
     def validate(self):
-        if self.task != "bin_picking":
-            raise ScenarioError(f"{self.task=} is not a bin_picking scenario")
         super().validate()
         if not 1 <= self.objects_per_episode <= 6:
             raise ScenarioError(f"{self.objects_per_episode=} must be within 1..6 (the panel holds 6 at most)")

@@ -75,14 +75,32 @@ def add_panel(plant, props, name: str, center, size, rgba, *, thickness=0.012) -
     return Panel((float(center[0]), float(center[1])), (float(size[0]), float(size[1])), TABLE_TOP_Z + thickness)
 
 
-def place_apart(rng, specs, area_x, area_y, z, *, gap=0.015, tries=4000) -> list[tuple[tuple, float]]:
-    """Rejection-samples non-touching footprints: [((x, y, z), yaw)] in `specs` order."""
+def place_apart(rng, specs, area_x, area_y, z, *, gap=0.015, tries=4000, inset=True,
+                restarts=50) -> list[tuple[tuple, float]]:
+    """Rejection-samples non-touching footprints: [((x, y, z), yaw)] in `specs` order.
+
+    Greedy placement can box itself in (about 3 seeds in 1000 of sorting's 4 objects did), so a
+    failed pass starts again with fresh draws from the same generator: still deterministic, and
+    a first pass that succeeds is unchanged.
+
+    inset: keep whole footprints inside the area (False: only their centres, as sorting does).
+    """
+    for _ in range(restarts):
+        out = _place_apart_once(rng, specs, area_x, area_y, z, gap, tries, inset)
+        if out is not None:
+            return out
+    raise RuntimeError(f"could not place {len(specs)} objects apart in x {list(area_x)}, y {list(area_y)} "
+                       f"({restarts} attempts); enlarge the area in the scenario")
+
+
+def _place_apart_once(rng, specs, area_x, area_y, z, gap, tries, inset):
     placed: list[tuple[np.ndarray, float]] = []
     out = []
     for spec in specs:
         r = spec.half_extent
-        lo_x, hi_x = area_x[0] + r, area_x[1] - r
-        lo_y, hi_y = area_y[0] + r, area_y[1] - r
+        m = r if inset else 0.0
+        lo_x, hi_x = area_x[0] + m, area_x[1] - m
+        lo_y, hi_y = area_y[0] + m, area_y[1] - m
         if lo_x > hi_x or lo_y > hi_y:
             lo_x = hi_x = (area_x[0] + area_x[1]) / 2
             lo_y = hi_y = (area_y[0] + area_y[1]) / 2
@@ -91,8 +109,7 @@ def place_apart(rng, specs, area_x, area_y, z, *, gap=0.015, tries=4000) -> list
             if all(np.linalg.norm(xy - q) > r + rq + gap for q, rq in placed):
                 break
         else:
-            raise RuntimeError(f"could not place {spec.name} apart from the others in x {area_x}, y {area_y}; "
-                               f"enlarge the area in the scenario")
+            return None
         placed.append((xy, r))
         out.append(((float(xy[0]), float(xy[1]), float(z) + 0.001), float(rng.uniform(-np.pi, np.pi))))
     return out

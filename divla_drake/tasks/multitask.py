@@ -133,11 +133,10 @@ class MultitaskScenario(StationScenario):
     flip_extra_time: float = 4.0
     lid_extra_time: float = 14.0
 
+    TASK = "multitask"
     SETTINGS = SETTINGS
 
     def validate(self):
-        if self.task != "multitask":
-            raise ScenarioError(f"{self.task=} is not a multitask scenario")
         super().validate()
         for name in ("intent_area_x", "intent_area_y", "tray_center", "tray_size", "pot_x", "pot_abs_y",
                      "lidded_box_x", "lidded_box_y", "lidded_box_inner", "cube_area_x", "cube_area_y",

@@ -48,11 +48,10 @@ class NovelInstructionsScenario(StationScenario):
     # Objects named by a sequential instruction.
     sequence_length: int = 3
 
+    TASK = "novel_instructions"
     SETTINGS = SETTINGS
 
     def validate(self):
-        if self.task != "novel_instructions":
-            raise ScenarioError(f"{self.task=} is not a novel_instructions scenario")
         super().validate()
         if self.sequence_length != 3:
             raise ScenarioError(f"{self.sequence_length=}: the paper's sequential template names 3 objects")
