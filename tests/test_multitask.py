@@ -223,3 +223,11 @@ def test_expert_puts_the_cube_into_the_named_box():
     texts = [t for _, t in record["reasoning_trace"]]
     assert texts[:2] == ["grabbing the red cube", f"putting the red cube into the {colour} box"]
     assert record["sim_time_s"] < _scenario("cube_in_colored_box").time_limit(1)  # ended by the monitor
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("setting", ["select_by_intent", "flip_pot", "cube_in_lidded_box", "cup_on_shelf_plate"])
+def test_expert_solves_a_short_episode_of_every_task(setting):
+    record = run_episode(_scenario(setting), seed=1)
+    assert record["error"] is None and record["success"], (setting, record["objects"], record["scene"])
+    assert record["reasoning_trace"], setting
