@@ -69,11 +69,11 @@ class SwapIntervention:
             return
         st = self.station
         plant, ctx = st.plant, st.plant.GetMyMutableContextFromRoot(context)
-        monitor_ctx = st.monitor.GetMyMutableContextFromRoot(context)
-        outcomes = st.monitor.outcomes(monitor_ctx)
+        # State reads only: classifying every object each tick is the monitor's job, not this one's.
+        monitor_ctx = st.monitor.GetMyContextFromRoot(context)
+        active = st.monitor.is_active(monitor_ctx)
         n_play = len(st.layout.objects)
-        start = st.monitor.GetMyContextFromRoot(context).get_discrete_state(0).get_value()[:3 * len(outcomes)]
-        start = start.reshape(-1, 3)
+        start = st.monitor.start_positions(monitor_ctx)
         X_WT = plant.CalcRelativeTransform(ctx, plant.world_frame(), plant.GetFrameByName(TCP_FRAME))
         q = plant.GetPositions(ctx, st.panda)
         gap = float(q[7] + q[8])
@@ -83,7 +83,7 @@ class SwapIntervention:
             p = X_WA.translation()
             held = (p[2] > start[i, 2] + CARRY_LIFT and np.linalg.norm(p[:2] - start[i, :2]) > CARRY_AWAY
                     and np.linalg.norm(p - X_WT.translation()) < HOLD_DISTANCE and gap > 0.003)
-            if outcomes[i] == "absent" or not held or i in (self.skipped or []):
+            if not active[i] or not held or i in (self.skipped or []):
                 continue
             self._swap(context, i, X_WA, gap)
             return

@@ -173,6 +173,14 @@ class TaskMonitor(LeafSystem):
         return [classify(X[i], goal=self._goals[i], lifted=bool(lifted[i]), region_at=self._region_at,
                          p_start=xyz0[i]) if active[i] else ABSENT for i in range(self._n)]
 
+    def start_positions(self, context) -> np.ndarray:
+        """(N, 3) where each object was when the monitor started watching (zeros before)."""
+        return self._split(context.get_discrete_state(0).get_value())[0].copy()
+
+    def is_active(self, context) -> list[bool]:
+        """Which objects are in play (the others are "absent")."""
+        return [bool(a) for a in self._split(context.get_discrete_state(0).get_value())[3]]
+
     def arrival_times(self, context) -> list[float | None]:
         """When each object was first seen in its goal region (None: never, or no goal)."""
         x = context.get_discrete_state(0).get_value()

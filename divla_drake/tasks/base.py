@@ -26,7 +26,7 @@ class Task:
         metric: "objects" when success is counted per object (sorting, bin picking), "episodes"
             when an episode succeeds or fails as a whole (instructions that name one outcome).
         train_settings: the settings whose demonstrations may be collected for training.
-        settings_help: one line per setting, for --help.
+        settings_help: one line per setting, describing it (documentation; not yet shown by --help).
         demo_counts: per setting, the paper's number of demonstrations (`collect --episodes paper`).
     """
 

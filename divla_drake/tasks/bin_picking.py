@@ -22,6 +22,9 @@ SETTINGS = ("unseen",)
 INSTRUCTION = "move any object on the right panel to the left basket"
 # A fixed shuffle of the 102 objects, so consecutive episodes mix sizes and shapes.
 PERMUTATION = tuple(int(i) for i in np.random.default_rng(102).permutation(102))
+PANEL_THICKNESS = 0.012
+PANEL_RGBA = (0.82, 0.82, 0.80, 1.0)
+BASKET_RGBA = (0.35, 0.22, 0.12, 1.0)
 
 
 @dataclass
@@ -71,11 +74,6 @@ def sample_layout(scenario: BinPickingScenario, seed: int) -> Layout:
     objects = tuple(PlacedObject(spec, f"{spec.name}_{i}", xyz, yaw)
                     for i, (spec, (xyz, yaw)) in enumerate(zip(specs, poses)))
     return Layout(scenario.setting, int(seed), objects, goals=("basket",) * len(objects))
-
-
-PANEL_THICKNESS = 0.012
-PANEL_RGBA = (0.82, 0.82, 0.80, 1.0)
-BASKET_RGBA = (0.35, 0.22, 0.12, 1.0)
 
 
 def build_scene(plant, scenario: BinPickingScenario, layout: Layout, variant=None) -> TaskScene:

@@ -53,16 +53,22 @@ def _poses(*xyz):
     return [RigidTransform()] + [RigidTransform(np.array(p, float)) for p in xyz]
 
 
-def test_monitor_captures_start_tracks_lift_and_ends():
-    monitor = TaskMonitor(body_indices=[1, 2], goals=["toy_car", "hex_key"], region_at=sector_of,
-                          start_time=0.5, time_limit=100.0, period=0.05, settle_ticks=3)
-    ctx = monitor.CreateDefaultContext()
+def _ticker(monitor, ctx):
+    """tick(t, *xyz): poses at time t, then one periodic update."""
     port = monitor.GetInputPort("body_poses")
 
     def tick(t, *xyz):
         ctx.SetTime(t)
         port.FixValue(ctx, AbstractValue.Make(_poses(*xyz)))
         ctx.SetDiscreteState(monitor.EvalUniquePeriodicDiscreteUpdate(ctx).get_value())
+    return tick
+
+
+def test_monitor_captures_start_tracks_lift_and_ends():
+    monitor = TaskMonitor(body_indices=[1, 2], goals=["toy_car", "hex_key"], region_at=sector_of,
+                          start_time=0.5, time_limit=100.0, period=0.05, settle_ticks=3)
+    ctx = monitor.CreateDefaultContext()
+    tick = _ticker(monitor, ctx)
 
     assert not monitor.HasDirectFeedthrough(0, 1)  # `done` reads state and time only
     tick(0.2, (0.5, 0.2, 0.0), (0.4, 0.2, 0.0))  # before start_time: ignored
@@ -83,12 +89,7 @@ def test_monitor_ignores_objects_that_must_stay_for_done_and_records_arrivals():
     monitor = TaskMonitor(body_indices=[1, 2, 3], goals=["toy_car", None, "hex_key"], region_at=sector_of,
                           start_time=0.0, time_limit=100.0, period=0.05, settle_ticks=2)
     ctx = monitor.CreateDefaultContext()
-    port = monitor.GetInputPort("body_poses")
-
-    def tick(t, *xyz):
-        ctx.SetTime(t)
-        port.FixValue(ctx, AbstractValue.Make(_poses(*xyz)))
-        ctx.SetDiscreteState(monitor.EvalUniquePeriodicDiscreteUpdate(ctx).get_value())
+    tick = _ticker(monitor, ctx)
 
     stay = (0.5, 0.2, 0.0)
     tick(0.0, (0.6, 0.1, 0.0), stay, (0.4, 0.1, 0.0))
