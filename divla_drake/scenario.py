@@ -15,6 +15,8 @@ from divla_drake.errors import ScenarioError, nearest  # noqa: F401 - re-exporte
 from divla_drake.visual import VisualSpec
 
 SORTING_SETTINGS: tuple[str, ...] = ("seen", "mixed", "cluttered_seen", "cluttered_mixed")
+# The robots a station can hold (divla_drake/robots/rig.py: RIGS).
+ROBOTS: tuple[str, ...] = ("panda", "aloha")
 
 
 @dataclass
@@ -100,6 +102,9 @@ class StationScenario:
     # The instruction given to the policy; tasks whose instruction varies per episode leave it
     # empty and put it in the layout.
     instruction: str = ""
+    # The robot (divla_drake/robots/rig.py): "panda", one Franka Panda with an 8-D action, or
+    # "aloha", the bimanual ViperX pair with a 14-D action.
+    robot: str = "panda"
     # Plant and contact settings.
     physics: PhysicsSpec = field(default_factory=PhysicsSpec)
     # Cameras; the policy sees them in this order.
@@ -138,6 +143,9 @@ class StationScenario:
         if self.SETTINGS and self.setting not in self.SETTINGS:
             raise ScenarioError(f"{self.task}: unknown setting {self.setting!r}{nearest(self.setting, self.SETTINGS)}; "
                                 f"choose one of {', '.join(self.SETTINGS)}")
+        if self.robot not in ROBOTS:
+            raise ScenarioError(f"unknown robot {self.robot!r}{nearest(self.robot, ROBOTS)}; "
+                                f"choose one of {', '.join(ROBOTS)}")
         self.physics.validate()
         self.visual.validate()
         for c in list(self.cameras) + list(self.shifted_cameras):

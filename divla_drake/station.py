@@ -1,14 +1,16 @@
-"""Builds the station of every Franka task and the full evaluation diagram.
+"""Builds the station of every task and the full evaluation diagram.
 
 `make_station(scenario, layout, policy)` returns a `Station` holding a Drake Diagram with a
-Panda `MultibodyPlant` (SAP, PD actuators), the task's scene of `layout` (divla_drake/tasks),
-RenderEngineVtk cameras, a Ruckig interpolator, the policy system, the task monitor and
-(optionally) the MCAP recorder; the visual variant and camera poses come from the scenario. The policy is an argument: "expert" builds the privileged
-ScriptedExpert; anything with `infer(obs)` is wrapped in `PolicySystem`; a ready
-`PolicyAdapterBase` system is used as is.
+`MultibodyPlant` (SAP, PD actuators) holding the scenario's robot (`robot: panda` or `aloha`,
+divla_drake/robots/rig.py), the task's scene of `layout` (divla_drake/tasks), RenderEngineVtk
+cameras, the robot's Ruckig interpolators (one per arm), the policy system, the task monitor and
+(optionally) the MCAP recorder; the visual variant and camera poses come from the scenario. The
+policy is an argument: "expert" builds the task's privileged expert; anything with `infer(obs)`
+is wrapped in `PolicySystem`; a ready `PolicyAdapterBase` system is used as is.
 
 Exported diagram ports: "{camera}_image", "joint_state", "reasoning", "action", "outcomes",
-"done", "body_poses".
+"done", "body_poses". The action is the rig's (8-D Panda, 14-D ALOHA); "joint_state" is its
+positions then velocities.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantValueSource, MatrixGain, Multiplexer
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
-from divla_drake.robots import panda as panda_robot
+from divla_drake.robots.rig import PandaRig, make_rig
 from divla_drake.scenario import CameraSpec, StationScenario
 from divla_drake.sorting_scene import initial_pose
 from divla_drake.systems.policy_system import PolicyAdapterBase, PolicySystem
@@ -42,37 +44,18 @@ from divla_drake.systems.task_monitor import TaskMonitor
 from divla_drake.tasks.base import TaskScene, footprint_keepout
 
 RENDERER = "vtk"
-# The 8-D robot interface: 7 arm joints and the gripper's finger gap.
-ACTION_DIM = 8
+# The Panda's 8-D robot interface: 7 arm joints and the gripper's finger gap.
+ACTION_DIM = PandaRig.action_dim
 
 
 def action_limits() -> tuple[np.ndarray, np.ndarray]:
-    lim = panda_robot.PANDA_LIMITS
-    return (np.append(lim.q_lower, 0.0), np.append(lim.q_upper, lim.gripper_max_width))
+    """The Panda's action limits (the default robot's)."""
+    return PandaRig().action_limits()
 
 
 def home_action() -> np.ndarray:
-    return np.append(panda_robot.Q_HOME, 0.08)
-
-
-def _fingers_to_width() -> np.ndarray:
-    """(16 x 18): plant state [q7, f1, f2, v7, vf1, vf2] -> [q7, w, v7, w_dot], w = f1 + f2."""
-    M = np.zeros((16, 18))
-    for blk in range(2):
-        r, c = 8 * blk, 9 * blk
-        M[r:r + 7, c:c + 7] = np.eye(7)
-        M[r + 7, c + 7] = M[r + 7, c + 8] = 1.0
-    return M
-
-
-def _width_to_fingers() -> np.ndarray:
-    """(18 x 16): desired [q7, w, v7, w_dot] -> plant desired state, each finger at w / 2."""
-    M = np.zeros((18, 16))
-    for blk in range(2):
-        r, c = 9 * blk, 8 * blk
-        M[r:r + 7, c:c + 7] = np.eye(7)
-        M[r + 7, c + 7] = M[r + 8, c + 7] = 0.5
-    return M
+    """The Panda's home action (the default robot's)."""
+    return PandaRig().home_action()
 
 
 def camera_pose(spec: CameraSpec) -> RigidTransform:
@@ -95,6 +78,10 @@ def camera_pose(spec: CameraSpec) -> RigidTransform:
 def _add_camera(builder, plant, scene_graph, spec: CameraSpec) -> RgbdSensor:
     if spec.parent == "world":
         parent = scene_graph.world_frame_id()
+    elif "/" in spec.parent:  # "model_instance/body", for robots with several arms (ALOHA)
+        instance, body = spec.parent.split("/", 1)
+        parent = plant.GetBodyFrameIdOrThrow(
+            plant.GetBodyByName(body, plant.GetModelInstanceByName(instance)).index())
     else:
         parent = plant.GetBodyFrameIdOrThrow(plant.GetBodyByName(spec.parent).index())
     core = RenderCameraCore(RENDERER, CameraInfo(spec.width, spec.height, np.deg2rad(spec.fov_y_deg)),
@@ -114,8 +101,8 @@ class Station:
     diagram: object
     plant: object
     scene_graph: object
-    panda: object
-    interpolator: RuckigInterpolator
+    panda: object  # the robot's first model instance (the Panda; ALOHA's left arm)
+    interpolator: RuckigInterpolator  # the first arm's
     policy: PolicyAdapterBase
     monitor: TaskMonitor
     recorder: object | None
@@ -126,6 +113,13 @@ class Station:
     variant: object | None = None
     # (body, PlacedObject) of objects out of play until an intervention swaps them in.
     reserve: list = dataclasses.field(default_factory=list)
+    # The robot rig (divla_drake/robots/rig.py) and its interpolators, one per arm.
+    rig: object = dataclasses.field(default_factory=PandaRig)
+    interpolators: list = dataclasses.field(default_factory=list)
+
+    @property
+    def robot_instances(self) -> tuple:
+        return tuple(self.rig.instances)
 
     @property
     def placed_objects(self) -> list:
@@ -137,16 +131,19 @@ class Station:
         return layout_instruction(self.scenario, self.layout)
 
     def initialize(self, context, *, q_arm: np.ndarray | None = None) -> None:
-        """Puts robot and objects at their start and primes the interpolator and policy."""
-        q_arm = panda_robot.Q_HOME if q_arm is None else np.asarray(q_arm, float)
+        """Puts robot and objects at their start and primes the interpolators and policy.
+
+        q_arm: the Panda's 7 arm joints (gripper open), or ALOHA's full 14-D action; None: home.
+        """
+        q0 = self.rig.initial_action(q_arm)
         plant_ctx = self.plant.GetMyMutableContextFromRoot(context)
-        panda_robot.set_panda_positions(self.plant, plant_ctx, self.panda, q_arm, 0.08)
+        self.rig.set_positions(self.plant, plant_ctx, q0)
         for body, placed in zip(self.object_bodies, self.placed_objects):
             self.plant.SetFreeBodyPose(plant_ctx, body, initial_pose(placed))
         if self.scene.initialize is not None:
             self.scene.initialize(self.plant, plant_ctx)
-        q0 = np.append(q_arm, 0.08)
-        self.interpolator.set_initial_position(self.interpolator.GetMyMutableContextFromRoot(context), q0)
+        for interpolator, part in zip(self.interpolators or [self.interpolator], self.rig.split(q0)):
+            interpolator.set_initial_position(interpolator.GetMyMutableContextFromRoot(context), part)
         self.policy.set_initial_action(self.policy.GetMyMutableContextFromRoot(context), q0)
 
 
@@ -179,7 +176,8 @@ def make_station(scenario: StationScenario, layout, policy="expert", *, record: 
     plant, scene_graph = AddMultibodyPlant(
         MultibodyPlantConfig(time_step=physics.time_step, discrete_contact_approximation="sap",
                              sap_near_rigid_threshold=physics.sap_near_rigid_threshold), builder)
-    panda = panda_robot.add_panda(plant)
+    rig = make_rig(scenario.robot)
+    rig.add(plant)
     variant = None
     if scenario.visual.mode != "none":
         from divla_drake.visual import add_distractors, sample_visual
@@ -211,29 +209,15 @@ def make_station(scenario: StationScenario, layout, policy="expert", *, record: 
     cameras = {spec.name: _add_camera(builder, plant, scene_graph, spec) for spec in scenario.cameras}
     camera_names = list(cameras)
 
-    to_width = builder.AddNamedSystem("joint_state_adapter", MatrixGain(_fingers_to_width()))
-    builder.Connect(plant.get_state_output_port(panda), to_width.get_input_port())
-    to_fingers = builder.AddNamedSystem("desired_state_adapter", MatrixGain(_width_to_fingers()))
-    builder.Connect(to_fingers.get_output_port(), plant.get_desired_state_input_port(panda))
-
-    lower, upper = action_limits()
-    lim = panda_robot.PANDA_LIMITS
-    interpolator = builder.AddNamedSystem("interpolator", RuckigInterpolator(
-        q_lower=lower, q_upper=upper,
-        v_max=np.append(lim.v_max * scenario.velocity_scale, lim.gripper_v_max),
-        a_max=np.append(lim.a_max * scenario.acceleration_scale, 1.0),
-        j_max=np.append(lim.j_max * scenario.jerk_scale, 20.0),
-        update_period=scenario.interpolator_period))
-    builder.Connect(interpolator.get_output_port(), to_fingers.get_input_port())
+    ports = rig.connect(builder, plant, scenario)
+    lower, upper = rig.action_limits()
 
     start_time = scenario.settle_time
-    common = dict(camera_names=camera_names, state_dim=16, action_lower=lower, action_upper=upper,
-                  initial_action=home_action(), period=1.0 / scenario.policy_rate_hz,
-                  start_time=start_time)
+    common = dict(camera_names=camera_names, state_dim=2 * rig.action_dim, action_lower=lower,
+                  action_upper=upper, initial_action=rig.home_action(),
+                  period=1.0 / scenario.policy_rate_hz, start_time=start_time)
     if isinstance(policy, str) and policy == "expert":
-        from divla_drake.kinematics import PandaKinematics
-
-        policy_system = scene.make_expert(PandaKinematics(), **common)
+        policy_system = scene.make_expert(rig.make_kinematics(), **common)
     elif isinstance(policy, PolicyAdapterBase):
         policy_system = policy
     elif type(policy).__name__ == "DiVLAPolicy":  # by name: keeps torch out of expert-only runs
@@ -248,11 +232,11 @@ def make_station(scenario: StationScenario, layout, policy="expert", *, record: 
     builder.AddNamedSystem("policy", policy_system)
     for name, sensor in cameras.items():
         builder.Connect(sensor.color_image_output_port(), policy_system.GetInputPort(f"{name}_image"))
-    builder.Connect(to_width.get_output_port(), policy_system.GetInputPort("joint_state"))
+    builder.Connect(ports.joint_state, policy_system.GetInputPort("joint_state"))
     instruction = builder.AddNamedSystem(
         "instruction", ConstantValueSource(AbstractValue.Make(layout_instruction(scenario, layout))))
     builder.Connect(instruction.get_output_port(), policy_system.GetInputPort("instruction"))
-    builder.Connect(policy_system.GetOutputPort("action"), interpolator.GetInputPort("target"))
+    builder.Connect(policy_system.GetOutputPort("action"), ports.action_input)
     if policy_system.HasInputPort("body_poses"):
         builder.Connect(plant.get_body_poses_output_port(), policy_system.GetInputPort("body_poses"))
 
@@ -266,11 +250,11 @@ def make_station(scenario: StationScenario, layout, policy="expert", *, record: 
     recorder = None
     if record:
         recorder = _add_recorder(builder, plant, bodies, list(layout.objects) + [p for _, p in reserve],
-                                 cameras, to_width, interpolator, policy_system, instruction, scenario)
+                                 cameras, rig, ports, policy_system, instruction, scenario)
 
     for name, sensor in cameras.items():
         builder.ExportOutput(sensor.color_image_output_port(), f"{name}_image")
-    builder.ExportOutput(to_width.get_output_port(), "joint_state")
+    builder.ExportOutput(ports.joint_state, "joint_state")
     builder.ExportOutput(policy_system.GetOutputPort("reasoning"), "reasoning")
     builder.ExportOutput(policy_system.GetOutputPort("action"), "action")
     builder.ExportOutput(monitor.GetOutputPort("outcomes"), "outcomes")
@@ -278,8 +262,9 @@ def make_station(scenario: StationScenario, layout, policy="expert", *, record: 
     builder.ExportOutput(plant.get_body_poses_output_port(), "body_poses")
     diagram = builder.Build()
     diagram.set_name(f"{scenario.task}_station")
-    return Station(diagram, plant, scene_graph, panda, interpolator, policy_system, monitor,
-                   recorder, layout, scenario, bodies, scene, variant, reserve)
+    return Station(diagram, plant, scene_graph, rig.instances[0], ports.interpolators[0], policy_system,
+                   monitor, recorder, layout, scenario, bodies, scene, variant, reserve, rig,
+                   list(ports.interpolators))
 
 
 def make_sorting_diagram(scenario, layout, policy="expert", **kwargs) -> Station:
@@ -295,19 +280,19 @@ def _object_pose_selector() -> np.ndarray:
     return M
 
 
-def _add_recorder(builder, plant, bodies, placed, cameras, to_width, interpolator, policy_system,
-                  instruction, scenario):
+def _add_recorder(builder, plant, bodies, placed, cameras, rig, ports, policy_system, instruction,
+                  scenario):
     from divla_drake.systems.mcap_recorder import McapRecorder
 
     names = [p.body_name for p in placed]
     recorder = builder.AddNamedSystem("recorder", McapRecorder(
-        camera_names=list(cameras), joint_names=list(panda_robot.ARM_JOINTS) + ["gripper_width"],
-        action_dim=ACTION_DIM, object_names=names,
+        camera_names=list(cameras), joint_names=rig.joint_names, action_dim=rig.action_dim,
+        object_names=names,
         image_period=1.0 / scenario.cameras[0].rate_hz))
     for name, sensor in cameras.items():
         builder.Connect(sensor.color_image_output_port(), recorder.GetInputPort(f"{name}_image"))
-    builder.Connect(to_width.get_output_port(), recorder.GetInputPort("joint_state"))
-    builder.Connect(interpolator.get_output_port(), recorder.GetInputPort("desired_state"))
+    builder.Connect(ports.joint_state, recorder.GetInputPort("joint_state"))
+    builder.Connect(ports.desired_state, recorder.GetInputPort("desired_state"))
     builder.Connect(policy_system.GetOutputPort("action"), recorder.GetInputPort("action"))
     builder.Connect(policy_system.GetOutputPort("reasoning"), recorder.GetInputPort("reasoning"))
     builder.Connect(instruction.get_output_port(), recorder.GetInputPort("instruction"))

@@ -47,10 +47,10 @@ from itertools import combinations
 from pathlib import Path
 
 import numpy as np
-from pydrake.math import RigidTransform, RollPitchYaw
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import DiscreteContactApproximation, MultibodyPlant
-from pydrake.multibody.tree import ModelInstanceIndex, PdControllerGains
+from pydrake.multibody.tree import FixedOffsetFrame, ModelInstanceIndex, PdControllerGains
 
 from divla_drake.cache import build_once, cache_dir
 
@@ -60,6 +60,17 @@ FINGER_JOINTS: tuple[str, ...] = ("left_finger", "right_finger")
 JOINTS: tuple[str, ...] = ARM_JOINTS + FINGER_JOINTS  # Actuator order = desired-state order.
 BASE_BODY = "base_link"
 GRIPPER_BODY = "gripper_link"
+# The TCP: between the finger pads, 9 mm short of the fingertips (the pads' inner faces span
+# gripper_link x 0.064..0.154, y = +-(w/2 - 0.0224), z -0.03..0.03; measured on the converted
+# collision meshes). Its z axis points out of the gripper (gripper_link +x) and its y axis is the
+# closing axis (gripper_link +y), as the Panda's panda_tcp, so top-down grasps read alike.
+TCP_FRAME = "tcp"
+TCP_OFFSET = 0.145  # along gripper_link x, m
+R_GRIPPER_TCP = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # columns: TCP axes
+# Finger pad gap = opening - PAD_INSET: 0 (the pads meet, 3 mm past it at the closed limit) to
+# 6.9 cm fully open. A grasped object must be narrower than that and wider than ~1 cm for the
+# PD fingers to squeeze it (force = FINGER_KP * the finger's remaining travel).
+PAD_INSET = 2 * 0.02245
 N_ARM = len(ARM_JOINTS)  # 6
 N_JOINTS = len(JOINTS)  # 8 per arm
 ACTION_DIM = 2 * (N_ARM + 1)  # 14
@@ -93,12 +104,21 @@ class AlohaLimits:
         [3.14158, 1.25664, 1.6057, 3.14158, 2.23402, 3.14158]))
     tau_max: np.ndarray = field(default_factory=lambda: np.array(
         [_FORCE_RANGE[j] for j in ARM_JOINTS]))
+    # Velocity: the Interbotix vx300s URDF's pi rad/s on every arm joint. Acceleration and jerk:
+    # ours (no datasheet value), the Panda's magnitudes, which the interpolator scales down.
+    v_max: np.ndarray = field(default_factory=lambda: np.full(N_ARM, np.pi))
+    a_max: np.ndarray = field(default_factory=lambda: np.full(N_ARM, 15.0))
+    j_max: np.ndarray = field(default_factory=lambda: np.full(N_ARM, 5000.0))
     gripper_min_opening: float = 2 * 0.021  # m: both finger joints at their inner limit.
     gripper_max_opening: float = 2 * 0.057  # m: both at their outer limit.
     gripper_force: float = _FORCE_RANGE["left_finger"]
+    # Opening rate limits for the interpolator (m/s, m/s^2, m/s^3): the Panda hand's.
+    gripper_v_max: float = 0.2
+    gripper_a_max: float = 1.0
+    gripper_j_max: float = 20.0
 
     def __post_init__(self):
-        for name in ("q_lower", "q_upper", "tau_max"):
+        for name in ("q_lower", "q_upper", "tau_max", "v_max", "a_max", "j_max"):
             v = np.array(getattr(self, name), float)  # Own, read-only copy: frozen means frozen.
             if v.shape != (N_ARM,):
                 raise ValueError(f"AlohaLimits.{name} must have shape (6,), got {v.shape=}")
@@ -268,6 +288,9 @@ def add_aloha_arm(
             plant.RemoveJoint(joint)
     plant.WeldFrames(plant.world_frame(), base.body_frame(),
                      RigidTransform() if X_WB is None else X_WB)
+    gripper = plant.GetBodyByName(GRIPPER_BODY, instance)
+    plant.AddFrame(FixedOffsetFrame(TCP_FRAME, gripper.body_frame(), RigidTransform(
+        RotationMatrix(R_GRIPPER_TCP), [TCP_OFFSET, 0.0, 0.0])))
     gains = list(zip(kp, kd, strict=True)) + [tuple(finger_gains)] * len(FINGER_JOINTS)
     for joint, (p, d) in zip(JOINTS, gains, strict=True):
         plant.GetJointActuatorByName(f"{joint}_act", instance).set_controller_gains(
