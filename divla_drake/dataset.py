@@ -35,6 +35,7 @@ Each cache also stores the low-dimensional arrays (times, states, 10 Hz actions,
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -80,6 +81,23 @@ def load_index(data_dir: str | Path) -> list[dict]:
         raise DatasetError(f"{data_dir}: none of the {len(entries)} indexed episodes is ok (all expert "
                            f"episodes failed); nothing to train on")
     return ok
+
+
+def recorded_cameras(data_dir: str | Path) -> tuple[str, ...]:
+    """The camera names the first ``ok`` episode of ``data_dir`` was recorded with, in port order."""
+    from mcap.reader import make_reader
+
+    entry = load_index(data_dir)[0]
+    path = Path(data_dir) / entry["file"]
+    try:
+        with open(path, "rb") as f:
+            for record in make_reader(f).iter_metadata():
+                if record.name == "recorder" and "camera_names" in record.metadata:
+                    return tuple(json.loads(record.metadata["camera_names"]))
+    except Exception as e:  # noqa: BLE001 - any damage reads as "unusable episode"
+        raise DatasetError(f"{path} is not a readable MCAP episode ({type(e).__name__}: {e}); "
+                           f"re-run the collect command to record it again") from None
+    raise DatasetError(f"{path} has no recorder metadata with camera names; re-collect it")
 
 
 def episode_arrays(episode: dict, camera_names: Sequence[str]) -> dict:

@@ -19,6 +19,11 @@ checkpoint files it holds:
 * ``loss.png``: L_diff and L_ntp against the step.
 
 Checkpoints are written every ``--ckpt-every`` steps, at the end, at ``--stop-at`` and on Ctrl-C.
+
+Fast adaptation (paper §3.1, §4.7): ``--init CKPT --embodiment bimanual`` starts from a trained
+checkpoint instead of fresh weights, gives the named embodiment a freshly initialised head and
+keeps every other weight (models/adaptation.py: new words join the vocabulary, the camera slots
+take the recorded cameras' names). The checkpoint's config is used; ``--config`` is ignored.
 """
 
 from __future__ import annotations
@@ -37,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from divla_drake.cli import UsageError, check_out_dir
-from divla_drake.dataset import CACHE_FORMATS, DatasetError, load_index
+from divla_drake.dataset import CACHE_FORMATS, DatasetError, load_index, recorded_cameras
 
 STATE_FILE = "train_state.pt"
 LOG_FILE = "train_log.csv"
@@ -47,9 +52,20 @@ BASELINES = ("divla", "dp")
 # Options a resumed run must share with the run it continues (anything else may change).
 # The cache format is not among them: both formats give the same pixels.
 _FIXED = ("config", "batch_size", "steps", "lr", "weight_decay", "warmup_steps", "seed",
-          "grad_clip", "ema_power", "augment")
+          "grad_clip", "ema_power", "augment", "init", "embodiment")
 
 
+
+
+def _load_init(path):
+    """The --init checkpoint's model (CPU), or a UsageError naming what is wrong with it."""
+    from divla_drake.models.checkpoint import CheckpointError, load_checkpoint
+    from divla_drake.models.config import ConfigError
+
+    try:
+        return load_checkpoint(path)
+    except (CheckpointError, ConfigError) as e:
+        raise UsageError(f"--init: {e}") from None
 
 
 def resolve_config(name, *, no_injection: bool = False, baseline: str = "divla"):
@@ -182,6 +198,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         seed: int = 0, ckpt_every: int = 1000, log_every: int = 10, threads: int = 1,
         num_workers: int = 0, device: str | None = None, cache: str = "frames", augment: bool = True,
         grad_clip: float = 1.0, ema_power: float = 0.75, stop_at: int | None = None,
+        init: str | Path | None = None, embodiment: str | None = None,
         progress: bool = True, quiet: bool = False) -> dict:
     """Trains a model on ``data`` and writes the checkpoint directory ``out`` (module docstring).
 
@@ -198,7 +215,17 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         raise UsageError(f"--stop-at must be in [1, --steps={steps}], got {stop_at}")
     if cache not in CACHE_FORMATS:
         raise UsageError(f"--cache must be one of {', '.join(CACHE_FORMATS)}, got {cache!r}")
-    cfg = resolve_config(config, no_injection=no_injection, baseline=baseline)
+    if init is not None and (no_injection or baseline != "divla"):
+        raise UsageError("--init takes the model from the checkpoint; drop --no-reasoning-injection "
+                         "and --baseline")
+    init_model = _load_init(init) if init is not None else None
+    cfg = init_model.config if init_model is not None else resolve_config(
+        config, no_injection=no_injection, baseline=baseline)
+    names = [e.name for e in cfg.embodiments]
+    emb_name = embodiment or names[0]
+    if init_model is None and emb_name not in names:
+        raise UsageError(f"--embodiment {emb_name!r} is not in config {cfg.name!r} "
+                         f"({', '.join(names)}); pass --init CKPT to add it to a trained model")
     try:
         load_index(data)  # fail on bad data before anything is written to --out
     except DatasetError as e:
@@ -223,13 +250,24 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
     torch.set_num_threads(threads)
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     try:
-        dataset = EpisodeDataset(data, image_size=cfg.image_size, camera_names=cfg.camera_names,
+        cameras = recorded_cameras(data) if init_model is not None else cfg.camera_names
+        dataset = EpisodeDataset(data, image_size=cfg.image_size, camera_names=cameras,
                                  horizon=cfg.decoder.horizon, augment=augment, cache=cache,
                                  progress=progress)
     except DatasetError as e:
         raise UsageError(f"--data: {e}") from None
-    emb = cfg.embodiments[0]
     sample = dataset[(0, 0)]  # a seeded key: the global RNG stays untouched
+    if init_model is not None:
+        from divla_drake.models.adaptation import adapt_to_embodiment
+
+        try:
+            adapt_to_embodiment(init_model, emb_name, int(sample["actions"].shape[1]),
+                                int(sample["state"].shape[0]), texts=dataset.texts(),
+                                camera_names=cameras, seed=seed)
+        except ValueError as e:
+            raise UsageError(f"--init {init}: {e}") from None
+        cfg = init_model.config
+    emb = cfg.embodiment(emb_name)
     if sample["state"].shape[0] != emb.state_dim or sample["actions"].shape[1] != emb.action_dim:
         raise UsageError(f"data has state {sample['state'].shape[0]}-D and actions "
                          f"{sample['actions'].shape[1]}-D, but embodiment {emb.name!r} of config "
@@ -237,12 +275,15 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
     warmup = min(500, steps // 20) if warmup_steps is None else int(warmup_steps)
     options = {"config": config_to_dict(cfg), "batch_size": batch_size, "steps": steps, "lr": lr,
                "weight_decay": weight_decay, "warmup_steps": warmup, "seed": seed,
-               "grad_clip": grad_clip, "ema_power": ema_power, "augment": augment, "cache": cache}
+               "grad_clip": grad_clip, "ema_power": ema_power, "augment": augment, "cache": cache,
+               "init": None if init is None else str(Path(init).resolve()), "embodiment": emb.name}
     saved = torch.load(out / STATE_FILE, weights_only=False) if resume else None
     if saved is not None:
-        changed = [k for k in _FIXED if saved["options"][k] != options[k]]
+        # Runs from before --init existed trained the config's first embodiment from scratch.
+        old = {"init": None, "embodiment": cfg.embodiments[0].name, **saved["options"]}
+        changed = [k for k in _FIXED if old[k] != options[k]]
         if changed:
-            was = ", ".join(f"{k}={saved['options'][k]!r}" for k in changed if k != "config")
+            was = ", ".join(f"{k}={old[k]!r}" for k in changed if k != "config")
             raise UsageError(f"--resume: {', '.join(changed)} differ from the run in {out}"
                              + (f" (it used {was})" if was else "") + "; pass the same values")
         if saved["data"] != dataset.fingerprint():
@@ -252,7 +293,8 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
     torch.manual_seed(seed)
     random.seed(seed)
     np.random.seed(seed)
-    model = build_model(cfg, vocab_texts=dataset.texts()).to(device)
+    model = (init_model if init_model is not None
+             else build_model(cfg, vocab_texts=dataset.texts())).to(device).train()
     if saved is not None and saved["tokenizer_words"] != getattr(model.tokenizer, "itos", None):
         raise UsageError(f"--resume: the tokenizer built from {data} differs from the saved one")
     stats = dataset.normalization_stats(cfg.action_norm, cfg.state_norm)
@@ -284,7 +326,8 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
     fingerprint = dataset.fingerprint()
     meta = {"config_name": cfg.name, "data": str(data), "n_episodes": len(dataset.episodes),
             "n_samples": len(dataset), "batch_size": batch_size, "steps": steps, "lr": lr,
-            "seed": seed, "ema_power": ema_power}
+            "seed": seed, "ema_power": ema_power, "embodiment": emb.name,
+            **({"init": options["init"]} if init is not None else {})}
     sampler = StreamSampler(len(dataset), batch_size, seed=seed, start=step * batch_size)
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=num_workers,
                                          collate_fn=Collate(model.tokenizer, cfg.max_text_len, emb.name),
@@ -390,6 +433,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grad-clip", type=float, default=1.0, help="gradient-norm clip (0: off)")
     p.add_argument("--stop-at", type=int, default=None,
                    help="stop with a checkpoint at this step (continue later with --resume)")
+    p.add_argument("--init", default=None, metavar="CKPT",
+                   help="start from this trained checkpoint (fast adaptation; its config is used)")
+    p.add_argument("--embodiment", default=None,
+                   help="robot head to train (default: the config's first); with --init it is "
+                        "freshly initialised, e.g. --embodiment bimanual")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return p
 
@@ -403,7 +451,8 @@ def main(argv: list[str] | None = None) -> int:
             baseline=args.baseline, seed=args.seed, ckpt_every=args.ckpt_every,
             log_every=args.log_every, threads=args.threads, num_workers=args.num_workers,
             device=args.device, cache=args.cache, augment=not args.no_augment,
-            grad_clip=args.grad_clip, stop_at=args.stop_at, progress=not args.no_progress)
+            grad_clip=args.grad_clip, stop_at=args.stop_at, init=args.init,
+            embodiment=args.embodiment, progress=not args.no_progress)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

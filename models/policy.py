@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .checkpoint import load_checkpoint
+from .checkpoint import load_checkpoint, read_metadata
 from .config import DiVLAConfig
 from .divla import DiVLA
 
@@ -66,7 +66,13 @@ class DiVLAPolicy:
     def from_checkpoint(
         cls, path: str | Path, *, device: str | torch.device = "cpu", **kwargs
     ) -> DiVLAPolicy:
-        """Loads a checkpoint directory (models.checkpoint) and wraps it; kwargs go to __init__."""
+        """Loads a checkpoint directory (models.checkpoint) and wraps it; kwargs go to __init__.
+
+        The embodiment defaults to the one the checkpoint was trained for (its meta.json's
+        ``embodiment``, written by divla_drake.train), else the config's first.
+        """
+        if kwargs.get("embodiment") is None:
+            kwargs["embodiment"] = read_metadata(path).get("embodiment")
         return cls(load_checkpoint(path, device=device), **kwargs)
 
     # ------------------------------------------------------------------ properties from the config

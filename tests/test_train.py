@@ -145,3 +145,39 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     (tmp_path / "ckpt").mkdir()
     (tmp_path / "ckpt" / train.STATE_FILE).write_bytes(b"")
     assert "pass --resume" in _cli_error(data + out, capsys)
+
+
+@pytest.mark.slow
+def test_init_adapts_a_trained_checkpoint_to_a_new_head(expert_dir, tmp_path):
+    franka = tmp_path / "franka"
+    _train(expert_dir, franka, steps=2)
+    before = load_file(str(franka / "model.safetensors"))
+    out = tmp_path / "adapted"
+    # The same recordings stand in for a new robot's: what is tested is what --init keeps.
+    summary = _train(expert_dir, out, steps=3, stop_at=2, init=franka, embodiment="panda_b",
+                     config="no-such-config")
+    assert summary["step"] == 2
+    meta = read_metadata(out)
+    assert meta["embodiment"] == "panda_b" and meta["init"] == str(franka.resolve())
+    after = load_file(str(out / "model.safetensors"))
+    # Both robots' heads exist; the franka head was not trained (batches are panda_b's; the EMA
+    # of an unchanged weight may differ from it by rounding).
+    assert {k for k in after if ".panda_b." in k} and all(
+        torch.allclose(after[k], before[k], atol=1e-6) for k in before if ".franka." in k)
+    policy = DiVLAPolicy.from_checkpoint(out)
+    assert policy.embodiment == "panda_b"  # from meta.json
+    assert DiVLAPolicy.from_checkpoint(out, embodiment="franka").embodiment == "franka"
+    # Resuming an --init run needs the same --init.
+    with pytest.raises(train.UsageError, match="init"):
+        _train(expert_dir, out, steps=3, resume=True, embodiment="panda_b")
+    _train(expert_dir, out, steps=3, resume=True, init=franka, embodiment="panda_b")
+    assert read_metadata(out)["step"] == 3
+
+
+def test_init_refuses_model_flags_and_missing_checkpoints(tmp_path):
+    with pytest.raises(train.UsageError, match="drop --no-reasoning-injection"):
+        train.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, baseline="dp")
+    with pytest.raises(train.UsageError, match="--init: checkpoint directory"):
+        train.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path / "missing")
+    with pytest.raises(train.UsageError, match="not in config"):
+        train.run(tmp_path, steps=1, out=tmp_path / "o", embodiment="walker")
