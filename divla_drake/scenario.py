@@ -105,6 +105,9 @@ class StationScenario:
     # The robot (divla_drake/robots/rig.py): "panda", one Franka Panda with an 8-D action, or
     # "aloha", the bimanual ViperX pair with a 14-D action.
     robot: str = "panda"
+    # ALOHA only: |x| of the two arm bases, which face each other across x = 0 at y = 0.5 (m).
+    # gym-aloha's is 0.469; closer bases give the top-down grasps of the ViperX more reach.
+    aloha_base_x: float = 0.469
     # Plant and contact settings.
     physics: PhysicsSpec = field(default_factory=PhysicsSpec)
     # Cameras; the policy sees them in this order.
@@ -146,6 +149,8 @@ class StationScenario:
         if self.robot not in ROBOTS:
             raise ScenarioError(f"unknown robot {self.robot!r}{nearest(self.robot, ROBOTS)}; "
                                 f"choose one of {', '.join(ROBOTS)}")
+        if not 0.2 <= self.aloha_base_x <= 0.6:
+            raise ScenarioError(f"{self.aloha_base_x=} must be within [0.2, 0.6] m")
         self.physics.validate()
         self.visual.validate()
         for c in list(self.cameras) + list(self.shifted_cameras):

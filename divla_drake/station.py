@@ -177,7 +177,7 @@ def make_station(scenario: StationScenario, layout, policy="expert", *, record: 
         MultibodyPlantConfig(time_step=physics.time_step, discrete_contact_approximation="sap",
                              sap_near_rigid_threshold=physics.sap_near_rigid_threshold), builder)
     rig = make_rig(scenario.robot)
-    rig.add(plant)
+    rig.add(plant, scenario)
     variant = None
     if scenario.visual.mode != "none":
         from divla_drake.visual import add_distractors, sample_visual

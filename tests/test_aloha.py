@@ -211,3 +211,38 @@ def test_conversion_cached_and_deterministic(tmp_path, monkeypatch):
     obj = next((mjcf.parent / "meshes").glob("*.obj")).read_text()
     assert "\nvn " in obj  # Normals: Drake rejects OBJ without them.
     assert not list(tmp_path.glob("*/robots/.*tmp*"))
+
+
+def test_tcp_frame_and_pinocchio_kinematics_agree(aloha_plant):
+    from divla_drake.aloha_kinematics import AlohaKinematics
+
+    plant, (left, right) = aloha_plant
+    kin = AlohaKinematics()
+    ctx = plant.CreateDefaultContext()
+    rng = np.random.default_rng(1)
+    for inst, X_WB in ((left, aloha.X_W_LEFT), (right, aloha.X_W_RIGHT)):
+        q = rng.uniform(-1.0, 1.0, 6)
+        set_aloha_positions(plant, ctx, inst, q, 0.08)
+        X_WT = plant.CalcRelativeTransform(ctx, plant.world_frame(), plant.GetFrameByName(aloha.TCP_FRAME, inst))
+        np.testing.assert_allclose((X_WB.inverse() @ X_WT).GetAsMatrix4(), kin.fk(q), atol=1e-12)
+    # The TCP sits between the pads: 9 mm short of the fingertips, on the gripper's axis.
+    set_aloha_positions(plant, ctx, left, Q_HOME, ALOHA_LIMITS.gripper_max_opening)
+    X_GT = plant.CalcRelativeTransform(ctx, plant.GetBodyByName("gripper_link", left).body_frame(),
+                                       plant.GetFrameByName(aloha.TCP_FRAME, left))
+    np.testing.assert_allclose(X_GT.translation(), [aloha.TCP_OFFSET, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(X_GT.rotation().matrix()[:, 1], [0, 1, 0], atol=1e-12)  # y: closing axis
+
+
+def test_top_down_ik_round_trip():
+    from divla_drake.aloha_kinematics import AlohaKinematics
+
+    kin = AlohaKinematics()
+    for p, yaw in (([0.35, 0.0, 0.02], 0.0), ([0.4, 0.15, 0.1], 1.0), ([0.25, -0.1, 0.2], -2.0)):
+        q, ok = kin.ik_top_down(np.array(p), yaw, Q_HOME)
+        assert ok and np.all(q >= ALOHA_LIMITS.q_lower) and np.all(q <= ALOHA_LIMITS.q_upper)
+        X = kin.fk(q)
+        np.testing.assert_allclose(X[:3, 3], p, atol=2e-4)
+        np.testing.assert_allclose(X[:3, 2], [0, 0, -1], atol=2e-3)  # pointing down
+        # yaw or yaw + pi: a parallel grasp is the same either way.
+        assert abs(np.sin(np.arctan2(X[1, 0], X[0, 0]) - yaw)) < 2e-3
+    assert not kin.ik_top_down(np.array([0.9, 0.0, 0.02]), 0.0, Q_HOME)[1]  # out of reach

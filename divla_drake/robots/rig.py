@@ -49,7 +49,7 @@ class PandaRig:
     def joint_names(self) -> list[str]:
         return list(self._panda.ARM_JOINTS) + ["gripper_width"]
 
-    def add(self, plant) -> tuple:
+    def add(self, plant, scenario=None) -> tuple:
         self.instances = (self._panda.add_panda(plant),)
         return self.instances
 
@@ -135,13 +135,21 @@ class AlohaRig:
 
         self._aloha = aloha
         self.instances: tuple = ()
+        self.X_WB = (aloha.X_W_LEFT, aloha.X_W_RIGHT)  # gym-aloha's base poses
 
     @property
     def joint_names(self) -> list[str]:
         return [f"{side}_{j}" for side in self.SIDES for j in self._aloha.ARM_JOINTS + ("opening",)]
 
-    def add(self, plant) -> tuple:
-        self.instances = self._aloha.add_aloha(plant)
+    def add(self, plant, scenario=None) -> tuple:
+        """Adds both arms; `scenario.aloha_base_x` (if given) sets how far apart they stand."""
+        from pydrake.math import RigidTransform, RollPitchYaw
+
+        a = self._aloha
+        if scenario is not None:
+            x = scenario.aloha_base_x
+            self.X_WB = (RigidTransform([-x, 0.5, 0.0]), RigidTransform(RollPitchYaw(0.0, 0.0, np.pi), [x, 0.5, 0.0]))
+        self.instances = a.add_aloha(plant, X_W_left=self.X_WB[0], X_W_right=self.X_WB[1])
         return self.instances
 
     def _arm_limits(self) -> tuple[np.ndarray, np.ndarray]:
@@ -206,7 +214,7 @@ class AlohaRig:
         from divla_drake.aloha_kinematics import AlohaKinematics
 
         kin = AlohaKinematics()  # both arms are the same model; it keeps no per-arm state
-        return BimanualKinematics((kin, kin), (self._aloha.X_W_LEFT, self._aloha.X_W_RIGHT))
+        return BimanualKinematics((kin, kin), tuple(self.X_WB))
 
 
 def _aloha_state_to_obs(state_to_obs: np.ndarray) -> np.ndarray:

@@ -16,6 +16,7 @@ TASKS: dict[str, str] = {
     "bin_picking": "divla_drake.tasks.bin_picking",
     "multitask": "divla_drake.tasks.multitask",
     "novel_instructions": "divla_drake.tasks.novel_instructions",
+    "bussing": "divla_drake.tasks.bussing",
 }
 
 
