@@ -104,6 +104,31 @@ def test_a_constant_14_d_action_drives_each_arm_to_it():
     np.testing.assert_allclose(right[6:], [0.03, -0.03], atol=1e-3)  # one opening -> two fingers
 
 
+def test_recorder_writes_the_14_d_action_and_joint_state(tmp_path):
+    from divla_drake.dataset import episode_arrays
+    from divla_drake.systems.mcap_recorder import read_episode
+
+    scenario = _scenario()
+    station = make_station(scenario, TASK.sample_layout(scenario, 1), "expert", record=True)
+    simulator = Simulator(station.diagram)
+    station.initialize(simulator.get_mutable_context())
+    path = tmp_path / "ep.mcap"
+    station.recorder.open(path)
+    simulator.AdvanceTo(0.75)
+    station.recorder.close(outcomes={}, metadata={"task": "bussing"})
+    episode = read_episode(path)
+    names = episode["joint_state"]["names"]
+    assert len(names) == 14 and names[6] == "left_opening" and names[13] == "right_opening"
+    assert np.asarray(episode["joint_state"]["position"]).shape[1] == 14
+    assert np.asarray(episode["desired_state"]["position"]).shape[1] == 14
+    assert np.asarray(episode["action"]["action"]).shape[1] == 14
+    assert set(episode["images"]) == {"high", "left_wrist", "right_wrist"}
+    # The dataset reads it as it reads a Panda episode, at 14-D.
+    arrays = episode_arrays(episode, ["high", "left_wrist", "right_wrist"])
+    assert arrays["state"].shape[1] == arrays["actions"].shape[1] == 14
+    np.testing.assert_allclose(arrays["state"][0], home_action(), atol=1e-3)
+
+
 def test_layouts_have_both_kinds_and_mixed_has_an_unseen_object():
     for setting in SETTINGS:
         scenario = _scenario(setting)
@@ -182,3 +207,14 @@ def test_expert_episode_places_every_object():
     display = {s.name: s.display for s in SEEN + UNSEEN}
     assert all(any(display[o["name"]] in t for t in texts) for o in record["objects"])
     assert any(" and " in t for t in texts)
+
+
+@pytest.mark.parametrize("variant", ["distractors", "background", "lighting", "camera_shift"])
+def test_visual_variants_and_camera_shift_build(variant):
+    base = _scenario()
+    scenario = base.with_camera_shift() if variant == "camera_shift" else base.with_visual(variant)
+    station = make_station(scenario, TASK.sample_layout(scenario, 0), "expert")
+    simulator = Simulator(station.diagram)
+    station.initialize(simulator.get_mutable_context())
+    simulator.AdvanceTo(0.01)
+    assert station.diagram.GetOutputPort("high_image").Eval(simulator.get_context()).width() == 224
