@@ -296,7 +296,8 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m divla_drake.eval", description=__doc__.splitlines()[0])
-    p.add_argument("task", help=f"task to evaluate: {', '.join(TASKS)}")
+    p.add_argument("task", help=f"task to evaluate: {', '.join(TASKS)}, or vqa (the VQA probe: "
+                                "--episodes scenes per question type, --policy CKPT)")
     p.add_argument("--task-id", type=int, default=None,
                    help="run only the K-th setting (multitask: 1 intent selection, 2 pot flip, 3 lidded "
                         "box, 4 shelf plate, 5 coloured box); default: all")
@@ -334,6 +335,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if args.task == "vqa":  # not a manipulation task: the probe asks questions (divla_drake/vqa.py)
+            from divla_drake import vqa
+
+            vqa.run(args.policy, episodes=args.episodes, seed=args.seed, out=args.out,
+                    progress=not args.no_progress)
+            return 0
         run(args.task, policy=args.policy, setting=args.setting, episodes=args.episodes, seed=args.seed,
             workers=args.workers, out=args.out, record=args.record, scenario_file=args.scenario_file,
             scenario_name=args.scenario, n_action_steps=args.n_action_steps,
