@@ -327,28 +327,6 @@ class DiVLA(nn.Module):
             "reasoning": [self.tokenizer.decode(r) for r in reasoning_ids],
         }
 
-    @torch.no_grad()
-    def answer(self, images: torch.Tensor, questions: list[str], *,
-               max_new_tokens: int | None = None) -> list[str]:
-        """Greedy text for a question per row (paper §4.9): the reasoning generator, prompted
-        with the question as its instruction; no action is sampled.
-
-        Args:
-            images: (B, V, 3, H, W) uint8 or float in [0, 1].
-            questions: B question strings.
-            max_new_tokens: length cap (default: the config's reasoning cap).
-        """
-        if not self.config.has_lm:
-            raise ValueError(f"config {self.config.name!r} has no language model to answer with")
-        self._check_images(images)
-        text = collate_text(self.tokenizer, questions, None, max_len=self.config.max_text_len,
-                            add_eos=False)
-        ids, mask = text["input_ids"].to(self.device), text["attention_mask"].to(self.device)
-        gen = self.backbone.generate(
-            images.to(self.device), ids, mask, self.action_tokens.expand(ids.shape[0], -1, -1),
-            max_new_tokens=max_new_tokens or self.config.max_reasoning_tokens)
-        return [self.tokenizer.decode(r) for r in gen.reasoning_ids]
-
     def _as_ids(self, r) -> list[int]:
         if r is None:
             return []
