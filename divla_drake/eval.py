@@ -30,6 +30,15 @@ from divla_drake.tasks import TASKS, get_task
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 DEFAULT_POLICY = "expert"
+# The shipped DiVLA-tiny (trained on sorting demonstrations, see its MODEL_CARD.md) is the default
+# policy of the task it was trained for; the other tasks default to their scripted expert.
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "divla_tiny"
+TASK_DEFAULT_POLICIES = {"sorting": str(SHIPPED_CHECKPOINT)}
+
+
+def default_policy(task: str) -> str:
+    """The policy `eval TASK` runs without --policy."""
+    return TASK_DEFAULT_POLICIES.get(task, DEFAULT_POLICY)
 VISUAL_CHOICES = ("none", "distractors", "background", "lighting")
 
 
@@ -120,7 +129,7 @@ def _check_policy_server(remote, scenario, n_action_steps: int | None) -> int:
     return n_action_steps or int(meta["n_action_steps"])
 
 
-def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "all", episodes: int = 10,
+def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all", episodes: int = 10,
         seed: int = 0, workers: int = 1, out: str | Path = "out/eval", record: bool = False,
         scenario_file: str | Path | None = None, scenario_name: str | None = None,
         n_action_steps: int | None = None, progress: bool = True, quiet: bool = False,
@@ -132,7 +141,8 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
 
     Args:
         policy: "expert", a checkpoint directory, or "ws://HOST:PORT[?timeout_s=N]" (a policy
-            server; its n_action_steps is the default of `n_action_steps`).
+            server; its n_action_steps is the default of `n_action_steps`); None: the task's
+            default (`default_policy`: the shipped DiVLA-tiny for sorting, else the expert).
         workers: processes (or, with `ray=True`, the local Ray instance's CPUs; 1 means all).
         ray: False; True for a local Ray instance; or a cluster address for `ray.init`.
         resume: keep the episodes already in out/episodes.jsonl without an error and run only
@@ -149,7 +159,10 @@ def run(task: str = "sorting", *, policy: str = DEFAULT_POLICY, setting: str = "
         "episodes", the per-episode records in (setting, seed) order.
     """
     if task not in TASKS:
-        raise UsageError(f"unknown task {task!r}{nearest(task, TASKS)}; tasks: {', '.join(TASKS)}")
+        names = (*TASKS, "vqa")
+        raise UsageError(f"unknown task {task!r}{nearest(task, names)}; tasks: {', '.join(names)}")
+    if policy is None:
+        policy = default_policy(task)
     task_def = get_task(task)
     all_settings = task_def.settings
     if task_id is not None:
@@ -307,8 +320,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(sorting; paper §4.4 interpretability)")
     p.add_argument("--camera-shift", action="store_true",
                    help="move the cameras to the scenario's shifted_cameras (view-shift experiment)")
-    p.add_argument("--policy", default=DEFAULT_POLICY,
-                   help="'expert', a DiVLA checkpoint directory, or ws://HOST:PORT[?timeout_s=N], a "
+    p.add_argument("--policy", default=None,
+                   help="default: the shipped DiVLA-tiny for sorting (and vqa), the expert otherwise; "
+                        "'expert', a DiVLA checkpoint directory, or ws://HOST:PORT[?timeout_s=N], a "
                         "`python -m divla_drake.serve` policy server (timeout_s: per reply, default 30)")
     p.add_argument("--setting", default="all", help="a setting of the task, or 'all'")
     p.add_argument("--episodes", type=int, default=10, help="episodes per setting")
@@ -338,7 +352,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.task == "vqa":  # not a manipulation task: the probe asks questions (divla_drake/vqa.py)
             from divla_drake import vqa
 
-            vqa.run(args.policy, episodes=args.episodes, seed=args.seed, out=args.out,
+            vqa.run(args.policy or str(SHIPPED_CHECKPOINT), episodes=args.episodes, seed=args.seed, out=args.out,
                     progress=not args.no_progress)
             return 0
         run(args.task, policy=args.policy, setting=args.setting, episodes=args.episodes, seed=args.seed,

@@ -57,7 +57,7 @@ def test_lost_worker_loses_only_its_own_task(local_ray):
 
 @needs_ray
 def test_ray_eval_matches_serial(local_ray, tmp_path, short_scenario):
-    kw = dict(setting="seen", episodes=2, seed=1, scenario_file=short_scenario, progress=False, quiet=True)
+    kw = dict(policy="expert", setting="seen", episodes=2, seed=1, scenario_file=short_scenario, progress=False, quiet=True)
     serial = divla_eval.run("sorting", out=tmp_path / "serial", **kw)
     on_ray = divla_eval.run("sorting", out=tmp_path / "ray", ray=True, **kw)
     assert [_key(e) for e in on_ray["episodes"]] == [_key(e) for e in serial["episodes"]]
@@ -80,7 +80,7 @@ def test_resume_runs_only_missing_and_failed_episodes(tmp_path, short_scenario):
     kept, failed = _record(1), _record(2, error="RemotePolicyError: gone")
     # ...and the half-written line a killed run leaves behind.
     jsonl.write_text(json.dumps(kept) + "\n" + json.dumps(failed) + "\n" + '{"seed": 3, "sett')
-    result = divla_eval.run("sorting", setting="seen", episodes=2, seed=1, out=out, resume=True,
+    result = divla_eval.run("sorting", policy="expert", setting="seen", episodes=2, seed=1, out=out, resume=True,
                             scenario_file=short_scenario, progress=False, quiet=True)
     first, second = result["episodes"]
     assert first == kept  # not rerun
@@ -97,7 +97,7 @@ def test_resume_runs_only_missing_and_failed_episodes(tmp_path, short_scenario):
     assert summary["rows"][0]["episodes"] == 2 and summary["rows"][0]["failed_episodes"] == 0
 
     # Everything present: nothing runs, and the summary still covers both episodes.
-    again = divla_eval.run("sorting", setting="seen", episodes=2, seed=1, out=out, resume=True,
+    again = divla_eval.run("sorting", policy="expert", setting="seen", episodes=2, seed=1, out=out, resume=True,
                            scenario_file=short_scenario, progress=False, quiet=True)
     assert [e["seed"] for e in again["episodes"]] == [1, 2] and again["resumed_episodes"] == 2
     assert len(jsonl.read_text().splitlines()) == 4
@@ -105,7 +105,7 @@ def test_resume_runs_only_missing_and_failed_episodes(tmp_path, short_scenario):
 
 def test_resume_with_another_policy_is_exit_2(tmp_path, capsys):
     (tmp_path / "episodes.jsonl").write_text(json.dumps({**_record(0), "policy": "/some/checkpoint"}) + "\n")
-    argv = ["sorting", "--setting", "seen", "--episodes", "1", "--resume", "--out", str(tmp_path), "--no-progress"]
+    argv = ["sorting", "--policy", "expert", "--setting", "seen", "--episodes", "1", "--resume", "--out", str(tmp_path), "--no-progress"]
     assert divla_eval.main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "'/some/checkpoint', not 'expert'" in err

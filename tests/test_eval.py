@@ -26,7 +26,7 @@ def test_expert_episode_sorts_its_object():
 
 @pytest.mark.slow
 def test_eval_files_parallel_determinism_and_recording(tmp_path):
-    kw = dict(setting="seen", episodes=2, seed=1, progress=False, quiet=True)
+    kw = dict(policy="expert", setting="seen", episodes=2, seed=1, progress=False, quiet=True)
     serial = divla_eval.run("sorting", workers=1, out=tmp_path / "serial", record=True, **kw)
     parallel = divla_eval.run("sorting", workers=2, out=tmp_path / "parallel", **kw)
 
@@ -85,3 +85,20 @@ def test_bad_scenario_field_exit_2(tmp_path, capsys):
     assert divla_eval.main(["sorting", "--scenario-file", str(bad), "--out", str(tmp_path), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "time_stp" in err
+
+
+def test_sorting_defaults_to_the_shipped_checkpoint():
+    from divla_drake.models.checkpoint import read_metadata
+    from divla_drake.models.policy import DiVLAPolicy
+
+    assert divla_eval.default_policy("sorting") == str(divla_eval.SHIPPED_CHECKPOINT)
+    assert divla_eval.default_policy("bin_picking") == "expert"
+    meta = read_metadata(divla_eval.SHIPPED_CHECKPOINT)
+    assert meta["weights"] == "ema" and meta["step"] > 0
+    assert (divla_eval.SHIPPED_CHECKPOINT / "MODEL_CARD.md").is_file()
+    policy = DiVLAPolicy.from_checkpoint(divla_eval.SHIPPED_CHECKPOINT)
+    assert policy.embodiment == "franka" and policy.camera_names == ("front", "side", "wrist")
+    s = policy.image_size
+    out = policy.infer({"images": {c: np.zeros((s, s, 3), np.uint8) for c in policy.camera_names},
+                        "state": np.append(np.zeros(7), 0.08), "instruction": "Sort all items into corresponding areas"})
+    assert out["actions"].shape == (16, 8) and np.isfinite(out["actions"]).all() and out["reasoning"]
