@@ -288,5 +288,8 @@ class BimanualExpert(PolicyAdapterBase):
         if all(a.phase == "done" for a in arms):
             texts = [self._done_phrase]
         reasoning = " and ".join(texts) if texts else state.reasoning
-        return np.concatenate(actions), dataclasses.replace(
+        # Interpolated openings can land an ulp past the closed limit (0.114 + (0.042 - 0.114)):
+        # the adapter would clip them to the same value, and count each as a clipped action.
+        action = np.clip(np.concatenate(actions), self._lower, self._upper)
+        return action, dataclasses.replace(
             state, reasoning=reasoning, memory=BimanualMemory(tuple(arms), middle))
