@@ -71,9 +71,10 @@ class DiVLAPolicy:
         The embodiment defaults to the one the checkpoint was trained for (its meta.json's
         ``embodiment``, written by divla_drake.train), else the config's first.
         """
+        model = load_checkpoint(path, device=device)  # first: it explains a missing directory
         if kwargs.get("embodiment") is None:
             kwargs["embodiment"] = read_metadata(path).get("embodiment")
-        return cls(load_checkpoint(path, device=device), **kwargs)
+        return cls(model, **kwargs)
 
     # ------------------------------------------------------------------ properties from the config
     @property
