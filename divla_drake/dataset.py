@@ -4,8 +4,9 @@ One sample is one camera tick t of one episode (a ``dict``):
 
 * ``images``: (V, 3, S, S) uint8, the views in ``camera_names`` order at S = the model's
   ``image_size`` (resized with cv2's INTER_AREA if the recording's size differs);
-* ``state``: (8,) float32, measured [q_arm (7), gripper width] from joint_state at t;
-* ``actions``: (H, 8) float32, the policy's commanded targets at t, t + 0.1, ..., t + 0.1 (H-1)
+* ``state``: (D,) float32, the measured joint positions at t (the recorded joint_state: D = 8,
+  [q_arm (7), gripper width], for the Panda; 14 for the bimanual ALOHA);
+* ``actions``: (H, D) float32, the policy's commanded targets at t, t + 0.1, ..., t + 0.1 (H-1)
   (H = 16, the decoder's horizon), taken from the 100 Hz action stream at the 10 Hz policy ticks;
 * ``action_is_pad``: (H,) bool, True for steps past the episode's last tick; those steps repeat the
   last action (the Diffusion Policy / LeRobot convention, see models/divla.py);
@@ -104,7 +105,7 @@ def episode_arrays(episode: dict, camera_names: Sequence[str]) -> dict:
     """Per-tick arrays of one decoded episode (``read_episode``), see the module docstring.
 
     Returns:
-        dict with ``t`` (K,), ``state`` (K, 8) and ``actions`` (K, 8) float32, ``reasoning``
+        dict with ``t`` (K,), ``state`` (K, D) and ``actions`` (K, D) float32, ``reasoning``
         (K,) str, ``instruction`` str and ``start`` (first tick after the settle period).
     """
     missing = [c for c in camera_names if c not in episode["images"]]
