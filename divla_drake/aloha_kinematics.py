@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from divla_drake.kinematics import _R_DOWN, _rot_z, _wrap
+from divla_drake.kinematics import top_down_ik
 from divla_drake.robots.aloha import (
     ALOHA_LIMITS,
     ARM_JOINTS,
@@ -117,19 +117,7 @@ class AlohaKinematics:
         yaw and yaw + pi grasp alike: the one nearer the TCP's yaw at ``q_init`` is tried
         first, so the wrist does not turn half a round.
         """
-        R0 = self.fk(q_init)[:3, :3]
-        yaw0 = np.arctan2(R0[1, 0], R0[0, 0])
-        near = yaw if abs(_wrap(yaw - yaw0)) <= np.pi / 2 else yaw + np.pi
-        X = np.eye(4)
-        X[:3, 3] = p_target
-        best = None
-        for y in (near, near + np.pi):
-            X[:3, :3] = _rot_z(y) @ _R_DOWN
-            q, ok = self.ik(X, q_init, **kwargs)
-            if ok:
-                return q, True
-            best = q if best is None else best
-        return best, False
+        return top_down_ik(self, p_target, yaw, q_init, **kwargs)
 
     def _update(self, q: np.ndarray) -> None:
         pin.forwardKinematics(self.model, self.data, q)

@@ -40,6 +40,26 @@ def _wrap(a: float) -> float:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
+def top_down_ik(kin, p_target: np.ndarray, yaw: float, q_init: np.ndarray,
+                **kwargs) -> tuple[np.ndarray, bool]:
+    """``kin.ik`` for a TCP at ``p_target``, z down, at ``yaw`` or ``yaw + pi`` (the nearer to the
+    TCP's yaw at ``q_init`` first): a parallel grasp is symmetric under a half turn. ``kin`` has
+    ``fk(q) -> 4x4`` and ``ik(X, q_init, **kwargs) -> (q, ok)``."""
+    R0 = kin.fk(q_init)[:3, :3]
+    yaw0 = np.arctan2(R0[1, 0], R0[0, 0])  # Heading of the TCP x axis in the base xy plane.
+    near = yaw if abs(_wrap(yaw - yaw0)) <= np.pi / 2 else yaw + np.pi
+    X = np.eye(4)
+    X[:3, 3] = p_target
+    best = None
+    for y in (near, near + np.pi):
+        X[:3, :3] = _rot_z(y) @ _R_DOWN
+        q, ok = kin.ik(X, q_init, **kwargs)
+        if ok:
+            return q, True
+        best = q if best is None else best
+    return best, False
+
+
 class PandaKinematics:
     """FK and damped-least-squares IK of ``panda_tcp`` in the ``panda_link0`` frame.
 
@@ -172,19 +192,7 @@ class PandaKinematics:
         Returns:
             (q (7,), success).
         """
-        R0 = self.fk(q_init)[:3, :3]
-        yaw0 = np.arctan2(R0[1, 0], R0[0, 0])  # Heading of the TCP x axis in the base xy plane.
-        near = yaw if abs(_wrap(yaw - yaw0)) <= np.pi / 2 else yaw + np.pi
-        X = np.eye(4)
-        X[:3, 3] = p_target
-        best = None
-        for y in (near, near + np.pi):
-            X[:3, :3] = _rot_z(y) @ _R_DOWN
-            q, ok = self.ik(X, q_init, **kwargs)
-            if ok:
-                return q, True
-            best = q if best is None else best
-        return best, False
+        return top_down_ik(self, p_target, yaw, q_init, **kwargs)
 
     def _update(self, q: np.ndarray) -> None:
         pin.forwardKinematics(self.model, self.data, q)
