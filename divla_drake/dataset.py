@@ -341,12 +341,27 @@ class EpisodeDataset(Dataset):
             "episode": e, "frame": k, "t": float(ep["t"][k]),
         }
 
-    def normalization_stats(self, action_mode: str = "min_max", state_mode: str = "min_max") -> dict:
-        """{"action": stats, "state": stats} over all sampled ticks, for model.set_normalization."""
+    def normalization_stats(self, action_mode: str = "min_max", state_mode: str = "min_max",
+                            action_frame: str = "absolute") -> dict:
+        """{"action": stats, "state": stats} over all sampled ticks, for model.set_normalization.
+
+        ``action_frame="relative"`` takes the action statistics over every chunk step minus the
+        state at the chunk's tick (what a relative-frame model predicts, models/config.py).
+        """
         from divla_drake.models.normalization import compute_stats
 
-        actions = np.concatenate([ep["actions"][ep["start"]:] for ep in self.episodes])
         states = np.concatenate([ep["state"][ep["start"]:] for ep in self.episodes])
+        if action_frame == "relative":
+            deltas = []
+            for ep in self.episodes:
+                k = np.arange(ep["start"], len(ep["t"]))
+                steps = np.minimum(k[:, None] + np.arange(self.horizon), len(ep["t"]) - 1)
+                deltas.append((ep["actions"][steps] - ep["state"][k][:, None]).reshape(-1, ep["actions"].shape[1]))
+            actions = np.concatenate(deltas)
+        elif action_frame == "absolute":
+            actions = np.concatenate([ep["actions"][ep["start"]:] for ep in self.episodes])
+        else:
+            raise ValueError(f"unknown action_frame {action_frame!r}; choose absolute or relative")
         return {"action": compute_stats(actions, action_mode), "state": compute_stats(states, state_mode)}
 
 

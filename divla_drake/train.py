@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import copy
 import csv
+import dataclasses
 import math
 import os
 import random
@@ -49,6 +50,7 @@ LOG_FILE = "train_log.csv"
 PLOT_FILE = "loss.png"
 LOG_FIELDS = ("step", "loss", "diffusion_loss", "ntp_loss", "lr", "wall_time")
 BASELINES = ("divla", "dp")
+ACTION_FRAMES = ("absolute", "relative")  # models.config.ACTION_FRAMES, without importing torch
 # Options a resumed run must share with the run it continues (anything else may change).
 # The cache format is not among them: both formats give the same pixels.
 _FIXED = ("config", "batch_size", "steps", "lr", "weight_decay", "warmup_steps", "seed",
@@ -199,7 +201,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         num_workers: int = 0, device: str | None = None, cache: str = "frames", augment: bool = True,
         grad_clip: float = 1.0, ema_power: float = 0.75, stop_at: int | None = None,
         init: str | Path | None = None, embodiment: str | None = None,
-        progress: bool = True, quiet: bool = False) -> dict:
+        action_frame: str | None = None, progress: bool = True, quiet: bool = False) -> dict:
     """Trains a model on ``data`` and writes the checkpoint directory ``out`` (module docstring).
 
     Returns:
@@ -226,6 +228,14 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
     if init_model is None and emb_name not in names:
         raise UsageError(f"--embodiment {emb_name!r} is not in config {cfg.name!r} "
                          f"({', '.join(names)}); pass --init CKPT to add it to a trained model")
+    if action_frame is not None and action_frame not in ACTION_FRAMES:
+        raise UsageError(f"--action-frame must be one of {', '.join(ACTION_FRAMES)}, got {action_frame!r}")
+    if init_model is None and action_frame is not None:
+        try:
+            cfg.embodiments = tuple(dataclasses.replace(e, action_frame=action_frame)
+                                    if e.name == emb_name else e for e in cfg.embodiments)
+        except ValueError as e:
+            raise UsageError(f"--action-frame {action_frame}: {e}") from None
     try:
         load_index(data)  # fail on bad data before anything is written to --out
     except DatasetError as e:
@@ -263,7 +273,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         try:
             adapt_to_embodiment(init_model, emb_name, int(sample["actions"].shape[1]),
                                 int(sample["state"].shape[0]), texts=dataset.texts(),
-                                camera_names=cameras, seed=seed)
+                                camera_names=cameras, action_frame=action_frame, seed=seed)
         except ValueError as e:
             raise UsageError(f"--init {init}: {e}") from None
         cfg = init_model.config
@@ -297,7 +307,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
              else build_model(cfg, vocab_texts=dataset.texts())).to(device).train()
     if saved is not None and saved["tokenizer_words"] != getattr(model.tokenizer, "itos", None):
         raise UsageError(f"--resume: the tokenizer built from {data} differs from the saved one")
-    stats = dataset.normalization_stats(cfg.action_norm, cfg.state_norm)
+    stats = dataset.normalization_stats(cfg.action_norm, cfg.state_norm, emb.action_frame)
     model.set_normalization(emb.name, action=stats["action"], state=stats["state"])
     decay, no_decay = [], []
     for name, p in model.named_parameters():
@@ -438,6 +448,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--embodiment", default=None,
                    help="robot head to train (default: the config's first); with --init it is "
                         "freshly initialised, e.g. --embodiment bimanual")
+    p.add_argument("--action-frame", default=None, choices=ACTION_FRAMES,
+                   help="what the trained head predicts: absolute joint targets, or targets relative "
+                        "to the measured state (default: the config's, or with --init the "
+                        "checkpoint's head; with --init the head is fresh, so either is allowed)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return p
 
@@ -452,7 +466,8 @@ def main(argv: list[str] | None = None) -> int:
             log_every=args.log_every, threads=args.threads, num_workers=args.num_workers,
             device=args.device, cache=args.cache, augment=not args.no_augment,
             grad_clip=args.grad_clip, stop_at=args.stop_at, init=args.init,
-            embodiment=args.embodiment, progress=not args.no_progress)
+            embodiment=args.embodiment, action_frame=args.action_frame,
+            progress=not args.no_progress)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -33,7 +33,7 @@ from .tokenizer import WordTokenizer
 
 def adapt_to_embodiment(model: DiVLA, embodiment: str, action_dim: int, state_dim: int | None = None,
                         *, texts: Iterable[str] = (), camera_names: Sequence[str] | None = None,
-                        seed: int = 0) -> dict:
+                        action_frame: str | None = None, seed: int = 0) -> dict:
     """Gives ``model`` (in place) a fresh head for ``embodiment``; see the module docstring.
 
     Args:
@@ -42,6 +42,8 @@ def adapt_to_embodiment(model: DiVLA, embodiment: str, action_dim: int, state_di
         action_dim, state_dim: its action and state widths (state default: action_dim).
         texts: instructions and reasoning of the new data (new words join a word vocabulary).
         camera_names: the new robot's views, in slot order (default: keep the model's).
+        action_frame: "absolute" or "relative" for the fresh head (default: the old head's of
+            that name, else "absolute"); see EmbodimentConfig.
         seed: seed of the fresh weights.
 
     Returns:
@@ -55,8 +57,11 @@ def adapt_to_embodiment(model: DiVLA, embodiment: str, action_dim: int, state_di
         device = model.device
         io = EmbodimentIO(cfg.decoder, action_dim, state_dim).to(device)
         model.decoder.embodiments[embodiment] = io
-        spec = EmbodimentConfig(embodiment, action_dim, state_dim)
         names = [e.name for e in cfg.embodiments]
+        if action_frame is None:
+            action_frame = (cfg.embodiment(embodiment).action_frame if embodiment in names
+                            else "absolute")
+        spec = EmbodimentConfig(embodiment, action_dim, state_dim, action_frame)
         cfg.embodiments = (tuple(spec if e.name == embodiment else e for e in cfg.embodiments)
                            if embodiment in names else (*cfg.embodiments, spec))
         # Statistics of the old head (if any) describe other data: the new ones come from set_stats.

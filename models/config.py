@@ -234,6 +234,9 @@ class DecoderConfig:
         _check(self.clip_sample_range > 0, f"{self.clip_sample_range=} must be > 0")
 
 
+ACTION_FRAMES = ("absolute", "relative")
+
+
 @dataclass
 class EmbodimentConfig:
     """One robot: its action and state widths (paper §3.1: one output MLP per embodiment)."""
@@ -241,11 +244,20 @@ class EmbodimentConfig:
     name: str
     action_dim: int
     state_dim: int
+    # "relative": the head predicts each chunk step minus the measured state at the query (the
+    # pi0 / UMI convention), so holding still is 0 and precision near the current pose does not
+    # hinge on the width of the whole workspace's normalized range. Needs action_dim == state_dim.
+    action_frame: str = "absolute"
 
     def __post_init__(self):
         _check(bool(self.name), f"{self.name=} must be non-empty")
         _check(self.action_dim >= 1, f"{self.action_dim=} must be >= 1")
         _check(self.state_dim >= 1, f"{self.state_dim=} must be >= 1")
+        _check(self.action_frame in ACTION_FRAMES,
+               f"{self.action_frame=} must be one of {ACTION_FRAMES}")
+        _check(self.action_frame == "absolute" or self.action_dim == self.state_dim,
+               f"embodiment {self.name!r}: action_frame='relative' needs action_dim == state_dim, "
+               f"got {self.action_dim} and {self.state_dim}")
 
 
 def _default_embodiments() -> tuple[EmbodimentConfig, ...]:

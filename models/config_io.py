@@ -12,7 +12,11 @@ import types
 import typing
 from typing import Any
 
-from .config import ConfigError, DiVLAConfig
+from .config import ConfigError, DiVLAConfig, EmbodimentConfig
+
+# Keys added after checkpoints were shipped, with the value those checkpoints were trained with:
+# a missing one means "the old behaviour", not whatever the dataclass default is today.
+_ADDED_LATER = {(EmbodimentConfig, "action_frame"): "absolute"}
 
 
 def config_to_dict(cfg: Any) -> dict[str, Any]:
@@ -53,6 +57,9 @@ def _from_dict(cls: type, data: dict[str, Any], path: str) -> Any:
     kwargs = {}
     for name, f in fields.items():
         key = f"{path}.{name}" if path else name
+        if name not in data and (cls, name) in _ADDED_LATER:
+            kwargs[name] = _ADDED_LATER[(cls, name)]
+            continue
         if name not in data:
             if f.default is not dataclasses.MISSING:
                 default = repr(f.default)

@@ -176,6 +176,19 @@ class DiVLA(nn.Module):
         self.config.embodiments = (*self.config.embodiments, spec)
         self.normalizer.add_embodiment(name, {"action": action_dim, "state": state_dim})
 
+    def to_action_frame(self, actions: torch.Tensor, state: torch.Tensor, embodiment: str) -> torch.Tensor:
+        """Raw (B, H, D) robot actions -> the frame the robot's head models (its action_frame)."""
+        if self.config.embodiment(embodiment).action_frame == "relative":
+            return actions.float() - state.float()[:, None, :]
+        return actions
+
+    def actions_from_normalized(self, x: torch.Tensor, state: torch.Tensor, embodiment: str) -> torch.Tensor:
+        """Decoder output (B, H, D), normalized, -> raw robot actions, given the raw (B, S) state."""
+        a = self.normalizer.unnormalize(x, embodiment, "action")
+        if self.config.embodiment(embodiment).action_frame == "relative":
+            a = a + state.float().to(a.device)[:, None, :]
+        return a
+
     # ------------------------------------------------------------------ conditioning
     def _pool(self, tokens: torch.Tensor) -> torch.Tensor:
         """(B, T, d) condition tokens -> projected and pooled (B, cond_dim) float32."""
@@ -216,7 +229,8 @@ class DiVLA(nn.Module):
         images, ids, mask = batch["images"], batch["input_ids"], batch["attention_mask"]
         self._check_images(images)
         state = self.normalizer.normalize(batch["state"], emb, "state")
-        actions = self.normalizer.normalize(batch["actions"], emb, "action")
+        actions = self.normalizer.normalize(
+            self.to_action_frame(batch["actions"], batch["state"], emb), emb, "action")
         if actions.shape[1] != cfg.decoder.horizon:
             raise ValueError(
                 f"actions must have horizon {cfg.decoder.horizon}, got {actions.shape}"
@@ -321,7 +335,7 @@ class DiVLA(nn.Module):
             cond = self._dp_condition(images, ids, mask.bool())
         x = self.decoder.sample(cond, state_n, reasoning_emb, emb, generator, num_inference_steps)
         return {
-            "actions": self.normalizer.unnormalize(x, emb, "action"),
+            "actions": self.actions_from_normalized(x, state, emb),
             "actions_normalized": x,
             "reasoning_ids": reasoning_ids,
             "reasoning": [self.tokenizer.decode(r) for r in reasoning_ids],

@@ -201,7 +201,7 @@ class DiVLAPolicy:
             )
             lim = self.config.decoder.clip_sample_range
             x = torch.where(bad, torch.zeros_like(x), x).clamp(-lim, lim)
-            actions = self.model.normalizer.unnormalize(x, self.embodiment, "action")
+            actions = self.model.actions_from_normalized(x[None], state, self.embodiment)[0]
         else:
             actions = out["actions"][0]
         result = {

@@ -137,6 +137,16 @@ def test_normalization_stats_cover_the_samples(dataset):
     assert stats["action"]["max"][7] == pytest.approx(0.08) and stats["action"]["min"][7] == 0.0
 
 
+def test_relative_stats_cover_every_chunk_step_minus_its_state(dataset):
+    stats = dataset.normalization_stats("min_max", "min_max", action_frame="relative")
+    deltas = torch.cat([dataset[i]["actions"] - dataset[i]["state"] for i in range(len(dataset))]).numpy()
+    np.testing.assert_allclose(stats["action"]["min"], deltas.min(0), atol=1e-7)
+    np.testing.assert_allclose(stats["action"]["max"], deltas.max(0), atol=1e-7)
+    np.testing.assert_array_equal(stats["state"]["min"], dataset.normalization_stats()["state"]["min"])
+    with pytest.raises(ValueError, match="unknown action_frame"):
+        dataset.normalization_stats(action_frame="delta")
+
+
 def test_stream_sampler_resumes_the_same_stream():
     def flat(sampler, n_batches):
         return [x for batch in islice(iter(sampler), n_batches) for x in batch]

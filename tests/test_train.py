@@ -174,6 +174,26 @@ def test_init_adapts_a_trained_checkpoint_to_a_new_head(expert_dir, tmp_path):
     assert read_metadata(out)["step"] == 3
 
 
+@pytest.mark.slow
+def test_action_frame_flag_sets_the_trained_head(expert_dir, tmp_path):
+    rel = tmp_path / "rel"
+    _train(expert_dir, rel, steps=2, action_frame="relative")
+    model = load_checkpoint(rel)
+    assert model.config.embodiment("franka").action_frame == "relative"
+    assert model.config.embodiment("bimanual").action_frame == "absolute"
+    # Relative statistics: a chunk's targets minus its state straddle 0, unlike joint 4's absolute
+    # targets (-2.8 to -1.4 rad on the Panda).
+    lo, hi = (float(model.normalizer.stats["franka"]["action"][k][3]) for k in ("min", "max"))
+    assert lo <= 0.0 <= hi
+    # --init with a new frame: the head is fresh, so it may change; other heads keep theirs.
+    out = tmp_path / "init_rel"
+    _train(expert_dir, out, steps=2, init=tmp_path / "rel", embodiment="franka",
+           action_frame="absolute", config="unused")
+    assert load_checkpoint(out).config.embodiment("franka").action_frame == "absolute"
+    with pytest.raises(train.UsageError, match="--action-frame must be one of"):
+        _train(expert_dir, tmp_path / "bad", action_frame="delta")
+
+
 def test_init_refuses_model_flags_and_missing_checkpoints(tmp_path):
     with pytest.raises(train.UsageError, match="drop --no-reasoning-injection"):
         train.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, baseline="dp")

@@ -1,0 +1,64 @@
+"""Relative action frame: the head models targets minus the measured state (EmbodimentConfig)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from divla_drake.models.config import ConfigError, EmbodimentConfig
+from divla_drake.models.config_io import config_from_dict, config_to_dict
+from divla_drake.models.policy import DiVLAPolicy
+from divla_drake.models.testing import fake_batch, fake_obs, make_untrained_model, micro_config
+
+
+def _relative_model(seed=0):
+    cfg = micro_config()
+    cfg.embodiments = tuple(dataclasses.replace(e, action_frame="relative") for e in cfg.embodiments)
+    return make_untrained_model(cfg, seed=seed)
+
+
+def test_relative_needs_matching_widths_and_known_frames():
+    assert EmbodimentConfig("franka", 8, 8, "relative").action_frame == "relative"
+    with pytest.raises(ConfigError, match="needs action_dim == state_dim"):
+        EmbodimentConfig("arm", 7, 14, "relative")
+    with pytest.raises(ConfigError, match="action_frame='delta'"):
+        EmbodimentConfig("arm", 7, 7, "delta")
+
+
+def test_checkpoints_without_the_key_load_as_absolute():
+    data = config_to_dict(_relative_model().config)
+    assert config_from_dict(data).embodiments[0].action_frame == "relative"
+    for e in data["embodiments"]:
+        del e["action_frame"]  # a checkpoint written before the key existed
+    assert {e.action_frame for e in config_from_dict(data).embodiments} == {"absolute"}
+
+
+def test_frame_round_trip_and_loss_target():
+    model = _relative_model()
+    batch = fake_batch(model, 3, seed=1)
+    rel = model.to_action_frame(batch["actions"], batch["state"], "franka")
+    torch.testing.assert_close(rel, batch["actions"] - batch["state"][:, None])
+    x = model.normalizer.normalize(rel, "franka", "action")
+    torch.testing.assert_close(model.actions_from_normalized(x, batch["state"], "franka"),
+                               batch["actions"], atol=1e-5, rtol=0)
+    # The absolute model leaves actions alone.
+    absolute = make_untrained_model(micro_config(), seed=0)
+    assert absolute.to_action_frame(batch["actions"], batch["state"], "franka") is batch["actions"]
+    assert torch.isfinite(model.compute_loss(batch)["loss"])
+
+
+def test_policy_actions_follow_the_state_in_the_relative_frame():
+    """Same weights, same noise: moving the measured state shifts a relative model's targets by
+    exactly that much once the decoder ignores the state (its state lift zeroed)."""
+    model = _relative_model()
+    with torch.no_grad():
+        for p in model.decoder.embodiments["franka"].state_encoder.parameters():
+            p.zero_()
+    policy = DiVLAPolicy(model, seed=0)
+    obs = fake_obs(model.config, seed=2)
+    a = policy.infer(obs)["actions"]
+    policy.reset(0)
+    shift = np.linspace(-0.1, 0.1, 8).astype(np.float32)
+    b = policy.infer({**obs, "state": np.asarray(obs["state"], np.float32) + shift})["actions"]
+    np.testing.assert_allclose(b - a, np.broadcast_to(shift, a.shape), atol=1e-5)
