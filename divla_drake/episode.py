@@ -6,6 +6,8 @@ import time
 from functools import lru_cache
 from pathlib import Path
 
+import numpy as np
+
 from divla_drake.scenario import StationScenario
 
 
@@ -26,8 +28,12 @@ def resolve_policy(spec: str):
 
     'expert' stays a string (the diagram builds the expert); 'ws://HOST:PORT[?timeout_s=N]'
     becomes a `RemotePolicy` client of `python -m divla_drake.serve` (it connects on first
-    use); a path loads a DiVLA checkpoint.
+    use); a path loads a DiVLA checkpoint. Anything else (an object with ``infer(obs)``, built in
+    a notebook or a test) is passed on as it is.
     """
+    if not isinstance(spec, (str, Path)):
+        return spec
+    spec = str(spec)
     if spec == "expert":
         return "expert"
     if spec.startswith(("ws://", "wss://")):
@@ -49,6 +55,28 @@ def episode_objects(placed, goals, outcomes) -> list[dict]:
     placed = getattr(placed, "objects", placed)
     return [{"name": p.spec.name, "body": p.body_name, "category": p.spec.category, "split": p.spec.split,
              "goal": g, "outcome": o} for p, g, o in zip(placed, goals, outcomes)]
+
+
+class _ClosestApproach:
+    """Per object, the smallest distance from any gripper's TCP to its origin, at the policy rate.
+
+    It tells a policy that misses by 20 cm from one that misses by 2 cm, when both score 0.
+    """
+
+    def __init__(self, station, context):
+        self._plant = station.plant
+        self._ctx = station.plant.GetMyContextFromRoot(context)
+        self._tcps = station.rig.tcp_frames(station.plant)
+        self._bodies = list(station.object_bodies)
+        self.closest = np.full(len(self._bodies), np.inf)
+
+    def update(self) -> None:
+        if not self._bodies:
+            return
+        tcp = np.array([f.CalcPoseInWorld(self._ctx).translation() for f in self._tcps])
+        obj = np.array([self._plant.EvalBodyPoseInWorld(self._ctx, b).translation() for b in self._bodies])
+        d = np.linalg.norm(obj[:, None] - tcp[None], axis=-1).min(1)
+        self.closest = np.minimum(self.closest, d)
 
 
 def _swap_result(swap, trace, outcomes, station, context):
@@ -119,10 +147,12 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
     error = None
     dt = 1.0 / scenario.policy_rate_hz
     t = 0.0
+    approach = _ClosestApproach(station, context)
     try:
         while not station.monitor.is_done(monitor_ctx):
             t = min(t + dt, station.monitor.time_limit)
             simulator.AdvanceTo(t)
+            approach.update()
             if swap is not None:
                 swap.step(context)
             text = reasoning_port.Eval(context)
@@ -133,6 +163,8 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
     outcomes = station.monitor.outcomes(monitor_ctx)
     state = station.policy.adapter_state(station.policy.GetMyContextFromRoot(context))
     objects = episode_objects(station.placed_objects, station.monitor.goals, outcomes)
+    for obj, d in zip(objects, approach.closest):
+        obj["closest_tcp_m"] = round(float(d), 4) if np.isfinite(d) else None
     arrivals = station.monitor.arrival_times(monitor_ctx)
     sim_time = context.get_time()
     if station.recorder is not None:

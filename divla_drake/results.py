@@ -8,6 +8,8 @@ from collections import OrderedDict
 from pathlib import Path
 from typing import Iterable
 
+import numpy as np
+
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
     """95% Wilson score interval of a binomial proportion (good at small n and near 0 or 1)."""
@@ -30,7 +32,8 @@ def summarize(episodes: Iterable[dict], settings_order: Iterable[str]) -> dict:
     for ep in episodes:
         row = rows.get(ep["setting"]) or {"setting": ep["setting"], "episodes": 0, "objects": 0,
                                           "sorted": 0, "wall_time_s": 0.0, "sim_time_s": 0.0,
-                                          "failed_episodes": 0, "succeeded_episodes": 0, "outcomes": {}}
+                                          "failed_episodes": 0, "succeeded_episodes": 0, "outcomes": {},
+                                          "_closest": []}
         row["episodes"] += 1
         success = ep.get("success")
         if success is None:  # records written before episodes had a success flag
@@ -43,6 +46,9 @@ def summarize(episodes: Iterable[dict], settings_order: Iterable[str]) -> dict:
         row["failed_episodes"] += int(ep.get("error") is not None)
         for obj in ep["objects"]:
             row["outcomes"][obj["outcome"]] = row["outcomes"].get(obj["outcome"], 0) + 1
+            if (obj.get("closest_tcp_m") is not None and obj["outcome"] != "absent"
+                    and obj.get("goal", obj["category"]) is not None):
+                row["_closest"].append(obj["closest_tcp_m"])
         rows[ep["setting"]] = row
     out = []
     for row in rows.values():
@@ -54,6 +60,11 @@ def summarize(episodes: Iterable[dict], settings_order: Iterable[str]) -> dict:
         row["episode_success_rate"] = row["succeeded_episodes"] / row["episodes"]
         row["episode_wilson95"] = list(wilson_interval(row["succeeded_episodes"], row["episodes"]))
         row["rtf"] = row["sim_time_s"] / row["wall_time_s"] if row["wall_time_s"] > 0 else None
+        # How near a gripper came to each goal object (episode.py), for policies that score 0:
+        # the median, and the share that a TCP came within 3 cm of (where a grasp can start).
+        closest = sorted(row.pop("_closest"))
+        row["closest_tcp_m_median"] = (float(np.median(closest)) if closest else None)
+        row["reached_3cm"] = sum(d <= 0.03 for d in closest) if closest else None
         out.append(row)
     return {"rows": out}
 
@@ -74,18 +85,23 @@ def per_object_report(episodes: Iterable[dict]) -> list[dict]:
 
 
 def format_table(summary: dict, *, title: str) -> str:
-    """Per setting: objects placed and their rate, then episodes succeeded and theirs."""
+    """Per setting: objects placed and their rate, episodes succeeded and theirs, wall time and
+    the median closest approach of a gripper's TCP to a goal object ("reach cm")."""
     width = max([16] + [len(r["setting"]) for r in summary["rows"]])
     header = (f"{'setting':<{width}} {'episodes':>8} {'objects':>8} {'placed':>7} {'success':>8} "
-              f"{'95% Wilson':>15} {'ep. ok':>7} {'ep. rate':>8} {'95% Wilson':>15} {'wall s':>8}")
+              f"{'95% Wilson':>15} {'ep. ok':>7} {'ep. rate':>8} {'95% Wilson':>15} {'wall s':>8} "
+              f"{'reach cm':>8}")
     lines = [title, header, "-" * len(header)]
     for r in summary["rows"]:
         lo, hi = r["wilson95"]
         elo, ehi = r["episode_wilson95"]
+        d = r.get("closest_tcp_m_median")
+        reach = "-" if d is None else f"{100 * d:.1f}"
         lines.append(f"{r['setting']:<{width}} {r['episodes']:>8} {r['objects']:>8} {r['sorted']:>7} "
                      f"{100 * r['success_rate']:>7.1f}% {f'[{100 * lo:.1f}, {100 * hi:.1f}]':>15} "
                      f"{r['succeeded_episodes']:>7} {100 * r['episode_success_rate']:>7.1f}% "
-                     f"{f'[{100 * elo:.1f}, {100 * ehi:.1f}]':>15} {r['wall_time_s']:>8.1f}")
+                     f"{f'[{100 * elo:.1f}, {100 * ehi:.1f}]':>15} {r['wall_time_s']:>8.1f} "
+                     f"{reach:>8}")
     return "\n".join(lines)
 
 

@@ -54,7 +54,9 @@ ACTION_FRAMES = ("absolute", "relative")  # models.config.ACTION_FRAMES, without
 # Options a resumed run must share with the run it continues (anything else may change).
 # The cache format is not among them: both formats give the same pixels.
 _FIXED = ("config", "batch_size", "steps", "lr", "weight_decay", "warmup_steps", "seed",
-          "grad_clip", "ema_power", "augment", "init", "embodiment")
+          "grad_clip", "ema_power", "augment", "init", "embodiment", "diffusion_repeats", "keep_head")
+# Values of _FIXED options that runs saved before the option existed were trained with.
+_OLD_DEFAULTS = {"init": None, "diffusion_repeats": 1, "keep_head": False}
 
 
 
@@ -201,7 +203,8 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         num_workers: int = 0, device: str | None = None, cache: str = "frames", augment: bool = True,
         grad_clip: float = 1.0, ema_power: float = 0.75, stop_at: int | None = None,
         init: str | Path | None = None, embodiment: str | None = None,
-        action_frame: str | None = None, progress: bool = True, quiet: bool = False) -> dict:
+        action_frame: str | None = None, diffusion_repeats: int = 1, keep_head: bool = False,
+        progress: bool = True, quiet: bool = False) -> dict:
     """Trains a model on ``data`` and writes the checkpoint directory ``out`` (module docstring).
 
     Returns:
@@ -213,6 +216,13 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
                          f"(got {steps=}, {batch_size=}, {ckpt_every=}, {log_every=}, {threads=})")
     if not lr > 0:
         raise UsageError(f"--lr must be > 0, got {lr}")
+    if diffusion_repeats < 1:
+        raise UsageError(f"--diffusion-repeats must be >= 1, got {diffusion_repeats}")
+    if keep_head and init is None:
+        raise UsageError("--keep-head keeps the head of an --init checkpoint; pass --init CKPT")
+    if keep_head and action_frame is not None:
+        raise UsageError("--keep-head trains the checkpoint's head as it is, in its action frame; "
+                         "drop --action-frame (or drop --keep-head for a fresh head)")
     if stop_at is not None and not 0 < stop_at <= steps:
         raise UsageError(f"--stop-at must be in [1, --steps={steps}], got {stop_at}")
     if cache not in CACHE_FORMATS:
@@ -225,7 +235,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         config, no_injection=no_injection, baseline=baseline)
     names = [e.name for e in cfg.embodiments]
     emb_name = embodiment or names[0]
-    if init_model is None and emb_name not in names:
+    if init_model is None and emb_name not in names or keep_head and emb_name not in names:
         raise UsageError(f"--embodiment {emb_name!r} is not in config {cfg.name!r} "
                          f"({', '.join(names)}); pass --init CKPT to add it to a trained model")
     if action_frame is not None and action_frame not in ACTION_FRAMES:
@@ -267,7 +277,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
     except DatasetError as e:
         raise UsageError(f"--data: {e}") from None
     sample = dataset[(0, 0)]  # a seeded key: the global RNG stays untouched
-    if init_model is not None:
+    if init_model is not None and not keep_head:
         from divla_drake.models.adaptation import adapt_to_embodiment
 
         try:
@@ -277,6 +287,9 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         except ValueError as e:
             raise UsageError(f"--init {init}: {e}") from None
         cfg = init_model.config
+    elif keep_head and tuple(cameras) != cfg.camera_names:
+        raise UsageError(f"--keep-head: the data's cameras {list(cameras)} are not the checkpoint's "
+                         f"{list(cfg.camera_names)}; drop --keep-head to adapt to new views")
     emb = cfg.embodiment(emb_name)
     if sample["state"].shape[0] != emb.state_dim or sample["actions"].shape[1] != emb.action_dim:
         raise UsageError(f"data has state {sample['state'].shape[0]}-D and actions "
@@ -286,11 +299,12 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
     options = {"config": config_to_dict(cfg), "batch_size": batch_size, "steps": steps, "lr": lr,
                "weight_decay": weight_decay, "warmup_steps": warmup, "seed": seed,
                "grad_clip": grad_clip, "ema_power": ema_power, "augment": augment, "cache": cache,
-               "init": None if init is None else str(Path(init).resolve()), "embodiment": emb.name}
+               "init": None if init is None else str(Path(init).resolve()), "embodiment": emb.name,
+               "diffusion_repeats": diffusion_repeats, "keep_head": keep_head}
     saved = torch.load(out / STATE_FILE, weights_only=False) if resume else None
     if saved is not None:
         # Runs from before --init existed trained the config's first embodiment from scratch.
-        old = {"init": None, "embodiment": cfg.embodiments[0].name, **saved["options"]}
+        old = {**_OLD_DEFAULTS, "embodiment": cfg.embodiments[0].name, **saved["options"]}
         changed = [k for k in _FIXED if old[k] != options[k]]
         if changed:
             was = ", ".join(f"{k}={old[k]!r}" for k in changed if k != "config")
@@ -307,8 +321,9 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
              else build_model(cfg, vocab_texts=dataset.texts())).to(device).train()
     if saved is not None and saved["tokenizer_words"] != getattr(model.tokenizer, "itos", None):
         raise UsageError(f"--resume: the tokenizer built from {data} differs from the saved one")
-    stats = dataset.normalization_stats(cfg.action_norm, cfg.state_norm, emb.action_frame)
-    model.set_normalization(emb.name, action=stats["action"], state=stats["state"])
+    if not keep_head:  # a kept head goes on in the statistics it was trained with
+        stats = dataset.normalization_stats(cfg.action_norm, cfg.state_norm, emb.action_frame)
+        model.set_normalization(emb.name, action=stats["action"], state=stats["state"])
     decay, no_decay = [], []
     for name, p in model.named_parameters():
         if p.requires_grad:
@@ -361,7 +376,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
             if step >= end or stop.requested:
                 break
             batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
-            losses = model.compute_loss(batch, generator=noise_gen)
+            losses = model.compute_loss(batch, generator=noise_gen, diffusion_repeats=diffusion_repeats)
             lr_now = optimizer.param_groups[0]["lr"]
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
@@ -452,6 +467,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what the trained head predicts: absolute joint targets, or targets relative "
                         "to the measured state (default: the config's, or with --init the "
                         "checkpoint's head; with --init the head is fresh, so either is allowed)")
+    p.add_argument("--diffusion-repeats", type=int, default=1, metavar="M",
+                   help="noise draws per sample for L_diff (the VLM pass is shared; MAR's diffusion "
+                        "batch multiplier): less gradient noise for the price of M U-Net passes")
+    p.add_argument("--keep-head", action="store_true",
+                   help="with --init: keep the checkpoint's head and normalization for --embodiment "
+                        "(a new schedule on top of a finished run) instead of a fresh head")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return p
 
@@ -467,6 +488,7 @@ def main(argv: list[str] | None = None) -> int:
             device=args.device, cache=args.cache, augment=not args.no_augment,
             grad_clip=args.grad_clip, stop_at=args.stop_at, init=args.init,
             embodiment=args.embodiment, action_frame=args.action_frame,
+            diffusion_repeats=args.diffusion_repeats, keep_head=args.keep_head,
             progress=not args.no_progress)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -186,6 +186,7 @@ class ActionDecoder(nn.Module):
         reasoning: torch.Tensor | None,
         embodiment: str,
         generator: torch.Generator | None = None,
+        repeats: int = 1,
     ) -> torch.Tensor:
         """Masked denoising loss L_diff.
 
@@ -195,10 +196,16 @@ class ActionDecoder(nn.Module):
                 contribute nothing. None means no padding.
             cond, state, reasoning, embodiment: as in :meth:`predict`.
             generator: RNG for the noise and timesteps.
+            repeats: noise draws (and timesteps) per sample, as MAR's diffusion batch multiplier:
+                the same expectation with less variance, for the price of the U-Net alone (the
+                condition, i.e. the VLM pass, is computed once).
 
         Returns:
             Scalar MSE averaged over unpadded (step, dim) entries (0 if all are padded).
         """
+        if repeats > 1:
+            rep = lambda x: None if x is None else x.repeat_interleave(repeats, 0)  # noqa: E731
+            actions, is_pad, cond, state, reasoning = map(rep, (actions, is_pad, cond, state, reasoning))
         b = actions.shape[0]
         noise = torch.randn(actions.shape, generator=generator, device=actions.device)
         t = torch.randint(

@@ -212,13 +212,15 @@ class DiVLA(nn.Module):
 
     # ------------------------------------------------------------------ training
     def compute_loss(
-        self, batch: dict[str, Any], generator: torch.Generator | None = None
+        self, batch: dict[str, Any], generator: torch.Generator | None = None,
+        diffusion_repeats: int = 1,
     ) -> dict[str, torch.Tensor]:
         """Training loss ``L = L_diff + alpha * L_ntp`` (paper §3.2).
 
         Args:
             batch: see the module docstring for keys and shapes.
             generator: RNG for diffusion noise and timesteps (None: global RNG).
+            diffusion_repeats: noise draws per sample for L_diff (ActionDecoder.loss).
 
         Returns:
             dict of scalars: ``loss`` (to backprop), ``diffusion_loss``, ``ntp_loss`` (0 without an
@@ -262,7 +264,8 @@ class DiVLA(nn.Module):
             prompt = mask.bool() if labels is None else mask.bool() & (labels == IGNORE_INDEX)
             cond = self._dp_condition(images, ids, prompt)
         diff = self.decoder.loss(
-            actions, batch.get("action_is_pad"), cond, state, reasoning, emb, generator
+            actions, batch.get("action_is_pad"), cond, state, reasoning, emb, generator,
+            diffusion_repeats,
         )
         return {"loss": diff + cfg.ntp_weight * ntp, "diffusion_loss": diff, "ntp_loss": ntp}
 

@@ -22,6 +22,29 @@ def test_expert_episode_sorts_its_object():
     assert texts[0] == f"grabbing the {name}"
     assert texts[1].startswith(f"placing the {name} in the")
     assert record["sim_time_s"] < SortingScenario().time_limit(1)  # ended by the monitor, not the clock
+    # The expert grasped every object: its TCP came within a few cm of each one's origin.
+    assert all(0.0 <= o["closest_tcp_m"] < 0.03 for o in record["objects"])
+
+
+@pytest.mark.slow
+def test_closest_approach_of_a_robot_that_never_moves():
+    """A policy that holds the home pose never gets near an object: closest_tcp_m is the distance
+    from the home TCP (about 0.5 m up) to the object, and the summary reports it."""
+    from divla_drake.robots.rig import PandaRig
+
+    class Hold:
+        def infer(self, obs):
+            return {"actions": np.tile(PandaRig().home_action(), (16, 1)), "reasoning": ""}
+
+    scenario = SortingScenario(setting="seen").replace(time_limit_base=1.0, time_limit_per_object=0.5)
+    record = run_episode(scenario, seed=1, policy=Hold())
+    assert record["n_correct"] == 0
+    assert all(o["closest_tcp_m"] > 0.3 for o in record["objects"])
+    from divla_drake.results import format_table, summarize
+
+    row = summarize([record], ["seen"])["rows"][0]
+    assert row["closest_tcp_m_median"] > 0.3 and row["reached_3cm"] == 0
+    assert f"{100 * row['closest_tcp_m_median']:.1f}" in format_table({"rows": [row]}, title="t")
 
 
 @pytest.mark.slow

@@ -194,6 +194,34 @@ def test_action_frame_flag_sets_the_trained_head(expert_dir, tmp_path):
         _train(expert_dir, tmp_path / "bad", action_frame="delta")
 
 
+@pytest.mark.slow
+def test_keep_head_continues_a_finished_run_with_its_head_and_statistics(expert_dir, tmp_path):
+    first = tmp_path / "first"
+    _train(expert_dir, first, steps=2, action_frame="relative")
+    before = load_file(str(first / "model.safetensors"))
+    out = tmp_path / "more"
+    _train(expert_dir, out, steps=2, init=first, embodiment="franka", keep_head=True,
+           diffusion_repeats=2, config="unused")
+    model, old = load_checkpoint(out), load_checkpoint(first)
+    assert model.config.embodiment("franka").action_frame == "relative"
+    for key in ("min", "max"):
+        assert torch.equal(model.normalizer.stats["franka"]["action"][key],
+                           old.normalizer.stats["franka"]["action"][key])
+    after = load_file(str(out / "model.safetensors"))
+    head = [k for k in before if ".franka.action_out." in k]
+    # Trained on from the checkpoint's head (a fresh head would be far from it).
+    assert head and all(not torch.equal(after[k], before[k]) for k in head)
+    assert all((after[k] - before[k]).abs().max() < 0.05 for k in head)
+    with pytest.raises(train.UsageError, match="diffusion_repeats"):
+        _train(expert_dir, out, steps=2, resume=True, init=first, embodiment="franka", keep_head=True)
+    with pytest.raises(train.UsageError, match="pass --init"):
+        _train(expert_dir, tmp_path / "x", keep_head=True)
+    with pytest.raises(train.UsageError, match="drop --action-frame"):
+        _train(expert_dir, tmp_path / "x", init=first, keep_head=True, action_frame="absolute")
+    with pytest.raises(train.UsageError, match="--diffusion-repeats must be >= 1"):
+        _train(expert_dir, tmp_path / "x", diffusion_repeats=0)
+
+
 def test_init_refuses_model_flags_and_missing_checkpoints(tmp_path):
     with pytest.raises(train.UsageError, match="drop --no-reasoning-injection"):
         train.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, baseline="dp")

@@ -53,6 +53,10 @@ class PandaRig:
         self.instances = (self._panda.add_panda(plant),)
         return self.instances
 
+    def tcp_frames(self, plant) -> list:
+        """The gripper's tool-centre frame (between the fingertips), one per arm."""
+        return [plant.GetFrameByName(self._panda.TCP_FRAME, i) for i in self.instances]
+
     def action_limits(self) -> tuple[np.ndarray, np.ndarray]:
         lim = self._panda.PANDA_LIMITS
         return (np.append(lim.q_lower, 0.0), np.append(lim.q_upper, lim.gripper_max_width))
@@ -151,6 +155,10 @@ class AlohaRig:
             self.X_WB = (RigidTransform([-x, 0.5, 0.0]), RigidTransform(RollPitchYaw(0.0, 0.0, np.pi), [x, 0.5, 0.0]))
         self.instances = a.add_aloha(plant, X_W_left=self.X_WB[0], X_W_right=self.X_WB[1])
         return self.instances
+
+    def tcp_frames(self, plant) -> list:
+        """Each arm's tool-centre frame (between the fingertips), left then right."""
+        return [plant.GetFrameByName(self._aloha.TCP_FRAME, i) for i in self.instances]
 
     def _arm_limits(self) -> tuple[np.ndarray, np.ndarray]:
         lim = self._aloha.ALOHA_LIMITS

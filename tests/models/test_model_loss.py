@@ -77,3 +77,27 @@ def test_no_injection_baseline_trains_through_same_code():
     assert out["ntp_loss"].item() > 0
     out["loss"].backward()
     assert dataclasses.asdict(model.config)["reasoning_injection"] is False
+
+
+def test_diffusion_repeats_draw_more_noise_for_the_same_condition(micro_model):
+    """repeats=M is the plain loss over every sample repeated M times (same generator), so it
+    averages M noise draws per VLM pass; ntp is untouched."""
+    batch = fake_batch(micro_model, 2)
+    micro_model.eval()  # no dropout: the two computations must see the same network
+    plain = _loss(micro_model, batch)
+    out = micro_model.compute_loss(batch, generator=torch.Generator().manual_seed(0),
+                                   diffusion_repeats=3)
+    assert torch.equal(out["ntp_loss"], plain["ntp_loss"])
+    assert not torch.equal(out["diffusion_loss"], plain["diffusion_loss"])
+    with torch.no_grad():
+        b = 2
+        bb = micro_model.backbone(batch["images"], batch["input_ids"], batch["attention_mask"],
+                                  micro_model.action_tokens.expand(b, -1, -1))
+        cond = micro_model._pool(bb.action_hidden)
+        reasoning = bb.text_hidden[:, -1].float()
+        state = micro_model.normalizer.normalize(batch["state"], "franka", "state")
+        actions = micro_model.normalizer.normalize(batch["actions"], "franka", "action")
+        rep = lambda x: x.repeat_interleave(3, 0)  # noqa: E731
+        ref = micro_model.decoder.loss(rep(actions), rep(batch["action_is_pad"]), rep(cond), rep(state),
+                                       rep(reasoning), "franka", torch.Generator().manual_seed(0))
+    torch.testing.assert_close(out["diffusion_loss"], ref)
