@@ -241,6 +241,12 @@ def augment_views(views: torch.Tensor, generator: torch.Generator | None = None,
     return z.clamp_(0, 255).round_().to(torch.uint8)
 
 
+def _chunk_ticks(k, n: int, horizon: int) -> np.ndarray:
+    """Ticks of the action chunk starting at tick(s) k: k, ..., k + H - 1, past-the-end ones
+    repeating the episode's last tick (the pad convention); (..., H) for k of shape (...)."""
+    return np.minimum(np.asarray(k)[..., None] + np.arange(horizon), n - 1)
+
+
 class EpisodeDataset(Dataset):
     """Map-style dataset of the ``ok`` episodes in ``{data_dir}/index.jsonl`` (module docstring).
 
@@ -334,7 +340,7 @@ class EpisodeDataset(Dataset):
         return {
             "images": images,
             "state": torch.from_numpy(ep["state"][k].copy()),
-            "actions": torch.from_numpy(ep["actions"][np.minimum(steps, n - 1)]),
+            "actions": torch.from_numpy(ep["actions"][_chunk_ticks(k, n, self.horizon)]),
             "action_is_pad": torch.from_numpy(steps >= n),
             "instruction": ep["instruction"],
             "reasoning": str(ep["reasoning"][k]),
@@ -355,7 +361,7 @@ class EpisodeDataset(Dataset):
             deltas = []
             for ep in self.episodes:
                 k = np.arange(ep["start"], len(ep["t"]))
-                steps = np.minimum(k[:, None] + np.arange(self.horizon), len(ep["t"]) - 1)
+                steps = _chunk_ticks(k, len(ep["t"]), self.horizon)
                 deltas.append((ep["actions"][steps] - ep["state"][k][:, None]).reshape(-1, ep["actions"].shape[1]))
             actions = np.concatenate(deltas)
         elif action_frame == "absolute":

@@ -235,7 +235,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         config, no_injection=no_injection, baseline=baseline)
     names = [e.name for e in cfg.embodiments]
     emb_name = embodiment or names[0]
-    if init_model is None and emb_name not in names or keep_head and emb_name not in names:
+    if emb_name not in names and (init_model is None or keep_head):
         raise UsageError(f"--embodiment {emb_name!r} is not in config {cfg.name!r} "
                          f"({', '.join(names)}); pass --init CKPT to add it to a trained model")
     if action_frame is not None and action_frame not in ACTION_FRAMES:
