@@ -50,7 +50,9 @@ LOG_FILE = "train_log.csv"
 PLOT_FILE = "loss.png"
 LOG_FIELDS = ("step", "loss", "diffusion_loss", "ntp_loss", "lr", "wall_time")
 BASELINES = ("divla", "dp")
-ACTION_FRAMES = ("absolute", "relative")  # models.config.ACTION_FRAMES, without importing torch
+# models.config.ACTION_FRAMES and PREDICTION_TYPES, without importing torch.
+ACTION_FRAMES = ("absolute", "relative")
+PREDICTION_TYPES = ("epsilon", "sample")
 # Options a resumed run must share with the run it continues (anything else may change).
 # The cache format is not among them: both formats give the same pixels.
 _FIXED = ("config", "batch_size", "steps", "lr", "weight_decay", "warmup_steps", "seed",
@@ -204,7 +206,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         grad_clip: float = 1.0, ema_power: float = 0.75, stop_at: int | None = None,
         init: str | Path | None = None, embodiment: str | None = None,
         action_frame: str | None = None, diffusion_repeats: int = 1, keep_head: bool = False,
-        progress: bool = True, quiet: bool = False) -> dict:
+        prediction_type: str | None = None, progress: bool = True, quiet: bool = False) -> dict:
     """Trains a model on ``data`` and writes the checkpoint directory ``out`` (module docstring).
 
     Returns:
@@ -227,12 +229,20 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         raise UsageError(f"--stop-at must be in [1, --steps={steps}], got {stop_at}")
     if cache not in CACHE_FORMATS:
         raise UsageError(f"--cache must be one of {', '.join(CACHE_FORMATS)}, got {cache!r}")
+    if prediction_type is not None and prediction_type not in PREDICTION_TYPES:
+        raise UsageError(f"--prediction-type must be one of {', '.join(PREDICTION_TYPES)}, "
+                         f"got {prediction_type!r}")
+    if prediction_type is not None and init is not None:
+        raise UsageError("--prediction-type sets what the shared U-Net of a new model predicts; an "
+                         "--init checkpoint keeps its own (drop one of them)")
     if init is not None and (no_injection or baseline != "divla"):
         raise UsageError("--init takes the model from the checkpoint; drop --no-reasoning-injection "
                          "and --baseline")
     init_model = _load_init(init) if init is not None else None
     cfg = init_model.config if init_model is not None else resolve_config(
         config, no_injection=no_injection, baseline=baseline)
+    if prediction_type is not None:
+        cfg.decoder = dataclasses.replace(cfg.decoder, prediction_type=prediction_type)
     names = [e.name for e in cfg.embodiments]
     emb_name = embodiment or names[0]
     if emb_name not in names and (init_model is None or keep_head):
@@ -473,6 +483,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-head", action="store_true",
                    help="with --init: keep the checkpoint's head and normalization for --embodiment "
                         "(a new schedule on top of a finished run) instead of a fresh head")
+    p.add_argument("--prediction-type", default=None, choices=PREDICTION_TYPES,
+                   help="what the U-Net regresses (default: the config's 'epsilon', as Diffusion "
+                        "Policy); 'sample' predicts the clean chunk at every noise level, so the "
+                        "loss is the action error itself")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return p
 
@@ -488,6 +502,7 @@ def main(argv: list[str] | None = None) -> int:
             device=args.device, cache=args.cache, augment=not args.no_augment,
             grad_clip=args.grad_clip, stop_at=args.stop_at, init=args.init,
             embodiment=args.embodiment, action_frame=args.action_frame,
+            prediction_type=args.prediction_type,
             diffusion_repeats=args.diffusion_repeats, keep_head=args.keep_head,
             progress=not args.no_progress)
     except UsageError as e:

@@ -16,6 +16,8 @@ from typing import Any
 
 BACKBONE_KINDS = ("builtin", "qwen2vl", "vision_only")
 NORM_MODES = ("min_max", "mean_std")
+VIT_STEMS = ("patch", "conv")
+PREDICTION_TYPES = ("epsilon", "sample")
 
 
 class ConfigError(ValueError):
@@ -106,6 +108,12 @@ class BackboneConfig:
     # 16 px patches: 36 per view. With 12 px (64 per view) the ViT cost as much as the LM in a
     # CPU training step.
     vit_patch_size: int = 16
+    # "patch": one linear projection per patch (ViT). "conv": stride-2 3x3 convs down to the
+    # patch grid (Xiao et al. 2021), which gives the from-scratch ViT local features to start from.
+    vit_stem: str = "patch"
+    # With the conv stem: K spatial-softmax keypoints (one extra token per view) from the map one
+    # stride finer than the patches, as in Diffusion Policy's encoder; 0 disables them.
+    num_keypoints: int = 0
     vit_width: int = 128
     vit_depth: int = 3
     vit_heads: int = 2
@@ -162,6 +170,17 @@ class BackboneConfig:
             _check(
                 self.internal_image_size % self.vit_patch_size == 0,
                 f"{self.internal_image_size=} must be divisible by {self.vit_patch_size=}",
+            )
+            _check(self.vit_stem in VIT_STEMS, f"{self.vit_stem=} must be one of {VIT_STEMS}")
+            _check(self.num_keypoints >= 0, f"{self.num_keypoints=} must be >= 0")
+            _check(
+                self.vit_stem == "conv" or self.num_keypoints == 0,
+                f"{self.num_keypoints=} needs vit_stem='conv' (got {self.vit_stem!r})",
+            )
+            _check(
+                self.vit_stem == "patch"
+                or (self.vit_patch_size >= 4 and self.vit_patch_size & (self.vit_patch_size - 1) == 0),
+                f"vit_stem='conv' needs a power-of-two {self.vit_patch_size=} >= 4",
             )
             _check(
                 self.vit_width % self.vit_heads == 0,
@@ -224,8 +243,8 @@ class DecoderConfig:
             f"{self.num_inference_steps=} must be in [1, {self.num_train_timesteps=}]",
         )
         _check(
-            self.prediction_type in ("epsilon", "sample"),
-            f"{self.prediction_type=} must be 'epsilon' or 'sample'",
+            self.prediction_type in PREDICTION_TYPES,
+            f"{self.prediction_type=} must be one of {PREDICTION_TYPES}",
         )
         _check(
             self.timestep_spacing in ("leading", "trailing", "linspace"),
@@ -388,6 +407,14 @@ def _tiny() -> DiVLAConfig:
     return DiVLAConfig(name="tiny")
 
 
+def _tiny_kp() -> DiVLAConfig:
+    # tiny with a conv stem and 32 spatial-softmax keypoints per view: the shipped tiny learned
+    # the task's phases and sectors but missed objects by ~6 cm, so this targets localization.
+    return DiVLAConfig(
+        name="tiny-kp", backbone=BackboneConfig(vit_stem="conv", num_keypoints=32)
+    )
+
+
 def _small() -> DiVLAConfig:
     # A larger built-in model for a GPU: 160 px internal, 8-layer 512-wide LM, DP-sized U-Net.
     backbone = BackboneConfig(
@@ -431,6 +458,7 @@ def _diffusion_policy(cfg: DiVLAConfig) -> DiVLAConfig:
 
 _BASES = {
     "tiny": _tiny,
+    "tiny-kp": _tiny_kp,
     "small": _small,
     "qwen2vl-tiny": lambda: _qwen("tiny"),
     "qwen2vl-2b": lambda: _qwen("2b"),

@@ -12,11 +12,15 @@ import types
 import typing
 from typing import Any
 
-from .config import ConfigError, DiVLAConfig, EmbodimentConfig
+from .config import BackboneConfig, ConfigError, DiVLAConfig, EmbodimentConfig
 
 # Keys added after checkpoints were shipped, with the value those checkpoints were trained with:
 # a missing one means "the old behaviour", not whatever the dataclass default is today.
-_ADDED_LATER = {(EmbodimentConfig, "action_frame"): "absolute"}
+_ADDED_LATER = {
+    (EmbodimentConfig, "action_frame"): "absolute",
+    (BackboneConfig, "vit_stem"): "patch",
+    (BackboneConfig, "num_keypoints"): 0,
+}
 
 
 def config_to_dict(cfg: Any) -> dict[str, Any]:

@@ -44,8 +44,72 @@ def resize_views(images: torch.Tensor, size: int) -> torch.Tensor:
     )
 
 
+class SpatialSoftmax(nn.Module):
+    """K learned keypoints of a feature map: the softmax-weighted mean (x, y) of each of K maps.
+
+    Levine et al. 2016, and robomimic's / Diffusion Policy's image encoder: the expected
+    coordinates are sub-pixel and explicit, so where a thing is need not be decoded from a
+    patch's content. Returns (N, 2K) coordinates in [-1, 1].
+    """
+
+    def __init__(self, in_channels: int, num_keypoints: int):
+        super().__init__()
+        self.proj = nn.Conv2d(in_channels, num_keypoints, kernel_size=1)
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+
+    def forward(self, feats: torch.Tensor) -> torch.Tensor:
+        maps = self.proj(feats)  # (N, K, h, w)
+        n, k, h, w = maps.shape
+        attn = torch.softmax(maps.flatten(2) / self.log_temperature.exp(), dim=-1)
+        ys, xs = torch.meshgrid(
+            torch.linspace(-1, 1, h, device=feats.device, dtype=attn.dtype),
+            torch.linspace(-1, 1, w, device=feats.device, dtype=attn.dtype),
+            indexing="ij",
+        )
+        x = (attn * xs.reshape(1, 1, -1)).sum(-1)
+        y = (attn * ys.reshape(1, 1, -1)).sum(-1)
+        return torch.stack([x, y], dim=-1).reshape(n, 2 * k)
+
+
+class ConvStem(nn.Module):
+    """Early convolutions instead of one linear patch projection (Xiao et al. 2021).
+
+    log2(patch_size) stride-2 3x3 convs with GroupNorm and ReLU reach the patch grid. With
+    ``num_keypoints`` > 0, a spatial softmax over the map one stride finer than the patches
+    (12x12 at 96 px with 16 px patches) adds one token of K keypoint coordinates.
+    """
+
+    def __init__(self, patch_size: int, width: int, num_keypoints: int):
+        super().__init__()
+        n = patch_size.bit_length() - 1
+        chans = [3] + [min(width, 32 * 2**i) for i in range(n - 1)] + [width]
+        layers = []
+        for i in range(n):
+            layers.append(nn.Sequential(
+                nn.Conv2d(chans[i], chans[i + 1], 3, stride=2, padding=1, bias=False),
+                nn.GroupNorm(min(8, chans[i + 1]), chans[i + 1]),
+                nn.ReLU(inplace=True),
+            ))  # fmt: skip
+        self.layers = nn.ModuleList(layers)
+        self.keypoints = SpatialSoftmax(chans[-2], num_keypoints) if num_keypoints else None
+        self.keypoint_embed = nn.Linear(2 * num_keypoints, width) if num_keypoints else None
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(N, 3, S, S) -> patch map (N, width, S/p, S/p) and keypoint token (N, 1, width) or None."""
+        for layer in self.layers[:-1]:
+            x = layer(x)
+        kp = None
+        if self.keypoints is not None:
+            kp = self.keypoint_embed(self.keypoints(x)).unsqueeze(1)
+        return self.layers[-1](x), kp
+
+
 class ViT(nn.Module):
-    """A plain pre-LN Vision Transformer without a class token (all patch tokens are kept)."""
+    """A plain pre-LN Vision Transformer without a class token (all patch tokens are kept).
+
+    ``stem="conv"`` replaces the linear patch projection by :class:`ConvStem`, whose keypoint
+    token (if any) joins the patch tokens with its own position embedding.
+    """
 
     def __init__(
         self,
@@ -56,11 +120,16 @@ class ViT(nn.Module):
         heads: int,
         mlp_ratio: int,
         dropout: float,
+        stem: str = "patch",
+        num_keypoints: int = 0,
     ):
         super().__init__()
-        self.patch_embed = nn.Conv2d(3, width, kernel_size=patch_size, stride=patch_size)
-        n_patches = (image_size // patch_size) ** 2
-        self.pos_embed = nn.Parameter(torch.randn(1, n_patches, width) * 0.02)
+        if stem == "conv":
+            self.patch_embed = ConvStem(patch_size, width, num_keypoints)
+        else:
+            self.patch_embed = nn.Conv2d(3, width, kernel_size=patch_size, stride=patch_size)
+        n_tokens = (image_size // patch_size) ** 2 + (1 if num_keypoints else 0)
+        self.pos_embed = nn.Parameter(torch.randn(1, n_tokens, width) * 0.02)
         layer = nn.TransformerEncoderLayer(
             width,
             heads,
@@ -75,7 +144,13 @@ class ViT(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (N, 3, S, S) normalized images -> (N, P, width) patch features."""
-        x = self.patch_embed(x).flatten(2).transpose(1, 2)  # (N, P, width)
+        if isinstance(self.patch_embed, ConvStem):
+            x, kp = self.patch_embed(x)
+            x = x.flatten(2).transpose(1, 2)  # (N, P, width)
+            if kp is not None:
+                x = torch.cat([x, kp], dim=1)
+        else:
+            x = self.patch_embed(x).flatten(2).transpose(1, 2)
         return self.norm(self.blocks(x + self.pos_embed))
 
 
@@ -138,6 +213,8 @@ class VisionEncoder(nn.Module):
             cfg.vit_heads,
             cfg.mlp_ratio,
             cfg.dropout,
+            stem=cfg.vit_stem,
+            num_keypoints=cfg.num_keypoints,
         )
         heads = max(1, out_dim // 64)
         self.resampler = PerceiverResampler(

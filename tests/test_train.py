@@ -9,6 +9,7 @@ import torch
 from safetensors.torch import load_file
 
 from divla_drake import collect, train
+from divla_drake.dataset import EpisodeDataset
 from divla_drake.models.checkpoint import load_checkpoint, read_metadata
 from divla_drake.models.policy import DiVLAPolicy
 from divla_drake.models.testing import micro_config
@@ -229,3 +230,29 @@ def test_init_refuses_model_flags_and_missing_checkpoints(tmp_path):
         train.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path / "missing")
     with pytest.raises(train.UsageError, match="not in config"):
         train.run(tmp_path, steps=1, out=tmp_path / "o", embodiment="walker")
+
+
+@pytest.mark.slow
+def test_prediction_type_flag_sets_what_the_unet_regresses(expert_dir, tmp_path):
+    out = tmp_path / "x0"
+    _train(expert_dir, out, steps=3, stop_at=2, prediction_type="sample")
+    policy = DiVLAPolicy.from_checkpoint(out)
+    assert policy.model.config.decoder.prediction_type == "sample"
+    assert policy.model.decoder.infer_scheduler.config.prediction_type == "sample"
+    sample = EpisodeDataset(expert_dir, image_size=policy.config.image_size,
+                            camera_names=policy.config.camera_names, augment=False, progress=False)[0]
+    obs = {"images": {c: sample["images"][v].permute(1, 2, 0).numpy()
+                      for v, c in enumerate(policy.config.camera_names)},
+           "state": sample["state"].numpy(), "instruction": sample["instruction"]}
+    assert np.isfinite(policy.infer(obs)["actions"]).all()
+    # The choice is part of the run: resuming with another one is refused.
+    with pytest.raises(train.UsageError, match="config"):
+        _train(expert_dir, out, steps=3, resume=True)
+    _train(expert_dir, out, steps=3, resume=True, prediction_type="sample")
+
+
+def test_prediction_type_flag_errors(tmp_path):
+    with pytest.raises(train.UsageError, match="--prediction-type must be one of"):
+        train.run(tmp_path, steps=1, out=tmp_path / "o", prediction_type="v")
+    with pytest.raises(train.UsageError, match="an --init checkpoint keeps its own"):
+        train.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, prediction_type="sample")

@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import pytest
 import torch
 import torch.nn.functional as F
 
@@ -101,3 +102,23 @@ def test_diffusion_repeats_draw_more_noise_for_the_same_condition(micro_model):
         ref = micro_model.decoder.loss(rep(actions), rep(batch["action_is_pad"]), rep(cond), rep(state),
                                        rep(reasoning), "franka", torch.Generator().manual_seed(0))
     torch.testing.assert_close(out["diffusion_loss"], ref)
+
+
+def test_sample_prediction_regresses_the_clean_chunk(monkeypatch):
+    """With prediction_type='sample' the target is the clean normalized chunk (not the noise):
+    a U-Net that outputs exactly that scores 0, and one that outputs the noise does not."""
+    cfg = micro_config()
+    cfg.decoder = dataclasses.replace(cfg.decoder, prediction_type="sample")
+    model = make_untrained_model(cfg, seed=0)
+    decoder = model.decoder
+    actions = torch.rand(3, cfg.decoder.horizon, 8) * 2 - 1
+    cond = torch.zeros(3, 1)  # unused: predict is replaced
+    monkeypatch.setattr(decoder, "predict", lambda noisy, *a, **k: actions)
+    zero = decoder.loss(actions, None, cond, torch.zeros(3, 8), None, "franka",
+                        torch.Generator().manual_seed(0))
+    assert float(zero) == 0.0
+    monkeypatch.setattr(decoder, "predict", lambda noisy, *a, **k: torch.zeros_like(actions))
+    assert float(decoder.loss(actions, None, cond, torch.zeros(3, 8), None, "franka")) == \
+        pytest.approx(float((actions ** 2).mean()))
+    # And DDIM steps it through the same scheduler setting.
+    assert decoder.infer_scheduler.config.prediction_type == "sample"
