@@ -256,3 +256,43 @@ def test_prediction_type_flag_errors(tmp_path):
         train.run(tmp_path, steps=1, out=tmp_path / "o", prediction_type="v")
     with pytest.raises(train.UsageError, match="an --init checkpoint keeps its own"):
         train.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, prediction_type="sample")
+
+
+@pytest.mark.slow
+def test_openloop_scores_a_checkpoint_against_the_recorded_expert(expert_dir, tmp_path, monkeypatch,
+                                                                  capsys):
+    from divla_drake import openloop
+    from divla_drake.models.divla import DiVLA
+
+    ckpt = tmp_path / "ckpt"
+    _train(expert_dir, ckpt, steps=2)
+    s = openloop.run(ckpt, expert_dir, samples=6, steps=(1, 8), out=tmp_path / "ol.json")
+    assert json.loads((tmp_path / "ol.json").read_text()) == s
+    assert s["samples"] == 6 and s["steps"] == [1, 8] and 0.0 <= s["reasoning_exact"] <= 1.0
+    for key in ("median_model_cm", "median_hold_cm", "median_model_rad", "median_hold_rad"):
+        assert len(s[key]) == 2 and np.isfinite(s[key]).all() and min(s[key]) >= 0
+    # The expert moves on, so holding still is off by more later in the chunk.
+    assert s["median_hold_cm"][1] > s["median_hold_cm"][0]
+    assert "policy TCP error cm" in capsys.readouterr().out
+
+    # A network that predicts "hold the measured state" scores exactly the hold baseline.
+    def hold(self, images, state, instructions, **kw):
+        chunk = state[:, None].expand(-1, self.config.decoder.horizon, -1).float()
+        return {"actions": chunk, "reasoning": [""] * len(instructions)}
+
+    monkeypatch.setattr(DiVLA, "predict_action_chunk", hold)
+    s = openloop.run(ckpt, expert_dir, samples=6, steps=(1, 8), quiet=True)
+    assert s["median_model_cm"] == s["median_hold_cm"]
+    assert s["median_model_rad"] == s["median_hold_rad"]
+    assert s["reasoning_exact"] == 0.0
+
+
+def test_openloop_errors_name_the_problem(tmp_path, capsys):
+    from divla_drake import openloop
+
+    assert openloop.main(["--policy", str(tmp_path / "none"), "--data", str(tmp_path)]) == 2
+    assert "--policy" in capsys.readouterr().err
+    assert openloop.main(["--policy", "x", "--data", "y", "--steps", "1,a"]) == 2
+    assert "comma-separated integers" in capsys.readouterr().err
+    with pytest.raises(openloop.UsageError, match="--samples must be >= 1"):
+        openloop.run(tmp_path, tmp_path, samples=0)

@@ -1,0 +1,153 @@
+"""Open-loop check of a checkpoint on recorded demonstrations: `python -m divla_drake.openloop`.
+
+For N seeded frames of a `collect` directory (held-out seeds, ideally), the policy predicts an
+action chunk from the recorded observation, and it is compared with what the expert did next:
+
+* the tool-centre error (cm, forward kinematics of the predicted and the recorded joint targets)
+  at the chosen chunk steps, next to the error of holding the measured state still;
+* the joint error (rad) at the same steps, and how often the generated reasoning equals the label.
+
+Seconds per checkpoint instead of minutes of closed-loop episodes, so training choices can be
+compared early. It is a proxy: an open-loop miss does not say where a closed-loop episode ends, so
+success is still measured with `eval`. Medians are printed (a few wild chunks dominate means).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from divla_drake.cli import UsageError, check_out_dir
+
+DEFAULT_STEPS = (1, 4, 8)  # 1-based chunk steps; 8 is the last one the robot executes.
+
+
+def tcp_positions(embodiment: str):
+    """A function from (T, D) joint targets to (T, A, 3) tool-centre positions, or None.
+
+    franka: the Panda's 7 arm joints of the 8-D vector. bimanual: each vx300s's 6 joints of
+    2 x (6 joints + gripper), in its own base frame (errors do not depend on the base pose).
+    """
+    if embodiment == "franka":
+        from divla_drake.kinematics import PandaKinematics
+
+        kin = PandaKinematics()
+        return lambda q: np.stack([[kin.fk(row[:7])[:3, 3]] for row in q])
+    if embodiment == "bimanual":
+        from divla_drake.aloha_kinematics import AlohaKinematics
+
+        kin = AlohaKinematics()
+        return lambda q: np.stack([[kin.fk(row[:6])[:3, 3], kin.fk(row[7:13])[:3, 3]] for row in q])
+    return None
+
+
+def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: int = 0,
+        steps: tuple[int, ...] = DEFAULT_STEPS, teacher_forced: bool = False,
+        out: str | Path | None = None, quiet: bool = False) -> dict:
+    """Scores ``samples`` frames of ``data``; returns (and with ``out`` writes) the summary."""
+    import torch
+
+    from divla_drake.dataset import DatasetError, EpisodeDataset
+    from divla_drake.models.checkpoint import CheckpointError
+    from divla_drake.models.policy import DiVLAPolicy
+
+    if samples < 1:
+        raise UsageError(f"--samples must be >= 1, got {samples}")
+    try:
+        policy = DiVLAPolicy.from_checkpoint(policy_dir)
+    except (CheckpointError, FileNotFoundError) as e:
+        raise UsageError(f"--policy: {e}") from None
+    model, cfg = policy.model, policy.config
+    horizon = cfg.decoder.horizon
+    bad = [s for s in steps if not 1 <= s <= horizon]
+    if bad:
+        raise UsageError(f"--steps {bad} are outside the chunk (1..{horizon})")
+    try:
+        ds = EpisodeDataset(data, image_size=cfg.image_size, camera_names=cfg.camera_names,
+                            horizon=horizon, cache="jpeg", progress=False)
+    except DatasetError as e:
+        raise UsageError(f"--data: {e}") from None
+    idx = np.random.default_rng(seed).choice(len(ds), size=min(samples, len(ds)), replace=False)
+    tcp = tcp_positions(policy.embodiment)
+    k = np.asarray(steps) - 1
+    rows = {"model_cm": [], "hold_cm": [], "model_rad": [], "hold_rad": [], "reasoning_ok": []}
+    for i in idx:
+        s = ds[int(i)]
+        valid = ~s["action_is_pad"].numpy()[k]
+        ids = [model.tokenizer.encode_reasoning(s["reasoning"])] if teacher_forced else None
+        pred = model.predict_action_chunk(
+            s["images"][None], s["state"][None], [s["instruction"]], embodiment=policy.embodiment,
+            reasoning=ids, generator=torch.Generator().manual_seed(int(i)))
+        a, gt, q = pred["actions"][0].numpy()[k], s["actions"].numpy()[k], s["state"].numpy()
+        hold = np.broadcast_to(q, gt.shape)
+        # NaN marks chunk steps past the episode end; nanmedian skips them.
+        mask = np.where(valid, 1.0, np.nan)
+        rows["model_rad"].append(np.abs(a - gt).mean(1) * mask)
+        rows["hold_rad"].append(np.abs(hold - gt).mean(1) * mask)
+        if tcp is not None:
+            p_gt = tcp(gt)
+            rows["model_cm"].append(100 * np.linalg.norm(tcp(a) - p_gt, axis=-1).mean(1) * mask)
+            rows["hold_cm"].append(100 * np.linalg.norm(tcp(hold) - p_gt, axis=-1).mean(1) * mask)
+        rows["reasoning_ok"].append(pred["reasoning"][0] == s["reasoning"])
+    med = {key: np.nanmedian(np.asarray(v), axis=0).round(4).tolist()
+           for key, v in rows.items() if key != "reasoning_ok" and v}
+    summary = {"policy": str(policy_dir), "data": str(data), "samples": len(idx), "seed": seed,
+               "steps": list(steps), "teacher_forced": teacher_forced,
+               "reasoning_exact": float(np.mean(rows["reasoning_ok"])), **{f"median_{k}": v for k, v in med.items()}}
+    if out is not None:
+        out = Path(out)
+        check_out_dir(out.parent)
+        out.write_text(json.dumps(summary, indent=1) + "\n")
+    if not quiet:
+        print(format_summary(summary))
+    return summary
+
+
+def format_summary(s: dict) -> str:
+    lines = [f"open loop: {s['policy']} on {s['samples']} frames of {s['data']} (medians)",
+             f"{'chunk step':<22}" + "".join(f"{k:>8}" for k in s["steps"])]
+    for key, label in (("median_model_cm", "policy TCP error cm"), ("median_hold_cm", "hold still TCP cm"),
+                       ("median_model_rad", "policy joints rad"), ("median_hold_rad", "hold still joints rad")):
+        if key in s:
+            lines.append(f"{label:<22}" + "".join(f"{v:>8.3f}" if "rad" in key else f"{v:>8.1f}" for v in s[key]))
+    lines.append(f"reasoning equal to the label: {100 * s['reasoning_exact']:.0f}%"
+                 + (" (teacher-forced actions)" if s["teacher_forced"] else ""))
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m divla_drake.openloop", description=__doc__.splitlines()[0])
+    p.add_argument("--policy", required=True, help="DiVLA checkpoint directory")
+    p.add_argument("--data", required=True, help="directory written by divla_drake.collect")
+    p.add_argument("--samples", type=int, default=40, help="frames to score")
+    p.add_argument("--seed", type=int, default=0, help="which frames (and the diffusion noise)")
+    p.add_argument("--steps", default=",".join(map(str, DEFAULT_STEPS)),
+                   help="1-based chunk steps to score, comma-separated")
+    p.add_argument("--teacher-forced", action="store_true",
+                   help="condition on the labelled reasoning instead of the generated one")
+    p.add_argument("--out", default=None, help="also write the summary to this JSON file")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        steps = tuple(int(x) for x in args.steps.split(","))
+    except ValueError:
+        print(f"error: --steps must be comma-separated integers, got {args.steps!r}", file=sys.stderr)
+        return 2
+    try:
+        run(args.policy, args.data, samples=args.samples, seed=args.seed, steps=steps,
+            teacher_forced=args.teacher_forced, out=args.out)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
