@@ -252,6 +252,10 @@ def test_prediction_type_flag_sets_what_the_unet_regresses(expert_dir, tmp_path)
 
 
 def test_prediction_type_flag_errors(tmp_path):
+    from divla_drake.models import config
+
+    # train.py mirrors these to stay importable without torch; they must not drift apart.
+    assert (train.PREDICTION_TYPES, train.ACTION_FRAMES) == (config.PREDICTION_TYPES, config.ACTION_FRAMES)
     with pytest.raises(train.UsageError, match="--prediction-type must be one of"):
         train.run(tmp_path, steps=1, out=tmp_path / "o", prediction_type="v")
     with pytest.raises(train.UsageError, match="an --init checkpoint keeps its own"):
