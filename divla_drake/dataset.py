@@ -48,6 +48,7 @@ import torch.nn.functional as F
 from torch.utils.data import Dataset
 
 from divla_drake.collect import read_index
+from divla_drake.models.config import TRAIN_CROP_AREA
 
 DEFAULT_CAMERAS = ("front", "side", "wrist")
 HORIZON = 16
@@ -210,9 +211,12 @@ def build_cache(mcap_path: str | Path, cache_dir: str | Path, *, image_size: int
 
 
 def augment_views(views: torch.Tensor, generator: torch.Generator | None = None, *,
-                  crop_area: float = 0.95, brightness: float = 0.2, contrast: float = 0.2,
+                  crop_area: float = TRAIN_CROP_AREA, brightness: float = 0.2, contrast: float = 0.2,
                   saturation: float = 0.2) -> torch.Tensor:
     """Random crop of ``crop_area`` of each view, resized back, then colour jitter (train only).
+
+    A trained model's ``eval_crop_area`` is this crop's area: inference takes the centre crop
+    (``models.vision.center_crop_views``).
 
     Each view gets its own crop and jitter. The factors b, c, s are uniform in [1 - x, 1 + x] and
     act as torchvision's ColorJitter does (brightness scales; contrast blends with the mean grey;

@@ -61,6 +61,15 @@ _FIXED = ("config", "batch_size", "steps", "lr", "weight_decay", "warmup_steps",
 _OLD_DEFAULTS = {"init": None, "diffusion_repeats": 1, "keep_head": False}
 
 
+def _comparable(config: dict) -> dict:
+    """A saved config as a resumed run must match it: fields added since it was saved take the
+    values old checkpoints load with, and the inference-only eval crop (which follows --augment,
+    itself compared) is left out."""
+    from divla_drake.models.config_io import config_from_dict, config_to_dict
+
+    d = config_to_dict(config_from_dict(config))
+    d.pop("eval_crop_area")
+    return d
 
 
 def _load_init(path):
@@ -305,6 +314,10 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         raise UsageError(f"data has state {sample['state'].shape[0]}-D and actions "
                          f"{sample['actions'].shape[1]}-D, but embodiment {emb.name!r} of config "
                          f"{cfg.name!r} wants {emb.state_dim} and {emb.action_dim}")
+    from divla_drake.models.config import TRAIN_CROP_AREA
+
+    # Inference centre-crops each view to the scale of training's random crop.
+    cfg.eval_crop_area = TRAIN_CROP_AREA if augment else 1.0
     warmup = min(500, steps // 20) if warmup_steps is None else int(warmup_steps)
     options = {"config": config_to_dict(cfg), "batch_size": batch_size, "steps": steps, "lr": lr,
                "weight_decay": weight_decay, "warmup_steps": warmup, "seed": seed,
@@ -315,7 +328,9 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
     if saved is not None:
         # Runs from before --init existed trained the config's first embodiment from scratch.
         old = {**_OLD_DEFAULTS, "embodiment": cfg.embodiments[0].name, **saved["options"]}
-        changed = [k for k in _FIXED if old[k] != options[k]]
+        old["config"] = _comparable(old["config"])
+        new = {**options, "config": _comparable(options["config"])}
+        changed = [k for k in _FIXED if old[k] != new[k]]
         if changed:
             was = ", ".join(f"{k}={old[k]!r}" for k in changed if k != "config")
             raise UsageError(f"--resume: {', '.join(changed)} differ from the run in {out}"

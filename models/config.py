@@ -18,6 +18,10 @@ BACKBONE_KINDS = ("builtin", "qwen2vl", "vision_only")
 NORM_MODES = ("min_max", "mean_std")
 VIT_STEMS = ("patch", "conv")
 PREDICTION_TYPES = ("epsilon", "sample")
+# Area fraction of the random crop that training's augmentation takes of each view; inference
+# takes the centre crop of the same size (Diffusion Policy's CropRandomizer), so objects keep the
+# scale the network was trained on.
+TRAIN_CROP_AREA = 0.95
 
 
 class ConfigError(ValueError):
@@ -306,6 +310,9 @@ class DiVLAConfig:
     n_action_steps: int = 8  # of the H predicted steps, how many the robot executes per query.
     action_norm: str = "min_max"  # actions to [-1, 1], which matches clip_sample.
     state_norm: str = "min_max"
+    # Centre crop (area fraction) of every view at inference, resized back; 1 = none. Training
+    # sets it to the area of its random crop (TRAIN_CROP_AREA), or 1 without augmentation.
+    eval_crop_area: float = 1.0
 
     def __post_init__(self):
         self.embodiments = tuple(
@@ -336,6 +343,7 @@ class DiVLAConfig:
                 f"{self.action_norm=} with clip_sample needs clip_sample_range >= 3, got "
                 f"{self.decoder.clip_sample_range=}",
             )
+        _check(0 < self.eval_crop_area <= 1, f"{self.eval_crop_area=} must be in (0, 1]")
         _check(self.max_reasoning_tokens >= 1, f"{self.max_reasoning_tokens=} must be >= 1")
         _check(self.max_text_len >= 4, f"{self.max_text_len=} must be >= 4")
         if self.backbone.kind == "builtin":

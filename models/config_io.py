@@ -20,6 +20,8 @@ _ADDED_LATER = {
     (EmbodimentConfig, "action_frame"): "absolute",
     (BackboneConfig, "vit_stem"): "patch",
     (BackboneConfig, "num_keypoints"): 0,
+    # Checkpoints from before the eval crop keep their uncropped inference (and reported numbers).
+    (DiVLAConfig, "eval_crop_area"): 1.0,
 }
 
 

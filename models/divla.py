@@ -42,7 +42,7 @@ from .config import DiVLAConfig, EmbodimentConfig
 from .lm import BuiltinBackbone
 from .normalization import Normalizer
 from .tokenizer import IGNORE_INDEX, HFTokenizer, TextTokenizer, WordTokenizer, collate_text
-from .vision import VisionEncoder
+from .vision import VisionEncoder, center_crop_views
 
 
 class ActionTokenProjection(nn.Module):
@@ -307,6 +307,7 @@ class DiVLA(nn.Module):
         cfg = self.config
         emb = embodiment or cfg.embodiments[0].name
         self._check_images(images)
+        images = center_crop_views(images, cfg.eval_crop_area)  # the scale training saw
         state_n = self.normalizer.normalize(state, emb, "state")
         text = collate_text(
             self.tokenizer, instructions, reasoning, max_len=cfg.max_text_len, add_eos=False

@@ -24,6 +24,34 @@ def images_to_float(images: torch.Tensor) -> torch.Tensor:
     return images.float()
 
 
+def center_crop_views(images: torch.Tensor, area: float) -> torch.Tensor:
+    """The centre crop of ``area`` of every view, resized back to its size: the inference-time
+    twin of training's random crop (``divla_drake.dataset.augment_views``), with the same crop
+    side rounding and bilinear resize, and uint8 rounding for uint8 input.
+
+    Args:
+        images: (..., 3, H, W) uint8 or float.
+        area: fraction of the view's area to keep, in (0, 1]; 1 returns ``images`` itself.
+
+    Returns:
+        the same shape and dtype.
+    """
+    if not 0 < area <= 1:
+        raise ValueError(f"crop {area=} must be in (0, 1]")
+    if area == 1:
+        return images
+    h, w = images.shape[-2:]
+    ch, cw = max(1, round(h * area ** 0.5)), max(1, round(w * area ** 0.5))
+    top, left = (h - ch) // 2, (w - cw) // 2
+    crop = images[..., top:top + ch, left:left + cw]
+    lead = crop.shape[:-3]
+    x = F.interpolate(crop.reshape(-1, *crop.shape[-3:]).float(), size=(h, w), mode="bilinear",
+                      align_corners=False).reshape(*lead, -1, h, w)
+    if images.dtype == torch.uint8:
+        return x.clamp_(0, 255).round_().to(torch.uint8)
+    return x.to(images.dtype)
+
+
 def resize_views(images: torch.Tensor, size: int) -> torch.Tensor:
     """Resizes every view to ``size`` x ``size``.
 

@@ -251,6 +251,22 @@ def test_prediction_type_flag_sets_what_the_unet_regresses(expert_dir, tmp_path)
     _train(expert_dir, out, steps=3, resume=True, prediction_type="sample")
 
 
+def test_eval_crop_follows_the_augmentation_and_old_runs_still_resume(expert_dir, tmp_path):
+    from divla_drake.models.config import TRAIN_CROP_AREA
+
+    out = tmp_path / "crop"
+    _train(expert_dir, out, steps=3, stop_at=2)
+    assert load_checkpoint(out).config.eval_crop_area == TRAIN_CROP_AREA < 1
+    # A run saved before the field existed (its options lack it) resumes, and exports the crop.
+    state = torch.load(out / train.STATE_FILE, weights_only=False)
+    del state["options"]["config"]["eval_crop_area"]
+    torch.save(state, out / train.STATE_FILE)
+    _train(expert_dir, out, steps=3, resume=True)
+    assert load_checkpoint(out).config.eval_crop_area == TRAIN_CROP_AREA
+    _train(expert_dir, tmp_path / "plain", steps=1, augment=False)
+    assert load_checkpoint(tmp_path / "plain").config.eval_crop_area == 1.0
+
+
 def test_prediction_type_flag_errors(tmp_path):
     from divla_drake.models import config
 
