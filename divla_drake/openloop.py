@@ -5,7 +5,9 @@ action chunk from the recorded observation, and it is compared with what the exp
 
 * the tool-centre error (cm, forward kinematics of the predicted and the recorded joint targets)
   at the chosen chunk steps, next to the error of holding the measured state still;
-* the joint error (rad) at the same steps, and how often the generated reasoning equals the label.
+* the joint error (rad) at the same steps, and how often the generated reasoning equals the label;
+* the same errors per subtask, by the label's first word ("grabbing", "placing", ...): reaching
+  the object the expert chose is where a policy that cannot find it in the image shows.
 
 Seconds per checkpoint instead of minutes of closed-loop episodes, so training choices can be
 compared early. It is a proxy: an open-loop miss does not say where a closed-loop episode ends, so
@@ -17,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -74,7 +77,7 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
     idx = np.random.default_rng(seed).choice(len(ds), size=min(samples, len(ds)), replace=False)
     tcp = tcp_positions(policy.embodiment)
     k = np.asarray(steps) - 1
-    rows = {"model_cm": [], "hold_cm": [], "model_rad": [], "hold_rad": [], "reasoning_ok": []}
+    rows = {"model_cm": [], "hold_cm": [], "model_rad": [], "hold_rad": [], "reasoning_ok": [], "subtask": []}
     for i in idx:
         s = ds[int(i)]
         valid = ~s["action_is_pad"].numpy()[k]
@@ -84,8 +87,7 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
             reasoning=ids, generator=torch.Generator().manual_seed(int(i)))
         a, gt, q = pred["actions"][0].numpy()[k], s["actions"].numpy()[k], s["state"].numpy()
         hold = np.broadcast_to(q, gt.shape)
-        # NaN marks chunk steps past the episode end; nanmedian skips them.
-        mask = np.where(valid, 1.0, np.nan)
+        mask = np.where(valid, 1.0, np.nan)  # NaN marks chunk steps past the episode end
         rows["model_rad"].append(np.abs(a - gt).mean(1) * mask)
         rows["hold_rad"].append(np.abs(hold - gt).mean(1) * mask)
         if tcp is not None:
@@ -93,11 +95,18 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
             rows["model_cm"].append(100 * np.linalg.norm(tcp(a) - p_gt, axis=-1).mean(1) * mask)
             rows["hold_cm"].append(100 * np.linalg.norm(tcp(hold) - p_gt, axis=-1).mean(1) * mask)
         rows["reasoning_ok"].append(pred["reasoning"][0] == s["reasoning"])
-    med = {key: np.nanmedian(np.asarray(v), axis=0).round(4).tolist()
-           for key, v in rows.items() if key != "reasoning_ok" and v}
+        rows["subtask"].append(s["reasoning"].split(" ", 1)[0] or "(none)")
+    med = _medians(rows)
+    subtasks = np.asarray(rows.pop("subtask"))
+    by_subtask = {}
+    for name in sorted(set(subtasks)):
+        pick = np.flatnonzero(subtasks == name)
+        part = {key: [v[j] for j in pick] for key, v in rows.items()}
+        by_subtask[name] = {"samples": len(pick), **{f"median_{k}": v for k, v in _medians(part).items()}}
     summary = {"policy": str(policy_dir), "data": str(data), "samples": len(idx), "seed": seed,
                "steps": list(steps), "teacher_forced": teacher_forced,
-               "reasoning_exact": float(np.mean(rows["reasoning_ok"])), **{f"median_{k}": v for k, v in med.items()}}
+               "reasoning_exact": float(np.mean(rows["reasoning_ok"])), **{f"median_{k}": v for k, v in med.items()},
+               "by_subtask": by_subtask}
     if out is not None:
         out = Path(out)
         check_out_dir(out.parent)
@@ -107,15 +116,34 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
     return summary
 
 
+def _medians(rows: dict) -> dict:
+    # nanmedian skips the NaN of padded steps; a step padded in every frame gives None.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med = {key: np.nanmedian(np.asarray(v), axis=0).round(4)
+               for key, v in rows.items() if key not in ("reasoning_ok", "subtask") and v}
+    return {key: [None if np.isnan(x) else float(x) for x in v] for key, v in med.items()}
+
+
+def _row(values, unit: str) -> str:
+    return "".join(f"{'-':>8}" if v is None else f"{v:>8.1f}" if unit == "cm" else f"{v:>8.3f}"
+                   for v in values)
+
+
 def format_summary(s: dict) -> str:
     lines = [f"open loop: {s['policy']} on {s['samples']} frames of {s['data']} (medians)",
              f"{'chunk step':<22}" + "".join(f"{k:>8}" for k in s["steps"])]
-    for key, label in (("median_model_cm", "policy TCP error cm"), ("median_hold_cm", "hold still TCP cm"),
-                       ("median_model_rad", "policy joints rad"), ("median_hold_rad", "hold still joints rad")):
-        if key in s:
-            lines.append(f"{label:<22}" + "".join(f"{v:>8.3f}" if "rad" in key else f"{v:>8.1f}" for v in s[key]))
+    for key, label in (("model_cm", "policy TCP error cm"), ("hold_cm", "hold still TCP cm"),
+                       ("model_rad", "policy joints rad"), ("hold_rad", "hold still joints rad")):
+        if f"median_{key}" in s:
+            lines.append(f"{label:<22}" + _row(s[f"median_{key}"], key[-3:].strip("_")))
     lines.append(f"reasoning equal to the label: {100 * s['reasoning_exact']:.0f}%"
                  + (" (teacher-forced actions)" if s["teacher_forced"] else ""))
+    unit = "cm" if "median_model_cm" in s else "rad"
+    for name, part in s.get("by_subtask", {}).items():
+        lines.append(f"{name} ({part['samples']} frames): policy, then hold still, {unit}")
+        lines.append(f"{'':<22}{_row(part[f'median_model_{unit}'], unit)}   |"
+                     f"{_row(part[f'median_hold_{unit}'], unit)}")
     return "\n".join(lines)
 
 

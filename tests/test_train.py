@@ -305,6 +305,11 @@ def test_openloop_scores_a_checkpoint_against_the_recorded_expert(expert_dir, tm
     assert s["median_model_cm"] == s["median_hold_cm"]
     assert s["median_model_rad"] == s["median_hold_rad"]
     assert s["reasoning_exact"] == 0.0
+    # Per subtask (the label's first word) too; the groups partition the frames.
+    assert set(s["by_subtask"]) <= {"grabbing", "placing", "(none)", "all"} and s["by_subtask"]
+    assert sum(p["samples"] for p in s["by_subtask"].values()) == 6
+    for part in s["by_subtask"].values():
+        assert part["median_model_cm"] == part["median_hold_cm"]
 
 
 def test_openloop_errors_name_the_problem(tmp_path, capsys):
