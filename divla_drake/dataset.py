@@ -11,6 +11,9 @@ One sample is one camera tick t of one episode (a ``dict``):
 * ``action_is_pad``: (H,) bool, True for steps past the episode's last tick; those steps repeat the
   last action (the Diffusion Policy / LeRobot convention, see models/divla.py);
 * ``instruction``, ``reasoning``: str, the task instruction and the expert's subtask phrase at t;
+* ``subgoal``: (D,) float32, the commanded targets at the last tick of that phrase (the end of the
+  subtask: above the object once it is grasped, above its sector once released), for the
+  optional subgoal loss (``DiVLAConfig.subgoal_weight``);
 * ``episode``, ``frame``: int, and ``t``: float seconds, where the sample came from.
 
 Timing. The recorder's publish events at time t run before the policy's periodic update at t, so
@@ -245,6 +248,17 @@ def augment_views(views: torch.Tensor, generator: torch.Generator | None = None,
     return z.clamp_(0, 255).round_().to(torch.uint8)
 
 
+def subtask_ends(reasoning: np.ndarray) -> np.ndarray:
+    """For each tick, the last tick with the same reasoning label in its run (its subtask's end).
+
+    ``["a", "a", "b", "a"]`` gives ``[1, 1, 2, 3]``.
+    """
+    r = np.asarray(reasoning)
+    n = len(r)
+    last = np.flatnonzero(np.r_[r[1:] != r[:-1], True])  # the last tick of every run
+    return last[np.searchsorted(last, np.arange(n))]
+
+
 def _chunk_ticks(k, n: int, horizon: int) -> np.ndarray:
     """Ticks of the action chunk starting at tick(s) k: k, ..., k + H - 1, past-the-end ones
     repeating the episode's last tick (the pad convention); (..., H) for k of shape (...)."""
@@ -293,6 +307,7 @@ class EpisodeDataset(Dataset):
                 self.episodes.append({key: meta[key] for key in meta.files} | {"file": entry["file"]})
         for ep in self.episodes:
             ep["start"], ep["instruction"] = int(ep["start"]), str(ep["instruction"])
+            ep["subtask_end"] = subtask_ends(ep["reasoning"])
         pairs = [(e, k) for e, ep in enumerate(self.episodes) for k in range(ep["start"], len(ep["t"]))]
         if not pairs:
             raise DatasetError(f"{self.data_dir}: the episodes hold no ticks after their settle period")
@@ -346,6 +361,7 @@ class EpisodeDataset(Dataset):
             "state": torch.from_numpy(ep["state"][k].copy()),
             "actions": torch.from_numpy(ep["actions"][_chunk_ticks(k, n, self.horizon)]),
             "action_is_pad": torch.from_numpy(steps >= n),
+            "subgoal": torch.from_numpy(ep["actions"][ep["subtask_end"][k]]),
             "instruction": ep["instruction"],
             "reasoning": str(ep["reasoning"][k]),
             "episode": e, "frame": k, "t": float(ep["t"][k]),
@@ -387,7 +403,7 @@ class Collate:
         text = collate_text(self.tokenizer, [s["instruction"] for s in samples],
                             [s["reasoning"] for s in samples], max_len=self.max_text_len, add_eos=True)
         batch = {key: torch.stack([s[key] for s in samples])
-                 for key in ("images", "state", "actions", "action_is_pad")}
+                 for key in ("images", "state", "actions", "action_is_pad", "subgoal")}
         return {**batch, **text, "embodiment": self.embodiment}
 
 

@@ -215,7 +215,8 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         grad_clip: float = 1.0, ema_power: float = 0.75, stop_at: int | None = None,
         init: str | Path | None = None, embodiment: str | None = None,
         action_frame: str | None = None, diffusion_repeats: int = 1, keep_head: bool = False,
-        prediction_type: str | None = None, progress: bool = True, quiet: bool = False) -> dict:
+        prediction_type: str | None = None, subgoal_weight: float | None = None,
+        progress: bool = True, quiet: bool = False) -> dict:
     """Trains a model on ``data`` and writes the checkpoint directory ``out`` (module docstring).
 
     Returns:
@@ -244,6 +245,11 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
     if prediction_type is not None and init is not None:
         raise UsageError("--prediction-type sets what the shared U-Net of a new model predicts; an "
                          "--init checkpoint keeps its own (drop one of them)")
+    if subgoal_weight is not None and not subgoal_weight >= 0:
+        raise UsageError(f"--subgoal-weight must be >= 0, got {subgoal_weight}")
+    if subgoal_weight is not None and init is not None:
+        raise UsageError("--subgoal-weight adds a head to a new model; an --init checkpoint keeps "
+                         "its own loss (drop one of them)")
     if init is not None and (no_injection or baseline != "divla"):
         raise UsageError("--init takes the model from the checkpoint; drop --no-reasoning-injection "
                          "and --baseline")
@@ -252,6 +258,8 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         config, no_injection=no_injection, baseline=baseline)
     if prediction_type is not None:
         cfg.decoder = dataclasses.replace(cfg.decoder, prediction_type=prediction_type)
+    if subgoal_weight is not None:
+        cfg.subgoal_weight = float(subgoal_weight)
     names = [e.name for e in cfg.embodiments]
     emb_name = embodiment or names[0]
     if emb_name not in names and (init_model is None or keep_head):
@@ -423,7 +431,9 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
             if step % log_every == 0 or step == end:
                 _log_window(log_path, step, window, wall)
                 bar.set_postfix_str(f"loss {window[-1][0]:.4f} diff {window[-1][1]:.4f} "
-                                    f"ntp {window[-1][2]:.4f} lr {lr_now:.2e}")
+                                    f"ntp {window[-1][2]:.4f} lr {lr_now:.2e}"
+                                    + (f" subgoal {losses['subgoal_loss'].item():.4f}"
+                                       if cfg.subgoal_weight > 0 else ""))
                 window = []
             if step % ckpt_every == 0 and step != end:
                 _save(out, model, ema_model, optimizer, scheduler, noise_gen, step, options,
@@ -502,6 +512,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what the U-Net regresses (default: the config's 'epsilon', as Diffusion "
                         "Policy); 'sample' predicts the clean chunk at every noise level, so the "
                         "loss is the action error itself")
+    p.add_argument("--subgoal-weight", type=float, default=None, metavar="W",
+                   help="add W * L_subgoal to the loss (not in the paper; default 0): an MLP on the "
+                        "decoder's condition regresses the targets at the end of the current "
+                        "subtask, e.g. the pose above the object being grabbed. The CSV's loss "
+                        "column includes it")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return p
 
@@ -517,7 +532,7 @@ def main(argv: list[str] | None = None) -> int:
             device=args.device, cache=args.cache, augment=not args.no_augment,
             grad_clip=args.grad_clip, stop_at=args.stop_at, init=args.init,
             embodiment=args.embodiment, action_frame=args.action_frame,
-            prediction_type=args.prediction_type,
+            prediction_type=args.prediction_type, subgoal_weight=args.subgoal_weight,
             diffusion_repeats=args.diffusion_repeats, keep_head=args.keep_head,
             progress=not args.no_progress)
     except UsageError as e:

@@ -313,6 +313,11 @@ class DiVLAConfig:
     # Centre crop (area fraction) of every view at inference, resized back; 1 = none. Training
     # sets it to the area of its random crop (TRAIN_CROP_AREA), or 1 without augmentation.
     eval_crop_area: float = 1.0
+    # Weight of an auxiliary loss, not in the paper (0 = the paper's L): an MLP on the decoder's
+    # condition regresses the joint targets at the end of the current subtask (the last tick of
+    # the reasoning label), which for "grabbing X" is the pose above X. It supervises where the
+    # chosen object is directly, which the diffusion loss teaches only through noisy chunks.
+    subgoal_weight: float = 0.0
 
     def __post_init__(self):
         self.embodiments = tuple(
@@ -343,6 +348,7 @@ class DiVLAConfig:
                 f"{self.action_norm=} with clip_sample needs clip_sample_range >= 3, got "
                 f"{self.decoder.clip_sample_range=}",
             )
+        _check(self.subgoal_weight >= 0, f"{self.subgoal_weight=} must be >= 0")
         _check(0 < self.eval_crop_area <= 1, f"{self.eval_crop_area=} must be in (0, 1]")
         _check(self.max_reasoning_tokens >= 1, f"{self.max_reasoning_tokens=} must be >= 1")
         _check(self.max_text_len >= 4, f"{self.max_text_len=} must be >= 4")

@@ -22,6 +22,7 @@ _ADDED_LATER = {
     (BackboneConfig, "num_keypoints"): 0,
     # Checkpoints from before the eval crop keep their uncropped inference (and reported numbers).
     (DiVLAConfig, "eval_crop_area"): 1.0,
+    (DiVLAConfig, "subgoal_weight"): 0.0,
 }
 
 

@@ -22,7 +22,9 @@ Training batch format (:meth:`DiVLA.compute_loss`), all tensors on the model's d
   Diffusion Policy / LeRobot convention), since the U-Net's convolutions still see their values;
 * ``input_ids``, ``attention_mask``, ``labels``: (B, L) from
   :func:`models.tokenizer.collate_text` (left padded, ending with the eos token);
-* ``embodiment``: str, one embodiment per batch (default: the first in the config).
+* ``embodiment``: str, one embodiment per batch (default: the first in the config);
+* ``subgoal``: (B, D) raw targets at the end of each sample's subtask (only read, and then
+  required, when ``config.subgoal_weight > 0``).
 """
 
 from __future__ import annotations
@@ -147,10 +149,19 @@ class DiVLA(nn.Module):
         cond_dim = cfg.projection_dim * (n_cond if cfg.cond_pooling == "flatten" else 1)
         reasoning_dim = width if (cfg.reasoning_injection and cfg.has_lm) else None
         self.decoder = ActionDecoder(cfg.decoder, cond_dim, reasoning_dim, cfg.embodiments)
+        self._cond_dim = cond_dim
+        # The optional subgoal head (config.subgoal_weight), one per robot like the action heads.
+        self.subgoal_heads = nn.ModuleDict(
+            {e.name: self._subgoal_head(e.action_dim) for e in cfg.embodiments}
+        ) if cfg.subgoal_weight > 0 else None
         self.normalizer = Normalizer(
             {"action": cfg.action_norm, "state": cfg.state_norm},
             {e.name: {"action": e.action_dim, "state": e.state_dim} for e in cfg.embodiments},
         )
+
+    def _subgoal_head(self, action_dim: int) -> nn.Module:
+        hidden = self.config.decoder.head_hidden_dim
+        return nn.Sequential(nn.Linear(self._cond_dim, hidden), nn.Mish(), nn.Linear(hidden, action_dim))
 
     # ------------------------------------------------------------------ setup
     @property
@@ -173,6 +184,8 @@ class DiVLA(nn.Module):
         state_dim = action_dim if state_dim is None else state_dim
         spec = EmbodimentConfig(name, action_dim, state_dim)
         self.decoder.add_embodiment(name, action_dim, state_dim)
+        if self.subgoal_heads is not None:
+            self.subgoal_heads[name] = self._subgoal_head(action_dim).to(self.device)
         self.config.embodiments = (*self.config.embodiments, spec)
         self.normalizer.add_embodiment(name, {"action": action_dim, "state": state_dim})
 
@@ -215,7 +228,8 @@ class DiVLA(nn.Module):
         self, batch: dict[str, Any], generator: torch.Generator | None = None,
         diffusion_repeats: int = 1,
     ) -> dict[str, torch.Tensor]:
-        """Training loss ``L = L_diff + alpha * L_ntp`` (paper §3.2).
+        """Training loss ``L = L_diff + alpha * L_ntp`` (paper §3.2), plus
+        ``subgoal_weight * L_subgoal`` when the config asks for it (not in the paper).
 
         Args:
             batch: see the module docstring for keys and shapes.
@@ -224,7 +238,7 @@ class DiVLA(nn.Module):
 
         Returns:
             dict of scalars: ``loss`` (to backprop), ``diffusion_loss``, ``ntp_loss`` (0 without an
-            LM or without labels).
+            LM or without labels), ``subgoal_loss`` (0 unless configured).
         """
         cfg = self.config
         emb = batch.get("embodiment", cfg.embodiments[0].name)
@@ -267,7 +281,17 @@ class DiVLA(nn.Module):
             actions, batch.get("action_is_pad"), cond, state, reasoning, emb, generator,
             diffusion_repeats,
         )
-        return {"loss": diff + cfg.ntp_weight * ntp, "diffusion_loss": diff, "ntp_loss": ntp}
+        loss = diff + cfg.ntp_weight * ntp
+        subgoal = actions.new_zeros(())
+        if self.subgoal_heads is not None:
+            if "subgoal" not in batch:
+                raise ValueError(f"config.subgoal_weight={cfg.subgoal_weight} needs batch['subgoal'] "
+                                 "(B, D), the targets at the end of each sample's subtask")
+            target = self.normalizer.normalize(
+                self.to_action_frame(batch["subgoal"][:, None], batch["state"], emb), emb, "action")
+            subgoal = F.mse_loss(self.subgoal_heads[emb](cond), target[:, 0].float())
+            loss = loss + cfg.subgoal_weight * subgoal
+        return {"loss": loss, "diffusion_loss": diff, "ntp_loss": ntp, "subgoal_loss": subgoal}
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()

@@ -166,7 +166,7 @@ def fake_batch(
     )
     is_pad = torch.zeros(batch_size, h, dtype=torch.bool)
     is_pad[0, h - 3 :] = True  # one chunk runs past its episode end.
-    return {
+    batch = {
         "images": torch.randint(
             0, 256, (batch_size, len(cfg.camera_names), 3, s, s), generator=g, dtype=torch.uint8
         ),
@@ -176,3 +176,6 @@ def fake_batch(
         "embodiment": emb,
         **text,
     }
+    # Drawn last, so the other tensors are those of batches from before the subgoal loss.
+    batch["subgoal"] = torch.rand(batch_size, spec.action_dim, generator=g) - 0.5
+    return batch

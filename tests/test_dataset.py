@@ -91,6 +91,22 @@ def test_pad_mask_repeats_the_last_action(dataset):
     assert not dataset[0]["action_is_pad"].any()
 
 
+def test_subgoal_is_the_command_at_the_end_of_the_subtask(dataset):
+    from divla_drake.dataset import subtask_ends
+
+    assert subtask_ends(np.array(["a", "a", "b", "a"])).tolist() == [1, 1, 2, 3]
+    samples = [dataset[i] for i in range(len(dataset))]
+    grab = [s for s in samples if s["reasoning"] == "grabbing the red toy car"]
+    last = grab[-1]
+    # Every tick of the subtask points at its last tick's command: the lifted grasp (closed).
+    for s in grab:
+        assert torch.equal(s["subgoal"], last["actions"][0])
+    assert last["subgoal"][7] < 0.01 < grab[0]["state"][7]
+    place = [s for s in samples if s["reasoning"].startswith("placing")]
+    assert torch.equal(place[0]["subgoal"], place[-1]["actions"][0]) and place[-1]["subgoal"][7] > 0.03
+    assert not torch.equal(place[0]["subgoal"], last["subgoal"])
+
+
 def test_frames_cache_is_the_resized_recording_and_jpeg_cache_agrees(expert_dir, dataset, recorded):
     k = dataset[5]["frame"]
     for v, cam in enumerate(("front", "side", "wrist")):
@@ -122,7 +138,7 @@ def test_collate_builds_the_model_batch(dataset):
     batch = Collate(tok, max_text_len=96)([dataset[0], dataset[len(dataset) - 1]])
     assert batch["images"].shape == (2, 3, 3, SIZE, SIZE) and batch["images"].dtype == torch.uint8
     assert batch["actions"].shape == (2, 16, 8) and batch["action_is_pad"].shape == (2, 16)
-    assert batch["embodiment"] == "franka"
+    assert batch["embodiment"] == "franka" and batch["subgoal"].shape == (2, 8)
     assert (batch["input_ids"][:, -1] == tok.eos_id).all()
     predicted = batch["labels"][0][batch["labels"][0] != IGNORE_INDEX].tolist()
     assert tok.decode(predicted) == "grabbing the red toy car"

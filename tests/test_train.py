@@ -267,6 +267,24 @@ def test_eval_crop_follows_the_augmentation_and_old_runs_still_resume(expert_dir
     assert load_checkpoint(tmp_path / "plain").config.eval_crop_area == 1.0
 
 
+def test_subgoal_weight_flag_trains_the_head_and_is_checked(expert_dir, tmp_path):
+    out = tmp_path / "sg"
+    summary = _train(expert_dir, out, steps=2, subgoal_weight=1.0)
+    model = load_checkpoint(out)
+    assert model.config.subgoal_weight == 1.0 and set(model.subgoal_heads) == {"franka", "bimanual"}
+    with (out / "train_log.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    # The logged loss holds the subgoal term on top of L_diff + alpha * L_ntp.
+    alpha = model.config.ntp_weight
+    assert all(float(r["loss"]) > float(r["diffusion_loss"]) + alpha * float(r["ntp_loss"]) + 1e-6
+               for r in rows)
+    assert summary["step"] == 2
+    with pytest.raises(train.UsageError, match="--subgoal-weight must be >= 0"):
+        _train(expert_dir, tmp_path / "bad", subgoal_weight=-1.0)
+    with pytest.raises(train.UsageError, match="--subgoal-weight adds a head"):
+        _train(expert_dir, tmp_path / "bad", init=out, subgoal_weight=1.0)
+
+
 def test_prediction_type_flag_errors(tmp_path):
     from divla_drake.models import config
 

@@ -74,7 +74,7 @@ def test_compute_loss_and_predict_shapes(tiny_model):
     b = fake_batch(tiny_model, 2)
     with torch.no_grad():
         losses = tiny_model.compute_loss(b)
-        assert set(losses) == {"loss", "diffusion_loss", "ntp_loss"}
+        assert set(losses) == {"loss", "diffusion_loss", "ntp_loss", "subgoal_loss"}
         assert all(v.ndim == 0 and torch.isfinite(v) for v in losses.values())
         out = tiny_model.predict_action_chunk(
             b["images"], b["state"], ["pick", "sort the bins"], max_reasoning_tokens=3
