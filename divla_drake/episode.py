@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from divla_drake.objects import library
+from divla_drake.results import reasoning_grounding
 from divla_drake.scenario import StationScenario
 
 
@@ -166,6 +168,9 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
     for obj, d in zip(objects, approach.closest):
         obj["closest_tcp_m"] = round(float(d), 4) if np.isfinite(d) else None
     arrivals = station.monitor.arrival_times(monitor_ctx)
+    placed = getattr(station.placed_objects, "objects", station.placed_objects)
+    grounding = reasoning_grounding(trace, [p.spec.display for p in placed],
+                                    [o.display for o in library()])
     sim_time = context.get_time()
     if station.recorder is not None:
         station.recorder.close(outcomes={o["body"]: o["outcome"] for o in objects},
@@ -184,6 +189,7 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
         "scene": station.scene.info,
         **({"intervention": _swap_result(swap, trace, outcomes, station, context)} if swap is not None else {}),
         "reasoning_trace": trace,
+        "reasoning_grounding": grounding,
         "sim_time_s": round(sim_time, 4),
         "wall_time_s": round(time.perf_counter() - t_wall, 3),
         "policy_queries": state.queries,

@@ -22,6 +22,34 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[f
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+def reasoning_grounding(trace: Iterable, scene: Iterable[str], vocabulary: Iterable[str]) -> dict:
+    """How many reasoning phrases name an object, and how many of those name one not in the scene.
+
+    A phrase names the longest ``vocabulary`` entries it contains ("red toy car", not also "toy
+    car"). A policy whose reasoning names absent objects has left the states it was trained on.
+
+    Args:
+        trace: ``[t, phrase]`` pairs (an episode's ``reasoning_trace``).
+        scene: display names of the episode's objects ("red toy car").
+        vocabulary: every display name a phrase could use (the library's, plus the scene's).
+
+    Returns:
+        ``{"phrases": n, "absent": k}``.
+    """
+    scene = set(scene)
+    vocabulary = sorted(set(vocabulary) | scene, key=len, reverse=True)
+    phrases = absent = 0
+    for _, text in trace:
+        found: list[str] = []
+        for name in vocabulary:  # longest first, so a contained shorter name is skipped
+            if f" {name} " in f" {text} " and not any(name in longer for longer in found):
+                found.append(name)
+        if found:
+            phrases += 1
+            absent += int(any(name not in scene for name in found))
+    return {"phrases": phrases, "absent": absent}
+
+
 def summarize(episodes: Iterable[dict], settings_order: Iterable[str]) -> dict:
     """Aggregates per-episode records into per-setting rows.
 
@@ -33,7 +61,7 @@ def summarize(episodes: Iterable[dict], settings_order: Iterable[str]) -> dict:
         row = rows.get(ep["setting"]) or {"setting": ep["setting"], "episodes": 0, "objects": 0,
                                           "sorted": 0, "wall_time_s": 0.0, "sim_time_s": 0.0,
                                           "failed_episodes": 0, "succeeded_episodes": 0, "outcomes": {},
-                                          "_closest": []}
+                                          "_closest": [], "reasoning_phrases": 0, "reasoning_absent": 0}
         row["episodes"] += 1
         success = ep.get("success")
         if success is None:  # records written before episodes had a success flag
@@ -44,6 +72,9 @@ def summarize(episodes: Iterable[dict], settings_order: Iterable[str]) -> dict:
         row["wall_time_s"] += ep["wall_time_s"]
         row["sim_time_s"] += ep["sim_time_s"]
         row["failed_episodes"] += int(ep.get("error") is not None)
+        grounding = ep.get("reasoning_grounding") or {"phrases": 0, "absent": 0}
+        row["reasoning_phrases"] += grounding["phrases"]
+        row["reasoning_absent"] += grounding["absent"]
         for obj in ep["objects"]:
             row["outcomes"][obj["outcome"]] = row["outcomes"].get(obj["outcome"], 0) + 1
             if (obj.get("closest_tcp_m") is not None and obj["outcome"] != "absent"
@@ -65,6 +96,8 @@ def summarize(episodes: Iterable[dict], settings_order: Iterable[str]) -> dict:
         closest = sorted(row.pop("_closest"))
         row["closest_tcp_m_median"] = (float(np.median(closest)) if closest else None)
         row["reached_3cm"] = sum(d <= 0.03 for d in closest) if closest else None
+        n = row["reasoning_phrases"]
+        row["reasoning_absent_rate"] = row["reasoning_absent"] / n if n else None
         out.append(row)
     return {"rows": out}
 
@@ -86,22 +119,25 @@ def per_object_report(episodes: Iterable[dict]) -> list[dict]:
 
 def format_table(summary: dict, *, title: str) -> str:
     """Per setting: objects placed and their rate, episodes succeeded and theirs, wall time and
-    the median closest approach of a gripper's TCP to a goal object ("reach cm")."""
+    the median closest approach of a gripper's TCP to a goal object ("reach cm"), and the share of
+    reasoning phrases that name an object not in the scene ("absent")."""
     width = max([16] + [len(r["setting"]) for r in summary["rows"]])
     header = (f"{'setting':<{width}} {'episodes':>8} {'objects':>8} {'placed':>7} {'success':>8} "
               f"{'95% Wilson':>15} {'ep. ok':>7} {'ep. rate':>8} {'95% Wilson':>15} {'wall s':>8} "
-              f"{'reach cm':>8}")
+              f"{'reach cm':>8} {'absent':>7}")
     lines = [title, header, "-" * len(header)]
     for r in summary["rows"]:
         lo, hi = r["wilson95"]
         elo, ehi = r["episode_wilson95"]
         d = r.get("closest_tcp_m_median")
         reach = "-" if d is None else f"{100 * d:.1f}"
+        a = r.get("reasoning_absent_rate")
+        absent = "-" if a is None else f"{100 * a:.0f}%"
         lines.append(f"{r['setting']:<{width}} {r['episodes']:>8} {r['objects']:>8} {r['sorted']:>7} "
                      f"{100 * r['success_rate']:>7.1f}% {f'[{100 * lo:.1f}, {100 * hi:.1f}]':>15} "
                      f"{r['succeeded_episodes']:>7} {100 * r['episode_success_rate']:>7.1f}% "
                      f"{f'[{100 * elo:.1f}, {100 * ehi:.1f}]':>15} {r['wall_time_s']:>8.1f} "
-                     f"{reach:>8}")
+                     f"{reach:>8} {absent:>7}")
     return "\n".join(lines)
 
 

@@ -21,6 +21,8 @@ def test_expert_episode_sorts_its_object():
     name = record["objects"][0]["name"].replace("_", " ")
     assert texts[0] == f"grabbing the {name}"
     assert texts[1].startswith(f"placing the {name} in the")
+    # The expert's reasoning only names objects of its scene.
+    assert record["reasoning_grounding"] == {"phrases": len(texts) - 1, "absent": 0}  # + "all ... sorted"
     assert record["sim_time_s"] < SortingScenario().time_limit(1)  # ended by the monitor, not the clock
     # The expert grasped every object: its TCP came within a few cm of each one's origin.
     assert all(0.0 <= o["closest_tcp_m"] < 0.03 for o in record["objects"])
@@ -45,6 +47,8 @@ def test_closest_approach_of_a_robot_that_never_moves():
     row = summarize([record], ["seen"])["rows"][0]
     assert row["closest_tcp_m_median"] > 0.3 and row["reached_3cm"] == 0
     assert f"{100 * row['closest_tcp_m_median']:.1f}" in format_table({"rows": [row]}, title="t")
+    # No reasoning phrase named an object, so there is no absent share to print.
+    assert row["reasoning_absent_rate"] is None and format_table({"rows": [row]}, title="t").endswith("-")
 
 
 @pytest.mark.slow

@@ -2,7 +2,13 @@
 
 import pytest
 
-from divla_drake.results import plot_success, summarize, wilson_interval
+from divla_drake.results import (
+    format_table,
+    plot_success,
+    reasoning_grounding,
+    summarize,
+    wilson_interval,
+)
 
 
 def test_wilson_interval_known_values():
@@ -18,3 +24,27 @@ def test_plot_at_the_extremes(tmp_path, correct):
     summary = summarize([ep], ["seen"])
     plot_success(tmp_path / "p.png", summary, title="t")
     assert (tmp_path / "p.png").stat().st_size > 1000
+
+
+def test_reasoning_grounding_counts_phrases_that_name_absent_objects():
+    vocab = ["red toy car", "blue hex key", "white lamb"]
+    trace = [[0.1, "grabbing the red toy car"], [0.9, "placing the red toy car in the toy car sector"],
+             [1.7, "grabbing the blue hex key"], [2.5, "all items are sorted"]]
+    assert reasoning_grounding(trace, ["red toy car"], vocab) == {"phrases": 3, "absent": 1}
+    assert reasoning_grounding(trace, ["red toy car", "blue hex key"], vocab) == {"phrases": 3, "absent": 0}
+    # The longest name wins: "toy car" inside "red toy car" is not a second, absent object.
+    assert reasoning_grounding(trace[:1], ["red toy car"], vocab + ["toy car"]) == {"phrases": 1, "absent": 0}
+    # A word that merely contains a name is no mention of it.
+    assert reasoning_grounding([[0, "grabbing the white lambs"]], [], vocab) == {"phrases": 0, "absent": 0}
+
+
+def test_summary_and_table_carry_the_absent_share():
+    eps = [{"setting": "seen", "n_objects": 1, "n_correct": 0, "wall_time_s": 1.0, "sim_time_s": 1.0,
+            "objects": [{"outcome": "untouched", "category": "toy_car", "closest_tcp_m": 0.1}],
+            "reasoning_grounding": {"phrases": g, "absent": a}} for g, a in ((3, 1), (1, 0))]
+    row = summarize(eps, ["seen"])["rows"][0]
+    assert (row["reasoning_phrases"], row["reasoning_absent"], row["reasoning_absent_rate"]) == (4, 1, 0.25)
+    assert format_table({"rows": [row]}, title="t").endswith(" 25%")
+    # Records from before the field count no phrases.
+    old = [{k: v for k, v in eps[0].items() if k != "reasoning_grounding"}]
+    assert summarize(old, ["seen"])["rows"][0]["reasoning_absent_rate"] is None
