@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -20,6 +21,27 @@ def check_out_dir(out: Path) -> None:
     except OSError as e:
         raise UsageError(f"--out {str(out)!r} cannot be written ({e.strerror or e}); choose a writable "
                          f"directory") from None
+
+
+@contextlib.contextmanager
+def one_thread():
+    """torch on one thread inside, as in a worker (worker_init), and its old count restored after.
+
+    A learned policy's floating-point sums depend on the thread count, and a simulated episode
+    amplifies the last bit: episodes run in this process must use a worker's count to give the
+    same episode serial or parallel.
+    """
+    try:
+        import torch
+    except ImportError:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def worker_init() -> None:

@@ -22,7 +22,7 @@ import sys
 import time
 from pathlib import Path
 
-from divla_drake.cli import UsageError, check_out_dir, worker_init
+from divla_drake.cli import UsageError, check_out_dir, one_thread, worker_init
 from divla_drake.scenario import ScenarioError, load_scenario, nearest
 from divla_drake.tasks import TASKS, get_task
 
@@ -266,8 +266,9 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
             for rec in results:
                 finish(rec)
         elif workers == 1:
-            for job in jobs:
-                finish(_episode_job(job))
+            with one_thread():  # a pool worker's thread count: the same episodes serial or parallel
+                for job in jobs:
+                    finish(_episode_job(job))
         elif jobs:
             # spawn: a fresh interpreter per worker, no forked Drake/torch state.
             with mp.get_context("spawn").Pool(workers, initializer=worker_init) as pool:

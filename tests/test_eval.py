@@ -51,6 +51,24 @@ def test_closest_approach_of_a_robot_that_never_moves():
     assert row["reasoning_absent_rate"] is None and format_table({"rows": [row]}, title="t").endswith("-")
 
 
+def test_serial_episodes_use_a_workers_thread_count():
+    """A learned policy's sums depend on torch's thread count, and an episode amplifies the last
+    bit (seed 1006 of the shipped model placed 1 object in workers, 0 serially on 2 threads), so
+    serial episodes run on one thread like a worker's, and the caller's count comes back."""
+    import torch
+
+    from divla_drake.cli import one_thread
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with one_thread():
+            assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 @pytest.mark.slow
 def test_eval_files_parallel_determinism_and_recording(tmp_path):
     kw = dict(policy="expert", setting="seen", episodes=2, seed=1, progress=False, quiet=True)
