@@ -52,6 +52,7 @@ from torch.utils.data import Dataset
 
 from divla_drake.collect import read_index
 from divla_drake.models.config import TRAIN_CROP_AREA
+from divla_drake.models.vision import crop_size
 
 DEFAULT_CAMERAS = ("front", "side", "wrist")
 HORIZON = 16
@@ -235,7 +236,7 @@ def augment_views(views: torch.Tensor, generator: torch.Generator | None = None,
         (V, 3, H, W) uint8.
     """
     v, _, h, w = views.shape
-    ch, cw = max(1, round(h * crop_area ** 0.5)), max(1, round(w * crop_area ** 0.5))
+    ch, cw = crop_size(h, w, crop_area)
     top = torch.randint(0, h - ch + 1, (v,), generator=generator)
     left = torch.randint(0, w - cw + 1, (v,), generator=generator)
     crops = torch.stack([views[i, :, top[i]:top[i] + ch, left[i]:left[i] + cw] for i in range(v)])

@@ -96,8 +96,8 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
             rows["hold_cm"].append(100 * np.linalg.norm(tcp(hold) - p_gt, axis=-1).mean(1) * mask)
         rows["reasoning_ok"].append(pred["reasoning"][0] == s["reasoning"])
         rows["subtask"].append(s["reasoning"].split(" ", 1)[0] or "(none)")
-    med = _medians(rows)
     subtasks = np.asarray(rows.pop("subtask"))
+    med = _medians(rows)
     by_subtask = {}
     for name in sorted(set(subtasks)):
         pick = np.flatnonzero(subtasks == name)
@@ -121,7 +121,7 @@ def _medians(rows: dict) -> dict:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         med = {key: np.nanmedian(np.asarray(v), axis=0).round(4)
-               for key, v in rows.items() if key not in ("reasoning_ok", "subtask") and v}
+               for key, v in rows.items() if key != "reasoning_ok" and v}
     return {key: [None if np.isnan(x) else float(x) for x in v] for key, v in med.items()}
 
 
@@ -136,7 +136,7 @@ def format_summary(s: dict) -> str:
     for key, label in (("model_cm", "policy TCP error cm"), ("hold_cm", "hold still TCP cm"),
                        ("model_rad", "policy joints rad"), ("hold_rad", "hold still joints rad")):
         if f"median_{key}" in s:
-            lines.append(f"{label:<22}" + _row(s[f"median_{key}"], key[-3:].strip("_")))
+            lines.append(f"{label:<22}" + _row(s[f"median_{key}"], key.split("_")[1]))
     lines.append(f"reasoning equal to the label: {100 * s['reasoning_exact']:.0f}%"
                  + (" (teacher-forced actions)" if s["teacher_forced"] else ""))
     unit = "cm" if "median_model_cm" in s else "rad"

@@ -24,6 +24,11 @@ def images_to_float(images: torch.Tensor) -> torch.Tensor:
     return images.float()
 
 
+def crop_size(h: int, w: int, area: float) -> tuple[int, int]:
+    """Side lengths of a crop of ``area`` of an (h, w) view, as training and inference take it."""
+    return max(1, round(h * area ** 0.5)), max(1, round(w * area ** 0.5))
+
+
 def center_crop_views(images: torch.Tensor, area: float) -> torch.Tensor:
     """The centre crop of ``area`` of every view, resized back to its size: the inference-time
     twin of training's random crop (``divla_drake.dataset.augment_views``), with the same crop
@@ -41,7 +46,7 @@ def center_crop_views(images: torch.Tensor, area: float) -> torch.Tensor:
     if area == 1:
         return images
     h, w = images.shape[-2:]
-    ch, cw = max(1, round(h * area ** 0.5)), max(1, round(w * area ** 0.5))
+    ch, cw = crop_size(h, w, area)
     top, left = (h - ch) // 2, (w - cw) // 2
     crop = images[..., top:top + ch, left:left + cw]
     lead = crop.shape[:-3]
