@@ -19,6 +19,15 @@ Writes to --out:
   episodes keep their file for inspection (Foxglove), but ``ok=false`` excludes them from training
   (divla_drake/dataset.py reads only ``ok`` lines).
 
+Recovery data (``--recovery-from CKPT``, DAgger-style): in each episode the learned policy CKPT
+drives for a seeded random time (``--handover LO,HI`` seconds after the settle period), then the
+expert takes over from wherever it left the arm. Behaviour cloning fails by compounding error: a
+few chunks in, the arm is where no demonstration goes. These episodes show the expert's way back
+from there. Their files are ``{setting}_seed{seed}_recovery.mcap``; their index lines add
+``lead``, ``kind: "recovery"`` and ``expert_from_s`` (the handover's sim time), and the dataset
+trains only on the ticks from the handover on (the learner's part has its own, wrong, reasoning).
+Their default first seed is 200000 (``RECOVERY_SEED``), apart from the demonstrations'.
+
 Resumable: an episode whose (setting, seed) already has an index line and whose file exists is
 skipped, so re-running the same command continues an interrupted collection (an episode that
 raised before its file was finished has ``file: null`` and runs again). Episodes are
@@ -35,11 +44,13 @@ import sys
 import time
 from pathlib import Path
 
-from divla_drake.cli import UsageError, check_out_dir, worker_init
+from divla_drake.cli import UsageError, check_out_dir, one_thread, worker_init
 from divla_drake.scenario import ScenarioError, load_scenario, nearest
 from divla_drake.tasks import TASKS, get_task
 
 DEFAULT_SEED = 100_000
+RECOVERY_SEED = 200_000
+DEFAULT_HANDOVER = (1.0, 10.0)
 INDEX_FILE = "index.jsonl"
 
 
@@ -64,8 +75,26 @@ def read_index(out: str | Path) -> dict[tuple[str, int], dict]:
     return entries
 
 
-def episode_filename(setting: str, seed: int) -> str:
-    return f"{setting}_seed{seed}.mcap"
+def episode_filename(setting: str, seed: int, kind: str = "expert") -> str:
+    return f"{setting}_seed{seed}.mcap" if kind == "expert" else f"{setting}_seed{seed}_{kind}.mcap"
+
+
+def handover_time(seed: int, window: tuple[float, float] = DEFAULT_HANDOVER) -> float:
+    """The seeded handover of a recovery episode: seconds after the settle period, in `window`."""
+    import numpy as np
+
+    return float(np.random.default_rng([int(seed), 0x5EC0]).uniform(*window))
+
+
+def parse_handover(text: str | tuple) -> tuple[float, float]:
+    """'LO,HI' (seconds) -> (lo, hi), with 0 <= lo <= hi."""
+    try:
+        lo, hi = (float(v) for v in (text.split(",") if isinstance(text, str) else text))
+    except (TypeError, ValueError):
+        raise UsageError(f"--handover must be LO,HI in seconds, e.g. 1,10; got {text!r}") from None
+    if not 0 <= lo <= hi:
+        raise UsageError(f"--handover LO,HI needs 0 <= LO <= HI, got {lo},{hi}")
+    return lo, hi
 
 
 def train_settings(task: str) -> tuple[str, ...]:
@@ -73,7 +102,7 @@ def train_settings(task: str) -> tuple[str, ...]:
     return get_task(task).train_settings
 
 
-def _index_entry(rec: dict, file: str) -> dict:
+def _index_entry(rec: dict, file: str | None) -> dict:
     success = rec.get("success", rec["n_objects"] > 0 and rec["n_correct"] == rec["n_objects"])
     ok = rec["error"] is None and bool(success)
     return {
@@ -83,24 +112,28 @@ def _index_entry(rec: dict, file: str) -> dict:
         "n_correct": rec["n_correct"], "n_objects": rec["n_objects"],
         "sim_time": rec["sim_time_s"], "wall_time": rec["wall_time_s"], "error": rec["error"],
         "ok": bool(ok),
+        **({"kind": "recovery", "lead": rec["lead"], "expert_from_s": rec.get("expert_from_s")}
+           if rec.get("lead") is not None else {}),
     }
 
 
 def _collect_job(job: tuple) -> dict:
     """Runs one expert episode into ``{out}/{file}``; returns its index entry (never raises)."""
-    scenario, seed, out, file = job
+    scenario, seed, out, file, lead, window = job
     final = Path(out) / file
     part = final.with_name(final.name + ".part")
     t0 = time.perf_counter()
+    handover = handover_time(seed, window) if lead is not None else None
     try:
         from divla_drake.episode import run_episode
 
-        rec = run_episode(scenario, seed, "expert", record_path=part)
+        rec = run_episode(scenario, seed, "expert", record_path=part, lead=lead, handover_s=handover)
         os.replace(part, final)
     except Exception as e:  # noqa: BLE001 - a crashing episode is one failed demo, not the run
         rec = {"seed": int(seed), "setting": scenario.setting, "objects": [], "n_objects": 0, "success": False,
                "n_correct": 0, "sim_time_s": 0.0, "error": f"{type(e).__name__}: {e}",
-               "wall_time_s": round(time.perf_counter() - t0, 3)}
+               "wall_time_s": round(time.perf_counter() - t0, 3),
+               **({"lead": lead, "expert_from_s": scenario.settle_time + handover} if lead is not None else {})}
         part.unlink(missing_ok=True)
         file = None
     return _index_entry(rec, file)
@@ -129,13 +162,16 @@ def parse_settings(task: str, settings: str | tuple[str, ...] | list[str]) -> tu
 
 
 def run(task: str = "sorting", *, episodes: int | str = 10, workers: int = 1, out: str | Path = "data/sorting",
-        settings: str | tuple[str, ...] | None = None, seed: int = DEFAULT_SEED,
+        settings: str | tuple[str, ...] | None = None, seed: int | None = None,
         scenario_file: str | Path | None = None, scenario_name: str | None = None,
+        recovery_from: str | Path | None = None, handover: str | tuple = DEFAULT_HANDOVER,
         progress: bool = True, quiet: bool = False) -> dict:
     """Collects `episodes` expert episodes per setting into `out`, skipping finished ones.
 
     `episodes` is a number per setting, or "paper" for the task's demonstration counts of the
     paper (multitask: Table 4). `settings` defaults to all of the task's training settings.
+    `recovery_from` (a checkpoint) collects recovery episodes instead (module docstring), led by
+    it for a seeded time in `handover` (LO, HI seconds); `seed` then defaults to RECOVERY_SEED.
 
     Returns:
         A summary dict: ``planned``, ``skipped`` (finished before this call), ``ran``, ``ok`` and
@@ -167,6 +203,14 @@ def run(task: str = "sorting", *, episodes: int | str = 10, workers: int = 1, ou
         per_setting = {s: episodes for s in settings}
     if workers <= 0:
         raise UsageError(f"--workers must be >= 1, got {workers}")
+    kind, lead, window = "expert", None, parse_handover(handover)
+    if recovery_from is not None:
+        if not Path(recovery_from).is_dir():
+            raise UsageError(f"--recovery-from {str(recovery_from)!r} is not a checkpoint directory; pass the "
+                             f"--out of a divla_drake.train run (e.g. divla_drake/checkpoints/divla_tiny)")
+        kind, lead = "recovery", str(Path(recovery_from).resolve())
+        seed = RECOVERY_SEED if seed is None else seed
+    seed = DEFAULT_SEED if seed is None else seed
     if seed < 0:
         raise UsageError(f"--seed must be >= 0, got {seed}")
     base = load_scenario(task, name=scenario_name, filename=scenario_file)
@@ -178,10 +222,14 @@ def run(task: str = "sorting", *, episodes: int | str = 10, workers: int = 1, ou
         scenario = base.replace(setting=s)
         for i in range(per_setting[s]):
             entry = done.get((s, seed + i))
+            if entry is not None and entry.get("kind", "expert") != kind:
+                raise UsageError(f"{out / INDEX_FILE} already lists {s} seed {seed + i} as an "
+                                 f"{entry.get('kind', 'expert')!r} episode; {kind!r} episodes need other "
+                                 f"seeds (pass --seed)")
             if entry is not None and entry["file"] is not None and (out / entry["file"]).is_file():
                 skipped += 1
                 continue
-            jobs.append((scenario, seed + i, out, episode_filename(s, seed + i)))
+            jobs.append((scenario, seed + i, out, episode_filename(s, seed + i, kind), lead, window))
 
     from tqdm import tqdm
 
@@ -200,8 +248,9 @@ def run(task: str = "sorting", *, episodes: int | str = 10, workers: int = 1, ou
                                 f"{'' if entry['ok'] else ' FAILED'}")
 
         if workers == 1 or len(jobs) <= 1:
-            for job in jobs:
-                finish(_collect_job(job))
+            with one_thread():  # a worker's torch threads: the same recovery episodes serial or parallel
+                for job in jobs:
+                    finish(_collect_job(job))
         else:
             # spawn: a fresh interpreter per worker, no forked Drake/torch state (as eval.py).
             with mp.get_context("spawn").Pool(workers, initializer=worker_init) as pool:
@@ -238,9 +287,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--settings", default=None,
                    help="comma-separated training settings (default: all of the task's; sorting: "
                         "seen,cluttered_seen)")
-    p.add_argument("--seed", type=int, default=DEFAULT_SEED,
-                   help=f"seed of each setting's first episode (default {DEFAULT_SEED}, disjoint from "
-                        f"the evaluation seeds 0..999 and 1000+)")
+    p.add_argument("--seed", type=int, default=None,
+                   help=f"seed of each setting's first episode (default {DEFAULT_SEED}, or {RECOVERY_SEED} "
+                        f"with --recovery-from; disjoint from the evaluation seeds 0..999 and 1000+)")
+    p.add_argument("--recovery-from", default=None, metavar="CKPT",
+                   help="record recovery episodes: CKPT drives first, then the expert takes over "
+                        "(DAgger-style data from the learner's own states)")
+    p.add_argument("--handover", default="1,10", metavar="LO,HI",
+                   help="with --recovery-from: the learner drives a seeded time in [LO, HI] s (default 1,10)")
     p.add_argument("--scenario-file", default=None, help="YAML file of named scenarios")
     p.add_argument("--scenario", default=None, help="scenario name in the file (default: the task's)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -252,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         run(args.task, episodes=args.episodes, workers=args.workers, out=args.out, settings=args.settings,
             seed=args.seed, scenario_file=args.scenario_file, scenario_name=args.scenario,
-            progress=not args.no_progress)
+            recovery_from=args.recovery_from, handover=args.handover, progress=not args.no_progress)
     except (UsageError, ScenarioError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -22,6 +22,8 @@ is logged from t + 10 ms until the next tick. The labels of the image at t are t
 t + half a policy period: the last action sample and the last reasoning change at or before that
 time. The settle period (before the policy starts, the action stays at its initial value) is
 skipped: samples start at the first tick whose action differs from the recorded initial one.
+A recovery episode (``collect --recovery-from``; its index line has ``expert_from_s``) starts at
+the handover instead, so the learner's actions and reasoning before it are never labels.
 
 Caching. Decoding an MCAP episode (protobuf + JPEG) takes ~0.3 s per 10 s of episode, far too slow
 per sample, so each episode is decoded ONCE into a cache in ``{data_dir}/cache/`` (rebuilt when
@@ -306,8 +308,13 @@ class EpisodeDataset(Dataset):
                                     fmt=cache)
             with np.load(meta_path) as meta:
                 self.episodes.append({key: meta[key] for key in meta.files} | {"file": entry["file"]})
-        for ep in self.episodes:
+        for ep, entry in zip(self.episodes, self.entries):
             ep["start"], ep["instruction"] = int(ep["start"]), str(ep["instruction"])
+            if entry.get("expert_from_s") is not None:
+                # A recovery episode (collect --recovery-from): the learner's ticks before the
+                # handover carry its own actions and reasoning, not the expert's; train on the rest.
+                handover = int(np.searchsorted(ep["t"], float(entry["expert_from_s"]) - 1e-6))
+                ep["start"] = max(ep["start"], handover)
             ep["subtask_end"] = subtask_ends(ep["reasoning"])
         pairs = [(e, k) for e, ep in enumerate(self.episodes) for k in range(ep["start"], len(ep["t"]))]
         if not pairs:

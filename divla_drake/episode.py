@@ -114,11 +114,15 @@ def score(objects: list[dict], *, ordered: bool = False, arrivals=None) -> dict:
 
 def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
                 record_path: Path | None = None, n_action_steps: int | None = None,
-                intervene: str | None = None) -> dict:
+                intervene: str | None = None, lead=None, handover_s: float | None = None) -> dict:
     """Runs one episode and returns its JSON-ready record (also when the policy fails).
 
     intervene="swap" swaps the carried object for one of another category mid-transport
     (divla_drake/intervention.py); the record's "intervention" says what happened.
+
+    lead (a --policy value) with policy="expert" records a recovery demonstration: the lead
+    policy drives for `handover_s` seconds after the settle period, then the expert takes over
+    (ScriptedExpert.lead_with); the record's "expert_from_s" is the handover's sim time.
     """
     from pydrake.systems.analysis import Simulator
 
@@ -132,6 +136,20 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
         policy_obj.reset(seed)
     station = make_station(scenario, layout, policy_obj, record=record_path is not None,
                            n_action_steps=n_action_steps, intervene=intervene)
+    expert_from = None
+    if lead is not None:
+        if not (policy_obj == "expert" and hasattr(station.policy, "lead_with")):
+            raise ValueError(f"a lead policy needs policy='expert' and a task whose expert is a ScriptedExpert "
+                             f"(sorting, multitask); got policy={policy!r}, task {scenario.task!r}")
+        if handover_s is None or not handover_s >= 0:
+            raise ValueError(f"a lead policy needs handover_s >= 0 (seconds after the settle period), "
+                             f"got {handover_s!r}")
+        lead_obj = resolve_policy(lead)
+        if hasattr(lead_obj, "reset"):
+            lead_obj.reset(seed)
+        expert_from = scenario.settle_time + float(handover_s)
+        station.policy.lead_with(lead_obj, expert_from,
+                                 n_action_steps or getattr(lead_obj, "n_action_steps", 8))
     swap = None
     if intervene == "swap":
         from divla_drake.intervention import SwapIntervention
@@ -175,7 +193,9 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
     if station.recorder is not None:
         station.recorder.close(outcomes={o["body"]: o["outcome"] for o in objects},
                                metadata={"seed": str(seed), "setting": scenario.setting, "task": scenario.task,
-                                         "policy": str(policy), "instruction": station.instruction})
+                                         "policy": str(policy), "instruction": station.instruction,
+                                         **({"lead": str(lead), "expert_from_s": expert_from}
+                                            if lead is not None else {})})
     return {
         "seed": int(seed),
         "task": scenario.task,
@@ -192,6 +212,7 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
         "reasoning_grounding": grounding,
         "sim_time_s": round(sim_time, 4),
         "wall_time_s": round(time.perf_counter() - t_wall, 3),
+        **({"lead": str(lead), "expert_from_s": round(expert_from, 4)} if lead is not None else {}),
         "policy_queries": state.queries,
         "nan_actions": state.nan_actions,
         "clipped_actions": state.clipped_actions,

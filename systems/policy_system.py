@@ -97,6 +97,10 @@ class PolicyAdapterBase(LeafSystem):
         """Returns the next raw action and the new adapter state. Called once per period."""
         raise TypeError(f"{type(self).__name__} must override _step")
 
+    @property
+    def action_dim(self) -> int:
+        return self._action_dim
+
     # -- helpers for subclasses -------------------------------------------------------------------
     def observation(self, context) -> dict:
         """Reads the inputs into the policy's observation dict (renders the cameras)."""
@@ -168,14 +172,23 @@ class PolicySystem(PolicyAdapterBase):
         return self._policy
 
     def _step(self, context, state: AdapterState):
-        if state.chunk is None or state.index >= min(self._n_action_steps, len(state.chunk)):
-            result = self._policy.infer(self.observation(context))
-            chunk = np.asarray(result["actions"], float)
-            if chunk.ndim != 2 or chunk.shape[1] != self._action_dim or len(chunk) == 0:
-                raise ValueError(f"policy returned actions of shape {chunk.shape}, expected "
-                                 f"(H>0, {self._action_dim})")
-            state = dataclasses.replace(state, chunk=chunk, index=0, reasoning=str(result["reasoning"]),
-                                        queries=state.queries + 1,
-                                        nan_actions=state.nan_actions + int(result.get("nan_count", 0) > 0))
-        action = state.chunk[state.index]
-        return action, dataclasses.replace(state, index=state.index + 1)
+        return play_chunk(self, self._policy, self._n_action_steps, context, state)
+
+
+def play_chunk(adapter: PolicyAdapterBase, policy: Policy, n_action_steps: int, context,
+               state: AdapterState) -> tuple[np.ndarray, AdapterState]:
+    """One tick of chunked execution: the next row of the chunk, querying `policy` when it is used up.
+
+    Shared by PolicySystem and the scripted expert's learner-led start (recovery data).
+    """
+    if state.chunk is None or state.index >= min(n_action_steps, len(state.chunk)):
+        result = policy.infer(adapter.observation(context))
+        chunk = np.asarray(result["actions"], float)
+        if chunk.ndim != 2 or chunk.shape[1] != adapter.action_dim or len(chunk) == 0:
+            raise ValueError(f"policy returned actions of shape {chunk.shape}, expected "
+                             f"(H>0, {adapter.action_dim})")
+        state = dataclasses.replace(state, chunk=chunk, index=0, reasoning=str(result["reasoning"]),
+                                    queries=state.queries + 1,
+                                    nan_actions=state.nan_actions + int(result.get("nan_count", 0) > 0))
+    action = state.chunk[state.index]
+    return action, dataclasses.replace(state, index=state.index + 1)

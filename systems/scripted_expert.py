@@ -8,6 +8,11 @@ pot) subclasses it and adds phases. Its targets follow minimum-jerk profiles
 (joint space for transit, straight Cartesian lines near objects), so demonstrations are smooth.
 Each subtask is planned when the previous one ends, from the objects' poses at that moment, so
 the expert reacts to objects that moved (clutter, a slipped grasp).
+
+`lead_with(policy, handover_time)` makes it a recovery demonstrator (DAgger-style data): a
+learned policy drives until `handover_time`, then the expert takes over from wherever that left
+the arm, so the recorded demonstration starts in a state the learner reaches and the expert
+does not.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 
-from divla_drake.systems.policy_system import AdapterState, PolicyAdapterBase
+from divla_drake.systems.policy_system import AdapterState, PolicyAdapterBase, play_chunk
 
 OPEN_WIDTH = 0.08
 CLOSED_WIDTH = 0.0
@@ -31,6 +36,10 @@ PREGRASP_HEIGHT = 0.08
 LIFT_HEIGHT = 0.13
 MAX_ATTEMPTS = 3
 CLOSE_TIME = 0.9  # s; the Franka Hand closes 8 cm at 0.1 m/s
+# At a handover, an object this close to the TCP, between fingers that stopped short of closing,
+# counts as held: the expert carries it on rather than dropping it where the learner left it.
+HELD_DISTANCE = 0.05
+HELD_WIDTH = (0.003, 0.075)
 
 
 @dataclass(frozen=True)
@@ -104,6 +113,25 @@ class ScriptedExpert(PolicyAdapterBase):
         self._v_nominal = float(v_nominal)
         self._cart_speed = float(cartesian_speed)
         self.body_poses_port = self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))
+        self._lead = None
+        self._handover_time = np.inf
+        self._lead_steps = 8
+
+    def lead_with(self, policy, handover_time: float, n_action_steps: int = 8) -> None:
+        """Lets `policy` (anything with ``infer(obs)``) drive until `handover_time` (s, sim time).
+
+        Until then the outputs are the policy's chunks and reasoning, played like PolicySystem's;
+        from the first tick at or after it, the expert plans from the last commanded target,
+        carrying on with an object the learner holds (`takeover_memory`).
+        """
+        if n_action_steps < 1:
+            raise ValueError(f"{n_action_steps=} must be >= 1")
+        self._lead, self._handover_time, self._lead_steps = policy, float(handover_time), int(n_action_steps)
+
+    @property
+    def handover_time(self) -> float:
+        """Sim time from which the expert drives (its start time without a lead)."""
+        return self._handover_time if self._lead is not None else self._start_time
 
     # -- geometry ---------------------------------------------------------------------------------
     def _poses(self, context):
@@ -258,7 +286,43 @@ class ScriptedExpert(PolicyAdapterBase):
         return dataclasses.replace(mem, queue=((np.append(q, width), "skipping an unreachable item"),),
                                    phase="select", current=-1, finished=tuple(finished))
 
+    def takeover_memory(self, context, action: np.ndarray) -> ExpertMemory:
+        """The expert's memory when it takes over at a handover (learner-led start).
+
+        An object the learner holds (within HELD_DISTANCE of the TCP, fingers stopped in
+        HELD_WIDTH while commanded to close) is carried on: lifted first if still low, then placed. Otherwise the expert
+        starts from "select", like at the start of an episode.
+        """
+        n = len(self._targets)
+        mem = ExpertMemory(attempts=(0,) * n, finished=(False,) * n)
+        action = np.asarray(action, float)
+        q = action[:7]
+        width = float(np.asarray(self.joint_state_port.Eval(context))[7])
+        if not (HELD_WIDTH[0] < width < HELD_WIDTH[1] and action[7] < 0.5 * OPEN_WIDTH):
+            return mem
+        poses = self._poses(context)
+        p_tcp = np.asarray(self._X_BaseW.inverse().multiply(self._kin.fk(q)[:3, 3]))
+        best, best_d = -1, HELD_DISTANCE
+        for i, t in enumerate(self._targets):
+            X = poses[t.body_index]
+            d = float(np.linalg.norm(X.translation() - p_tcp))
+            if d < best_d and self._region_at(X) is None:
+                best, best_d = i, d
+        if best < 0:
+            return mem
+        z = float(poses[self._targets[best].body_index].translation()[2])
+        if p_tcp[2] < LIFT_HEIGHT:
+            # Low: lift it and check that it came up, as after the expert's own grasp.
+            return dataclasses.replace(mem, phase="lift", current=best, z_before_lift=z)
+        return dataclasses.replace(mem, phase="check", current=best, z_before_lift=z - LIFT_HEIGHT)
+
     def _step(self, context, state: AdapterState):
+        if self._lead is not None and state.memory is None:
+            if context.get_time() < self._handover_time - 1e-9:
+                return play_chunk(self, self._lead, self._lead_steps, context, state)
+            last = context.get_discrete_state(self._action_state).get_value()
+            state = dataclasses.replace(state, memory=self.takeover_memory(context, last),
+                                        chunk=None, index=0)
         mem = state.memory or ExpertMemory()
         previous = context.get_discrete_state(self._action_state).get_value()
         q, width = previous[:7].copy(), float(previous[7])

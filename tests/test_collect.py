@@ -67,7 +67,32 @@ def test_read_index_last_line_wins_and_ignores_a_torn_line(tmp_path):
 
 def test_default_seed_is_disjoint_from_evaluation():
     assert collect.DEFAULT_SEED >= 100_000  # eval: 0..999 (expert check), 1000+ (held-out models)
-    assert collect.build_parser().parse_args(["sorting"]).seed == collect.DEFAULT_SEED
+    assert collect.RECOVERY_SEED >= collect.DEFAULT_SEED + 100_000  # apart from the demonstrations too
+    assert collect.build_parser().parse_args(["sorting"]).seed is None  # run() picks by kind
+
+
+def test_handover_is_seeded_and_inside_its_window():
+    times = [collect.handover_time(s, (1.0, 10.0)) for s in range(200)]
+    assert times == [collect.handover_time(s, (1.0, 10.0)) for s in range(200)]
+    assert 1.0 <= min(times) < 2.0 and 9.0 < max(times) <= 10.0
+    assert collect.handover_time(7, (2.5, 2.5)) == 2.5
+    assert collect.parse_handover("1,10") == (1.0, 10.0)
+    for bad in ("1", "a,b", "5,1", "-1,2"):
+        with pytest.raises(collect.UsageError, match="--handover"):
+            collect.parse_handover(bad)
+
+
+def test_recovery_refuses_a_missing_checkpoint_and_seeds_of_demonstrations(tmp_path):
+    with pytest.raises(collect.UsageError, match="not a checkpoint directory"):
+        collect.run("sorting", episodes=1, settings="seen", recovery_from=tmp_path / "nope", out=tmp_path,
+                    progress=False, quiet=True)
+    entry = {"file": "seen_seed5.mcap", "seed": 5, "setting": "seen", "ok": True}
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "index.jsonl").write_text(json.dumps(entry) + "\n")
+    (tmp_path / "ckpt").mkdir()
+    with pytest.raises(collect.UsageError, match="already lists seen seed 5 as an 'expert' episode"):
+        collect.run("sorting", episodes=1, settings="seen", seed=5, recovery_from=tmp_path / "ckpt",
+                    out=tmp_path / "out", progress=False, quiet=True)
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -81,6 +106,8 @@ def test_default_seed_is_disjoint_from_evaluation():
     (["sorting", "--episodes", "0"], "--episodes must be a positive"),
     (["sorting", "--workers", "0"], "--workers must be >= 1"),
     (["sorting", "--out", "/proc/no_such_dir/out"], "cannot be written"),
+    (["sorting", "--recovery-from", "/no/such/ckpt"], "not a checkpoint directory"),
+    (["sorting", "--handover", "9,1"], "--handover LO,HI needs"),
 ])
 def test_bad_input_is_one_line_and_exit_2(argv, message, capsys, tmp_path):
     if "--out" not in argv:
