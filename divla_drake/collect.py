@@ -293,8 +293,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--recovery-from", default=None, metavar="CKPT",
                    help="record recovery episodes: CKPT drives first, then the expert takes over "
                         "(DAgger-style data from the learner's own states)")
-    p.add_argument("--handover", default="1,10", metavar="LO,HI",
-                   help="with --recovery-from: the learner drives a seeded time in [LO, HI] s (default 1,10)")
+    handover = ",".join(f"{v:g}" for v in DEFAULT_HANDOVER)
+    p.add_argument("--handover", default=handover, metavar="LO,HI",
+                   help=f"with --recovery-from: the learner drives a seeded time in [LO, HI] s (default {handover})")
     p.add_argument("--scenario-file", default=None, help="YAML file of named scenarios")
     p.add_argument("--scenario", default=None, help="scenario name in the file (default: the task's)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")

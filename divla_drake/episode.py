@@ -190,12 +190,12 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
     grounding = reasoning_grounding(trace, [p.spec.display for p in placed],
                                     [o.display for o in library()])
     sim_time = context.get_time()
+    lead_fields = {"lead": str(lead), "expert_from_s": round(expert_from, 4)} if lead is not None else {}
     if station.recorder is not None:
         station.recorder.close(outcomes={o["body"]: o["outcome"] for o in objects},
                                metadata={"seed": str(seed), "setting": scenario.setting, "task": scenario.task,
                                          "policy": str(policy), "instruction": station.instruction,
-                                         **({"lead": str(lead), "expert_from_s": expert_from}
-                                            if lead is not None else {})})
+                                         **lead_fields})
     return {
         "seed": int(seed),
         "task": scenario.task,
@@ -212,7 +212,7 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
         "reasoning_grounding": grounding,
         "sim_time_s": round(sim_time, 4),
         "wall_time_s": round(time.perf_counter() - t_wall, 3),
-        **({"lead": str(lead), "expert_from_s": round(expert_from, 4)} if lead is not None else {}),
+        **lead_fields,
         "policy_queries": state.queries,
         "nan_actions": state.nan_actions,
         "clipped_actions": state.clipped_actions,

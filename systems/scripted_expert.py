@@ -128,11 +128,6 @@ class ScriptedExpert(PolicyAdapterBase):
             raise ValueError(f"{n_action_steps=} must be >= 1")
         self._lead, self._handover_time, self._lead_steps = policy, float(handover_time), int(n_action_steps)
 
-    @property
-    def handover_time(self) -> float:
-        """Sim time from which the expert drives (its start time without a lead)."""
-        return self._handover_time if self._lead is not None else self._start_time
-
     # -- geometry ---------------------------------------------------------------------------------
     def _poses(self, context):
         return self.body_poses_port.Eval(context)
