@@ -9,6 +9,9 @@ action chunk from the recorded observation, and it is compared with what the exp
 * the same errors per subtask, by the label's first word ("grabbing", "placing", ...): reaching
   the object the expert chose is where a policy that cannot find it in the image shows.
 
+With `--at-tick K` it scores one frame per episode instead, the first at tick K or later (K = 0:
+the home pose, where a closed-loop episode's first query chooses the first object).
+
 Seconds per checkpoint instead of minutes of closed-loop episodes, so training choices can be
 compared early. It is a proxy: an open-loop miss does not say where a closed-loop episode ends, so
 success is still measured with `eval`. Medians are printed (a few wild chunks dominate means).
@@ -49,9 +52,10 @@ def tcp_positions(embodiment: str):
 
 
 def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: int = 0,
-        steps: tuple[int, ...] = DEFAULT_STEPS, teacher_forced: bool = False,
+        steps: tuple[int, ...] = DEFAULT_STEPS, teacher_forced: bool = False, at_tick: int | None = None,
         out: str | Path | None = None, quiet: bool = False) -> dict:
-    """Scores ``samples`` frames of ``data``; returns (and with ``out`` writes) the summary."""
+    """Scores ``samples`` frames of ``data`` (or, with ``at_tick``, each episode's first frame at
+    that tick or later); returns (and with ``out`` writes) the summary."""
     import torch
 
     from divla_drake.dataset import DatasetError, EpisodeDataset
@@ -60,6 +64,8 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
 
     if samples < 1:
         raise UsageError(f"--samples must be >= 1, got {samples}")
+    if at_tick is not None and at_tick < 0:
+        raise UsageError(f"--at-tick must be >= 0, got {at_tick}")
     try:
         policy = DiVLAPolicy.from_checkpoint(policy_dir)
     except (CheckpointError, FileNotFoundError) as e:
@@ -74,7 +80,15 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
                             horizon=horizon, cache="jpeg", progress=False)
     except DatasetError as e:
         raise UsageError(f"--data: {e}") from None
-    idx = np.random.default_rng(seed).choice(len(ds), size=min(samples, len(ds)), replace=False)
+    if at_tick is None:
+        idx = np.random.default_rng(seed).choice(len(ds), size=min(samples, len(ds)), replace=False)
+    else:
+        episode, tick = ds.samples[:, 0], ds.samples[:, 1]
+        idx = np.array([np.flatnonzero((episode == e) & (tick >= at_tick))[0]
+                        for e in np.unique(episode) if ((episode == e) & (tick >= at_tick)).any()], np.int64)
+        if len(idx) == 0:
+            raise UsageError(f"--at-tick {at_tick}: no episode of {data} is that long (at most "
+                             f"{int(tick.max())} ticks)")
     tcp = tcp_positions(policy.embodiment)
     k = np.asarray(steps) - 1
     rows = {"model_cm": [], "hold_cm": [], "model_rad": [], "hold_rad": [], "reasoning_ok": [], "subtask": []}
@@ -103,7 +117,7 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
         pick = np.flatnonzero(subtasks == name)
         part = {key: [v[j] for j in pick] for key, v in rows.items()}
         by_subtask[name] = {"samples": len(pick), **{f"median_{k}": v for k, v in _medians(part).items()}}
-    summary = {"policy": str(policy_dir), "data": str(data), "samples": len(idx), "seed": seed,
+    summary = {"policy": str(policy_dir), "data": str(data), "samples": len(idx), "seed": seed, "at_tick": at_tick,
                "steps": list(steps), "teacher_forced": teacher_forced,
                "reasoning_exact": float(np.mean(rows["reasoning_ok"])), **{f"median_{k}": v for k, v in med.items()},
                "by_subtask": by_subtask}
@@ -131,7 +145,8 @@ def _row(values, unit: str) -> str:
 
 
 def format_summary(s: dict) -> str:
-    lines = [f"open loop: {s['policy']} on {s['samples']} frames of {s['data']} (medians)",
+    which = "frames" if s.get("at_tick") is None else f"episodes' first frames at tick >= {s['at_tick']}"
+    lines = [f"open loop: {s['policy']} on {s['samples']} {which} of {s['data']} (medians)",
              f"{'chunk step':<22}" + "".join(f"{k:>8}" for k in s["steps"])]
     for key, label in (("model_cm", "policy TCP error cm"), ("hold_cm", "hold still TCP cm"),
                        ("model_rad", "policy joints rad"), ("hold_rad", "hold still joints rad")):
@@ -152,6 +167,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", required=True, help="DiVLA checkpoint directory")
     p.add_argument("--data", required=True, help="directory written by divla_drake.collect")
     p.add_argument("--samples", type=int, default=40, help="frames to score")
+    p.add_argument("--at-tick", type=int, default=None, metavar="K",
+                   help="score each episode's first frame at tick K or later instead (0: the home pose)")
     p.add_argument("--seed", type=int, default=0, help="which frames (and the diffusion noise)")
     p.add_argument("--steps", default=",".join(map(str, DEFAULT_STEPS)),
                    help="1-based chunk steps to score, comma-separated")
@@ -170,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         run(args.policy, args.data, samples=args.samples, seed=args.seed, steps=steps,
-            teacher_forced=args.teacher_forced, out=args.out)
+            teacher_forced=args.teacher_forced, at_tick=args.at_tick, out=args.out)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

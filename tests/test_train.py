@@ -312,6 +312,13 @@ def test_openloop_scores_a_checkpoint_against_the_recorded_expert(expert_dir, tm
     # The expert moves on, so holding still is off by more later in the chunk.
     assert s["median_hold_cm"][1] > s["median_hold_cm"][0]
     assert "policy TCP error cm" in capsys.readouterr().out
+    # --at-tick: one frame per episode, the first at that tick or later (0: the home pose).
+    n_episodes = sum(json.loads(line)["ok"] for line in (expert_dir / "index.jsonl").read_text().splitlines())
+    s0 = openloop.run(ckpt, expert_dir, at_tick=0, steps=(1,), quiet=True)
+    assert s0["samples"] == n_episodes and s0["at_tick"] == 0
+    assert "first frames at tick >= 0" in openloop.format_summary(s0)
+    with pytest.raises(openloop.UsageError, match="no episode .* is that long"):
+        openloop.run(ckpt, expert_dir, at_tick=10 ** 6, quiet=True)
 
     # A network that predicts "hold the measured state" scores exactly the hold baseline.
     def hold(self, images, state, instructions, **kw):
@@ -339,3 +346,5 @@ def test_openloop_errors_name_the_problem(tmp_path, capsys):
     assert "comma-separated integers" in capsys.readouterr().err
     with pytest.raises(openloop.UsageError, match="--samples must be >= 1"):
         openloop.run(tmp_path, tmp_path, samples=0)
+    with pytest.raises(openloop.UsageError, match="--at-tick must be >= 0"):
+        openloop.run(tmp_path, tmp_path, at_tick=-1)
