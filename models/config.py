@@ -429,6 +429,14 @@ def _tiny_kp() -> DiVLAConfig:
     )
 
 
+def _tiny_hr() -> DiVLAConfig:
+    # tiny with the views at 224 px inside the ViT instead of 96 (196 patches per view, still 16
+    # tokens after the resampler): at 96 px one 16 px patch spans ~13 cm of the front view, more
+    # than an object, and from the home pose the 96 px model cannot tell which objects are on the
+    # table. A step costs ~1.9x tiny's on 2 CPU threads.
+    return DiVLAConfig(name="tiny-hr", backbone=BackboneConfig(internal_image_size=224))
+
+
 def _small() -> DiVLAConfig:
     # A larger built-in model for a GPU: 160 px internal, 8-layer 512-wide LM, DP-sized U-Net.
     backbone = BackboneConfig(
@@ -473,6 +481,7 @@ def _diffusion_policy(cfg: DiVLAConfig) -> DiVLAConfig:
 _BASES = {
     "tiny": _tiny,
     "tiny-kp": _tiny_kp,
+    "tiny-hr": _tiny_hr,
     "small": _small,
     "qwen2vl-tiny": lambda: _qwen("tiny"),
     "qwen2vl-2b": lambda: _qwen("2b"),

@@ -86,3 +86,16 @@ def test_old_configs_load_with_the_patch_stem():
 def test_bad_stem_settings_are_named(fields, message):
     with pytest.raises(ConfigError, match=message):
         dataclasses.replace(BackboneConfig(), **fields)
+
+
+def test_tiny_hr_is_tiny_with_the_views_at_224_px():
+    hr = get_config("tiny-hr")
+    assert hr.backbone.internal_image_size == hr.image_size == 224
+    as_tiny = dataclasses.replace(hr, name="tiny",
+                                  backbone=dataclasses.replace(hr.backbone, internal_image_size=96))
+    assert as_tiny == get_config("tiny")
+    # A 14 x 14 patch grid per view (tiny: 6 x 6), resampled to the same number of tokens.
+    narrow = dataclasses.replace(hr.backbone, vit_width=32, vit_depth=1)
+    enc = VisionEncoder(narrow, num_views=1, out_dim=16)
+    assert enc.vit.pos_embed.shape[1] == (224 // 16) ** 2
+    assert enc(torch.rand(1, 1, 3, 224, 224)).shape == (1, hr.backbone.num_visual_tokens, 16)
