@@ -83,12 +83,12 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
     if at_tick is None:
         idx = np.random.default_rng(seed).choice(len(ds), size=min(samples, len(ds)), replace=False)
     else:
-        episode, tick = ds.samples[:, 0], ds.samples[:, 1]
-        idx = np.array([np.flatnonzero((episode == e) & (tick >= at_tick))[0]
-                        for e in np.unique(episode) if ((episode == e) & (tick >= at_tick)).any()], np.int64)
-        if len(idx) == 0:
+        late = np.flatnonzero(ds.samples[:, 1] >= at_tick)
+        if len(late) == 0:
             raise UsageError(f"--at-tick {at_tick}: no episode of {data} is that long (at most "
-                             f"{int(tick.max())} ticks)")
+                             f"{int(ds.samples[:, 1].max())} ticks)")
+        _, first = np.unique(ds.samples[late, 0], return_index=True)  # each episode's first late frame
+        idx = late[first]
     tcp = tcp_positions(policy.embodiment)
     k = np.asarray(steps) - 1
     rows = {"model_cm": [], "hold_cm": [], "model_rad": [], "hold_rad": [], "reasoning_ok": [], "subtask": []}
