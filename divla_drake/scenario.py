@@ -211,6 +211,9 @@ class SortingScenario(StationScenario):
     box_size: float = 0.36
     # Height of the box walls and of the dividers between sectors.
     box_wall_height: float = 0.05
+    # Which object the scripted expert picks next: "nearest" (to the gripper) or "highest";
+    # empty: "highest" in the cluttered settings (piles come apart from the top), else "nearest".
+    expert_order: str = ""
 
     TASK = "sorting"
     SETTINGS = SORTING_SETTINGS
@@ -221,6 +224,13 @@ class SortingScenario(StationScenario):
             lo, hi = getattr(self, name)
             if not 1 <= lo <= hi <= 12:
                 raise ScenarioError(f"{name}={[lo, hi]} must satisfy 1 <= min <= max <= 12")
+        if self.expert_order not in ("", "nearest", "highest"):
+            raise ScenarioError(f"expert_order={self.expert_order!r} must be 'nearest', 'highest' or "
+                                "empty (by setting)")
+
+    @property
+    def resolved_expert_order(self) -> str:
+        return self.expert_order or ("highest" if self.cluttered else "nearest")
 
     @property
     def cluttered(self) -> bool:

@@ -40,6 +40,7 @@ CLOSE_TIME = 0.9  # s; the Franka Hand closes 8 cm at 0.1 m/s
 # counts as held: the expert carries it on rather than dropping it where the learner left it.
 HELD_DISTANCE = 0.05
 HELD_WIDTH = (0.003, 0.075)
+ORDERS = ("highest", "nearest", "listed")
 
 
 @dataclass(frozen=True)
@@ -98,12 +99,16 @@ class ScriptedExpert(PolicyAdapterBase):
             region_at: the task's goal region holding an object pose, or None; an object in
                 any region is not picked again.
             order: "highest" picks the highest object left first (piles come apart from the
-                top); "listed" keeps the order of `targets` (sequential instructions).
+                top); "nearest" the one whose grasp point is nearest the TCP (in the table
+                plane), for objects spread apart: the choice is then one a camera policy can
+                read off its views, and approaching an object keeps it the nearest, so a learner
+                that drifts towards another object sees a state the rule explains; "listed"
+                keeps the order of `targets` (sequential instructions).
             done_phrase: the reasoning once nothing is left.
         """
         super().__init__(**kwargs)
-        if order not in ("highest", "listed"):
-            raise ValueError(f"{order=} must be 'highest' or 'listed'")
+        if order not in ORDERS:
+            raise ValueError(f"{order=} must be one of {ORDERS}")
         self._kin = kinematics
         self._targets = list(targets)
         self._region_at = region_at
@@ -180,11 +185,14 @@ class ScriptedExpert(PolicyAdapterBase):
         return tuple((np.append(q, width0 + s * (width1 - width0)), reasoning) for s in self._ticks(duration))
 
     # -- the state machine ------------------------------------------------------------------------
-    def _select(self, poses, mem: ExpertMemory) -> int:
-        """Next object: the highest one left on the table (the top of a pile comes off first).
+    def _select(self, poses, mem: ExpertMemory, q: np.ndarray) -> int:
+        """Next object by `order` among those left on the table ("highest": the top of a pile
+        comes off first; "nearest": the one nearest the TCP at joint positions `q`).
 
         Objects whose grasp already failed go last: what blocked them is usually gone by then.
         """
+        if self._order == "nearest":
+            p_tcp = self._X_BaseW.inverse().multiply(self._kin.fk(q)[:3, 3])
         best, best_key = -1, None
         for i, t in enumerate(self._targets):
             if mem.finished[i]:
@@ -195,6 +203,9 @@ class ScriptedExpert(PolicyAdapterBase):
                 continue
             if self._order == "listed":
                 key = (i,)  # retry a slipped object before the next: the order is the task
+            elif self._order == "nearest":
+                g = X.multiply(np.asarray(t.grasp_xyz))
+                key = (mem.attempts[i], round(float(np.hypot(*(g[:2] - p_tcp[:2]))), 3), i)
             else:
                 key = (mem.attempts[i], -round(float(p[2]), 3), float(p[0]), float(p[1]))
             if best_key is None or key < best_key:
@@ -208,7 +219,7 @@ class ScriptedExpert(PolicyAdapterBase):
         if not mem.attempts:
             mem = dataclasses.replace(mem, attempts=(0,) * n, finished=(False,) * n)
         if mem.phase == "select":
-            i = self._select(poses, mem)
+            i = self._select(poses, mem, q)
             if i < 0:
                 return dataclasses.replace(mem, queue=((np.append(q, width), self._done_phrase),),
                                            phase="select", current=-1)

@@ -89,3 +89,56 @@ def test_every_easy_seed_places_its_objects_apart():
             for i in range(len(xy)):
                 for j in range(i):
                     assert np.linalg.norm(xy[i] - xy[j]) > r[i] + r[j]
+
+
+def test_expert_order_follows_the_setting_and_is_checked():
+    assert BASE.replace(setting="seen").resolved_expert_order == "nearest"
+    assert BASE.replace(setting="cluttered_mixed").resolved_expert_order == "highest"
+    assert BASE.replace(setting="cluttered_seen", expert_order="nearest").resolved_expert_order == "nearest"
+    with pytest.raises(ScenarioError, match="expert_order='near'"):
+        BASE.replace(expert_order="near")
+    # The order of the demonstrations recorded before "nearest" existed.
+    assert load_scenario("sorting", name="sorting_highest_first").resolved_expert_order == "highest"
+
+
+@pytest.mark.slow
+def test_expert_picks_first_the_object_nearest_the_gripper():
+    """From the home pose the "nearest" expert's first phrase names the object whose grasp point
+    is nearest the TCP. "highest" differs on a spread layout: every object rests on the table, so
+    its pick is decided by how far each sinks into the compliant contact (a glove 0.1 mm, a toy
+    car 5 mm), which no camera sees."""
+    from pydrake.systems.analysis import Simulator
+
+    from divla_drake.station import make_station
+
+    scenario = BASE.replace(setting="seen")
+
+    def first_phrase(order, layout):
+        station = make_station(scenario.replace(expert_order=order), layout)
+        sim = Simulator(station.diagram)
+        station.initialize(sim.get_mutable_context())
+        plant_ctx = station.plant.GetMyContextFromRoot(sim.get_context())
+        tcp = station.rig.tcp_frames(station.plant)[0].CalcPoseInWorld(plant_ctx).translation()
+        poses = [station.plant.EvalBodyPoseInWorld(plant_ctx, b) for b in station.object_bodies]
+        grasp = [X.multiply(np.asarray(p.spec.grasp_xyz)) for X, p in zip(poses, layout.objects)]
+        dist = np.array([np.hypot(*(g[:2] - tcp[:2])) for g in grasp])
+        said, t = "", 0.0
+        while not said and t < 2.0:  # the first phrase comes with the first chunk played
+            t += 0.1
+            sim.AdvanceTo(t)
+            said = station.diagram.GetOutputPort("reasoning").Eval(sim.get_context())
+        return said, dist
+
+    checked = 0
+    for seed in range(12):
+        layout = sample_layout(scenario, seed)
+        if len(layout.objects) < 3:
+            continue
+        said, dist = first_phrase("nearest", layout)
+        assert said == f"grabbing the {layout.objects[int(np.argmin(dist))].spec.display}", seed
+        checked += 1
+    assert checked >= 3
+    # Seed 6: a silver hex key nearest the gripper, a white knit glove behind it.
+    layout = sample_layout(scenario, 6)
+    assert first_phrase("nearest", layout)[0] == "grabbing the silver hex key"
+    assert first_phrase("highest", layout)[0] == "grabbing the white knit glove"

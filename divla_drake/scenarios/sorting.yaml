@@ -28,3 +28,9 @@ sorting_camera_shift:
     - {name: front, parent: world, xyz: [1.0, -0.6, 0.8], look_at: [0.45, -0.05, 0.0]}
     - {name: side, parent: world, xyz: [0.2, 0.8, 0.9], look_at: [0.5, -0.1, 0.0]}
     - {name: wrist, parent: panda_hand, xyz: [0.06, 0.0, 0.03], rpy_deg: [0.0, -15.0, -90.0], fov_y_deg: 75.0}
+
+# The expert's pick order before 2026-12-14 (`highest` in every setting): reproduces the
+# demonstrations of the checkpoints trained before then (`collect sorting --scenario ...`).
+sorting_highest_first:
+  <<: *sorting
+  expert_order: highest

@@ -29,7 +29,8 @@ def build_scene(plant, scenario: SortingScenario, layout, variant=None) -> TaskS
                 grab_phrase=f"grabbing the {spec.display}",
                 place_phrase=f"placing the {spec.display} in the {category_phrase(spec.category)} sector"))
         return ScriptedExpert(kinematics=kinematics, targets=targets, region_at=region_at,
-                              done_phrase="all items are sorted", **kwargs)
+                              order=scenario.resolved_expert_order, done_phrase="all items are sorted",
+                              **kwargs)
 
     return TaskScene(bodies=bodies, goals=layout_goals(layout), region_at=region_at,
                      make_expert=make_expert)
