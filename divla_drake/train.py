@@ -56,9 +56,11 @@ PREDICTION_TYPES = ("epsilon", "sample")
 # Options a resumed run must share with the run it continues (anything else may change).
 # The cache format is not among them: both formats give the same pixels.
 _FIXED = ("config", "batch_size", "steps", "lr", "weight_decay", "warmup_steps", "seed",
-          "grad_clip", "ema_power", "augment", "init", "embodiment", "diffusion_repeats", "keep_head")
+          "grad_clip", "ema_power", "augment", "init", "embodiment", "diffusion_repeats", "keep_head",
+          "vision_init", "freeze_vision")
 # Values of _FIXED options that runs saved before the option existed were trained with.
-_OLD_DEFAULTS = {"init": None, "diffusion_repeats": 1, "keep_head": False}
+_OLD_DEFAULTS = {"init": None, "diffusion_repeats": 1, "keep_head": False, "vision_init": None,
+                 "freeze_vision": False}
 
 
 def _comparable(config: dict) -> dict:
@@ -216,6 +218,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         init: str | Path | None = None, embodiment: str | None = None,
         action_frame: str | None = None, diffusion_repeats: int = 1, keep_head: bool = False,
         prediction_type: str | None = None, subgoal_weight: float | None = None,
+        vision_init: str | Path | None = None, freeze_vision: bool = False,
         progress: bool = True, quiet: bool = False) -> dict:
     """Trains a model on ``data`` and writes the checkpoint directory ``out`` (module docstring).
 
@@ -253,6 +256,11 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
     if init is not None and (no_injection or baseline != "divla"):
         raise UsageError("--init takes the model from the checkpoint; drop --no-reasoning-injection "
                          "and --baseline")
+    if freeze_vision and vision_init is None:
+        raise UsageError("--freeze-vision keeps a pretrained encoder fixed; pass --vision-init DIR "
+                         "(written by python -m divla_drake.pretrain_vision)")
+    if vision_init is not None and init is not None:
+        raise UsageError("--init already brings its encoder; drop --vision-init (or --init)")
     init_model = _load_init(init) if init is not None else None
     cfg = init_model.config if init_model is not None else resolve_config(
         config, no_injection=no_injection, baseline=baseline)
@@ -331,7 +339,9 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
                "weight_decay": weight_decay, "warmup_steps": warmup, "seed": seed,
                "grad_clip": grad_clip, "ema_power": ema_power, "augment": augment, "cache": cache,
                "init": None if init is None else str(Path(init).resolve()), "embodiment": emb.name,
-               "diffusion_repeats": diffusion_repeats, "keep_head": keep_head}
+               "diffusion_repeats": diffusion_repeats, "keep_head": keep_head,
+               "vision_init": None if vision_init is None else str(Path(vision_init).resolve()),
+               "freeze_vision": freeze_vision}
     saved = torch.load(out / STATE_FILE, weights_only=False) if resume else None
     if saved is not None:
         # Runs from before --init existed trained the config's first embodiment from scratch.
@@ -354,6 +364,12 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
              else build_model(cfg, vocab_texts=dataset.texts())).to(device).train()
     if saved is not None and saved["tokenizer_words"] != getattr(model.tokenizer, "itos", None):
         raise UsageError(f"--resume: the tokenizer built from {data} differs from the saved one")
+    vision_record = None
+    if vision_init is not None:
+        from divla_drake.pretrain_vision import load_vision
+
+        # Before the optimizer is built: a frozen encoder's weights are not among its parameters.
+        vision_record = load_vision(model, vision_init, freeze=freeze_vision)
     if not keep_head:  # a kept head goes on in the statistics it was trained with
         stats = dataset.normalization_stats(cfg.action_norm, cfg.state_norm, emb.action_frame)
         model.set_normalization(emb.name, action=stats["action"], state=stats["state"])
@@ -385,7 +401,8 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
     meta = {"config_name": cfg.name, "data": str(data), "n_episodes": len(dataset.episodes),
             "n_samples": len(dataset), "batch_size": batch_size, "steps": steps, "lr": lr,
             "seed": seed, "ema_power": ema_power, "embodiment": emb.name,
-            **({"init": options["init"]} if init is not None else {})}
+            **({"init": options["init"]} if init is not None else {}),
+            **({"vision_init": vision_record} if vision_record is not None else {})}
     sampler = StreamSampler(len(dataset), batch_size, seed=seed, start=step * batch_size)
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=num_workers,
                                          collate_fn=Collate(model.tokenizer, cfg.max_text_len, emb.name),
@@ -421,7 +438,8 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
             d = ema_decay(step, ema_power)
             with torch.no_grad():
                 for p_ema, p in zip(ema_model.parameters(), model.parameters()):
-                    p_ema.mul_(d).add_(p.detach(), alpha=1.0 - d)
+                    if p.requires_grad:  # a frozen tensor's EMA is itself (no float drift)
+                        p_ema.mul_(d).add_(p.detach(), alpha=1.0 - d)
                 for b_ema, b in zip(ema_model.buffers(), model.buffers()):
                     b_ema.copy_(b)
             now = time.perf_counter()
@@ -517,6 +535,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "decoder's condition regresses the targets at the end of the current "
                         "subtask, e.g. the pose above the object being grabbed. The CSV's loss "
                         "column includes it")
+    p.add_argument("--vision-init", default=None, metavar="DIR",
+                   help="start the vision encoder from `python -m divla_drake.pretrain_vision --out "
+                        "DIR` (not in the paper: an encoder pretrained on the simulator's object "
+                        "poses, standing in for the paper's pretrained SigLIP)")
+    p.add_argument("--freeze-vision", action="store_true",
+                   help="with --vision-init: keep the encoder fixed, as the paper keeps its own")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return p
 
@@ -534,6 +558,7 @@ def main(argv: list[str] | None = None) -> int:
             embodiment=args.embodiment, action_frame=args.action_frame,
             prediction_type=args.prediction_type, subgoal_weight=args.subgoal_weight,
             diffusion_repeats=args.diffusion_repeats, keep_head=args.keep_head,
+            vision_init=args.vision_init, freeze_vision=args.freeze_vision,
             progress=not args.no_progress)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)

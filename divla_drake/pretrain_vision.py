@@ -1,0 +1,325 @@
+"""Vision pretraining on the simulator's ground truth: `python -m divla_drake.pretrain_vision`.
+
+The paper's DiVLA keeps a pretrained vision encoder frozen; nothing pretrained can be loaded here
+(offline), and the built-in encoder trained from scratch through the diffusion loss did not learn
+where the objects are (README, "Trained policies"). This trains the config's vision encoder (the
+ViT, resampler and view embeddings that DiVLA uses) on recorded episodes to say, for every object
+identity of the data, whether it is in the workspace and where: world x, y, z, and x, y, z in the
+gripper's (TCP) frame, which the wrist view shows directly and a grasp needs; from the same
+augmented views that policy training sees (the encoder gets no joint state). The object poses come from the episodes' MCAP files
+(the recorder's ``/objects/poses``), so any `collect` directory works.
+
+    python -m divla_drake.pretrain_vision --data data/sorting --config tiny --steps 3000 --out ckpt/vision
+    python -m divla_drake.train --data data/sorting --vision-init ckpt/vision --freeze-vision ...
+
+``--out`` gets ``vision.pt`` (the encoder's weights, its config name and the identities), a CSV
+log and ``metrics.json`` with the held-out episodes' localization error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from divla_drake.cli import UsageError, check_out_dir
+
+VISION_FILE = "vision.pt"
+LOG_FIELDS = ["step", "loss", "presence", "position", "lr", "wall_s"]
+# The workspace the positions are normalized over (world frame, m): the table area the layouts
+# use, the box and the space above them. Outside it an object counts as absent (fell off).
+WORKSPACE_LO = np.array([0.15, -0.60, -0.05])
+WORKSPACE_HI = np.array([0.85, 0.45, 0.45])
+# Positions in the TCP frame are divided by this (m) and clipped to +-2: the precise part of the
+# range is the last 30 cm of an approach.
+REL_SCALE = 0.3
+
+
+def identity(body_name: str) -> str:
+    """An object's identity from its body name: the spec name without the layout's index."""
+    return re.sub(r"_\d+$", "", body_name)
+
+
+def read_object_poses(path: Path) -> tuple[np.ndarray, list[str], np.ndarray]:
+    """The recorded object positions of one episode: times (K,), body names [m], xyz (K, m, 3)."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    from divla_drake.systems.mcap_recorder import OBJECT_POSES_TOPIC
+
+    t, names, xyz = [], None, []
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _, _, message, decoded in reader.iter_decoded_messages(topics=[OBJECT_POSES_TOPIC]):
+                names = names or [tf.child_frame_id for tf in decoded.transforms]
+                t.append(message.log_time * 1e-9)
+                xyz.append([[tf.translation.x, tf.translation.y, tf.translation.z]
+                            for tf in decoded.transforms])
+    except Exception as e:  # noqa: BLE001 - any damage reads as "unusable episode"
+        raise UsageError(f"{path} is not a readable MCAP episode ({type(e).__name__}: {e}); "
+                         "re-collect it") from None
+    if not t:
+        raise UsageError(f"{path} has no {OBJECT_POSES_TOPIC} messages; re-collect it")
+    return np.array(t), names, np.array(xyz, float).reshape(len(t), len(names), 3)
+
+
+def object_labels(dataset, identities: list[str] | None = None):
+    """Per sample of ``dataset``: identities [M], presence (N, M) bool and normalized positions
+    (N, M, 6): world xyz over the workspace in [-1, 1], then xyz in the TCP frame / REL_SCALE.
+
+    ``identities`` (default: every identity in the data, sorted) fixes the M query slots.
+    """
+    from divla_drake.kinematics import PandaKinematics
+
+    kin = PandaKinematics()  # the arm's base is the world origin in every station
+    per_episode = []
+    for ep in dataset.episodes:
+        t, names, xyz = read_object_poses(dataset.data_dir / ep["file"])
+        # Poses are written in the cameras' publish event: take the one at each image time.
+        i = np.clip(np.searchsorted(t, ep["t"] + 1e-6, side="right") - 1, 0, len(t) - 1)
+        per_episode.append(([identity(n) for n in names], xyz[i]))
+    if identities is None:
+        identities = sorted({n for names, _ in per_episode for n in names})
+    slot = {n: j for j, n in enumerate(identities)}
+    present = [np.zeros((len(ep["t"]), len(identities)), bool) for ep in dataset.episodes]
+    pos = [np.zeros((len(ep["t"]), len(identities), 6), np.float32) for ep in dataset.episodes]
+    for e, (names, xyz) in enumerate(per_episode):
+        X = np.stack([kin.fk(q[:7]) for q in dataset.episodes[e]["state"]])  # (K, 4, 4) world TCP
+        for k, n in enumerate(names):
+            if n not in slot:
+                continue  # an identity the encoder was not pretrained on (eval data only)
+            p = xyz[:, k]
+            inside = np.all((p >= WORKSPACE_LO) & (p <= WORKSPACE_HI), axis=1)
+            present[e][:, slot[n]] = inside
+            pos[e][:, slot[n], :3] = 2 * (p - WORKSPACE_LO) / (WORKSPACE_HI - WORKSPACE_LO) - 1
+            rel = np.einsum("kji,kj->ki", X[:, :3, :3], p - X[:, :3, 3])  # R^T (p - p_tcp)
+            pos[e][:, slot[n], 3:] = np.clip(rel / REL_SCALE, -2, 2)
+    e_idx, k_idx = dataset.samples[:, 0], dataset.samples[:, 1]
+    return (identities, np.stack([present[e][k] for e, k in zip(e_idx, k_idx)]),
+            np.stack([pos[e][k] for e, k in zip(e_idx, k_idx)]))
+
+
+def to_metres(xyz_norm):
+    """Normalized world positions (last axis 3, or the first 3 of 6) back to metres."""
+    return (xyz_norm[..., :3] + 1) / 2 * (WORKSPACE_HI - WORKSPACE_LO) + WORKSPACE_LO
+
+
+def vision_encoder(model):
+    """The VisionEncoder of a DiVLA model (built-in backbone) or of the DP baseline."""
+    backbone = getattr(model, "backbone", None)
+    enc = getattr(backbone, "vision", None) if backbone is not None else None
+    enc = enc if enc is not None else getattr(model, "vision", None)
+    from divla_drake.models.vision import VisionEncoder
+
+    if not isinstance(enc, VisionEncoder):
+        raise UsageError(f"config {model.config.name!r} has no built-in vision encoder to pretrain "
+                         "(Qwen2-VL brings its own); use a builtin config such as tiny")
+    return enc
+
+
+def load_vision(model, path: str | Path, *, freeze: bool) -> dict:
+    """Loads a pretrained encoder (``--out`` of this module) into ``model``; returns its record."""
+    import torch
+
+    f = Path(path)
+    f = f / VISION_FILE if f.is_dir() else f
+    if not f.is_file():
+        raise UsageError(f"--vision-init: {f} does not exist; run `python -m divla_drake.pretrain_vision "
+                         f"--out {Path(path)}` first")
+    saved = torch.load(f, weights_only=False)
+    enc = vision_encoder(model)
+    try:
+        enc.load_state_dict(saved["vision"])
+    except RuntimeError as e:
+        first = str(e).splitlines()[0]
+        raise UsageError(f"--vision-init: {f} was pretrained for config {saved.get('config_name')!r}, "
+                         f"whose encoder does not fit this model's ({first}); pretrain with the same "
+                         f"--config") from None
+    if freeze:
+        enc.requires_grad_(False)
+    return {"path": str(f.resolve()), "config_name": saved.get("config_name"),
+            "metrics": saved.get("metrics", {}), "frozen": freeze}
+
+
+def _evaluate(enc, head, dataset, present, pos, rows, batch_size: int) -> dict:
+    """Held-out localization of present objects (cm): world xyz median / p90 and xy, TCP-frame
+    median (objects within 30 cm of the TCP: the approach), and presence accuracy."""
+    import torch
+
+    errs, errs_xy, errs_rel, correct, total = [], [], [], 0, 0
+    enc.eval()
+    head.eval()
+    with torch.no_grad():
+        for i in range(0, len(rows), batch_size):
+            idx = rows[i:i + batch_size]
+            images = torch.stack([dataset[int(j)]["images"] for j in idx])
+            logits, xyz = head(enc(_centre(images)))
+            p = torch.from_numpy(present[idx])
+            correct += int(((logits > 0) == p).sum())
+            total += p.numel()
+            d = (to_metres(xyz.numpy()) - to_metres(pos[idx])) * 100
+            errs.append(np.linalg.norm(d, axis=-1)[present[idx]])
+            errs_xy.append(np.linalg.norm(d[..., :2], axis=-1)[present[idx]])
+            near = present[idx] & (np.linalg.norm(pos[idx][..., 3:], axis=-1) < 1.0)
+            d_rel = (xyz.numpy()[..., 3:] - pos[idx][..., 3:]) * REL_SCALE * 100
+            errs_rel.append(np.linalg.norm(d_rel, axis=-1)[near])
+    enc.train()
+    head.train()
+    e, exy, erel = np.concatenate(errs), np.concatenate(errs_xy), np.concatenate(errs_rel)
+    return {"median_cm": float(np.median(e)), "p90_cm": float(np.percentile(e, 90)),
+            "median_xy_cm": float(np.median(exy)), "within_2cm_xy": float(np.mean(exy < 2.0)),
+            "tcp_frame_median_cm": float(np.median(erel)) if erel.size else None,
+            "n_near_tcp": int(erel.size),
+            "presence_acc": correct / max(1, total), "n_objects": int(e.size)}
+
+
+def _centre(images):
+    # Inference's view of a frame (centre crop of training's crop area), for held-out scoring.
+    from divla_drake.models.config import TRAIN_CROP_AREA
+    from divla_drake.models.vision import center_crop_views
+
+    return center_crop_views(images, TRAIN_CROP_AREA)
+
+
+def run(data: str | Path, *, config: str = "tiny", steps: int, out: str | Path,
+        batch_size: int = 32, lr: float = 5e-4, warmup_steps: int = 200, seed: int = 0,
+        val_episodes: int = 4, cache: str = "jpeg", threads: int = 1, log_every: int = 50,
+        progress: bool = True) -> dict:
+    """Pretrains the encoder of ``config`` on ``data`` and writes ``out`` (module docstring)."""
+    if steps <= 0 or batch_size <= 0 or threads <= 0 or log_every <= 0:
+        raise UsageError(f"--steps, --batch-size, --threads and --log-every must be >= 1 "
+                         f"(got {steps=}, {batch_size=}, {threads=}, {log_every=})")
+    if not lr > 0:
+        raise UsageError(f"--lr must be > 0, got {lr}")
+    import torch
+    from tqdm import tqdm
+
+    from divla_drake.dataset import DatasetError, EpisodeDataset
+    from divla_drake.models.divla import build_model
+    from divla_drake.models.object_head import ObjectQueryHead, object_loss
+    from divla_drake.train import lr_factor, resolve_config
+
+    cfg = resolve_config(config)
+    out = Path(out)
+    torch.set_num_threads(threads)
+    torch.manual_seed(seed)
+    try:
+        dataset = EpisodeDataset(data, image_size=cfg.image_size, camera_names=cfg.camera_names,
+                                 horizon=cfg.decoder.horizon, augment=True, cache=cache,
+                                 progress=progress)
+    except DatasetError as e:
+        raise UsageError(f"--data: {e}") from None
+    n_ep = len(dataset.episodes)
+    if not 0 <= val_episodes < n_ep:
+        raise UsageError(f"--val-episodes must be in [0, {n_ep - 1}] for {n_ep} episodes, got {val_episodes}")
+    check_out_dir(out)
+    identities, present, pos = object_labels(dataset)
+    is_val = dataset.samples[:, 0] >= n_ep - val_episodes
+    train_rows, val_rows = np.flatnonzero(~is_val), np.flatnonzero(is_val)[::5]
+    model = build_model(cfg, vocab_texts=["pretraining"])
+    enc = vision_encoder(model).train()
+    width = enc.view_embed.shape[-1]
+    head = ObjectQueryHead(len(identities), width, n_pos=pos.shape[-1]).train()
+    params = list(enc.parameters()) + list(head.parameters())
+    optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4, betas=(0.9, 0.999))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, warmup_steps, steps))
+    rng = np.random.default_rng(seed)
+    log_path = out / "pretrain_log.csv"
+    window, wall, step = [], 0.0, 0
+    with log_path.open("w", newline="") as f:
+        csv.DictWriter(f, LOG_FIELDS).writeheader()
+    bar = tqdm(total=steps, desc=f"pretrain vision {cfg.name}", unit="step", disable=not progress,
+               file=sys.stderr)
+    while step < steps:
+        t0 = time.perf_counter()
+        idx = rng.choice(train_rows, size=batch_size, replace=False)
+        # Each sample's augmentation is seeded by (seed, step, slot): a rerun is the same run.
+        images = torch.stack([dataset[(int(j), seed * 1_000_003 + step * batch_size + s)]["images"]
+                              for s, j in enumerate(idx)])
+        logits, xyz = head(enc(images))
+        losses = object_loss(logits, xyz, torch.from_numpy(present[idx]), torch.from_numpy(pos[idx]))
+        optimizer.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        optimizer.step()
+        scheduler.step()
+        step += 1
+        wall += time.perf_counter() - t0
+        window.append([losses[k].item() for k in ("loss", "presence", "position")])
+        if step % log_every == 0 or step == steps:
+            mean = np.mean(window, axis=0)
+            window = []
+            with log_path.open("a", newline="") as f:
+                csv.DictWriter(f, LOG_FIELDS).writerow(
+                    {"step": step, "loss": f"{mean[0]:.5f}", "presence": f"{mean[1]:.5f}",
+                     "position": f"{mean[2]:.5f}", "lr": f"{scheduler.get_last_lr()[0]:.3e}",
+                     "wall_s": f"{wall:.1f}"})
+            bar.set_postfix(loss=f"{mean[0]:.4f}", pos=f"{mean[2]:.4f}")
+        bar.update(1)
+    bar.close()
+    metrics = {"step": step, "wall_s": round(wall, 1), "s_per_step": round(wall / max(1, step), 3),
+               "n_train_samples": int(train_rows.size), "identities": identities}
+    if val_rows.size:
+        metrics["heldout"] = _evaluate(enc, head, dataset, present, pos, val_rows, batch_size)
+        metrics["heldout"]["episodes"] = [ep["file"] for ep in dataset.episodes[n_ep - val_episodes:]]
+    metrics["train"] = _evaluate(enc, head, dataset, present, pos,
+                                 rng.choice(train_rows, size=min(400, train_rows.size), replace=False),
+                                 batch_size)
+    tmp = out / f"{VISION_FILE}.tmp"
+    torch.save({"config_name": cfg.name, "vision": enc.state_dict(), "head": head.state_dict(),
+                "identities": identities, "metrics": metrics,
+                "workspace": [WORKSPACE_LO.tolist(), WORKSPACE_HI.tolist()]}, tmp)
+    tmp.replace(out / VISION_FILE)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    return metrics
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m divla_drake.pretrain_vision",
+                                description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, help="directory written by divla_drake.collect")
+    p.add_argument("--config", default="tiny", help="model config whose encoder to pretrain")
+    p.add_argument("--steps", type=int, required=True)
+    p.add_argument("--out", required=True, help="output directory (vision.pt, log, metrics)")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--warmup-steps", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--val-episodes", type=int, default=4,
+                   help="the last K episodes are held out and scored (not trained on)")
+    p.add_argument("--cache", default="jpeg", choices=("frames", "jpeg"))
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--log-every", type=int, default=50)
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        metrics = run(args.data, config=args.config, steps=args.steps, out=args.out,
+                      batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
+                      seed=args.seed, val_episodes=args.val_episodes, cache=args.cache,
+                      threads=args.threads, log_every=args.log_every, progress=not args.no_progress)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    h = metrics.get("heldout")
+    if h:
+        print(f"held-out ({h['n_objects']} object-frames): median error {h['median_cm']:.1f} cm "
+              f"(xy {h['median_xy_cm']:.1f} cm, {100 * h['within_2cm_xy']:.0f}% within 2 cm; "
+              f"in the TCP frame, within 30 cm: {h['tcp_frame_median_cm']} cm), "
+              f"presence {100 * h['presence_acc']:.1f}%")
+    print(f"wrote {Path(args.out) / VISION_FILE} ({metrics['s_per_step']} s/step)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

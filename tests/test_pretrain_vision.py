@@ -1,0 +1,125 @@
+"""Vision pretraining on recorded object poses, and training on top of the pretrained encoder."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from divla_drake import collect, pretrain_vision, train
+from divla_drake.dataset import EpisodeDataset
+from divla_drake.models.checkpoint import load_checkpoint
+from divla_drake.models.object_head import ObjectQueryHead, object_loss
+from divla_drake.models.testing import micro_config
+from divla_drake.scenario import load_scenario
+from divla_drake.sorting_scene import sample_layout
+
+SEED = 100_003  # a two-object `seen` layout (grey knit glove, pink bunny)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def expert_dir(tmp_path_factory):
+    out = tmp_path_factory.getbasetemp() / "expert_for_vision"
+    summary = collect.run("sorting", episodes=1, settings="seen", seed=SEED, out=out,
+                          progress=False, quiet=True)
+    assert summary["ok"] == 1
+    return out
+
+
+def test_identity_strips_the_layout_index():
+    assert pretrain_vision.identity("white_knit_glove_0") == "white_knit_glove"
+    assert pretrain_vision.identity("toy_car_red_12") == "toy_car_red"
+
+
+def test_head_shapes_and_loss_ignores_absent_positions():
+    head = ObjectQueryHead(5, 32)
+    logits, xyz = head(torch.randn(2, 7, 32))
+    assert logits.shape == (2, 5) and xyz.shape == (2, 5, 3)
+    present = torch.zeros(2, 5, dtype=torch.bool)
+    present[0, 1] = True
+    target = torch.zeros(2, 5, 3)
+    far = target.clone()
+    far[1] = 100.0  # only absent slots differ: the position term must not see them
+    a = object_loss(logits, xyz, present, target)
+    b = object_loss(logits, xyz, present, far)
+    assert torch.equal(a["position"], b["position"]) and a["loss"] > 0
+
+
+@pytest.mark.slow
+def test_labels_follow_the_recorded_objects(expert_dir):
+    ds = EpisodeDataset(expert_dir, image_size=32, progress=False)
+    identities, present, pos = pretrain_vision.object_labels(ds)
+    layout = sample_layout(load_scenario("sorting"), SEED)  # `seen`
+    assert identities == sorted(pretrain_vision.identity(o.body_name) for o in layout.objects)
+    assert present.shape == (len(ds), len(identities)) and present[0].all()
+    # At the first sample (after the settle period) every object still lies where it was placed.
+    xyz = pretrain_vision.to_metres(pos[0])
+    for o in layout.objects:
+        j = identities.index(pretrain_vision.identity(o.body_name))
+        assert np.linalg.norm(xyz[j, :2] - np.asarray(o.xyz[:2])) < 0.01
+    # The TCP-frame coordinates are a rotation of the offset from the TCP: the same length
+    # wherever they are not clipped (the grasps bring every object within 60 cm).
+    from divla_drake.kinematics import PandaKinematics
+
+    kin = PandaKinematics()
+    world = pretrain_vision.to_metres(pos)
+    tcp = np.stack([kin.fk(ds.episodes[0]["state"][k][:7])[:3, 3] for k in ds.samples[:, 1]])
+    offset = np.linalg.norm(world - tcp[:, None], axis=-1)
+    rel = np.linalg.norm(pos[..., 3:], axis=-1) * pretrain_vision.REL_SCALE
+    unclipped = np.abs(pos[..., 3:]).max(-1) < 2
+    assert unclipped.mean() > 0.5 and offset[unclipped].min() < 0.05
+    np.testing.assert_allclose(rel[unclipped], offset[unclipped], atol=1e-4)
+    # Sorted objects end in the box, inside the workspace, away from where they started.
+    assert present[-1].all() and np.linalg.norm(pos[-1] - pos[0], axis=-1).min() > 0.1
+
+
+@pytest.mark.slow
+def test_pretrained_encoder_is_loaded_and_frozen_in_training(expert_dir, tmp_path):
+    cfg = micro_config()
+    enc_dir = tmp_path / "vision"
+    metrics = pretrain_vision.run(expert_dir, config=cfg, steps=3, out=enc_dir, batch_size=4,
+                                  val_episodes=0, log_every=1, warmup_steps=1, cache="frames",
+                                  progress=False)
+    assert metrics["step"] == 3 and np.isfinite(metrics["train"]["median_cm"])
+    assert json.loads((enc_dir / "metrics.json").read_text())["identities"] == metrics["identities"]
+    saved = torch.load(enc_dir / pretrain_vision.VISION_FILE, weights_only=False)
+
+    args = dict(config=cfg, steps=3, batch_size=4, log_every=1, progress=False, quiet=True,
+                cache="frames")
+    train.run(expert_dir, out=tmp_path / "frozen", vision_init=enc_dir, freeze_vision=True, **args)
+    train.run(expert_dir, out=tmp_path / "tuned", vision_init=enc_dir, **args)
+    frozen = pretrain_vision.vision_encoder(load_checkpoint(tmp_path / "frozen")).state_dict()
+    tuned = pretrain_vision.vision_encoder(load_checkpoint(tmp_path / "tuned")).state_dict()
+    assert all(torch.equal(frozen[k], v) for k, v in saved["vision"].items())
+    assert any(not torch.equal(tuned[k], v) for k, v in saved["vision"].items())
+    state = torch.load(tmp_path / "frozen" / train.STATE_FILE, weights_only=False)
+    assert state["options"]["freeze_vision"] and state["options"]["vision_init"]
+    # A resumed frozen run continues (same options) and keeps the encoder fixed.
+    train.run(expert_dir, out=tmp_path / "frozen", resume=True, vision_init=enc_dir,
+              freeze_vision=True, **{**args, "steps": 3})
+    with pytest.raises(train.UsageError, match="freeze_vision differ"):
+        train.run(expert_dir, out=tmp_path / "frozen", resume=True, vision_init=enc_dir, **args)
+
+    with pytest.raises(train.UsageError, match="does not exist; run `python -m divla_drake.pretrain_vision"):
+        train.run(expert_dir, out=tmp_path / "bad", vision_init=tmp_path / "none", **args)
+    wider = dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, vit_width=48))
+    with pytest.raises(train.UsageError, match="pretrain with the same --config"):
+        train.run(expert_dir, out=tmp_path / "bad", vision_init=enc_dir, **{**args, "config": wider})
+
+
+def test_vision_flags_are_checked(tmp_path, capsys):
+    with pytest.raises(train.UsageError, match="--freeze-vision keeps a pretrained encoder"):
+        train.run(tmp_path, steps=1, out=tmp_path / "o", freeze_vision=True)
+    with pytest.raises(train.UsageError, match="--init already brings its encoder"):
+        train.run(tmp_path, steps=1, out=tmp_path / "o", vision_init=tmp_path, init=tmp_path)
+    assert pretrain_vision.main(["--data", str(tmp_path), "--steps", "0", "--out", str(tmp_path / "v")]) == 2
+    assert "--steps" in capsys.readouterr().err
+    assert pretrain_vision.main(["--data", str(tmp_path / "none"), "--steps", "1",
+                                 "--out", str(tmp_path / "v")]) == 2
+    assert "--data" in capsys.readouterr().err
