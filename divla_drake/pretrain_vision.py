@@ -3,10 +3,14 @@
 The paper's DiVLA keeps a pretrained vision encoder frozen; nothing pretrained can be loaded here
 (offline), and the built-in encoder trained from scratch through the diffusion loss did not learn
 where the objects are (README, "Trained policies"). This trains the config's vision encoder (the
-ViT, resampler and view embeddings that DiVLA uses) on recorded episodes to say, for every object
-identity of the data, whether it is in the workspace and where: world x, y, z, and x, y, z in the
-gripper's (TCP) frame, which the wrist view shows directly and a grasp needs; from the same
-augmented views that policy training sees (the encoder gets no joint state). The object poses come from the episodes' MCAP files
+ViT, resampler and view embeddings that DiVLA uses) on recorded episodes, from the views alone
+(centre-cropped as at inference, colour-jittered; no joint state), with two heads:
+
+* per object identity of the data, from the output tokens: whether it is in the workspace, and
+  where: world x, y, z, and x, y, z in the gripper's (TCP) frame, which a grasp needs;
+* per ViT patch of every view: which identity's centre projects into it (camera poses from the
+  scenario, the wrist camera's through the arm's forward kinematics) and where in the patch.
+  A query has to learn where to look before it gets a useful gradient; a patch does not. The object poses come from the episodes' MCAP files
 (the recorder's ``/objects/poses``), so any `collect` directory works.
 
     python -m divla_drake.pretrain_vision --data data/sorting --config tiny --steps 3000 --out ckpt/vision
@@ -31,7 +35,7 @@ import numpy as np
 from divla_drake.cli import UsageError, check_out_dir
 
 VISION_FILE = "vision.pt"
-LOG_FIELDS = ["step", "loss", "presence", "position", "lr", "wall_s"]
+LOG_FIELDS = ["step", "loss", "presence", "position", "patch_ce", "patch_offset", "lr", "wall_s"]
 # The workspace the positions are normalized over (world frame, m): the table area the layouts
 # use, the box and the space above them. Outside it an object counts as absent (fell off).
 WORKSPACE_LO = np.array([0.15, -0.60, -0.05])
@@ -70,13 +74,16 @@ def read_object_poses(path: Path) -> tuple[np.ndarray, list[str], np.ndarray]:
     return np.array(t), names, np.array(xyz, float).reshape(len(t), len(names), 3)
 
 
-def object_labels(dataset, identities: list[str] | None = None):
-    """Per sample of ``dataset``: identities [M], presence (N, M) bool and normalized positions
-    (N, M, 6): world xyz over the workspace in [-1, 1], then xyz in the TCP frame / REL_SCALE.
+def object_labels(dataset, identities: list[str] | None = None, cameras=None):
+    """Per sample of ``dataset``: identities [M], presence (N, M) bool, normalized positions
+    (N, M, 6): world xyz over the workspace in [-1, 1], then xyz in the TCP frame / REL_SCALE;
+    and with ``cameras`` (CameraSpecs in the dataset's view order) each object's image point
+    (N, V, M, 2) in [0, 1] after the centre crop (``project``), NaN where it is not seen.
 
     ``identities`` (default: every identity in the data, sorted) fixes the M query slots.
     """
     from divla_drake.kinematics import PandaKinematics
+    from divla_drake.models.config import TRAIN_CROP_AREA
 
     kin = PandaKinematics()  # the arm's base is the world origin in every station
     per_episode = []
@@ -90,6 +97,9 @@ def object_labels(dataset, identities: list[str] | None = None):
     slot = {n: j for j, n in enumerate(identities)}
     present = [np.zeros((len(ep["t"]), len(identities)), bool) for ep in dataset.episodes]
     pos = [np.zeros((len(ep["t"]), len(identities), 6), np.float32) for ep in dataset.episodes]
+    n_views = len(cameras) if cameras is not None else 0
+    uv = [np.full((len(ep["t"]), n_views, len(identities), 2), np.nan, np.float32)
+          for ep in dataset.episodes]
     for e, (names, xyz) in enumerate(per_episode):
         X = np.stack([kin.fk(q[:7]) for q in dataset.episodes[e]["state"]])  # (K, 4, 4) world TCP
         for k, n in enumerate(names):
@@ -101,9 +111,72 @@ def object_labels(dataset, identities: list[str] | None = None):
             pos[e][:, slot[n], :3] = 2 * (p - WORKSPACE_LO) / (WORKSPACE_HI - WORKSPACE_LO) - 1
             rel = np.einsum("kji,kj->ki", X[:, :3, :3], p - X[:, :3, 3])  # R^T (p - p_tcp)
             pos[e][:, slot[n], 3:] = np.clip(rel / REL_SCALE, -2, 2)
+        if cameras is not None:
+            cols = [slot[n] for n in names if n in slot]
+            pts = xyz[:, [k for k, n in enumerate(names) if n in slot]]
+            for k in range(len(X)):
+                uv[e][k][:, cols] = project(cameras, camera_poses(cameras, X[k]), pts[k],
+                                            crop_area=TRAIN_CROP_AREA)
+            uv[e][~present[e][:, None, :].repeat(n_views, 1)] = np.nan
     e_idx, k_idx = dataset.samples[:, 0], dataset.samples[:, 1]
-    return (identities, np.stack([present[e][k] for e, k in zip(e_idx, k_idx)]),
-            np.stack([pos[e][k] for e, k in zip(e_idx, k_idx)]))
+    out = (identities, np.stack([present[e][k] for e, k in zip(e_idx, k_idx)]),
+           np.stack([pos[e][k] for e, k in zip(e_idx, k_idx)]))
+    return out + (np.stack([uv[e][k] for e, k in zip(e_idx, k_idx)]),) if cameras is not None else out
+
+
+def dense_targets(uv: np.ndarray, grid: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per view and patch of a (grid x grid) map: the identity whose image point falls in it
+    (M = none) and that point's offset in the patch, in [0, 1]^2.
+
+    Args:
+        uv: (B, V, M, 2) image points in [0, 1], NaN where not seen.
+
+    Returns:
+        classes (B, V, grid * grid) int64, offsets (B, V, grid * grid, 2) float32.
+    """
+    b, v, m, _ = uv.shape
+    classes = np.full((b, v, grid * grid), m, np.int64)
+    offsets = np.zeros((b, v, grid * grid, 2), np.float32)
+    bi, vi, mi = np.nonzero(~np.isnan(uv[..., 0]))
+    cell_xy = np.minimum((uv[bi, vi, mi] * grid).astype(int), grid - 1)
+    cell = cell_xy[:, 1] * grid + cell_xy[:, 0]
+    classes[bi, vi, cell] = mi  # two objects in one patch: the later identity wins (rare)
+    offsets[bi, vi, cell] = uv[bi, vi, mi] * grid - cell_xy
+    return classes, offsets
+
+
+def camera_poses(cameras, X_WT: np.ndarray) -> np.ndarray:
+    """World poses X_WC (V, 4, 4) of the views at one TCP pose X_WT (4, 4) (wrist: on the hand)."""
+    from divla_drake.kinematics import TCP_OFFSET
+    from divla_drake.station import camera_pose
+
+    X_TH = np.eye(4)
+    X_TH[2, 3] = -TCP_OFFSET  # the hand frame sits TCP_OFFSET behind the TCP along its z
+    out = []
+    for spec in cameras:
+        X_PC = camera_pose(spec).GetAsMatrix4()
+        out.append(X_PC if spec.parent == "world" else X_WT @ X_TH @ X_PC)
+    return np.stack(out)
+
+
+def project(cameras, X_WC: np.ndarray, p_W: np.ndarray, *, crop_area: float) -> np.ndarray:
+    """Pixel (u, v) / size in [0, 1] of world points (M, 3) in each view (V, M, 2), as the views
+    appear after inference's centre crop; NaN behind a camera or outside the image."""
+    from divla_drake.models.vision import crop_size
+
+    out = np.full((len(cameras), len(p_W), 2), np.nan)
+    for i, spec in enumerate(cameras):
+        p_C = (p_W - X_WC[i, :3, 3]) @ X_WC[i, :3, :3]  # R^T (p - p_C)
+        f = spec.height / 2 / np.tan(np.deg2rad(spec.fov_y_deg) / 2)  # Drake's CameraInfo
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = f * p_C[:, 0] / p_C[:, 2] + spec.width / 2 - 0.5
+            v = f * p_C[:, 1] / p_C[:, 2] + spec.height / 2 - 0.5
+        ch, cw = crop_size(spec.height, spec.width, crop_area)
+        u = (u - (spec.width - cw) // 2 + 0.5) / cw
+        v = (v - (spec.height - ch) // 2 + 0.5) / ch
+        ok = (p_C[:, 2] > 0.02) & (u >= 0) & (u < 1) & (v >= 0) & (v < 1)
+        out[i, ok] = np.stack([u, v], -1)[ok]
+    return out
 
 
 def to_metres(xyz_norm):
@@ -148,19 +221,28 @@ def load_vision(model, path: str | Path, *, freeze: bool) -> dict:
             "metrics": saved.get("metrics", {}), "frozen": freeze}
 
 
-def _evaluate(enc, head, dataset, present, pos, rows, batch_size: int) -> dict:
+def _evaluate(enc, head, dataset, present, pos, rows, batch_size: int, patch_head, uv, grid,
+              camera_names) -> dict:
     """Held-out localization of present objects (cm): world xyz median / p90 and xy, TCP-frame
     median (objects within 30 cm of the TCP: the approach), and presence accuracy."""
     import torch
 
     errs, errs_xy, errs_rel, correct, total = [], [], [], 0, 0
+    hits, seen = np.zeros(len(camera_names)), np.zeros(len(camera_names))
     enc.eval()
     head.eval()
     with torch.no_grad():
         for i in range(0, len(rows), batch_size):
             idx = rows[i:i + batch_size]
             images = torch.stack([dataset[int(j)]["images"] for j in idx])
-            logits, xyz = head(enc(_centre(images)))
+            tokens, patches = enc(_centre(images), return_patches=True)
+            logits, xyz = head(tokens)
+            cell_logits, _ = patch_head(patches[:, :, :grid * grid])
+            classes, _ = dense_targets(uv[idx], grid)
+            best = cell_logits.argmax(2).numpy()  # (B, V, M + 1): each identity's likeliest patch
+            for bi, vi, mi in zip(*np.nonzero(~np.isnan(uv[idx][..., 0]))):
+                seen[vi] += 1
+                hits[vi] += classes[bi, vi, best[bi, vi, mi]] == mi
             p = torch.from_numpy(present[idx])
             correct += int(((logits > 0) == p).sum())
             total += p.numel()
@@ -177,6 +259,7 @@ def _evaluate(enc, head, dataset, present, pos, rows, batch_size: int) -> dict:
             "median_xy_cm": float(np.median(exy)), "within_2cm_xy": float(np.mean(exy < 2.0)),
             "tcp_frame_median_cm": float(np.median(erel)) if erel.size else None,
             "n_near_tcp": int(erel.size),
+            "patch_hit": {c: float(h / max(1, n)) for c, h, n in zip(camera_names, hits, seen)},
             "presence_acc": correct / max(1, total), "n_objects": int(e.size)}
 
 
@@ -191,7 +274,7 @@ def _centre(images):
 def run(data: str | Path, *, config: str = "tiny", steps: int, out: str | Path,
         batch_size: int = 32, lr: float = 5e-4, warmup_steps: int = 200, seed: int = 0,
         val_episodes: int = 4, cache: str = "jpeg", threads: int = 1, log_every: int = 50,
-        progress: bool = True) -> dict:
+        scenario: str = "sorting", progress: bool = True) -> dict:
     """Pretrains the encoder of ``config`` on ``data`` and writes ``out`` (module docstring)."""
     if steps <= 0 or batch_size <= 0 or threads <= 0 or log_every <= 0:
         raise UsageError(f"--steps, --batch-size, --threads and --log-every must be >= 1 "
@@ -201,9 +284,10 @@ def run(data: str | Path, *, config: str = "tiny", steps: int, out: str | Path,
     import torch
     from tqdm import tqdm
 
-    from divla_drake.dataset import DatasetError, EpisodeDataset
+    from divla_drake.dataset import DatasetError, EpisodeDataset, augment_views
     from divla_drake.models.divla import build_model
-    from divla_drake.models.object_head import ObjectQueryHead, object_loss
+    from divla_drake.models.object_head import ObjectQueryHead, PatchHead, object_loss, patch_loss
+    from divla_drake.scenario import load_scenario
     from divla_drake.train import lr_factor, resolve_config
 
     cfg = resolve_config(config)
@@ -212,7 +296,7 @@ def run(data: str | Path, *, config: str = "tiny", steps: int, out: str | Path,
     torch.manual_seed(seed)
     try:
         dataset = EpisodeDataset(data, image_size=cfg.image_size, camera_names=cfg.camera_names,
-                                 horizon=cfg.decoder.horizon, augment=True, cache=cache,
+                                 horizon=cfg.decoder.horizon, augment=False, cache=cache,
                                  progress=progress)
     except DatasetError as e:
         raise UsageError(f"--data: {e}") from None
@@ -220,14 +304,22 @@ def run(data: str | Path, *, config: str = "tiny", steps: int, out: str | Path,
     if not 0 <= val_episodes < n_ep:
         raise UsageError(f"--val-episodes must be in [0, {n_ep - 1}] for {n_ep} episodes, got {val_episodes}")
     check_out_dir(out)
-    identities, present, pos = object_labels(dataset)
+    specs = {c.name: c for c in load_scenario(scenario).cameras}
+    missing = [c for c in cfg.camera_names if c not in specs]
+    if missing:
+        raise UsageError(f"cameras {missing} of config {cfg.name!r} are not in scenario {scenario!r} "
+                         f"({', '.join(specs)}); pass the --scenario the data was collected with")
+    cameras = [specs[c] for c in cfg.camera_names]
+    identities, present, pos, uv = object_labels(dataset, cameras=cameras)
+    grid = cfg.backbone.internal_image_size // cfg.backbone.vit_patch_size
     is_val = dataset.samples[:, 0] >= n_ep - val_episodes
     train_rows, val_rows = np.flatnonzero(~is_val), np.flatnonzero(is_val)[::5]
     model = build_model(cfg, vocab_texts=["pretraining"])
     enc = vision_encoder(model).train()
     width = enc.view_embed.shape[-1]
     head = ObjectQueryHead(len(identities), width, n_pos=pos.shape[-1]).train()
-    params = list(enc.parameters()) + list(head.parameters())
+    patch_head = PatchHead(len(identities), cfg.backbone.vit_width).train()
+    params = list(enc.parameters()) + list(head.parameters()) + list(patch_head.parameters())
     optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4, betas=(0.9, 0.999))
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, warmup_steps, steps))
     rng = np.random.default_rng(seed)
@@ -241,10 +333,19 @@ def run(data: str | Path, *, config: str = "tiny", steps: int, out: str | Path,
         t0 = time.perf_counter()
         idx = rng.choice(train_rows, size=batch_size, replace=False)
         # Each sample's augmentation is seeded by (seed, step, slot): a rerun is the same run.
-        images = torch.stack([dataset[(int(j), seed * 1_000_003 + step * batch_size + s)]["images"]
-                              for s, j in enumerate(idx)])
-        logits, xyz = head(enc(images))
+        # Inference's centre crop, then colour jitter: the dense targets stay where they project.
+        # Each sample's jitter is seeded by (seed, step, slot): a rerun is the same run.
+        images = torch.stack([
+            augment_views(dataset[int(j)]["images"],
+                          torch.Generator().manual_seed(seed * 1_000_003 + step * batch_size + s),
+                          crop_area=1.0) for s, j in enumerate(idx)])
+        tokens, patches = enc(_centre(images), return_patches=True)
+        logits, xyz = head(tokens)
         losses = object_loss(logits, xyz, torch.from_numpy(present[idx]), torch.from_numpy(pos[idx]))
+        classes, offsets = dense_targets(uv[idx], grid)
+        cell_logits, cell_offsets = patch_head(patches[:, :, :grid * grid])
+        dense = patch_loss(cell_logits, cell_offsets, torch.from_numpy(classes), torch.from_numpy(offsets))
+        losses = {**losses, **dense, "loss": losses["loss"] + dense["loss"]}
         optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
@@ -252,28 +353,32 @@ def run(data: str | Path, *, config: str = "tiny", steps: int, out: str | Path,
         scheduler.step()
         step += 1
         wall += time.perf_counter() - t0
-        window.append([losses[k].item() for k in ("loss", "presence", "position")])
+        window.append([losses[k].item() for k in ("loss", "presence", "position", "patch_ce",
+                                                  "patch_offset")])
         if step % log_every == 0 or step == steps:
             mean = np.mean(window, axis=0)
             window = []
             with log_path.open("a", newline="") as f:
                 csv.DictWriter(f, LOG_FIELDS).writerow(
                     {"step": step, "loss": f"{mean[0]:.5f}", "presence": f"{mean[1]:.5f}",
-                     "position": f"{mean[2]:.5f}", "lr": f"{scheduler.get_last_lr()[0]:.3e}",
+                     "position": f"{mean[2]:.5f}", "patch_ce": f"{mean[3]:.5f}",
+                     "patch_offset": f"{mean[4]:.5f}", "lr": f"{scheduler.get_last_lr()[0]:.3e}",
                      "wall_s": f"{wall:.1f}"})
-            bar.set_postfix(loss=f"{mean[0]:.4f}", pos=f"{mean[2]:.4f}")
+            bar.set_postfix(loss=f"{mean[0]:.4f}", pos=f"{mean[2]:.4f}", patch=f"{mean[3]:.4f}")
         bar.update(1)
     bar.close()
     metrics = {"step": step, "wall_s": round(wall, 1), "s_per_step": round(wall / max(1, step), 3),
                "n_train_samples": int(train_rows.size), "identities": identities}
     if val_rows.size:
-        metrics["heldout"] = _evaluate(enc, head, dataset, present, pos, val_rows, batch_size)
+        metrics["heldout"] = _evaluate(enc, head, dataset, present, pos, val_rows, batch_size,
+                                       patch_head, uv, grid, cfg.camera_names)
         metrics["heldout"]["episodes"] = [ep["file"] for ep in dataset.episodes[n_ep - val_episodes:]]
     metrics["train"] = _evaluate(enc, head, dataset, present, pos,
                                  rng.choice(train_rows, size=min(400, train_rows.size), replace=False),
-                                 batch_size)
+                                 batch_size, patch_head, uv, grid, cfg.camera_names)
     tmp = out / f"{VISION_FILE}.tmp"
     torch.save({"config_name": cfg.name, "vision": enc.state_dict(), "head": head.state_dict(),
+                "patch_head": patch_head.state_dict(),
                 "identities": identities, "metrics": metrics,
                 "workspace": [WORKSPACE_LO.tolist(), WORKSPACE_HI.tolist()]}, tmp)
     tmp.replace(out / VISION_FILE)
@@ -297,6 +402,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache", default="jpeg", choices=("frames", "jpeg"))
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--log-every", type=int, default=50)
+    p.add_argument("--scenario", default="sorting",
+                   help="named sorting scenario the data was recorded in (its camera poses)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -307,7 +414,8 @@ def main(argv: list[str] | None = None) -> int:
         metrics = run(args.data, config=args.config, steps=args.steps, out=args.out,
                       batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
                       seed=args.seed, val_episodes=args.val_episodes, cache=args.cache,
-                      threads=args.threads, log_every=args.log_every, progress=not args.no_progress)
+                      threads=args.threads, log_every=args.log_every, scenario=args.scenario,
+                      progress=not args.no_progress)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -51,3 +51,36 @@ def object_loss(logits: torch.Tensor, xyz: torch.Tensor, present: torch.Tensor,
     else:
         pos = xyz.sum() * 0.0
     return {"loss": bce + 10.0 * pos, "presence": bce, "position": pos}
+
+
+class PatchHead(nn.Module):
+    """Per ViT patch: which identity's centre falls in it (M + 1 classes, M = none) and where in
+    the patch (2 offsets in [0, 1] after a sigmoid). A local target: every patch feature gets its
+    own gradient, without a query having to learn where to look first."""
+
+    def __init__(self, num_objects: int, width: int):
+        super().__init__()
+        self.num_objects = num_objects
+        self.out = nn.Linear(width, num_objects + 3)
+
+    def forward(self, patches: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """patches: (..., P, width) -> class logits (..., P, M + 1), offsets (..., P, 2)."""
+        y = self.out(patches)
+        return y[..., :self.num_objects + 1], torch.sigmoid(y[..., self.num_objects + 1:])
+
+
+def patch_loss(logits: torch.Tensor, offsets: torch.Tensor, classes: torch.Tensor,
+               target_offsets: torch.Tensor, *, background_weight: float = 0.1) -> dict:
+    """Cross-entropy over the patches (the many empty ones down-weighted) plus L1 offsets on the
+    patches that hold an object centre.
+
+    Args:
+        logits: (..., P, M + 1); offsets, target_offsets: (..., P, 2); classes: (..., P) int.
+    """
+    m = logits.shape[-1] - 1
+    weight = torch.ones(m + 1, device=logits.device)
+    weight[m] = background_weight
+    ce = F.cross_entropy(logits.reshape(-1, m + 1), classes.reshape(-1), weight=weight)
+    pos = classes != m
+    off = (F.l1_loss(offsets[pos], target_offsets[pos]) if pos.any() else offsets.sum() * 0.0)
+    return {"loss": ce + off, "patch_ce": ce, "patch_offset": off}

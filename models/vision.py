@@ -261,20 +261,26 @@ class VisionEncoder(nn.Module):
         )
         self.view_embed = nn.Parameter(torch.randn(1, num_views, 1, out_dim) * 0.02)
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
+    def forward(self, images: torch.Tensor, *, return_patches: bool = False):
         """Encodes all views.
 
         Args:
             images: (B, V, 3, H, W) uint8 or float in [0, 1]; any H, W (resized internally).
+            return_patches: also return the ViT's patch features (vision pretraining's dense
+                target reads them).
 
         Returns:
-            (B, V * N, out_dim) visual tokens, view-major (all of view 0, then view 1, ...).
+            (B, V * N, out_dim) visual tokens, view-major (all of view 0, then view 1, ...); with
+            ``return_patches``, also (B, V, P, vit_width) patch features (row-major grid, then
+            the keypoint token if the stem has one).
         """
         b, v = images.shape[:2]
         if v != self.num_views:
             raise ValueError(f"expected {self.num_views} camera views, got {v}")
         x = resize_views(images_to_float(images), self.image_size)
         x = (x - self.MEAN) / self.STD
-        tokens = self.resampler(self.vit(x))  # (B * V, N, out_dim)
+        patches = self.vit(x)
+        tokens = self.resampler(patches)  # (B * V, N, out_dim)
         tokens = tokens.reshape(b, v, self.num_tokens, -1) + self.view_embed
-        return tokens.reshape(b, v * self.num_tokens, -1)
+        tokens = tokens.reshape(b, v * self.num_tokens, -1)
+        return (tokens, patches.reshape(b, v, *patches.shape[1:])) if return_patches else tokens

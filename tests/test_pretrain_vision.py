@@ -54,7 +54,15 @@ def test_head_shapes_and_loss_ignores_absent_positions():
 @pytest.mark.slow
 def test_labels_follow_the_recorded_objects(expert_dir):
     ds = EpisodeDataset(expert_dir, image_size=32, progress=False)
-    identities, present, pos = pretrain_vision.object_labels(ds)
+    cameras = load_scenario("sorting").cameras
+    identities, present, pos, uv = pretrain_vision.object_labels(ds, cameras=cameras)
+    assert uv.shape == (len(ds), 3, len(identities), 2)
+    # At the home pose the fixed cameras see every object, inside the image.
+    assert not np.isnan(uv[0, :2]).any() and ((uv[0, :2] >= 0) & (uv[0, :2] < 1)).all()
+    classes, offsets = pretrain_vision.dense_targets(uv[:1], 6)
+    for v in range(2):  # each identity's patch, once per fixed view
+        assert sorted(c for c in classes[0, v] if c < len(identities)) == list(range(len(identities)))
+    assert ((offsets >= 0) & (offsets <= 1)).all()
     layout = sample_layout(load_scenario("sorting"), SEED)  # `seen`
     assert identities == sorted(pretrain_vision.identity(o.body_name) for o in layout.objects)
     assert present.shape == (len(ds), len(identities)) and present[0].all()
@@ -87,6 +95,7 @@ def test_pretrained_encoder_is_loaded_and_frozen_in_training(expert_dir, tmp_pat
                                   val_episodes=0, log_every=1, warmup_steps=1, cache="frames",
                                   progress=False)
     assert metrics["step"] == 3 and np.isfinite(metrics["train"]["median_cm"])
+    assert set(metrics["train"]["patch_hit"]) == {"front", "side", "wrist"}
     assert json.loads((enc_dir / "metrics.json").read_text())["identities"] == metrics["identities"]
     saved = torch.load(enc_dir / pretrain_vision.VISION_FILE, weights_only=False)
 
