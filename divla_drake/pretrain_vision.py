@@ -206,7 +206,13 @@ def load_vision(model, path: str | Path, *, freeze: bool) -> dict:
     if not f.is_file():
         raise UsageError(f"--vision-init: {f} does not exist; run `python -m divla_drake.pretrain_vision "
                          f"--out {Path(path)}` first")
-    saved = torch.load(f, weights_only=False)
+    try:
+        saved = torch.load(f, weights_only=False)
+        if not isinstance(saved, dict) or "vision" not in saved:
+            raise ValueError("no 'vision' weights in it")
+    except Exception as e:  # noqa: BLE001 - truncated, not a torch file, or not ours
+        raise UsageError(f"--vision-init: {f} is not a readable pretrained encoder ({type(e).__name__}: "
+                         f"{e}); run `python -m divla_drake.pretrain_vision` again") from None
     enc = vision_encoder(model)
     try:
         enc.load_state_dict(saved["vision"])

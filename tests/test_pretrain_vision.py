@@ -117,6 +117,11 @@ def test_pretrained_encoder_is_loaded_and_frozen_in_training(expert_dir, tmp_pat
 
     with pytest.raises(train.UsageError, match="does not exist; run `python -m divla_drake.pretrain_vision"):
         train.run(expert_dir, out=tmp_path / "bad", vision_init=tmp_path / "none", **args)
+    bad = tmp_path / "corrupt" / pretrain_vision.VISION_FILE
+    bad.parent.mkdir()
+    bad.write_bytes(b"not a torch file")
+    with pytest.raises(train.UsageError, match="is not a readable pretrained encoder"):
+        train.run(expert_dir, out=tmp_path / "bad", vision_init=bad.parent, **args)
     wider = dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, vit_width=48))
     with pytest.raises(train.UsageError, match="pretrain with the same --config"):
         train.run(expert_dir, out=tmp_path / "bad", vision_init=enc_dir, **{**args, "config": wider})
