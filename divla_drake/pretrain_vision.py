@@ -10,8 +10,10 @@ ViT, resampler and view embeddings that DiVLA uses) on recorded episodes, from t
   where: world x, y, z, and x, y, z in the gripper's (TCP) frame, which a grasp needs;
 * per ViT patch of every view: which identity's centre projects into it (camera poses from the
   scenario, the wrist camera's through the arm's forward kinematics) and where in the patch.
-  A query has to learn where to look before it gets a useful gradient; a patch does not. The object poses come from the episodes' MCAP files
-(the recorder's ``/objects/poses``), so any `collect` directory works.
+  A query has to learn where to look before it gets a useful gradient; a patch does not.
+
+The object poses come from the episodes' MCAP files (the recorder's ``/objects/poses``), so any
+`collect` directory works.
 
     python -m divla_drake.pretrain_vision --data data/sorting --config tiny --steps 3000 --out ckpt/vision
     python -m divla_drake.train --data data/sorting --vision-init ckpt/vision --freeze-vision ...
@@ -98,6 +100,7 @@ def object_labels(dataset, identities: list[str] | None = None, cameras=None):
     present = [np.zeros((len(ep["t"]), len(identities)), bool) for ep in dataset.episodes]
     pos = [np.zeros((len(ep["t"]), len(identities), 6), np.float32) for ep in dataset.episodes]
     n_views = len(cameras) if cameras is not None else 0
+    mounts = camera_mounts(cameras) if cameras is not None else None  # fixed: once, not per tick
     uv = [np.full((len(ep["t"]), n_views, len(identities), 2), np.nan, np.float32)
           for ep in dataset.episodes]
     for e, (names, xyz) in enumerate(per_episode):
@@ -115,7 +118,7 @@ def object_labels(dataset, identities: list[str] | None = None, cameras=None):
             cols = [slot[n] for n in names if n in slot]
             pts = xyz[:, [k for k, n in enumerate(names) if n in slot]]
             for k in range(len(X)):
-                uv[e][k][:, cols] = project(cameras, camera_poses(cameras, X[k]), pts[k],
+                uv[e][k][:, cols] = project(cameras, camera_poses(cameras, mounts, X[k]), pts[k],
                                             crop_area=TRAIN_CROP_AREA)
             uv[e][~present[e][:, None, :].repeat(n_views, 1)] = np.nan
     e_idx, k_idx = dataset.samples[:, 0], dataset.samples[:, 1]
@@ -145,18 +148,20 @@ def dense_targets(uv: np.ndarray, grid: int) -> tuple[np.ndarray, np.ndarray]:
     return classes, offsets
 
 
-def camera_poses(cameras, X_WT: np.ndarray) -> np.ndarray:
-    """World poses X_WC (V, 4, 4) of the views at one TCP pose X_WT (4, 4) (wrist: on the hand)."""
+def camera_mounts(cameras) -> list[np.ndarray]:
+    """Per view, X_WC (4, 4) of a world camera, or X_TC (in the TCP frame) of a wrist camera."""
     from divla_drake.kinematics import TCP_OFFSET
     from divla_drake.station import camera_pose
 
     X_TH = np.eye(4)
     X_TH[2, 3] = -TCP_OFFSET  # the hand frame sits TCP_OFFSET behind the TCP along its z
-    out = []
-    for spec in cameras:
-        X_PC = camera_pose(spec).GetAsMatrix4()
-        out.append(X_PC if spec.parent == "world" else X_WT @ X_TH @ X_PC)
-    return np.stack(out)
+    return [camera_pose(spec).GetAsMatrix4() if spec.parent == "world"
+            else X_TH @ camera_pose(spec).GetAsMatrix4() for spec in cameras]
+
+
+def camera_poses(cameras, mounts: list[np.ndarray], X_WT: np.ndarray) -> np.ndarray:
+    """World poses X_WC (V, 4, 4) of the views at one TCP pose X_WT (4, 4)."""
+    return np.stack([X if spec.parent == "world" else X_WT @ X for spec, X in zip(cameras, mounts)])
 
 
 def project(cameras, X_WC: np.ndarray, p_W: np.ndarray, *, crop_area: float) -> np.ndarray:
