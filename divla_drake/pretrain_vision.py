@@ -219,17 +219,33 @@ def load_vision(model, path: str | Path, *, freeze: bool) -> dict:
         raise UsageError(f"--vision-init: {f} is not a readable pretrained encoder ({type(e).__name__}: "
                          f"{e}); run `python -m divla_drake.pretrain_vision` again") from None
     enc = vision_encoder(model)
+    weights = saved["vision"]
+    # The ViT and the view embeddings carry what pretraining learned; the token path after the ViT
+    # (resampler or patch projection) is loaded only where the two configs share it, so a ViT
+    # pretrained under tiny can start tiny-pt, whose fresh patch projection then trains.
+    path_name = "resampler" if enc.resampler is not None else "patch_proj"
+    whole = any(k.startswith(path_name + ".") for k in weights)
     try:
-        enc.load_state_dict(saved["vision"])
-    except RuntimeError as e:
+        if whole:
+            enc.load_state_dict(weights)
+        else:
+            enc.vit.load_state_dict({k[len("vit."):]: w for k, w in weights.items()
+                                     if k.startswith("vit.")})
+            if weights["view_embed"].shape != enc.view_embed.shape:
+                raise RuntimeError(f"view_embed is {tuple(weights['view_embed'].shape)}, "
+                                   f"expected {tuple(enc.view_embed.shape)}")
+            enc.view_embed.data.copy_(weights["view_embed"])
+    except (RuntimeError, KeyError) as e:
         first = str(e).splitlines()[0]
         raise UsageError(f"--vision-init: {f} was pretrained for config {saved.get('config_name')!r}, "
                          f"whose encoder does not fit this model's ({first}); pretrain with the same "
                          f"--config") from None
-    if freeze:
-        enc.requires_grad_(False)
+    if freeze:  # a freshly built token path must train
+        (enc if whole else enc.vit).requires_grad_(False)
+        enc.view_embed.requires_grad_(False)
     return {"path": str(f.resolve()), "config_name": saved.get("config_name"),
-            "metrics": saved.get("metrics", {}), "frozen": freeze}
+            "metrics": saved.get("metrics", {}), "frozen": freeze,
+            "fresh": [] if whole else [path_name]}
 
 
 def _evaluate(enc, head, dataset, present, pos, rows, batch_size: int, patch_head, uv, grid,

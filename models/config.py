@@ -17,6 +17,7 @@ from typing import Any
 BACKBONE_KINDS = ("builtin", "qwen2vl", "vision_only")
 NORM_MODES = ("min_max", "mean_std")
 VIT_STEMS = ("patch", "conv")
+VISUAL_TOKEN_PATHS = ("resampler", "patches")
 PREDICTION_TYPES = ("epsilon", "sample")
 # Area fraction of the random crop that training's augmentation takes of each view; inference
 # takes the centre crop of the same size (Diffusion Policy's CropRandomizer), so objects keep the
@@ -126,6 +127,11 @@ class BackboneConfig:
     # embeddings through a Transformer").
     num_visual_tokens: int = 16
     resampler_depth: int = 1
+    # "resampler" as above; "patches" skips it and hands every ViT patch token (projected to the
+    # LM width) to the LM, so num_visual_tokens must equal the patch count. Vision pretraining
+    # found the patches localize objects (top patch right in 55-70% of held-out views) while
+    # the resampler's 16 tokens did not (10.8 cm median), so this keeps the spatial layout.
+    visual_tokens: str = "resampler"
     # --- builtin causal LM (nanoGPT-like, pre-LN, learned absolute positions).
     lm_width: int = 256
     lm_depth: int = 4
@@ -195,6 +201,19 @@ class BackboneConfig:
                 f"{self.lm_width=} must be divisible by {self.lm_heads=}",
             )
             _check(self.num_visual_tokens >= 1, f"{self.num_visual_tokens=} must be >= 1")
+            _check(
+                self.visual_tokens in VISUAL_TOKEN_PATHS,
+                f"{self.visual_tokens=} must be one of {VISUAL_TOKEN_PATHS}",
+            )
+            n_patch = (self.internal_image_size // self.vit_patch_size) ** 2 + (
+                self.num_keypoints > 0
+            )
+            _check(
+                self.visual_tokens != "patches" or self.num_visual_tokens == n_patch,
+                f"visual_tokens='patches' passes every patch token on, so {self.num_visual_tokens=} "
+                f"must be the patch count {n_patch} ({self.internal_image_size} px / "
+                f"{self.vit_patch_size} px patches, squared{', + 1 keypoint token' if self.num_keypoints else ''})",
+            )
 
 
 @dataclass
@@ -429,6 +448,14 @@ def _tiny_kp() -> DiVLAConfig:
     )
 
 
+def _tiny_pt() -> DiVLAConfig:
+    # tiny with the 36 patch tokens of each view passed straight to the LM (no resampler): 108
+    # visual tokens instead of 48. Meant to start from a pretrained ViT (pretrain_vision).
+    return DiVLAConfig(
+        name="tiny-pt", backbone=BackboneConfig(visual_tokens="patches", num_visual_tokens=36)
+    )
+
+
 def _tiny_hr() -> DiVLAConfig:
     # tiny with the views at 224 px inside the ViT instead of 96 (196 patches per view, still 16
     # tokens after the resampler): at 96 px one 16 px patch spans ~13 cm of the front view, more
@@ -481,6 +508,7 @@ def _diffusion_policy(cfg: DiVLAConfig) -> DiVLAConfig:
 _BASES = {
     "tiny": _tiny,
     "tiny-kp": _tiny_kp,
+    "tiny-pt": _tiny_pt,
     "tiny-hr": _tiny_hr,
     "small": _small,
     "qwen2vl-tiny": lambda: _qwen("tiny"),

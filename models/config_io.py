@@ -20,6 +20,7 @@ _ADDED_LATER = {
     (EmbodimentConfig, "action_frame"): "absolute",
     (BackboneConfig, "vit_stem"): "patch",
     (BackboneConfig, "num_keypoints"): 0,
+    (BackboneConfig, "visual_tokens"): "resampler",
     # Checkpoints from before the eval crop keep their uncropped inference (and reported numbers).
     (DiVLAConfig, "eval_crop_area"): 1.0,
     (DiVLAConfig, "subgoal_weight"): 0.0,

@@ -49,6 +49,7 @@ def micro_config(name: str = "tiny", **overrides) -> DiVLAConfig:
     Kwargs override top-level DiVLAConfig fields.
     """
     cfg = get_config(name)
+    patches = cfg.backbone.visual_tokens == "patches"
     backbone = dataclasses.replace(
         cfg.backbone,
         internal_image_size=32,
@@ -56,11 +57,12 @@ def micro_config(name: str = "tiny", **overrides) -> DiVLAConfig:
         vit_width=32,
         vit_depth=1,
         vit_heads=2,
-        num_visual_tokens=2,
+        # Patch tokens pass every patch of the 4 x 4 grid on.
+        num_visual_tokens=(32 // 8) ** 2 if patches else 2,
         lm_width=32,
         lm_depth=2,
         lm_heads=2,
-        lm_max_seq_len=160,
+        lm_max_seq_len=160 + (3 * 16 if patches else 0),
     )
     decoder = DecoderConfig(
         latent_action_dim=16,

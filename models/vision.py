@@ -223,7 +223,8 @@ class PerceiverResampler(nn.Module):
 
 
 class VisionEncoder(nn.Module):
-    """Multi-view encoder: shared ViT -> resampler -> N tokens per view, concatenated.
+    """Multi-view encoder: shared ViT -> resampler (or a projection of every patch) -> N tokens
+    per view, concatenated.
 
     A learned per-view embedding is added so the LM can tell the cameras apart after
     concatenation (the views share all encoder weights).
@@ -250,15 +251,19 @@ class VisionEncoder(nn.Module):
             num_keypoints=cfg.num_keypoints,
         )
         heads = max(1, out_dim // 64)
-        self.resampler = PerceiverResampler(
-            cfg.num_visual_tokens,
-            cfg.vit_width,
-            out_dim,
-            cfg.resampler_depth,
-            heads,
-            cfg.mlp_ratio,
-            cfg.dropout,
-        )
+        if cfg.visual_tokens == "patches":
+            self.resampler = None
+            self.patch_proj = nn.Sequential(nn.Linear(cfg.vit_width, out_dim), nn.LayerNorm(out_dim))
+        else:
+            self.resampler = PerceiverResampler(
+                cfg.num_visual_tokens,
+                cfg.vit_width,
+                out_dim,
+                cfg.resampler_depth,
+                heads,
+                cfg.mlp_ratio,
+                cfg.dropout,
+            )
         self.view_embed = nn.Parameter(torch.randn(1, num_views, 1, out_dim) * 0.02)
 
     def forward(self, images: torch.Tensor, *, return_patches: bool = False):
@@ -280,7 +285,8 @@ class VisionEncoder(nn.Module):
         x = resize_views(images_to_float(images), self.image_size)
         x = (x - self.MEAN) / self.STD
         patches = self.vit(x)
-        tokens = self.resampler(patches)  # (B * V, N, out_dim)
+        # (B * V, N, out_dim)
+        tokens = self.patch_proj(patches) if self.resampler is None else self.resampler(patches)
         tokens = tokens.reshape(b, v, self.num_tokens, -1) + self.view_embed
         tokens = tokens.reshape(b, v * self.num_tokens, -1)
         return (tokens, patches.reshape(b, v, *patches.shape[1:])) if return_patches else tokens

@@ -137,3 +137,35 @@ def test_vision_flags_are_checked(tmp_path, capsys):
     assert pretrain_vision.main(["--data", str(tmp_path / "none"), "--steps", "1",
                                  "--out", str(tmp_path / "v")]) == 2
     assert "--data" in capsys.readouterr().err
+
+
+def test_a_vit_pretrained_under_tiny_starts_tiny_pt_with_a_fresh_trainable_projection(tmp_path):
+    from divla_drake.models.testing import make_untrained_model
+
+    source = pretrain_vision.vision_encoder(make_untrained_model(micro_config(), seed=1))
+    torch.save({"config_name": "tiny-micro", "vision": source.state_dict()},
+               tmp_path / pretrain_vision.VISION_FILE)
+    model = make_untrained_model(micro_config("tiny-pt"), seed=2)
+    enc = pretrain_vision.vision_encoder(model)
+    proj_before = {k: v.clone() for k, v in enc.patch_proj.state_dict().items()}
+    record = pretrain_vision.load_vision(model, tmp_path, freeze=True)
+    assert record["fresh"] == ["patch_proj"] and record["frozen"]
+    for k, v in source.vit.state_dict().items():
+        assert torch.equal(enc.vit.state_dict()[k], v)
+    assert torch.equal(enc.view_embed, source.view_embed)
+    assert all(torch.equal(enc.patch_proj.state_dict()[k], v) for k, v in proj_before.items())
+    assert not any(p.requires_grad for p in enc.vit.parameters()) and not enc.view_embed.requires_grad
+    assert all(p.requires_grad for p in enc.patch_proj.parameters())
+    # The other way round: a tiny-pt file starts tiny's ViT and leaves its resampler fresh.
+    torch.save({"config_name": "tiny-pt-micro", "vision": enc.state_dict()},
+               tmp_path / pretrain_vision.VISION_FILE)
+    back = make_untrained_model(micro_config(), seed=3)
+    assert pretrain_vision.load_vision(back, tmp_path, freeze=False)["fresh"] == ["resampler"]
+    assert torch.equal(pretrain_vision.vision_encoder(back).vit.pos_embed, source.vit.pos_embed)
+    # A ViT of another size is still refused.
+    wide = micro_config("tiny-pt")
+    wide = dataclasses.replace(wide, backbone=dataclasses.replace(wide.backbone, vit_width=48))
+    torch.save({"config_name": "tiny-micro", "vision": source.state_dict()},
+               tmp_path / pretrain_vision.VISION_FILE)
+    with pytest.raises(train.UsageError, match="pretrain with the same --config"):
+        pretrain_vision.load_vision(make_untrained_model(wide, seed=0), tmp_path, freeze=True)
