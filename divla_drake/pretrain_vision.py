@@ -223,29 +223,25 @@ def load_vision(model, path: str | Path, *, freeze: bool) -> dict:
     # The ViT and the view embeddings carry what pretraining learned; the token path after the ViT
     # (resampler or patch projection) is loaded only where the two configs share it, so a ViT
     # pretrained under tiny can start tiny-pt, whose fresh patch projection then trains.
-    path_name = "resampler" if enc.resampler is not None else "patch_proj"
-    whole = any(k.startswith(path_name + ".") for k in weights)
-    try:
-        if whole:
-            enc.load_state_dict(weights)
-        else:
-            enc.vit.load_state_dict({k[len("vit."):]: w for k, w in weights.items()
-                                     if k.startswith("vit.")})
-            if weights["view_embed"].shape != enc.view_embed.shape:
-                raise RuntimeError(f"view_embed is {tuple(weights['view_embed'].shape)}, "
-                                   f"expected {tuple(enc.view_embed.shape)}")
-            enc.view_embed.data.copy_(weights["view_embed"])
-    except (RuntimeError, KeyError) as e:
+    path, other = ("resampler", "patch_proj") if enc.resampler is not None else ("patch_proj", "resampler")
+    try:  # shape mismatches raise even when not strict
+        result = enc.load_state_dict({k: w for k, w in weights.items()
+                                      if not k.startswith(other + ".")}, strict=False)
+        fresh = sorted({k.split(".")[0] for k in result.missing_keys})
+        if result.unexpected_keys or fresh not in ([], [path]):
+            raise RuntimeError(f"missing keys {result.missing_keys[:3]}, unexpected keys "
+                               f"{result.unexpected_keys[:3]}")
+    except RuntimeError as e:
         first = str(e).splitlines()[0]
         raise UsageError(f"--vision-init: {f} was pretrained for config {saved.get('config_name')!r}, "
                          f"whose encoder does not fit this model's ({first}); pretrain with the same "
                          f"--config") from None
     if freeze:  # a freshly built token path must train
-        (enc if whole else enc.vit).requires_grad_(False)
-        enc.view_embed.requires_grad_(False)
+        enc.requires_grad_(False)
+        for name in fresh:
+            getattr(enc, name).requires_grad_(True)
     return {"path": str(f.resolve()), "config_name": saved.get("config_name"),
-            "metrics": saved.get("metrics", {}), "frozen": freeze,
-            "fresh": [] if whole else [path_name]}
+            "metrics": saved.get("metrics", {}), "frozen": freeze, "fresh": fresh}
 
 
 def _evaluate(enc, head, dataset, present, pos, rows, batch_size: int, patch_head, uv, grid,
@@ -359,7 +355,6 @@ def run(data: str | Path, *, config: str = "tiny", steps: int, out: str | Path,
     while step < steps:
         t0 = time.perf_counter()
         idx = rng.choice(train_rows, size=batch_size, replace=False)
-        # Each sample's augmentation is seeded by (seed, step, slot): a rerun is the same run.
         # Inference's centre crop, then colour jitter: the dense targets stay where they project.
         # Each sample's jitter is seeded by (seed, step, slot): a rerun is the same run.
         images = torch.stack([
