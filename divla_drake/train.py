@@ -218,7 +218,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         init: str | Path | None = None, embodiment: str | None = None,
         action_frame: str | None = None, diffusion_repeats: int = 1, keep_head: bool = False,
         prediction_type: str | None = None, subgoal_weight: float | None = None,
-        vision_init: str | Path | None = None, freeze_vision: bool = False,
+        state_dropout: float | None = None, vision_init: str | Path | None = None, freeze_vision: bool = False,
         progress: bool = True, quiet: bool = False) -> dict:
     """Trains a model on ``data`` and writes the checkpoint directory ``out`` (module docstring).
 
@@ -253,6 +253,11 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
     if subgoal_weight is not None and init is not None:
         raise UsageError("--subgoal-weight adds a head to a new model; an --init checkpoint keeps "
                          "its own loss (drop one of them)")
+    if state_dropout is not None and not 0.0 <= state_dropout <= 1.0:
+        raise UsageError(f"--state-dropout must be in [0, 1], got {state_dropout}")
+    if state_dropout is not None and init is not None:
+        raise UsageError("--state-dropout sets how a new model's decoder sees the state; an --init "
+                         "checkpoint keeps its own (drop one of them)")
     if init is not None and (no_injection or baseline != "divla"):
         raise UsageError("--init takes the model from the checkpoint; drop --no-reasoning-injection "
                          "and --baseline")
@@ -268,6 +273,8 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         cfg.decoder = dataclasses.replace(cfg.decoder, prediction_type=prediction_type)
     if subgoal_weight is not None:
         cfg.subgoal_weight = float(subgoal_weight)
+    if state_dropout is not None:
+        cfg.decoder = dataclasses.replace(cfg.decoder, state_dropout=float(state_dropout))
     names = [e.name for e in cfg.embodiments]
     emb_name = embodiment or names[0]
     if emb_name not in names and (init_model is None or keep_head):
@@ -535,6 +542,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "decoder's condition regresses the targets at the end of the current "
                         "subtask, e.g. the pose above the object being grabbed. The CSV's loss "
                         "column includes it")
+    p.add_argument("--state-dropout", type=float, default=None, metavar="P",
+                   help="zero the decoder's state input for a fraction P of training samples (not "
+                        "in the paper; default 0): against copying the demonstrations' motions from "
+                        "the arm's pose without looking. 1: the state never reaches the network")
     p.add_argument("--vision-init", default=None, metavar="DIR",
                    help="start the vision encoder from `python -m divla_drake.pretrain_vision --out "
                         "DIR` (not in the paper: an encoder pretrained on the simulator's object "
@@ -557,7 +568,7 @@ def main(argv: list[str] | None = None) -> int:
             grad_clip=args.grad_clip, stop_at=args.stop_at, init=args.init,
             embodiment=args.embodiment, action_frame=args.action_frame,
             prediction_type=args.prediction_type, subgoal_weight=args.subgoal_weight,
-            diffusion_repeats=args.diffusion_repeats, keep_head=args.keep_head,
+            state_dropout=args.state_dropout, diffusion_repeats=args.diffusion_repeats, keep_head=args.keep_head,
             vision_init=args.vision_init, freeze_vision=args.freeze_vision,
             progress=not args.no_progress)
     except UsageError as e:

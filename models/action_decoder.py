@@ -137,7 +137,14 @@ class ActionDecoder(nn.Module):
             (None without injection).
         """
         io = self._io(embodiment)
-        global_cond = torch.cat([cond, io.state_encoder(state)], dim=-1)
+        state_embed = io.state_encoder(state)
+        p = self.cfg.state_dropout
+        if p >= 1.0:
+            state_embed = torch.zeros_like(state_embed)
+        elif p > 0.0 and self.training:
+            keep = torch.rand(state_embed.shape[0], 1, device=state_embed.device) >= p
+            state_embed = state_embed * keep.to(state_embed.dtype)
+        global_cond = torch.cat([cond, state_embed], dim=-1)
         film = None
         if self.injection is not None and reasoning is not None:
             film = self.injection(reasoning)

@@ -230,6 +230,12 @@ class DecoderConfig:
     diffusion_step_embed_dim: int = 64
     cond_predict_scale: bool = True  # FiLM (scale and bias) from the global condition.
     state_embed_dim: int = 32  # per-embodiment state encoder output width.
+    # Probability that a training sample's state embedding is zeroed (not in the paper). A policy
+    # that reads the arm's pose off the state can imitate the demonstrations' motions without
+    # looking (the copycat problem of behaviour cloning); dropping the state makes the condition
+    # from the views carry them. At inference the state is used unless this is 1, in which case
+    # the state never reaches the network.
+    state_dropout: float = 0.0
     head_hidden_dim: int = 64  # per-embodiment output MLP hidden width.
     injection_hidden_dim: int = 64  # reasoning-injection trunk width.
     # Schedules (diffusers). Training: DDPM, 100 steps; inference: DDIM, 10 steps.
@@ -274,6 +280,7 @@ class DecoderConfig:
             f"{self.timestep_spacing=} is not a diffusers spacing",
         )
         _check(self.clip_sample_range > 0, f"{self.clip_sample_range=} must be > 0")
+        _check(0.0 <= self.state_dropout <= 1.0, f"{self.state_dropout=} must be in [0, 1]")
 
 
 ACTION_FRAMES = ("absolute", "relative")

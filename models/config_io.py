@@ -12,7 +12,7 @@ import types
 import typing
 from typing import Any
 
-from .config import BackboneConfig, ConfigError, DiVLAConfig, EmbodimentConfig
+from .config import BackboneConfig, ConfigError, DecoderConfig, DiVLAConfig, EmbodimentConfig
 
 # Keys added after checkpoints were shipped, with the value those checkpoints were trained with:
 # a missing one means "the old behaviour", not whatever the dataclass default is today.
@@ -24,6 +24,7 @@ _ADDED_LATER = {
     # Checkpoints from before the eval crop keep their uncropped inference (and reported numbers).
     (DiVLAConfig, "eval_crop_area"): 1.0,
     (DiVLAConfig, "subgoal_weight"): 0.0,
+    (DecoderConfig, "state_dropout"): 0.0,
 }
 
 
