@@ -12,6 +12,13 @@ action chunk from the recorded observation, and it is compared with what the exp
 With `--at-tick K` it scores one frame per episode instead, the first at tick K or later (K = 0:
 the home pose, where a closed-loop episode's first query chooses the first object).
 
+With `--swap-views` each frame is predicted a second time with the views of another episode's
+frame, the one whose robot state is nearest (the arm looks the same, the objects differ), and the
+state unchanged. It prints how far that moves the prediction next to how far the expert's motion
+(its targets minus the state) differs between the two frames, and how often the reasoning follows
+the swapped views (equals the other frame's label): a policy whose actions ignore its views moves
+little however different the two scenes' motions are.
+
 Seconds per checkpoint instead of minutes of closed-loop episodes, so training choices can be
 compared early. It is a proxy: an open-loop miss does not say where a closed-loop episode ends, so
 success is still measured with `eval`. Medians are printed (a few wild chunks dominate means).
@@ -53,11 +60,10 @@ def tcp_positions(embodiment: str):
 
 def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: int = 0,
         steps: tuple[int, ...] = DEFAULT_STEPS, teacher_forced: bool = False, at_tick: int | None = None,
-        out: str | Path | None = None, quiet: bool = False) -> dict:
+        swap_views: bool = False, out: str | Path | None = None, quiet: bool = False) -> dict:
     """Scores ``samples`` frames of ``data`` (or, with ``at_tick``, each episode's first frame at
-    that tick or later); returns (and with ``out`` writes) the summary."""
-    import torch
-
+    that tick or later), with ``swap_views`` also under another episode's views (module
+    docstring); returns (and with ``out`` writes) the summary."""
     from divla_drake.dataset import DatasetError, EpisodeDataset
     from divla_drake.models.checkpoint import CheckpointError
     from divla_drake.models.policy import DiVLAPolicy
@@ -70,7 +76,7 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
         policy = DiVLAPolicy.from_checkpoint(policy_dir)
     except (CheckpointError, FileNotFoundError) as e:
         raise UsageError(f"--policy: {e}") from None
-    model, cfg = policy.model, policy.config
+    cfg = policy.config
     horizon = cfg.decoder.horizon
     bad = [s for s in steps if not 1 <= s <= horizon]
     if bad:
@@ -89,19 +95,21 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
                              f"{int(ds.samples[:, 1].max())} ticks)")
         _, first = np.unique(ds.samples[late, 0], return_index=True)  # each episode's first late frame
         idx = late[first]
+    if swap_views and len(ds.episodes) < 2:
+        raise UsageError(f"--swap-views takes the views of another episode; {data} holds one")
     tcp = tcp_positions(policy.embodiment)
     k = np.asarray(steps) - 1
     rows = {"model_cm": [], "hold_cm": [], "model_rad": [], "hold_rad": [], "reasoning_ok": [], "subtask": []}
+    if swap_views:
+        rows |= {"moved_cm": [], "differs_cm": [], "moved_rad": [], "differs_rad": [], "follows_views": []}
+        states = np.stack([ds.episodes[e]["state"][t] for e, t in ds.samples])
     for i in idx:
         s = ds[int(i)]
         valid = ~s["action_is_pad"].numpy()[k]
-        ids = [model.tokenizer.encode_reasoning(s["reasoning"])] if teacher_forced else None
-        pred = model.predict_action_chunk(
-            s["images"][None], s["state"][None], [s["instruction"]], embodiment=policy.embodiment,
-            reasoning=ids, generator=torch.Generator().manual_seed(int(i)))
+        mask = np.where(valid, 1.0, np.nan)  # NaN marks chunk steps past the episode end
+        pred = _predict(policy, s, s["images"], s["reasoning"] if teacher_forced else None, int(i))
         a, gt, q = pred["actions"][0].numpy()[k], s["actions"].numpy()[k], s["state"].numpy()
         hold = np.broadcast_to(q, gt.shape)
-        mask = np.where(valid, 1.0, np.nan)  # NaN marks chunk steps past the episode end
         rows["model_rad"].append(np.abs(a - gt).mean(1) * mask)
         rows["hold_rad"].append(np.abs(hold - gt).mean(1) * mask)
         if tcp is not None:
@@ -110,6 +118,23 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
             rows["hold_cm"].append(100 * np.linalg.norm(tcp(hold) - p_gt, axis=-1).mean(1) * mask)
         rows["reasoning_ok"].append(pred["reasoning"][0] == s["reasoning"])
         rows["subtask"].append(s["reasoning"].split(" ", 1)[0] or "(none)")
+        if swap_views:
+            other = np.flatnonzero(ds.samples[:, 0] != ds.samples[i, 0])
+            d = ds[int(other[np.argmin(np.linalg.norm(states[other] - states[i], axis=1))])]
+            # Teacher-forced runs force the other frame's label: the actions then see its views
+            # and its reasoning, as a policy that read that reasoning off those views would.
+            swapped = _predict(policy, s, d["images"], d["reasoning"] if teacher_forced else None, int(i))
+            b = swapped["actions"][0].numpy()[k]
+            gt_d, q_d = d["actions"].numpy()[k], d["state"].numpy()
+            mask = mask * np.where(~d["action_is_pad"].numpy()[k], 1.0, np.nan)
+            rows["moved_rad"].append(np.abs(b - a).mean(1) * mask)
+            rows["differs_rad"].append(np.abs((gt_d - q_d) - (gt - q)).mean(1) * mask)
+            if tcp is not None:
+                p_q, p_qd = tcp(q[None]), tcp(q_d[None])
+                rows["moved_cm"].append(100 * np.linalg.norm(tcp(b) - tcp(a), axis=-1).mean(1) * mask)
+                rows["differs_cm"].append(100 * np.linalg.norm((tcp(gt_d) - p_qd) - (p_gt - p_q),
+                                                               axis=-1).mean(1) * mask)
+            rows["follows_views"].append(swapped["reasoning"][0] == d["reasoning"])
     subtasks = np.asarray(rows.pop("subtask"))
     med = _medians(rows)
     by_subtask = {}
@@ -121,6 +146,8 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
                "steps": list(steps), "teacher_forced": teacher_forced,
                "reasoning_exact": float(np.mean(rows["reasoning_ok"])), **{f"median_{k}": v for k, v in med.items()},
                "by_subtask": by_subtask}
+    if swap_views:
+        summary["reasoning_follows_views"] = float(np.mean(rows["follows_views"]))
     if out is not None:
         out = Path(out)
         check_out_dir(out.parent)
@@ -130,12 +157,24 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
     return summary
 
 
+def _predict(policy, sample: dict, images, reasoning: str | None, seed: int) -> dict:
+    """The policy's chunk for ``sample``'s state and instruction under ``images`` (labelled
+    ``reasoning`` forced when given, else generated); the noise seed is the frame's index."""
+    import torch
+
+    model = policy.model
+    ids = [model.tokenizer.encode_reasoning(reasoning)] if reasoning is not None else None
+    return model.predict_action_chunk(images[None], sample["state"][None], [sample["instruction"]],
+                                      embodiment=policy.embodiment, reasoning=ids,
+                                      generator=torch.Generator().manual_seed(seed))
+
+
 def _medians(rows: dict) -> dict:
     # nanmedian skips the NaN of padded steps; a step padded in every frame gives None.
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         med = {key: np.nanmedian(np.asarray(v), axis=0).round(4)
-               for key, v in rows.items() if key != "reasoning_ok" and v}
+               for key, v in rows.items() if key not in ("reasoning_ok", "follows_views") and v}
     return {key: [None if np.isnan(x) else float(x) for x in v] for key, v in med.items()}
 
 
@@ -155,6 +194,11 @@ def format_summary(s: dict) -> str:
     lines.append(f"reasoning equal to the label: {100 * s['reasoning_exact']:.0f}%"
                  + (" (teacher-forced actions)" if s["teacher_forced"] else ""))
     unit = "cm" if "median_model_cm" in s else "rad"
+    if "reasoning_follows_views" in s:
+        lines.append("another episode's views (its nearest-state frame), the state unchanged:")
+        lines.append(f"{'prediction moved ' + unit:<22}" + _row(s[f"median_moved_{unit}"], unit))
+        lines.append(f"{'expert motion differs':<22}" + _row(s[f"median_differs_{unit}"], unit))
+        lines.append(f"reasoning follows the swapped views: {100 * s['reasoning_follows_views']:.0f}%")
     for name, part in s.get("by_subtask", {}).items():
         lines.append(f"{name} ({part['samples']} frames): policy, then hold still, {unit}")
         lines.append(f"{'':<22}{_row(part[f'median_model_{unit}'], unit)}   |"
@@ -174,6 +218,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="1-based chunk steps to score, comma-separated")
     p.add_argument("--teacher-forced", action="store_true",
                    help="condition on the labelled reasoning instead of the generated one")
+    p.add_argument("--swap-views", action="store_true",
+                   help="also predict each frame with another episode's views (its nearest-state "
+                        "frame): does the prediction follow the views?")
     p.add_argument("--out", default=None, help="also write the summary to this JSON file")
     return p
 
@@ -187,7 +234,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         run(args.policy, args.data, samples=args.samples, seed=args.seed, steps=steps,
-            teacher_forced=args.teacher_forced, at_tick=args.at_tick, out=args.out)
+            teacher_forced=args.teacher_forced, at_tick=args.at_tick, swap_views=args.swap_views,
+            out=args.out)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

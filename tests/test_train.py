@@ -296,6 +296,16 @@ def test_prediction_type_flag_errors(tmp_path):
         train.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, prediction_type="sample")
 
 
+def test_state_dropout_flag_sets_the_decoder_and_is_checked(expert_dir, tmp_path):
+    _train(expert_dir, tmp_path / "sd", steps=1, state_dropout=1.0)
+    assert load_checkpoint(tmp_path / "sd").config.decoder.state_dropout == 1.0
+    for bad in (-0.5, 2.0):
+        with pytest.raises(train.UsageError, match="--state-dropout must be in"):
+            train.run(tmp_path, steps=1, out=tmp_path / "o", state_dropout=bad)
+    with pytest.raises(train.UsageError, match="an --init checkpoint keeps its own"):
+        train.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, state_dropout=0.5)
+
+
 @pytest.mark.slow
 def test_openloop_scores_a_checkpoint_against_the_recorded_expert(expert_dir, tmp_path, monkeypatch,
                                                                   capsys):
@@ -335,6 +345,46 @@ def test_openloop_scores_a_checkpoint_against_the_recorded_expert(expert_dir, tm
     assert sum(p["samples"] for p in s["by_subtask"].values()) == 6
     for part in s["by_subtask"].values():
         assert part["median_model_cm"] == part["median_hold_cm"]
+
+
+@pytest.mark.slow
+def test_openloop_swap_views_predicts_again_under_another_episodes_views(expert_dir, tmp_path, monkeypatch):
+    import shutil
+
+    from divla_drake import openloop
+    from divla_drake.models.divla import DiVLA
+
+    ckpt = tmp_path / "ckpt"
+    _train(expert_dir, ckpt, steps=1)
+    with pytest.raises(openloop.UsageError, match="another episode; .* holds one"):
+        openloop.run(ckpt, expert_dir, samples=2, swap_views=True, quiet=True)
+    # Two copies of one episode: each frame's nearest-state frame of the other episode is its twin.
+    twins = tmp_path / "twins"
+    twins.mkdir()
+    entry = json.loads((expert_dir / "index.jsonl").read_text().splitlines()[0])
+    lines = []
+    for i, name in enumerate(("a.mcap", "b.mcap")):
+        shutil.copy(expert_dir / entry["file"], twins / name)
+        lines.append(json.dumps({**entry, "file": name, "seed": entry["seed"] + i}))
+    (twins / "index.jsonl").write_text("\n".join(lines) + "\n")
+    s = openloop.run(ckpt, twins, samples=4, steps=(1, 8), swap_views=True, quiet=True)
+    # The same views, state and noise seed: the prediction does not move, nor does the expert's motion.
+    assert s["median_moved_cm"] == [0.0, 0.0] and s["median_differs_cm"] == [0.0, 0.0]
+    assert s["reasoning_follows_views"] == s["reasoning_exact"]
+    assert "prediction moved cm" in openloop.format_summary(s)
+
+    # A network whose every call drifts further moves by the drift: the second call is what is scored.
+    calls = []
+
+    def drifting(self, images, state, instructions, **kw):
+        calls.append(1)
+        chunk = state[:, None].expand(-1, self.config.decoder.horizon, -1).float() + 0.05 * len(calls)
+        return {"actions": chunk, "reasoning": [""] * len(instructions)}
+
+    monkeypatch.setattr(DiVLA, "predict_action_chunk", drifting)
+    s = openloop.run(ckpt, twins, samples=4, steps=(1, 8), swap_views=True, quiet=True)
+    assert len(calls) == 8
+    assert min(s["median_moved_rad"]) == pytest.approx(0.05, abs=1e-6) and min(s["median_moved_cm"]) > 0
 
 
 def test_openloop_errors_name_the_problem(tmp_path, capsys):
