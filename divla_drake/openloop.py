@@ -103,6 +103,7 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
     if swap_views:
         rows |= {"moved_cm": [], "differs_cm": [], "moved_rad": [], "differs_rad": [], "follows_views": []}
         states = np.stack([ds.episodes[e]["state"][t] for e, t in ds.samples])
+        gaps, gaps_cm = [], []  # the two frames' states are near, not equal: part of the motions' difference
     for i in idx:
         s = ds[int(i)]
         valid = ~s["action_is_pad"].numpy()[k]
@@ -120,7 +121,9 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
         rows["subtask"].append(s["reasoning"].split(" ", 1)[0] or "(none)")
         if swap_views:
             other = np.flatnonzero(ds.samples[:, 0] != ds.samples[i, 0])
-            d = ds[int(other[np.argmin(np.linalg.norm(states[other] - states[i], axis=1))])]
+            j = int(other[np.argmin(np.linalg.norm(states[other] - states[i], axis=1))])
+            d = ds[j]
+            gaps.append(np.abs(states[j] - states[i]).mean())
             # Teacher-forced runs force the other frame's label: the actions then see its views
             # and its reasoning, as a policy that read that reasoning off those views would.
             swapped = _predict(policy, s, d["images"], d["reasoning"] if teacher_forced else None, int(i))
@@ -131,6 +134,7 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
             rows["differs_rad"].append(np.abs((gt_d - q_d) - (gt - q)).mean(1) * mask)
             if tcp is not None:
                 p_q, p_qd = tcp(q[None]), tcp(q_d[None])
+                gaps_cm.append(100 * np.linalg.norm(p_qd - p_q, axis=-1).mean())
                 rows["moved_cm"].append(100 * np.linalg.norm(tcp(b) - tcp(a), axis=-1).mean(1) * mask)
                 rows["differs_cm"].append(100 * np.linalg.norm((tcp(gt_d) - p_qd) - (p_gt - p_q),
                                                                axis=-1).mean(1) * mask)
@@ -148,6 +152,9 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
                "by_subtask": by_subtask}
     if swap_views:
         summary["reasoning_follows_views"] = float(np.mean(rows["follows_views"]))
+        summary["median_state_gap_rad"] = float(np.median(gaps).round(4))
+        if gaps_cm:
+            summary["median_state_gap_cm"] = float(np.median(gaps_cm).round(4))
     if out is not None:
         out = Path(out)
         check_out_dir(out.parent)
@@ -195,7 +202,9 @@ def format_summary(s: dict) -> str:
                  + (" (teacher-forced actions)" if s["teacher_forced"] else ""))
     unit = "cm" if "median_model_cm" in s else "rad"
     if "reasoning_follows_views" in s:
-        lines.append("another episode's views (its nearest-state frame), the state unchanged:")
+        gap = (f"TCP {s['median_state_gap_cm']:.1f} cm" if "median_state_gap_cm" in s
+               else f"{s['median_state_gap_rad']:.3f} rad")
+        lines.append(f"another episode's views (its nearest-state frame, {gap} away), the state unchanged:")
         lines.append(f"{'prediction moved ' + unit:<22}" + _row(s[f"median_moved_{unit}"], unit))
         lines.append(f"{'expert motion differs':<22}" + _row(s[f"median_differs_{unit}"], unit))
         lines.append(f"reasoning follows the swapped views: {100 * s['reasoning_follows_views']:.0f}%")

@@ -370,7 +370,8 @@ def test_openloop_swap_views_predicts_again_under_another_episodes_views(expert_
     s = openloop.run(ckpt, twins, samples=4, steps=(1, 8), swap_views=True, quiet=True)
     # The same views, state and noise seed: the prediction does not move, nor does the expert's motion.
     assert s["median_moved_cm"] == [0.0, 0.0] and s["median_differs_cm"] == [0.0, 0.0]
-    assert s["reasoning_follows_views"] == s["reasoning_exact"]
+    assert s["reasoning_follows_views"] == s["reasoning_exact"] and s["median_state_gap_rad"] == 0.0
+    assert s["median_state_gap_cm"] == 0.0
     assert "prediction moved cm" in openloop.format_summary(s)
 
     # A network whose every call drifts further moves by the drift: the second call is what is scored.
