@@ -223,12 +223,12 @@ def load_vision(model, path: str | Path, *, freeze: bool) -> dict:
     # The ViT and the view embeddings carry what pretraining learned; the token path after the ViT
     # (resampler or patch projection) is loaded only where the two configs share it, so a ViT
     # pretrained under tiny can start tiny-pt, whose fresh patch projection then trains.
-    path, other = ("resampler", "patch_proj") if enc.resampler is not None else ("patch_proj", "resampler")
+    tokens, other = ("resampler", "patch_proj") if enc.resampler is not None else ("patch_proj", "resampler")
     try:  # shape mismatches raise even when not strict
         result = enc.load_state_dict({k: w for k, w in weights.items()
                                       if not k.startswith(other + ".")}, strict=False)
         fresh = sorted({k.split(".")[0] for k in result.missing_keys})
-        if result.unexpected_keys or fresh not in ([], [path]):
+        if result.unexpected_keys or fresh not in ([], [tokens]):
             raise RuntimeError(f"missing keys {result.missing_keys[:3]}, unexpected keys "
                                f"{result.unexpected_keys[:3]}")
     except RuntimeError as e:
