@@ -25,12 +25,19 @@ def _load_checkpoint_policy(path: str):
     return DiVLAPolicy.from_checkpoint(path)
 
 
+@lru_cache(maxsize=4)
+def _load_privileged_policy(path: str):
+    from divla_drake.privileged import PrivilegedPolicy
+
+    return PrivilegedPolicy.from_checkpoint(path)
+
+
 def resolve_policy(spec: str):
     """Turns a --policy value into what `make_sorting_diagram` takes.
 
     'expert' stays a string (the diagram builds the expert); 'ws://HOST:PORT[?timeout_s=N]'
     becomes a `RemotePolicy` client of `python -m divla_drake.serve` (it connects on first
-    use); a path loads a DiVLA checkpoint. Anything else (an object with ``infer(obs)``, built in
+    use); a path loads a DiVLA checkpoint (or a privileged-policy one, divla_drake/privileged.py). Anything else (an object with ``infer(obs)``, built in
     a notebook or a test) is passed on as it is.
     """
     if not isinstance(spec, (str, Path)):
@@ -49,6 +56,10 @@ def resolve_policy(spec: str):
     if not path.exists():
         raise PolicyLoadError(f"policy checkpoint {spec!r} does not exist; pass --policy expert or "
                               f"the directory of a trained checkpoint")
+    from divla_drake.models.privileged import is_privileged_checkpoint
+
+    if is_privileged_checkpoint(path):
+        return _load_privileged_policy(str(path.resolve()))
     return _load_checkpoint_policy(str(path.resolve()))
 
 

@@ -36,15 +36,12 @@ import numpy as np
 
 from divla_drake.cli import UsageError, check_out_dir
 
+# The workspace positions are normalized over (outside it an object counts as absent) and the
+# scale of positions in the TCP frame, shared with the privileged policy.
+from divla_drake.models.privileged import REL_SCALE, WORKSPACE_HI, WORKSPACE_LO
+
 VISION_FILE = "vision.pt"
 LOG_FIELDS = ["step", "loss", "presence", "position", "patch_ce", "patch_offset", "lr", "wall_s"]
-# The workspace the positions are normalized over (world frame, m): the table area the layouts
-# use, the box and the space above them. Outside it an object counts as absent (fell off).
-WORKSPACE_LO = np.array([0.15, -0.60, -0.05])
-WORKSPACE_HI = np.array([0.85, 0.45, 0.45])
-# Positions in the TCP frame are divided by this (m) and clipped to +-2: the precise part of the
-# range is the last 30 cm of an approach.
-REL_SCALE = 0.3
 
 
 def identity(body_name: str) -> str:
@@ -52,14 +49,15 @@ def identity(body_name: str) -> str:
     return re.sub(r"_\d+$", "", body_name)
 
 
-def read_object_poses(path: Path) -> tuple[np.ndarray, list[str], np.ndarray]:
-    """The recorded object positions of one episode: times (K,), body names [m], xyz (K, m, 3)."""
+def read_object_poses(path: Path, *, rotations: bool = False):
+    """The recorded object positions of one episode: times (K,), body names [m], xyz (K, m, 3),
+    and with ``rotations`` also the quaternions (K, m, 4), w x y z."""
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory
 
     from divla_drake.systems.mcap_recorder import OBJECT_POSES_TOPIC
 
-    t, names, xyz = [], None, []
+    t, names, xyz, quat = [], None, [], []
     try:
         with open(path, "rb") as f:
             reader = make_reader(f, decoder_factories=[DecoderFactory()])
@@ -68,12 +66,15 @@ def read_object_poses(path: Path) -> tuple[np.ndarray, list[str], np.ndarray]:
                 t.append(message.log_time * 1e-9)
                 xyz.append([[tf.translation.x, tf.translation.y, tf.translation.z]
                             for tf in decoded.transforms])
+                quat.append([[tf.rotation.w, tf.rotation.x, tf.rotation.y, tf.rotation.z]
+                             for tf in decoded.transforms])
     except Exception as e:  # noqa: BLE001 - any damage reads as "unusable episode"
         raise UsageError(f"{path} is not a readable MCAP episode ({type(e).__name__}: {e}); "
                          "re-collect it") from None
     if not t:
         raise UsageError(f"{path} has no {OBJECT_POSES_TOPIC} messages; re-collect it")
-    return np.array(t), names, np.array(xyz, float).reshape(len(t), len(names), 3)
+    out = np.array(t), names, np.array(xyz, float).reshape(len(t), len(names), 3)
+    return out + (np.array(quat, float).reshape(len(t), len(names), 4),) if rotations else out
 
 
 def object_labels(dataset, identities: list[str] | None = None, cameras=None):

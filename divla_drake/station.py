@@ -224,6 +224,12 @@ def make_station(scenario: StationScenario, layout, policy="expert", *, record: 
         from divla_drake.systems.divla_policy_system import DiVLAPolicySystem
 
         policy_system = DiVLAPolicySystem(policy, n_action_steps=n_action_steps, **common)
+    elif getattr(policy, "observes_object_poses", False):
+        from divla_drake.systems.privileged_policy_system import PrivilegedPolicySystem
+
+        policy_system = PrivilegedPolicySystem(
+            policy, bodies=[(int(b.index()), b.name()) for b in bodies],
+            n_action_steps=n_action_steps or getattr(policy, "n_action_steps", 8), **common)
     elif hasattr(policy, "infer"):
         policy_system = PolicySystem(policy, n_action_steps=n_action_steps or 8, **common)
     else:

@@ -1,0 +1,320 @@
+"""The privileged-state policy (models/privileged.py): training and the policy it evaluates as.
+
+    python -m divla_drake.privileged --data data/sorting --steps 6000 --out ckpt/privileged
+    python -m divla_drake.eval sorting --policy ckpt/privileged --setting seen --episodes 50 --seed 1000
+
+It learns from the same `collect` episodes as DiVLA, but instead of the views it sees the recorded
+object poses (``/objects/poses``), one slot per object identity of the data, and the arm's tool
+pose from the joint state's forward kinematics. In closed loop, `eval` hands it the plant's body
+poses (systems/privileged_policy_system.py). It answers whether the imitation recipe sorts when
+perception is perfect (README, "A policy that sees the object poses").
+
+Training is AdamW with warmup and cosine decay and an EMA of the weights (DiVLA's, train.py), on
+the whole dataset held in memory (no images are read). Each step's batch and noise come from a
+generator seeded by (seed, step), so ``--resume`` continues exactly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from divla_drake.cli import UsageError, check_out_dir
+
+STATE_FILE = "train_state.pt"
+
+
+def _identity(body_name: str) -> str:
+    from divla_drake.pretrain_vision import identity
+
+    return identity(body_name)
+
+
+def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(..., 4) quaternions w x y z -> (..., 3, 3) rotation matrices (normalized first: the
+    recorded ones drift off unit length by up to ~1e-3)."""
+    q = np.asarray(q, float)
+    w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+
+
+def observation_vector(identities, names, p_W, R_W, X_WT) -> np.ndarray:
+    """The flat observation (models/privileged.py) for bodies ``names`` at positions (m, 3) and
+    rotations (m, 3, 3), with the tool at X_WT; identities not in ``identities`` are ignored."""
+    from divla_drake.models.privileged import OBJECT_FEATURES, slot_features
+
+    slot = {n: j for j, n in enumerate(identities)}
+    out = np.zeros((len(identities), OBJECT_FEATURES), np.float32)
+    for name, p, R in zip(names, p_W, R_W):
+        j = slot.get(_identity(name))
+        if j is not None:
+            out[j] = slot_features(p, R, X_WT)
+    return out.reshape(-1)
+
+
+def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool = True) -> dict:
+    """Every training sample of ``data`` in memory: obs (N, F), state (N, S), actions (N, H, D),
+    action_is_pad (N, H), and the identities (their slot order) and the dataset's fingerprint."""
+    from tqdm import tqdm
+
+    from divla_drake.dataset import EpisodeDataset, _chunk_ticks, recorded_cameras
+    from divla_drake.kinematics import PandaKinematics
+    from divla_drake.pretrain_vision import read_object_poses
+
+    # The JPEG cache: its metadata holds the ticks, states and actions; no frame is decoded here.
+    ds = EpisodeDataset(data, image_size=96, camera_names=recorded_cameras(data), horizon=horizon,
+                        cache="jpeg", progress=progress)
+    poses = []
+    for ep in tqdm(ds.episodes, desc="object poses", unit="ep", disable=not progress):
+        t, names, xyz, quat = read_object_poses(ds.data_dir / ep["file"], rotations=True)
+        i = np.clip(np.searchsorted(t, ep["t"] + 1e-6, side="right") - 1, 0, len(t) - 1)
+        poses.append((names, xyz[i], _quat_to_matrix(quat[i])))
+    if identities is None:
+        identities = sorted({_identity(n) for names, _, _ in poses for n in names})
+    kin = PandaKinematics()  # the arm's base is the world origin in every station
+    obs, state, actions, pad = [], [], [], []
+    for ep, (names, xyz, R) in zip(ds.episodes, poses):
+        n = len(ep["t"])
+        ks = np.arange(ep["start"], n)
+        for k in ks:
+            obs.append(observation_vector(identities, names, xyz[k], R[k], kin.fk(ep["state"][k][:7])))
+        state.append(ep["state"][ks])
+        actions.append(ep["actions"][_chunk_ticks(ks, n, horizon)])
+        pad.append(ks[:, None] + np.arange(horizon) >= n)
+    return {"obs": np.stack(obs), "state": np.concatenate(state).astype(np.float32),
+            "actions": np.concatenate(actions).astype(np.float32), "action_is_pad": np.concatenate(pad),
+            "identities": list(identities), "fingerprint": ds.fingerprint()}
+
+
+def _stats(arrays: dict, config) -> dict:
+    """Normalization statistics of the training arrays for a PrivilegedConfig."""
+    from divla_drake.models.normalization import compute_stats
+
+    a = arrays["actions"]
+    if config.embodiment.action_frame == "relative":
+        a = a - arrays["state"][:, None, :]
+    rows = a.reshape(len(a), -1) if config.action_norm_per_step else a.reshape(-1, a.shape[-1])
+    return {"action": compute_stats(rows, config.action_norm),
+            "state": compute_stats(arrays["state"], config.state_norm)}
+
+
+def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, batch_size: int = 256,
+        lr: float = 1e-4, warmup_steps: int = 200, weight_decay: float = 1e-6, ema_power: float = 0.75,
+        seed: int = 0, ckpt_every: int = 1000, log_every: int = 50, threads: int = 2,
+        hidden_dim: int = 256, action_norm: str = "min_max", per_step_norm: bool = False,
+        stop_at: int | None = None, progress: bool = True) -> Path:
+    """Trains a privileged policy on ``data`` into the checkpoint directory ``out``.
+
+    ``stop_at`` ends this call at that step of the ``steps``-long schedule (resume later).
+    """
+    import torch
+    from tqdm import tqdm
+
+    from divla_drake.models.config_io import config_to_dict
+    from divla_drake.models.privileged import PrivilegedConfig, PrivilegedPolicyNet, save_privileged
+    from divla_drake.train import (
+        LOG_FIELDS,
+        LOG_FILE,
+        PLOT_FILE,
+        _log_window,
+        ema_decay,
+        lr_factor,
+        plot_losses,
+    )
+
+    if min(steps, batch_size, ckpt_every, log_every, threads) <= 0 or not lr > 0:
+        raise UsageError(f"--steps, --batch-size, --ckpt-every, --log-every, --threads and --lr must be "
+                         f"> 0 (got {steps=}, {batch_size=}, {ckpt_every=}, {log_every=}, {threads=}, {lr=})")
+    out = Path(out)
+    check_out_dir(out)
+    state_path = out / STATE_FILE
+    if state_path.is_file() and not resume:
+        raise UsageError(f"{out} already holds a training run ({STATE_FILE}); pass --resume to continue "
+                         f"it or choose another --out")
+    if resume and not state_path.is_file():
+        raise UsageError(f"--resume: {out} has no {STATE_FILE} to resume from; drop --resume to start")
+    torch.set_num_threads(threads)
+    saved = torch.load(state_path, weights_only=False) if resume else None
+    options = {"data": str(Path(data).resolve()), "steps": steps, "batch_size": batch_size, "lr": lr,
+               "warmup_steps": warmup_steps, "weight_decay": weight_decay, "ema_power": ema_power,
+               "seed": seed, "hidden_dim": hidden_dim, "action_norm": action_norm,
+               "per_step_norm": per_step_norm}
+    if saved is not None and saved["options"] != options:
+        diff = {k: (saved["options"].get(k), v) for k, v in options.items() if saved["options"].get(k) != v}
+        raise UsageError(f"--resume with different options than the run in {out}: {diff} (saved, given)")
+    config = None
+    if saved is not None:
+        from divla_drake.models.config_io import _from_dict
+
+        config = _from_dict(PrivilegedConfig, saved["config"], "")
+    arrays = build_arrays(data, 16 if config is None else config.decoder.horizon,
+                          None if config is None else config.identities, progress=progress)
+    if saved is not None and saved["fingerprint"] != arrays["fingerprint"]:
+        raise UsageError(f"--resume: the data in {data} changed since the run in {out} started")
+    if config is None:
+        from divla_drake.models.config import DecoderConfig
+
+        # Standardized chunks spread past +-1: clip DDIM's clean-chunk estimate at 5 std instead.
+        decoder = DecoderConfig(prediction_type="sample",
+                                clip_sample_range=1.0 if action_norm == "min_max" else 5.0)
+        config = PrivilegedConfig(identities=tuple(arrays["identities"]), hidden_dim=hidden_dim,
+                                  decoder=decoder, action_norm=action_norm,
+                                  action_norm_per_step=per_step_norm)
+    torch.manual_seed(seed)
+    model = PrivilegedPolicyNet(config)
+    model.set_normalization(**_stats(arrays, config))
+    ema = PrivilegedPolicyNet(config).eval().requires_grad_(False)
+    ema.load_state_dict(model.state_dict())
+    ema.normalizer = model.normalizer
+    optimizer = torch.optim.AdamW(model.parameters(), lr=lr, betas=(0.95, 0.999), weight_decay=weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, warmup_steps, steps))
+    step, wall0 = 0, 0.0
+    if saved is not None:
+        model.load_state_dict(saved["model"])
+        ema.load_state_dict(saved["ema"])
+        optimizer.load_state_dict(saved["optimizer"])
+        scheduler.load_state_dict(saved["scheduler"])
+        step, wall0 = saved["step"], saved["wall_time"]
+    log_path = out / LOG_FILE
+    if saved is None:
+        log_path.write_text(",".join(LOG_FIELDS) + "\n")
+    tensors = {k: torch.from_numpy(np.ascontiguousarray(arrays[k]))
+               for k in ("obs", "state", "actions", "action_is_pad")}
+    n = len(tensors["obs"])
+    meta = {"data": options["data"], "samples": n, "identities": arrays["identities"]}
+
+    def save(step: int, wall: float) -> None:
+        save_privileged(ema, out, metadata={"step": step, "weights": "ema", "wall_time_s": round(wall, 1),
+                                            **meta, "options": options})
+        tmp = out / (STATE_FILE + ".tmp")
+        torch.save({"step": step, "wall_time": wall, "options": options, "config": config_to_dict(config),
+                    "fingerprint": arrays["fingerprint"], "model": model.state_dict(), "ema": ema.state_dict(),
+                    "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict()}, tmp)
+        tmp.replace(state_path)
+
+    t0 = time.perf_counter() - wall0
+    window: list[list[float]] = []
+    model.train()
+    bar = tqdm(total=steps, initial=step, desc="privileged", unit="step", disable=not progress)
+    end = steps if stop_at is None else min(stop_at, steps)
+    while step < end:
+        gen = torch.Generator().manual_seed(seed * 1_000_003 + step)
+        idx = torch.randint(0, n, (batch_size,), generator=gen)
+        loss = model.compute_loss({k: v[idx] for k, v in tensors.items()}, generator=gen)
+        value = loss.item()
+        if not math.isfinite(value):
+            raise RuntimeError(f"L_diff is {value} at step {step}; lower --lr")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        optimizer.step()
+        scheduler.step()
+        step += 1
+        d = ema_decay(step, ema_power)
+        with torch.no_grad():
+            for p_ema, p in zip(ema.parameters(), model.parameters()):
+                p_ema.mul_(d).add_(p.detach(), alpha=1.0 - d)
+        window.append([value, value, 0.0, scheduler.get_last_lr()[0]])
+        bar.update(1)
+        if step % log_every == 0 or step == end:
+            _log_window(log_path, step, window, time.perf_counter() - t0)
+            bar.set_postfix(L_diff=f"{np.mean([w[1] for w in window]):.4f}")
+            window = []
+        if step % ckpt_every == 0 or step == end:
+            save(step, time.perf_counter() - t0)
+    bar.close()
+    plot_losses(log_path, out / PLOT_FILE)
+    print(f"privileged policy: {step} steps, {n} samples, {len(arrays['identities'])} identities; "
+          f"checkpoint {out}; log {log_path}")
+    return out
+
+
+class PrivilegedPolicy:
+    """A trained privileged policy as an ``infer(obs)`` policy that also reads ``obs["object_poses"]``
+    ({body name: X_WO (4, 4)}), which systems/privileged_policy_system.py provides."""
+
+    observes_object_poses = True
+
+    def __init__(self, model, *, seed: int = 0):
+        import torch
+
+        from divla_drake.kinematics import PandaKinematics
+
+        self.model, self._kin = model, PandaKinematics()
+        self._gen = torch.Generator().manual_seed(seed)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path) -> PrivilegedPolicy:
+        from divla_drake.models.privileged import load_privileged
+
+        return cls(load_privileged(path))
+
+    @property
+    def n_action_steps(self) -> int:
+        return self.model.config.n_action_steps
+
+    def reset(self, seed: int) -> None:
+        self._gen.manual_seed(int(seed))
+
+    def infer(self, obs: dict) -> dict:
+        import torch
+
+        if "object_poses" not in obs:
+            raise ValueError("the privileged policy needs obs['object_poses'] ({body: X_WO}); run it in a "
+                             "station (make_station wires systems/privileged_policy_system.py)")
+        state = np.asarray(obs["state"], np.float32)
+        names = list(obs["object_poses"])
+        X = np.array([obs["object_poses"][k] for k in names], float).reshape(-1, 4, 4)
+        vec = observation_vector(self.model.config.identities, names, X[:, :3, 3], X[:, :3, :3],
+                                 self._kin.fk(state[:7]))
+        chunk = self.model.predict_action_chunk(torch.from_numpy(vec)[None], torch.from_numpy(state)[None],
+                                                generator=self._gen)[0].numpy()
+        return {"reasoning": "", "actions": chunk}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m divla_drake.privileged", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, help="a divla_drake.collect directory")
+    p.add_argument("--out", required=True, help="checkpoint directory")
+    p.add_argument("--steps", type=int, required=True)
+    p.add_argument("--resume", action="store_true", help="continue the run in --out exactly")
+    p.add_argument("--stop-at", type=int, default=None, help="end this call at that step (resume later)")
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--warmup-steps", type=int, default=200)
+    p.add_argument("--hidden-dim", type=int, default=256)
+    p.add_argument("--action-norm", default="min_max", choices=("min_max", "mean_std"),
+                   help="how the action chunks are normalized (min_max: DiVLA's)")
+    p.add_argument("--per-step-norm", action="store_true",
+                   help="statistics per chunk step, not pooled over the chunk (models/privileged.py)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ckpt-every", type=int, default=1000)
+    p.add_argument("--threads", type=int, default=2)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from divla_drake.dataset import DatasetError
+
+    args = build_parser().parse_args(argv)
+    try:
+        run(args.data, steps=args.steps, out=args.out, resume=args.resume, batch_size=args.batch_size,
+            lr=args.lr, warmup_steps=args.warmup_steps, hidden_dim=args.hidden_dim, seed=args.seed,
+            action_norm=args.action_norm, per_step_norm=args.per_step_norm,
+            ckpt_every=args.ckpt_every, threads=args.threads, stop_at=args.stop_at)
+    except (UsageError, DatasetError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,189 @@
+"""A privileged-state diffusion policy: the DiVLA decoder conditioned on true object poses.
+
+Not a model of the paper: a diagnostic, robomimic's "low-dim" policy. It sees what no camera
+policy can, the simulator's object poses, through a small MLP instead of a VLM, and otherwise
+decodes exactly as DiVLA does (the same ActionDecoder: U-Net, schedules, prediction type, action
+frame, per-embodiment head; no reasoning injection). Trained on the same demonstrations, it
+separates the two ways a camera policy can fail: if it sorts, the imitation recipe works and what
+is missing is perception; if it does not, vision is not the first thing to fix.
+
+The observation (built outside this package, e.g. by divla_drake.privileged, which has the robot's
+kinematics) is a flat float vector of ``len(identities) * OBJECT_FEATURES`` entries: one slot per
+object identity the policy was trained on, in ``config.identities`` order, holding
+:data:`OBJECT_FEATURES` numbers (see :func:`slot_features`), zeros for an identity not in the
+scene.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from .action_decoder import ActionDecoder
+from .config import ConfigError, DecoderConfig, EmbodimentConfig
+from .config_io import _from_dict, config_to_dict
+from .normalization import Normalizer
+
+# present, world xyz over the workspace in [-1, 1], xyz in the tool frame / REL_SCALE (clipped to
+# +-2), and the object's rotation as the first two columns of its rotation matrix (Zhou et al.'s
+# continuous 6D form; the grasp's yaw and the grasp point's offset follow from it).
+OBJECT_FEATURES = 13
+# The workspace (world frame, m): the table area the layouts use, the box and the space above
+# them; outside it an object counts as absent (fell off). Positions in the tool frame are divided
+# by REL_SCALE and clipped to +-2: the precise part of the range is the last 30 cm of an approach.
+# divla_drake.pretrain_vision uses the same three.
+WORKSPACE_LO = np.array([0.15, -0.60, -0.05])
+WORKSPACE_HI = np.array([0.85, 0.45, 0.45])
+REL_SCALE = 0.3
+FILE_CONFIG, FILE_WEIGHTS, FILE_NORM, FILE_META = ("privileged.json", "model.safetensors",
+                                                    "normalization.json", "meta.json")
+
+
+def slot_features(p_W: np.ndarray, R_W: np.ndarray, X_WT: np.ndarray) -> np.ndarray:
+    """One object's slot: (OBJECT_FEATURES,) float32 from its world position (3,), rotation
+    (3, 3) and the tool's world pose X_WT (4, 4). Outside the workspace it reads as absent."""
+    p_W = np.asarray(p_W, float)
+    out = np.zeros(OBJECT_FEATURES, np.float32)
+    if not np.all((p_W >= WORKSPACE_LO) & (p_W <= WORKSPACE_HI)):
+        return out
+    out[0] = 1.0
+    out[1:4] = 2 * (p_W - WORKSPACE_LO) / (WORKSPACE_HI - WORKSPACE_LO) - 1
+    out[4:7] = np.clip(X_WT[:3, :3].T @ (p_W - X_WT[:3, 3]) / REL_SCALE, -2, 2)
+    out[7:13] = np.asarray(R_W, float)[:, :2].T.reshape(-1)
+    return out
+
+
+@dataclass
+class PrivilegedConfig:
+    """The privileged policy: which identities it observes, its encoder and its decoder."""
+
+    identities: tuple[str, ...]
+    embodiment: EmbodimentConfig = field(
+        default_factory=lambda: EmbodimentConfig("franka", 8, 8, action_frame="relative"))
+    decoder: DecoderConfig = field(default_factory=lambda: DecoderConfig(prediction_type="sample"))
+    hidden_dim: int = 256
+    cond_dim: int = 128
+    n_action_steps: int = 8
+    action_norm: str = "min_max"
+    state_norm: str = "min_max"
+    # Statistics per chunk step (H x D of them) instead of per joint (D). A relative chunk's first
+    # step moves millimetres and its last tens of centimetres; one scale for all makes the first
+    # steps as coarse as the last (a normalized error of 0.05 is then ~4 cm at the tool).
+    action_norm_per_step: bool = False
+
+    def __post_init__(self):
+        self.identities = tuple(self.identities)
+        if not self.identities or len(set(self.identities)) != len(self.identities):
+            raise ConfigError(f"identities must be non-empty and distinct, got {self.identities}")
+        if not 1 <= self.n_action_steps <= self.decoder.horizon:
+            raise ConfigError(f"{self.n_action_steps=} must be in [1, horizon={self.decoder.horizon}]")
+
+    @property
+    def obs_dim(self) -> int:
+        return len(self.identities) * OBJECT_FEATURES
+
+
+class PrivilegedPolicyNet(nn.Module):
+    """MLP over (object slots, normalized state) -> condition -> DiVLA's ActionDecoder."""
+
+    def __init__(self, config: PrivilegedConfig):
+        super().__init__()
+        self.config = copy.deepcopy(config)
+        cfg = self.config
+        self.encoder = nn.Sequential(
+            nn.Linear(cfg.obs_dim, cfg.hidden_dim), nn.LayerNorm(cfg.hidden_dim), nn.Mish(),
+            nn.Linear(cfg.hidden_dim, cfg.hidden_dim), nn.LayerNorm(cfg.hidden_dim), nn.Mish(),
+            nn.Linear(cfg.hidden_dim, cfg.cond_dim))
+        self.decoder = ActionDecoder(cfg.decoder, cfg.cond_dim, None, (cfg.embodiment,))
+        emb = cfg.embodiment
+        width = emb.action_dim * (cfg.decoder.horizon if cfg.action_norm_per_step else 1)
+        self.normalizer = Normalizer({"action": cfg.action_norm, "state": cfg.state_norm},
+                                     {emb.name: {"action": width, "state": emb.state_dim}})
+
+    @property
+    def _emb(self) -> str:
+        return self.config.embodiment.name
+
+    def set_normalization(self, *, action: dict, state: dict) -> None:
+        self.normalizer.set_stats(self._emb, "action", action)
+        self.normalizer.set_stats(self._emb, "state", state)
+
+    def _check(self, obs: torch.Tensor, state: torch.Tensor) -> None:
+        emb = self.config.embodiment
+        if obs.ndim != 2 or obs.shape[1] != self.config.obs_dim:
+            raise ValueError(f"obs must be (B, {self.config.obs_dim}) ({len(self.config.identities)} "
+                             f"identities x {OBJECT_FEATURES}), got {tuple(obs.shape)}")
+        if state.ndim != 2 or state.shape != (obs.shape[0], emb.state_dim):
+            raise ValueError(f"state must be (B, {emb.state_dim}), got {tuple(state.shape)}")
+
+    def action_stats_view(self, chunks: torch.Tensor) -> torch.Tensor:
+        """(..., H, D) chunks in the model's action frame -> the rows its statistics are over."""
+        return chunks.flatten(-2) if self.config.action_norm_per_step else chunks
+
+    def _norm_actions(self, chunks: torch.Tensor, inverse: bool = False) -> torch.Tensor:
+        f = self.normalizer.unnormalize if inverse else self.normalizer.normalize
+        return f(self.action_stats_view(chunks), self._emb, "action").reshape(chunks.shape)
+
+    def _to_frame(self, actions: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        if self.config.embodiment.action_frame == "relative":
+            return actions.float() - state.float()[:, None, :]
+        return actions.float()
+
+    def compute_loss(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
+        """L_diff on a batch of ``obs`` (B, F), raw ``state`` (B, S), raw ``actions`` (B, H, D)
+        and ``action_is_pad`` (B, H)."""
+        obs, state = batch["obs"].float(), batch["state"].float()
+        self._check(obs, state)
+        actions = self._norm_actions(self._to_frame(batch["actions"], state))
+        cond = self.encoder(obs)
+        return self.decoder.loss(actions, batch.get("action_is_pad"), cond,
+                                 self.normalizer.normalize(state, self._emb, "state"), None, self._emb,
+                                 generator)
+
+    @torch.no_grad()
+    def predict_action_chunk(self, obs: torch.Tensor, state: torch.Tensor,
+                             generator: torch.Generator | None = None) -> torch.Tensor:
+        """Raw (B, H, D) action chunks for (B, F) observations and raw (B, S) states."""
+        obs, state = obs.float(), state.float()
+        self._check(obs, state)
+        x = self.decoder.sample(self.encoder(obs), self.normalizer.normalize(state, self._emb, "state"),
+                                None, self._emb, generator)
+        a = self._norm_actions(x, inverse=True)
+        return a + state[:, None, :] if self.config.embodiment.action_frame == "relative" else a
+
+
+def save_privileged(model: PrivilegedPolicyNet, path: str | Path, metadata: dict | None = None) -> Path:
+    """Writes the config, weights, statistics and metadata into the directory ``path``."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    (path / FILE_CONFIG).write_text(json.dumps(config_to_dict(model.config), indent=1))
+    save_file({k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()},
+              str(path / FILE_WEIGHTS))
+    (path / FILE_NORM).write_text(json.dumps(model.normalizer.to_dict()))
+    (path / FILE_META).write_text(json.dumps({"kind": "privileged", **(metadata or {})}, indent=1))
+    return path
+
+
+def is_privileged_checkpoint(path: str | Path) -> bool:
+    return (Path(path) / FILE_CONFIG).is_file()
+
+
+def load_privileged(path: str | Path) -> PrivilegedPolicyNet:
+    """Rebuilds a model written by :func:`save_privileged`, in eval mode."""
+    path = Path(path)
+    missing = [f for f in (FILE_CONFIG, FILE_WEIGHTS, FILE_NORM) if not (path / f).is_file()]
+    if missing:
+        raise FileNotFoundError(f"{path} is not a privileged-policy checkpoint: {missing} missing; "
+                                "train one with python -m divla_drake.privileged --out DIR")
+    config = _from_dict(PrivilegedConfig, json.loads((path / FILE_CONFIG).read_text()), "")
+    model = PrivilegedPolicyNet(config)
+    model.load_state_dict(load_file(str(path / FILE_WEIGHTS)))
+    model.normalizer = Normalizer.from_dict(json.loads((path / FILE_NORM).read_text()))
+    return model.eval()

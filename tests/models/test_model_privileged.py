@@ -1,0 +1,104 @@
+"""The privileged-state policy network: its observation slots, what it learns, its checkpoint."""
+
+import numpy as np
+import pytest
+import torch
+
+from divla_drake.models.config import ConfigError, DecoderConfig
+from divla_drake.models.normalization import compute_stats
+from divla_drake.models.privileged import (
+    OBJECT_FEATURES,
+    PrivilegedConfig,
+    PrivilegedPolicyNet,
+    load_privileged,
+    save_privileged,
+    slot_features,
+)
+
+SMALL = DecoderConfig(horizon=4, latent_action_dim=16, down_dims=(32,), diffusion_step_embed_dim=16,
+                      state_embed_dim=8, head_hidden_dim=32, prediction_type="sample")
+
+
+def _config(**kw):
+    return PrivilegedConfig(identities=("cube", "key"), decoder=SMALL, hidden_dim=32, cond_dim=16,
+                            n_action_steps=2, **kw)
+
+
+def test_a_slot_holds_the_pose_in_the_world_and_tool_frames_and_reads_absent_off_the_table():
+    X_WT = np.eye(4)
+    X_WT[:3, 3] = [0.5, 0.0, 0.3]
+    R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # 90 degrees about z
+    f = slot_features([0.5, 0.1, 0.0], R, X_WT)
+    assert f.shape == (OBJECT_FEATURES,) and f[0] == 1.0
+    np.testing.assert_allclose(f[4:7], np.array([0.0, 0.1, -0.3]) / 0.3, atol=1e-6)
+    np.testing.assert_allclose(f[7:10], R[:, 0]) and np.testing.assert_allclose(f[10:13], R[:, 1])
+    assert not slot_features([0.5, 0.1, -0.5], R, X_WT).any()  # fell off the table: all zeros
+
+
+def test_config_rejects_repeated_identities_and_too_many_executed_steps():
+    with pytest.raises(ConfigError, match="distinct"):
+        PrivilegedConfig(identities=("cube", "cube"))
+    with pytest.raises(ConfigError, match="n_action_steps"):
+        PrivilegedConfig(identities=("cube",), decoder=SMALL, n_action_steps=5)
+
+
+def _toy_batch(g, b=64):
+    """Two objects; the chunk moves the 2-D "arm" from its state to the present object's x, y."""
+    cfg = _config()
+    which = torch.randint(0, 2, (b,), generator=g)
+    target = torch.rand(b, 2, generator=g) * 2 - 1
+    obs = torch.zeros(b, cfg.obs_dim)
+    for j in range(2):
+        rows = which == j
+        obs[rows, j * OBJECT_FEATURES] = 1.0
+        obs[rows, j * OBJECT_FEATURES + 1:j * OBJECT_FEATURES + 3] = target[rows]
+    state = torch.rand(b, 2, generator=g) * 0.4 - 0.2
+    ramp = torch.linspace(0.25, 1.0, 4)[None, :, None]
+    actions = state[:, None] + ramp * (target[:, None] - state[:, None])
+    return {"obs": obs, "state": state, "actions": actions,
+            "action_is_pad": torch.zeros(b, 4, dtype=torch.bool)}
+
+
+def _toy_model():
+    from divla_drake.models.config import EmbodimentConfig
+
+    torch.manual_seed(0)
+    model = PrivilegedPolicyNet(_config(embodiment=EmbodimentConfig("toy", 2, 2, action_frame="relative")))
+    big = _toy_batch(torch.Generator().manual_seed(9), 2048)
+    rel = (big["actions"] - big["state"][:, None]).reshape(-1, 2).numpy()
+    model.set_normalization(action=compute_stats(rel, "min_max"), state=compute_stats(big["state"].numpy(), "min_max"))
+    return model
+
+
+def test_it_learns_to_reach_the_object_it_is_shown():
+    model = _toy_model()
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(400):
+        loss = model.compute_loss(_toy_batch(g), generator=g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+    test = _toy_batch(torch.Generator().manual_seed(5), 100)
+    pred = model.predict_action_chunk(test["obs"], test["state"], generator=torch.Generator().manual_seed(1))
+    assert pred.shape == (100, 4, 2) and torch.isfinite(pred).all()
+    err = (pred[:, -1] - test["actions"][:, -1]).norm(dim=1)
+    spread = (test["actions"][:, -1] - test["actions"][:, -1].mean(0)).norm(dim=1)
+    # The end of the chunk follows the object: far below the spread of the targets.
+    assert err.median() < 0.25 * spread.median(), (err.median(), spread.median())
+
+
+def test_checkpoint_round_trip_predicts_the_same_chunks(tmp_path):
+    model = _toy_model().eval()
+    save_privileged(model, tmp_path / "ckpt", metadata={"step": 3})
+    again = load_privileged(tmp_path / "ckpt")
+    assert again.config == model.config
+    batch = _toy_batch(torch.Generator().manual_seed(2), 5)
+    a = model.predict_action_chunk(batch["obs"], batch["state"], generator=torch.Generator().manual_seed(0))
+    b = again.predict_action_chunk(batch["obs"], batch["state"], generator=torch.Generator().manual_seed(0))
+    assert torch.equal(a, b)
+    with pytest.raises(ValueError, match=r"obs must be \(B, 26\)"):
+        again.predict_action_chunk(batch["obs"][:, :10], batch["state"])
+    with pytest.raises(FileNotFoundError, match="not a privileged-policy checkpoint"):
+        load_privileged(tmp_path / "nothing")

@@ -1,0 +1,115 @@
+"""The privileged-state policy on a real recorded episode: its observations, training, resume,
+and the station that hands it the plant's object poses."""
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from divla_drake import privileged
+from divla_drake.models.privileged import (
+    OBJECT_FEATURES,
+    WORKSPACE_HI,
+    WORKSPACE_LO,
+)
+from divla_drake.pretrain_vision import read_object_poses
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    torch.set_num_threads(1)
+
+
+def _run(data, out, **kw):
+    args = dict(steps=4, batch_size=8, log_every=1, ckpt_every=2, threads=1, hidden_dim=32, progress=False)
+    return privileged.run(data, out=out, **{**args, **kw})
+
+
+def test_observations_hold_the_recorded_object_poses(expert_dir):
+    arrays = privileged.build_arrays(expert_dir, 16, progress=False)
+    n = len(arrays["obs"])
+    assert arrays["obs"].shape == (n, len(arrays["identities"]) * OBJECT_FEATURES)
+    assert arrays["actions"].shape == (n, 16, 8) and arrays["state"].shape == (n, 8)
+    slots = arrays["obs"].reshape(n, -1, OBJECT_FEATURES)
+    (file,) = sorted(expert_dir.glob("*.mcap"))
+    _, names, xyz = read_object_poses(file)
+    assert len(arrays["identities"]) == len(names) == 1
+    # The one object is present at the start, at its recorded place (the first settled tick).
+    first = (slots[0, 0, 1:4] + 1) / 2 * (WORKSPACE_HI - WORKSPACE_LO) + WORKSPACE_LO
+    assert slots[0, 0, 0] == 1.0
+    assert np.linalg.norm(first[:2] - xyz[:, 0, :2], axis=1).min() < 1e-4
+    # Its rotation columns are unit vectors; the arm carries it, so its tool-frame offset shrinks.
+    np.testing.assert_allclose(np.linalg.norm(slots[:, 0, 7:10], axis=1), 1.0, atol=1e-5)
+    rel = np.linalg.norm(slots[:, 0, 4:7], axis=1) * 0.3
+    assert rel.min() < 0.03 < rel[0]
+
+
+def test_training_resumes_exactly_and_its_checkpoint_is_a_seeded_policy(expert_dir, tmp_path):
+    _run(expert_dir, tmp_path / "whole")
+    _run(expert_dir, tmp_path / "split", stop_at=2)
+    _run(expert_dir, tmp_path / "split", resume=True)
+    whole = load_file(str(tmp_path / "whole" / "model.safetensors"))
+    split = load_file(str(tmp_path / "split" / "model.safetensors"))
+    assert whole.keys() == split.keys() and all(torch.equal(whole[k], split[k]) for k in whole)
+    logs = [(tmp_path / d / "train_log.csv").read_text().splitlines() for d in ("whole", "split")]
+    assert len(logs[0]) == 5 and [r.split(",")[:3] for r in logs[0]] == [r.split(",")[:3] for r in logs[1]]
+    with pytest.raises(privileged.UsageError, match="--resume"):
+        _run(expert_dir, tmp_path / "whole")
+    with pytest.raises(privileged.UsageError, match="different options"):
+        _run(expert_dir, tmp_path / "whole", resume=True, lr=1e-3)
+    policy = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "whole")
+    X = np.eye(4)
+    X[:3, 3] = [0.5, 0.1, 0.02]
+    obs = {"state": np.array([0, -0.3, 0, -2.2, 0, 2.0, 0.8, 0.04]), "object_poses": {"x_0": X}}
+    policy.reset(3)
+    a = policy.infer(obs)["actions"]
+    policy.reset(3)
+    assert a.shape == (16, 8) and np.isfinite(a).all() and np.array_equal(a, policy.infer(obs)["actions"])
+    with pytest.raises(ValueError, match="object_poses"):
+        policy.infer({"state": obs["state"]})
+
+
+class _Recorder:
+    """Holds the arm still and keeps every observation it is given."""
+
+    observes_object_poses = True
+    n_action_steps = 2
+
+    def __init__(self):
+        self.seen = []
+
+    def reset(self, seed):
+        pass
+
+    def infer(self, obs):
+        self.seen.append(obs)
+        return {"reasoning": "", "actions": np.tile(obs["state"], (4, 1))}
+
+
+def test_the_station_hands_it_the_plants_object_poses_and_renders_no_camera():
+    from pydrake.systems.analysis import Simulator
+
+    from divla_drake.scenario import SortingScenario
+    from divla_drake.sorting_scene import sample_layout
+    from divla_drake.station import make_station
+    from divla_drake.systems.privileged_policy_system import PrivilegedPolicySystem
+
+    scenario = SortingScenario().replace(setting="seen")
+    layout = sample_layout(scenario, 3)
+    policy = _Recorder()
+    station = make_station(scenario, layout, policy)
+    assert isinstance(station.policy, PrivilegedPolicySystem)
+    sim = Simulator(station.diagram)
+    station.initialize(sim.get_mutable_context())
+    sim.AdvanceTo(scenario.settle_time + 0.35)
+    assert len(policy.seen) == 2  # queried every 2 ticks from the settle time on
+    obs = policy.seen[-1]
+    assert obs["images"] == {}
+    plant_ctx = station.plant.GetMyContextFromRoot(sim.get_context())
+    assert list(obs["object_poses"]) == [b.name() for b in station.object_bodies]
+    for body in station.object_bodies:
+        # The pose at the last query, 0.15 s before now: objects still settle (~1 mm, ~0.01 rad).
+        X_now = station.plant.EvalBodyPoseInWorld(plant_ctx, body).GetAsMatrix4()
+        X_seen = obs["object_poses"][body.name()]
+        np.testing.assert_allclose(X_seen[:3, 3], X_now[:3, 3], atol=2e-3)
+        np.testing.assert_allclose(X_seen[:3, :3], X_now[:3, :3], atol=2e-2)
