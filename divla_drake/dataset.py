@@ -376,26 +376,29 @@ class EpisodeDataset(Dataset):
         }
 
     def normalization_stats(self, action_mode: str = "min_max", state_mode: str = "min_max",
-                            action_frame: str = "absolute") -> dict:
+                            action_frame: str = "absolute", per_step: bool = False) -> dict:
         """{"action": stats, "state": stats} over all sampled ticks, for model.set_normalization.
 
         ``action_frame="relative"`` takes the action statistics over every chunk step minus the
         state at the chunk's tick (what a relative-frame model predicts, models/config.py).
+        ``per_step`` gives H x D action statistics, one per chunk step and joint, over the
+        samples' whole chunks (``action_norm_per_step``).
         """
         from divla_drake.models.normalization import compute_stats
 
         states = np.concatenate([ep["state"][ep["start"]:] for ep in self.episodes])
-        if action_frame == "relative":
-            deltas = []
+        if action_frame not in ("relative", "absolute"):
+            raise ValueError(f"unknown action_frame {action_frame!r}; choose absolute or relative")
+        if action_frame == "relative" or per_step:
+            chunks = []  # (N, H, D): every sample's chunk, relative to its state if asked
             for ep in self.episodes:
                 k = np.arange(ep["start"], len(ep["t"]))
-                steps = _chunk_ticks(k, len(ep["t"]), self.horizon)
-                deltas.append((ep["actions"][steps] - ep["state"][k][:, None]).reshape(-1, ep["actions"].shape[1]))
-            actions = np.concatenate(deltas)
-        elif action_frame == "absolute":
-            actions = np.concatenate([ep["actions"][ep["start"]:] for ep in self.episodes])
+                c = ep["actions"][_chunk_ticks(k, len(ep["t"]), self.horizon)]
+                chunks.append(c - ep["state"][k][:, None] if action_frame == "relative" else c)
+            chunks = np.concatenate(chunks)
+            actions = chunks.reshape(len(chunks), -1) if per_step else chunks.reshape(-1, chunks.shape[-1])
         else:
-            raise ValueError(f"unknown action_frame {action_frame!r}; choose absolute or relative")
+            actions = np.concatenate([ep["actions"][ep["start"]:] for ep in self.episodes])
         return {"action": compute_stats(actions, action_mode), "state": compute_stats(states, state_mode)}
 
 

@@ -53,6 +53,7 @@ BASELINES = ("divla", "dp")
 # models.config.ACTION_FRAMES and PREDICTION_TYPES, without importing torch.
 ACTION_FRAMES = ("absolute", "relative")
 PREDICTION_TYPES = ("epsilon", "sample")
+NORM_MODES = ("min_max", "mean_std")
 # Options a resumed run must share with the run it continues (anything else may change).
 # The cache format is not among them: both formats give the same pixels.
 _FIXED = ("config", "batch_size", "steps", "lr", "weight_decay", "warmup_steps", "seed",
@@ -219,6 +220,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         action_frame: str | None = None, diffusion_repeats: int = 1, keep_head: bool = False,
         prediction_type: str | None = None, subgoal_weight: float | None = None,
         state_dropout: float | None = None, vision_init: str | Path | None = None, freeze_vision: bool = False,
+        action_norm: str | None = None, per_step_norm: bool = False,
         progress: bool = True, quiet: bool = False) -> dict:
     """Trains a model on ``data`` and writes the checkpoint directory ``out`` (module docstring).
 
@@ -261,6 +263,11 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
     if init is not None and (no_injection or baseline != "divla"):
         raise UsageError("--init takes the model from the checkpoint; drop --no-reasoning-injection "
                          "and --baseline")
+    if action_norm is not None and action_norm not in NORM_MODES:
+        raise UsageError(f"--action-norm must be one of {', '.join(NORM_MODES)}, got {action_norm!r}")
+    if (action_norm is not None or per_step_norm) and init is not None:
+        raise UsageError("--action-norm and --per-step-norm set a new model's statistics; an --init "
+                         "checkpoint keeps its own (drop one of them)")
     if freeze_vision and vision_init is None:
         raise UsageError("--freeze-vision keeps a pretrained encoder fixed; pass --vision-init DIR "
                          "(written by python -m divla_drake.pretrain_vision)")
@@ -275,6 +282,18 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         cfg.subgoal_weight = float(subgoal_weight)
     if state_dropout is not None:
         cfg.decoder = dataclasses.replace(cfg.decoder, state_dropout=float(state_dropout))
+    if action_norm is not None or per_step_norm:
+        from divla_drake.models.config import ConfigError
+
+        decoder = cfg.decoder
+        if action_norm == "mean_std" and decoder.clip_sample:
+            # Standardized chunks spread past +-1: clip DDIM's clean-chunk estimate at 5 std.
+            decoder = dataclasses.replace(decoder, clip_sample_range=max(decoder.clip_sample_range, 5.0))
+        try:  # replace() re-runs the config's checks
+            cfg = dataclasses.replace(cfg, decoder=decoder, action_norm=action_norm or cfg.action_norm,
+                                      action_norm_per_step=cfg.action_norm_per_step or per_step_norm)
+        except ConfigError as e:
+            raise UsageError(f"--action-norm / --per-step-norm: {e}") from None
     names = [e.name for e in cfg.embodiments]
     emb_name = embodiment or names[0]
     if emb_name not in names and (init_model is None or keep_head):
@@ -378,7 +397,8 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         # Before the optimizer is built: a frozen encoder's weights are not among its parameters.
         vision_record = load_vision(model, vision_init, freeze=freeze_vision)
     if not keep_head:  # a kept head goes on in the statistics it was trained with
-        stats = dataset.normalization_stats(cfg.action_norm, cfg.state_norm, emb.action_frame)
+        stats = dataset.normalization_stats(cfg.action_norm, cfg.state_norm, emb.action_frame,
+                                            per_step=model.config.action_norm_per_step)
         model.set_normalization(emb.name, action=stats["action"], state=stats["state"])
     decay, no_decay = [], []
     for name, p in model.named_parameters():
@@ -546,6 +566,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="zero the decoder's state input for a fraction P of training samples (not "
                         "in the paper; default 0): against copying the demonstrations' motions from "
                         "the arm's pose without looking. 1: the state never reaches the network")
+    p.add_argument("--action-norm", default=None, choices=NORM_MODES,
+                   help="how a new model normalizes its action chunks (default: the config's, "
+                        "min_max); mean_std also clips DDIM's estimate at 5 std instead of 1")
+    p.add_argument("--per-step-norm", action="store_true",
+                   help="action statistics per chunk step instead of per joint (not in the paper): "
+                        "a relative chunk's first steps are millimetres, its last centimetres")
     p.add_argument("--vision-init", default=None, metavar="DIR",
                    help="start the vision encoder from `python -m divla_drake.pretrain_vision --out "
                         "DIR` (not in the paper: an encoder pretrained on the simulator's object "
@@ -568,7 +594,8 @@ def main(argv: list[str] | None = None) -> int:
             grad_clip=args.grad_clip, stop_at=args.stop_at, init=args.init,
             embodiment=args.embodiment, action_frame=args.action_frame,
             prediction_type=args.prediction_type, subgoal_weight=args.subgoal_weight,
-            state_dropout=args.state_dropout, diffusion_repeats=args.diffusion_repeats, keep_head=args.keep_head,
+            state_dropout=args.state_dropout, action_norm=args.action_norm,
+            per_step_norm=args.per_step_norm, diffusion_repeats=args.diffusion_repeats, keep_head=args.keep_head,
             vision_init=args.vision_init, freeze_vision=args.freeze_vision,
             progress=not args.no_progress)
     except UsageError as e:

@@ -66,7 +66,8 @@ def adapt_to_embodiment(model: DiVLA, embodiment: str, action_dim: int, state_di
                            if embodiment in names else (*cfg.embodiments, spec))
         # Statistics of the old head (if any) describe other data: the new ones come from set_stats.
         model.normalizer.stats.pop(embodiment, None)
-        model.normalizer.add_embodiment(embodiment, {"action": action_dim, "state": state_dim})
+        model.normalizer.add_embodiment(embodiment, {"action": model.action_stats_width(action_dim),
+                                                     "state": state_dim})
         new_words = _extend_vocabulary(model, texts)
     finally:
         torch.random.set_rng_state(gen_state)

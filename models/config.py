@@ -336,6 +336,10 @@ class DiVLAConfig:
     n_action_steps: int = 8  # of the H predicted steps, how many the robot executes per query.
     action_norm: str = "min_max"  # actions to [-1, 1], which matches clip_sample.
     state_norm: str = "min_max"
+    # Action statistics per chunk step (H x D of them) instead of per joint (D), not in the paper.
+    # In the relative frame a chunk's first step moves millimetres and its last tens of
+    # centimetres; one scale for all makes the executed first steps as coarse as the last.
+    action_norm_per_step: bool = False
     # Centre crop (area fraction) of every view at inference, resized back; 1 = none. Training
     # sets it to the area of its random crop (TRAIN_CROP_AREA), or 1 without augmentation.
     eval_crop_area: float = 1.0
@@ -375,6 +379,9 @@ class DiVLAConfig:
                 f"{self.decoder.clip_sample_range=}",
             )
         _check(self.subgoal_weight >= 0, f"{self.subgoal_weight=} must be >= 0")
+        _check(not (self.action_norm_per_step and self.subgoal_weight > 0),
+               "action_norm_per_step has no statistics for the subgoal head's single step; "
+               "set subgoal_weight to 0 or action_norm_per_step to False")
         _check(0 < self.eval_crop_area <= 1, f"{self.eval_crop_area=} must be in (0, 1]")
         _check(self.max_reasoning_tokens >= 1, f"{self.max_reasoning_tokens=} must be >= 1")
         _check(self.max_text_len >= 4, f"{self.max_text_len=} must be >= 4")

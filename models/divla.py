@@ -156,7 +156,8 @@ class DiVLA(nn.Module):
         ) if cfg.subgoal_weight > 0 else None
         self.normalizer = Normalizer(
             {"action": cfg.action_norm, "state": cfg.state_norm},
-            {e.name: {"action": e.action_dim, "state": e.state_dim} for e in cfg.embodiments},
+            {e.name: {"action": self.action_stats_width(e.action_dim), "state": e.state_dim}
+             for e in cfg.embodiments},
         )
 
     def _subgoal_head(self, action_dim: int) -> nn.Module:
@@ -187,7 +188,18 @@ class DiVLA(nn.Module):
         if self.subgoal_heads is not None:
             self.subgoal_heads[name] = self._subgoal_head(action_dim).to(self.device)
         self.config.embodiments = (*self.config.embodiments, spec)
-        self.normalizer.add_embodiment(name, {"action": action_dim, "state": state_dim})
+        self.normalizer.add_embodiment(name, {"action": self.action_stats_width(action_dim), "state": state_dim})
+
+    def action_stats_width(self, action_dim: int) -> int:
+        """How many action statistics a robot of width D has: D, or H x D per chunk step."""
+        return action_dim * (self.config.decoder.horizon if self.config.action_norm_per_step else 1)
+
+    def normalize_actions(self, chunks: torch.Tensor, embodiment: str, inverse: bool = False) -> torch.Tensor:
+        """(B, H, D) chunks in the robot's action frame <-> normalized, per joint or per step."""
+        f = self.normalizer.unnormalize if inverse else self.normalizer.normalize
+        if not self.config.action_norm_per_step:
+            return f(chunks, embodiment, "action")
+        return f(chunks.flatten(-2), embodiment, "action").reshape(chunks.shape)
 
     def to_action_frame(self, actions: torch.Tensor, state: torch.Tensor, embodiment: str) -> torch.Tensor:
         """Raw (B, H, D) robot actions -> the frame the robot's head models (its action_frame)."""
@@ -197,7 +209,7 @@ class DiVLA(nn.Module):
 
     def actions_from_normalized(self, x: torch.Tensor, state: torch.Tensor, embodiment: str) -> torch.Tensor:
         """Decoder output (B, H, D), normalized, -> raw robot actions, given the raw (B, S) state."""
-        a = self.normalizer.unnormalize(x, embodiment, "action")
+        a = self.normalize_actions(x, embodiment, inverse=True)
         if self.config.embodiment(embodiment).action_frame == "relative":
             a = a + state.float().to(a.device)[:, None, :]
         return a
@@ -245,8 +257,7 @@ class DiVLA(nn.Module):
         images, ids, mask = batch["images"], batch["input_ids"], batch["attention_mask"]
         self._check_images(images)
         state = self.normalizer.normalize(batch["state"], emb, "state")
-        actions = self.normalizer.normalize(
-            self.to_action_frame(batch["actions"], batch["state"], emb), emb, "action")
+        actions = self.normalize_actions(self.to_action_frame(batch["actions"], batch["state"], emb), emb)
         if actions.shape[1] != cfg.decoder.horizon:
             raise ValueError(
                 f"actions must have horizon {cfg.decoder.horizon}, got {actions.shape}"

@@ -32,12 +32,14 @@ _FRANKA_LO = [-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973, 0.0
 _FRANKA_HI = [2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973, 0.08]
 
 
-def dummy_stats(dim: int, mode: str, embodiment: str = "") -> dict[str, np.ndarray]:
-    """Placeholder statistics for an untrained model (Franka limits when the width matches)."""
+def dummy_stats(dim: int, mode: str, embodiment: str = "", repeat: int = 1) -> dict[str, np.ndarray]:
+    """Placeholder statistics for an untrained model (Franka limits when the width matches),
+    tiled ``repeat`` times for statistics per chunk step."""
     if embodiment == "franka" and dim == 8:
         lo, hi = np.array(_FRANKA_LO, np.float32), np.array(_FRANKA_HI, np.float32)
     else:
         lo, hi = np.full(dim, -np.pi, np.float32), np.full(dim, np.pi, np.float32)
+    lo, hi = np.tile(lo, repeat), np.tile(hi, repeat)
     if mode == "min_max":
         return {"min": lo, "max": hi}
     return {"mean": (lo + hi) / 2, "std": (hi - lo) / 4}
@@ -99,7 +101,8 @@ def make_untrained_model(
         for e in model.config.embodiments:
             model.set_normalization(
                 e.name,
-                action=dummy_stats(e.action_dim, cfg.action_norm, e.name),
+                action=dummy_stats(e.action_dim, cfg.action_norm, e.name,
+                                   repeat=cfg.decoder.horizon if cfg.action_norm_per_step else 1),
                 state=dummy_stats(e.state_dim, cfg.state_norm, e.name),
             )
     return model.eval()

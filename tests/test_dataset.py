@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import torch
 
-from divla_drake import collect
 from divla_drake.dataset import (
     Collate,
     DatasetError,
@@ -24,15 +23,6 @@ from divla_drake.systems.mcap_recorder import read_episode
 ONE_OBJECT_SEED = 100_001  # see tests/test_collect.py
 SIZE = 64  # micro models' image size; the recording is 224 px, so resizing is exercised too
 pytestmark = pytest.mark.slow  # the fixture records a real episode (when no other module did)
-
-
-@pytest.fixture(scope="module")
-def expert_dir(tmp_path_factory):
-    out = tmp_path_factory.getbasetemp() / "expert_seen_one_object"
-    summary = collect.run("sorting", episodes=1, settings="seen", seed=ONE_OBJECT_SEED, out=out,
-                          progress=False, quiet=True)
-    assert summary["ok"] == 1
-    return out
 
 
 @pytest.fixture(scope="module")
@@ -161,6 +151,18 @@ def test_relative_stats_cover_every_chunk_step_minus_its_state(dataset):
     np.testing.assert_array_equal(stats["state"]["min"], dataset.normalization_stats()["state"]["min"])
     with pytest.raises(ValueError, match="unknown action_frame"):
         dataset.normalization_stats(action_frame="delta")
+
+
+def test_per_step_stats_are_those_of_each_chunk_step(dataset):
+    stats = dataset.normalization_stats("mean_std", "min_max", action_frame="relative", per_step=True)
+    chunks = torch.stack([dataset[i]["actions"] - dataset[i]["state"] for i in range(len(dataset))]).numpy()
+    h, d = chunks.shape[1:]
+    assert stats["action"]["std"].shape == (h * d,)
+    np.testing.assert_allclose(stats["action"]["mean"].reshape(h, d), chunks.mean(0), atol=1e-6)
+    np.testing.assert_allclose(stats["action"]["std"].reshape(h, d), chunks.std(0), atol=1e-6)
+    # The first step of a chunk moves less than its last.
+    std = stats["action"]["std"].reshape(h, d)[:, :7]
+    assert (std[0] < std[-1]).all()
 
 
 def test_stream_sampler_resumes_the_same_stream():

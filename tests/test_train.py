@@ -8,7 +8,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from divla_drake import collect, train
+from divla_drake import train
 from divla_drake.dataset import EpisodeDataset
 from divla_drake.models.checkpoint import load_checkpoint, read_metadata
 from divla_drake.models.policy import DiVLAPolicy
@@ -21,15 +21,6 @@ ONE_OBJECT_SEED = 100_001  # see tests/test_collect.py
 def _one_thread():
     # As tests/models/conftest.py: one thread is fast and predictable on a shared 2-core machine.
     torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="module")
-def expert_dir(tmp_path_factory):
-    out = tmp_path_factory.getbasetemp() / "expert_seen_one_object"
-    summary = collect.run("sorting", episodes=1, settings="seen", seed=ONE_OBJECT_SEED, out=out,
-                          progress=False, quiet=True)
-    assert summary["ok"] == 1
-    return out
 
 
 def _train(data, out, **kw):
@@ -307,6 +298,22 @@ def test_state_dropout_flag_sets_the_decoder_and_is_checked(expert_dir, tmp_path
 
 
 @pytest.mark.slow
+def test_action_norm_flags_set_per_step_statistics_and_are_checked(expert_dir, tmp_path):
+    _train(expert_dir, tmp_path / "ps", steps=1, action_norm="mean_std", per_step_norm=True,
+           action_frame="relative")
+    model = load_checkpoint(tmp_path / "ps")
+    cfg = model.config
+    assert cfg.action_norm == "mean_std" and cfg.action_norm_per_step and cfg.decoder.clip_sample_range == 5.0
+    assert model.normalizer.stats["franka"]["action"]["std"].shape == (cfg.decoder.horizon * 8,)
+    with pytest.raises(train.UsageError, match="--action-norm must be"):
+        train.run(tmp_path, steps=1, out=tmp_path / "o", action_norm="quantile")
+    with pytest.raises(train.UsageError, match="an --init checkpoint keeps its own"):
+        train.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, per_step_norm=True)
+    with pytest.raises(train.UsageError, match="subgoal"):
+        train.run(expert_dir, steps=1, out=tmp_path / "o", config=micro_config(), per_step_norm=True,
+                  subgoal_weight=1.0, progress=False, quiet=True)
+
+
 def test_openloop_scores_a_checkpoint_against_the_recorded_expert(expert_dir, tmp_path, monkeypatch,
                                                                   capsys):
     from divla_drake import openloop

@@ -62,3 +62,27 @@ def test_policy_actions_follow_the_state_in_the_relative_frame():
     shift = np.linspace(-0.1, 0.1, 8).astype(np.float32)
     b = policy.infer({**obs, "state": np.asarray(obs["state"], np.float32) + shift})["actions"]
     np.testing.assert_allclose(b - a, np.broadcast_to(shift, a.shape), atol=1e-5)
+
+
+def test_per_step_statistics_scale_each_chunk_step_on_its_own():
+    cfg = dataclasses.replace(micro_config(), action_norm_per_step=True)
+    cfg.embodiments = tuple(dataclasses.replace(e, action_frame="relative") for e in cfg.embodiments)
+    model = make_untrained_model(cfg, seed=0)
+    h, d = cfg.decoder.horizon, cfg.embodiments[0].action_dim
+    assert model.normalizer.dims["franka"]["action"] == h * d
+    # Step k of the chunk spans k + 1 times the range of step 0: each normalizes to the same value.
+    half = np.repeat(np.arange(1, h + 1, dtype=np.float32), d) * 0.01
+    model.set_normalization("franka", action={"min": -half, "max": half},
+                            state={"min": -np.ones(d, np.float32), "max": np.ones(d, np.float32)})
+    chunk = torch.from_numpy(half.reshape(1, h, d) * 0.5)
+    x = model.normalize_actions(chunk, "franka")
+    torch.testing.assert_close(x, torch.full_like(x, 0.5))
+    torch.testing.assert_close(model.normalize_actions(x, "franka", inverse=True), chunk)
+    batch = fake_batch(model, 2, seed=1)
+    assert torch.isfinite(model.compute_loss(batch)["loss"])
+    data = config_to_dict(model.config)
+    assert config_from_dict(data).action_norm_per_step
+    del data["action_norm_per_step"]  # a checkpoint written before the key existed
+    assert not config_from_dict(data).action_norm_per_step
+    with pytest.raises(ConfigError, match="subgoal"):
+        dataclasses.replace(cfg, subgoal_weight=1.0)
