@@ -46,9 +46,14 @@ def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
         np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
 
 
-def observation_vector(identities, names, p_W, R_W, X_WT) -> np.ndarray:
+# Scaled joint velocities are clipped to this many scales (a collision spike is not information).
+VELOCITY_CLIP = 5.0
+
+
+def observation_vector(identities, names, p_W, R_W, X_WT, velocity=None, velocity_scale=None) -> np.ndarray:
     """The flat observation (models/privileged.py) for bodies ``names`` at positions (m, 3) and
-    rotations (m, 3, 3), with the tool at X_WT; identities not in ``identities`` are ignored."""
+    rotations (m, 3, 3), with the tool at X_WT; identities not in ``identities`` are ignored.
+    With ``velocity_scale``, the joint ``velocity`` divided by it follows."""
     from divla_drake.models.privileged import OBJECT_FEATURES, slot_features
 
     slot = {n: j for j, n in enumerate(identities)}
@@ -57,12 +62,42 @@ def observation_vector(identities, names, p_W, R_W, X_WT) -> np.ndarray:
         j = slot.get(_identity(name))
         if j is not None:
             out[j] = slot_features(p, R, X_WT)
-    return out.reshape(-1)
+    if velocity_scale is None:
+        return out.reshape(-1)
+    v = np.clip(np.asarray(velocity, float) / np.asarray(velocity_scale), -VELOCITY_CLIP, VELOCITY_CLIP)
+    return np.concatenate([out.reshape(-1), v.astype(np.float32)])
 
 
-def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool = True) -> dict:
+def read_joint_velocities(path: Path, t: np.ndarray) -> np.ndarray:
+    """The recorded joint velocities (K, nq) of one episode at the image ticks ``t``, read as the
+    dataset reads the positions (the last joint state at or before each tick)."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    from divla_drake.systems.mcap_recorder import JOINT_STATE_TOPIC
+
+    ts, vs = [], []
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _, _, message, decoded in reader.iter_decoded_messages(topics=[JOINT_STATE_TOPIC],
+                                                                       log_time_order=True):
+                ts.append(message.log_time * 1e-9)
+                vs.append([j.velocity for j in decoded.joints])
+    except Exception as e:  # noqa: BLE001 - any damage reads as "unusable episode"
+        raise UsageError(f"{path} is not a readable MCAP episode ({type(e).__name__}: {e}); re-collect it") from None
+    if not ts:
+        raise UsageError(f"{path} has no {JOINT_STATE_TOPIC} messages; re-collect it")
+    i = np.clip(np.searchsorted(np.array(ts), np.asarray(t) + 1e-6, side="right") - 1, 0, None)
+    return np.asarray(vs, np.float32)[i]
+
+
+def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool = True,
+                 velocity_scale=None) -> dict:
     """Every training sample of ``data`` in memory: obs (N, F), state (N, S), actions (N, H, D),
-    action_is_pad (N, H), and the identities (their slot order) and the dataset's fingerprint."""
+    action_is_pad (N, H), velocity (N, S), the identities (their slot order) and the dataset's
+    fingerprint. ``velocity_scale``: "data" (each joint's velocity std), given scales, or None
+    (no velocity in obs); the scales used are returned as ``velocity_scale``."""
     from tqdm import tqdm
 
     from divla_drake.dataset import EpisodeDataset, _chunk_ticks, recorded_cameras
@@ -76,21 +111,28 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
     for ep in tqdm(ds.episodes, desc="object poses", unit="ep", disable=not progress):
         t, names, xyz, quat = read_object_poses(ds.data_dir / ep["file"], rotations=True)
         i = np.clip(np.searchsorted(t, ep["t"] + 1e-6, side="right") - 1, 0, len(t) - 1)
-        poses.append((names, xyz[i], _quat_to_matrix(quat[i])))
+        poses.append((names, xyz[i], _quat_to_matrix(quat[i]),
+                      read_joint_velocities(ds.data_dir / ep["file"], ep["t"])))
     if identities is None:
-        identities = sorted({_identity(n) for names, _, _ in poses for n in names})
+        identities = sorted({_identity(n) for names, _, _, _ in poses for n in names})
+    if isinstance(velocity_scale, str) and velocity_scale == "data":
+        v = np.concatenate([vel[ep["start"]:] for ep, (_, _, _, vel) in zip(ds.episodes, poses)])
+        velocity_scale = tuple(float(s) for s in np.maximum(v.std(0), 1e-3))
     kin = PandaKinematics()  # the arm's base is the world origin in every station
-    obs, state, actions, pad = [], [], [], []
-    for ep, (names, xyz, R) in zip(ds.episodes, poses):
+    obs, state, actions, pad, velocity = [], [], [], [], []
+    for ep, (names, xyz, R, vel) in zip(ds.episodes, poses):
         n = len(ep["t"])
         ks = np.arange(ep["start"], n)
         for k in ks:
-            obs.append(observation_vector(identities, names, xyz[k], R[k], kin.fk(ep["state"][k][:7])))
+            obs.append(observation_vector(identities, names, xyz[k], R[k], kin.fk(ep["state"][k][:7]),
+                                          vel[k], velocity_scale))
         state.append(ep["state"][ks])
+        velocity.append(vel[ks])
         actions.append(ep["actions"][_chunk_ticks(ks, n, horizon)])
         pad.append(ks[:, None] + np.arange(horizon) >= n)
     return {"obs": np.stack(obs), "state": np.concatenate(state).astype(np.float32),
             "actions": np.concatenate(actions).astype(np.float32), "action_is_pad": np.concatenate(pad),
+            "velocity": np.concatenate(velocity), "velocity_scale": velocity_scale,
             "identities": list(identities), "fingerprint": ds.fingerprint()}
 
 
@@ -110,6 +152,7 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
         lr: float = 1e-4, warmup_steps: int = 200, weight_decay: float = 1e-6, ema_power: float = 0.75,
         seed: int = 0, ckpt_every: int = 1000, log_every: int = 50, threads: int = 2,
         hidden_dim: int = 256, action_norm: str = "min_max", per_step_norm: bool = False,
+        velocity: bool = False,
         stop_at: int | None = None, progress: bool = True) -> Path:
     """Trains a privileged policy on ``data`` into the checkpoint directory ``out``.
 
@@ -146,7 +189,7 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
     options = {"data": str(Path(data).resolve()), "steps": steps, "batch_size": batch_size, "lr": lr,
                "warmup_steps": warmup_steps, "weight_decay": weight_decay, "ema_power": ema_power,
                "seed": seed, "hidden_dim": hidden_dim, "action_norm": action_norm,
-               "per_step_norm": per_step_norm}
+               "per_step_norm": per_step_norm, "velocity": velocity}
     if saved is not None and saved["options"] != options:
         diff = {k: (saved["options"].get(k), v) for k, v in options.items() if saved["options"].get(k) != v}
         raise UsageError(f"--resume with different options than the run in {out}: {diff} (saved, given)")
@@ -155,8 +198,11 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
         from divla_drake.models.config_io import _from_dict
 
         config = _from_dict(PrivilegedConfig, saved["config"], "")
-    arrays = build_arrays(data, 16 if config is None else config.decoder.horizon,
-                          None if config is None else config.identities, progress=progress)
+    if config is None:
+        arrays = build_arrays(data, 16, progress=progress, velocity_scale="data" if velocity else None)
+    else:
+        arrays = build_arrays(data, config.decoder.horizon, config.identities, progress=progress,
+                              velocity_scale=config.velocity_scale)
     if saved is not None and saved["fingerprint"] != arrays["fingerprint"]:
         raise UsageError(f"--resume: the data in {data} changed since the run in {out} started")
     if config is None:
@@ -167,7 +213,8 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
                                 clip_sample_range=1.0 if action_norm == "min_max" else 5.0)
         config = PrivilegedConfig(identities=tuple(arrays["identities"]), hidden_dim=hidden_dim,
                                   decoder=decoder, action_norm=action_norm,
-                                  action_norm_per_step=per_step_norm)
+                                  action_norm_per_step=per_step_norm,
+                                  velocity_scale=arrays["velocity_scale"])
     torch.manual_seed(seed)
     model = PrivilegedPolicyNet(config)
     model.set_normalization(**_stats(arrays, config))
@@ -273,8 +320,10 @@ class PrivilegedPolicy:
         state = np.asarray(obs["state"], np.float32)
         names = list(obs["object_poses"])
         X = np.array([obs["object_poses"][k] for k in names], float).reshape(-1, 4, 4)
-        vec = observation_vector(self.model.config.identities, names, X[:, :3, 3], X[:, :3, :3],
-                                 self._kin.fk(state[:7]))
+        cfg = self.model.config
+        velocity = None if cfg.velocity_scale is None else np.asarray(obs["joint_state"], float)[len(state):2 * len(state)]
+        vec = observation_vector(cfg.identities, names, X[:, :3, 3], X[:, :3, :3], self._kin.fk(state[:7]),
+                                 velocity, cfg.velocity_scale)
         chunk = self.model.predict_action_chunk(torch.from_numpy(vec)[None], torch.from_numpy(state)[None],
                                                 generator=self._gen)[0].numpy()
         return {"reasoning": "", "actions": chunk}
@@ -293,6 +342,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hidden-dim", type=int, default=256)
     p.add_argument("--action-norm", default="min_max", choices=("min_max", "mean_std"),
                    help="how the action chunks are normalized (min_max: DiVLA's)")
+    p.add_argument("--velocity", action="store_true",
+                   help="joint velocities in the observation (scaled by their std in the data)")
     p.add_argument("--per-step-norm", action="store_true",
                    help="statistics per chunk step, not pooled over the chunk (models/privileged.py)")
     p.add_argument("--seed", type=int, default=0)
@@ -308,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         run(args.data, steps=args.steps, out=args.out, resume=args.resume, batch_size=args.batch_size,
             lr=args.lr, warmup_steps=args.warmup_steps, hidden_dim=args.hidden_dim, seed=args.seed,
-            action_norm=args.action_norm, per_step_norm=args.per_step_norm,
+            action_norm=args.action_norm, per_step_norm=args.per_step_norm, velocity=args.velocity,
             ckpt_every=args.ckpt_every, threads=args.threads, stop_at=args.stop_at)
     except (UsageError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)

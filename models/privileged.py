@@ -8,10 +8,10 @@ separates the two ways a camera policy can fail: if it sorts, the imitation reci
 is missing is perception; if it does not, vision is not the first thing to fix.
 
 The observation (built outside this package, e.g. by divla_drake.privileged, which has the robot's
-kinematics) is a flat float vector of ``len(identities) * OBJECT_FEATURES`` entries: one slot per
+kinematics) is a flat float vector: ``len(identities) * OBJECT_FEATURES`` entries, one slot per
 object identity the policy was trained on, in ``config.identities`` order, holding
 :data:`OBJECT_FEATURES` numbers (see :func:`slot_features`), zeros for an identity not in the
-scene.
+scene; then, with ``config.velocity_scale``, the joint velocities divided by it.
 """
 
 from __future__ import annotations
@@ -77,9 +77,19 @@ class PrivilegedConfig:
     # step moves millimetres and its last tens of centimetres; one scale for all makes the first
     # steps as coarse as the last (a normalized error of 0.05 is then ~4 cm at the tool).
     action_norm_per_step: bool = False
+    # Joint velocities in the observation, divided by these (per joint, e.g. their std in the
+    # data), or None for none. The commanded targets lead the measured joints by an amount that
+    # depends on how fast they move, which the positions alone do not say (Diffusion Policy sees
+    # two observation steps for the same reason).
+    velocity_scale: tuple[float, ...] | None = None
 
     def __post_init__(self):
         self.identities = tuple(self.identities)
+        if self.velocity_scale is not None:
+            self.velocity_scale = tuple(float(v) for v in self.velocity_scale)
+            if len(self.velocity_scale) != self.embodiment.state_dim or min(self.velocity_scale) <= 0:
+                raise ConfigError(f"velocity_scale needs {self.embodiment.state_dim} positive entries, "
+                                  f"got {self.velocity_scale}")
         if not self.identities or len(set(self.identities)) != len(self.identities):
             raise ConfigError(f"identities must be non-empty and distinct, got {self.identities}")
         if not 1 <= self.n_action_steps <= self.decoder.horizon:
@@ -87,7 +97,8 @@ class PrivilegedConfig:
 
     @property
     def obs_dim(self) -> int:
-        return len(self.identities) * OBJECT_FEATURES
+        extra = 0 if self.velocity_scale is None else len(self.velocity_scale)
+        return len(self.identities) * OBJECT_FEATURES + extra
 
 
 class PrivilegedPolicyNet(nn.Module):
@@ -119,7 +130,8 @@ class PrivilegedPolicyNet(nn.Module):
         emb = self.config.embodiment
         if obs.ndim != 2 or obs.shape[1] != self.config.obs_dim:
             raise ValueError(f"obs must be (B, {self.config.obs_dim}) ({len(self.config.identities)} "
-                             f"identities x {OBJECT_FEATURES}), got {tuple(obs.shape)}")
+                             f"identities x {OBJECT_FEATURES}, then the scaled joint velocities if "
+                             f"velocity_scale is set), got {tuple(obs.shape)}")
         if state.ndim != 2 or state.shape != (obs.shape[0], emb.state_dim):
             raise ValueError(f"state must be (B, {emb.state_dim}), got {tuple(state.shape)}")
 

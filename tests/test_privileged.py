@@ -113,3 +113,24 @@ def test_the_station_hands_it_the_plants_object_poses_and_renders_no_camera():
         X_seen = obs["object_poses"][body.name()]
         np.testing.assert_allclose(X_seen[:3, 3], X_now[:3, 3], atol=2e-3)
         np.testing.assert_allclose(X_seen[:3, :3], X_now[:3, :3], atol=2e-2)
+
+
+def test_velocity_option_adds_the_scaled_joint_velocities_to_the_observation(expert_dir, tmp_path):
+    arrays = privileged.build_arrays(expert_dir, 16, progress=False, velocity_scale="data")
+    scale = np.array(arrays["velocity_scale"])
+    assert scale.shape == (8,) and (scale > 0).all()
+    np.testing.assert_allclose(arrays["obs"][:, -8:], np.clip(arrays["velocity"] / scale, -5, 5), rtol=1e-6)
+    # The recorded velocities are those of the recorded positions (central differences, 0.1 s).
+    s, v = arrays["state"][:, :7], arrays["velocity"][:, :7]
+    fd = (s[2:] - s[:-2]) / 0.2
+    assert np.median(np.abs(fd - v[1:-1])) < 0.3 * np.median(np.abs(v))
+    _run(expert_dir, tmp_path / "v", velocity=True)
+    policy = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "v")
+    assert policy.model.config.velocity_scale == tuple(arrays["velocity_scale"])
+    q = np.array([0, -0.3, 0, -2.2, 0, 2.0, 0.8, 0.04])
+    obs = {"state": q, "object_poses": {}, "joint_state": np.concatenate([q, np.zeros(8)])}
+    policy.reset(0)
+    still = policy.infer(obs)["actions"]
+    policy.reset(0)
+    moving = policy.infer(obs | {"joint_state": np.concatenate([q, np.full(8, 0.5)])})["actions"]
+    assert still.shape == moving.shape == (16, 8) and not np.allclose(still, moving)
