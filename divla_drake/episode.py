@@ -160,7 +160,8 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
             lead_obj.reset(seed)
         expert_from = scenario.settle_time + float(handover_s)
         station.policy.lead_with(lead_obj, expert_from,
-                                 n_action_steps or getattr(lead_obj, "n_action_steps", 8))
+                                 n_action_steps or getattr(lead_obj, "n_action_steps", 8),
+                                 bodies=[(int(b.index()), b.name()) for b in station.object_bodies])
     swap = None
     if intervene == "swap":
         from divla_drake.intervention import SwapIntervention

@@ -119,19 +119,33 @@ class ScriptedExpert(PolicyAdapterBase):
         self._cart_speed = float(cartesian_speed)
         self.body_poses_port = self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))
         self._lead = None
+        self._lead_bodies: list[tuple[int, str]] = []
         self._handover_time = np.inf
         self._lead_steps = 8
 
-    def lead_with(self, policy, handover_time: float, n_action_steps: int = 8) -> None:
+    def lead_with(self, policy, handover_time: float, n_action_steps: int = 8,
+                  bodies: Sequence[tuple[int, str]] = ()) -> None:
         """Lets `policy` (anything with ``infer(obs)``) drive until `handover_time` (s, sim time).
 
         Until then the outputs are the policy's chunks and reasoning, played like PolicySystem's;
         from the first tick at or after it, the expert plans from the last commanded target,
-        carrying on with an object the learner holds (`takeover_memory`).
+        carrying on with an object the learner holds (`takeover_memory`). A policy that
+        ``observes_object_poses`` (the privileged one) also gets ``obs["object_poses"]`` of
+        `bodies` ((plant BodyIndex as int, name) pairs), as PrivilegedPolicySystem gives it.
         """
         if n_action_steps < 1:
             raise ValueError(f"{n_action_steps=} must be >= 1")
+        if getattr(policy, "observes_object_poses", False) and not bodies:
+            raise ValueError("a lead policy that observes object poses needs the bodies to observe")
         self._lead, self._handover_time, self._lead_steps = policy, float(handover_time), int(n_action_steps)
+        self._lead_bodies = [(int(i), str(name)) for i, name in bodies]
+
+    def observation(self, context) -> dict:
+        obs = super().observation(context)
+        if getattr(self._lead, "observes_object_poses", False):
+            poses = self._poses(context)
+            obs["object_poses"] = {name: np.asarray(poses[i].GetAsMatrix4()) for i, name in self._lead_bodies}
+        return obs
 
     # -- geometry ---------------------------------------------------------------------------------
     def _poses(self, context):

@@ -134,3 +134,15 @@ def test_velocity_option_adds_the_scaled_joint_velocities_to_the_observation(exp
     policy.reset(0)
     moving = policy.infer(obs | {"joint_state": np.concatenate([q, np.full(8, 0.5)])})["actions"]
     assert still.shape == moving.shape == (16, 8) and not np.allclose(still, moving)
+
+
+def test_a_privileged_lead_gets_the_object_poses_in_a_recovery_episode():
+    """collect --recovery-from with a privileged checkpoint: the expert's system plays the lead."""
+    from divla_drake.episode import run_episode
+    from divla_drake.scenario import SortingScenario
+
+    lead = _Recorder()
+    record = run_episode(SortingScenario(setting="seen"), 100_001, "expert", lead=lead, handover_s=0.3)
+    assert record["error"] is None and record["expert_from_s"] == pytest.approx(0.9)
+    assert len(lead.seen) == 2 and all(list(o["object_poses"]) == ["red_toy_car_0"] for o in lead.seen)
+    assert record["objects"][0]["outcome"] == "correct"  # the expert sorted it after the handover
