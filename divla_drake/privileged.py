@@ -25,14 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from divla_drake.cli import UsageError, check_out_dir
+from divla_drake.pretrain_vision import identity, read_object_poses
 
 STATE_FILE = "train_state.pt"
-
-
-def _identity(body_name: str) -> str:
-    from divla_drake.pretrain_vision import identity
-
-    return identity(body_name)
 
 
 def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -59,7 +54,7 @@ def observation_vector(identities, names, p_W, R_W, X_WT, velocity=None, velocit
     slot = {n: j for j, n in enumerate(identities)}
     out = np.zeros((len(identities), OBJECT_FEATURES), np.float32)
     for name, p, R in zip(names, p_W, R_W):
-        j = slot.get(_identity(name))
+        j = slot.get(identity(name))
         if j is not None:
             out[j] = slot_features(p, R, X_WT)
     if velocity_scale is None:
@@ -95,14 +90,13 @@ def read_joint_velocities(path: Path, t: np.ndarray) -> np.ndarray:
 def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool = True,
                  velocity_scale=None) -> dict:
     """Every training sample of ``data`` in memory: obs (N, F), state (N, S), actions (N, H, D),
-    action_is_pad (N, H), velocity (N, S), the identities (their slot order) and the dataset's
-    fingerprint. ``velocity_scale``: "data" (each joint's velocity std), given scales, or None
+    action_is_pad (N, H), velocity (N, S), the identities (their slot order), and the
+    EpisodeDataset they come from (its normalization statistics) with its fingerprint. ``velocity_scale``: "data" (each joint's velocity std), given scales, or None
     (no velocity in obs); the scales used are returned as ``velocity_scale``."""
     from tqdm import tqdm
 
     from divla_drake.dataset import EpisodeDataset, _chunk_ticks, recorded_cameras
     from divla_drake.kinematics import PandaKinematics
-    from divla_drake.pretrain_vision import read_object_poses
 
     # The JPEG cache: its metadata holds the ticks, states and actions; no frame is decoded here.
     ds = EpisodeDataset(data, image_size=96, camera_names=recorded_cameras(data), horizon=horizon,
@@ -114,7 +108,7 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
         poses.append((names, xyz[i], _quat_to_matrix(quat[i]),
                       read_joint_velocities(ds.data_dir / ep["file"], ep["t"])))
     if identities is None:
-        identities = sorted({_identity(n) for names, _, _, _ in poses for n in names})
+        identities = sorted({identity(n) for names, _, _, _ in poses for n in names})
     if isinstance(velocity_scale, str) and velocity_scale == "data":
         v = np.concatenate([vel[ep["start"]:] for ep, (_, _, _, vel) in zip(ds.episodes, poses)])
         velocity_scale = tuple(float(s) for s in np.maximum(v.std(0), 1e-3))
@@ -133,19 +127,7 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
     return {"obs": np.stack(obs), "state": np.concatenate(state).astype(np.float32),
             "actions": np.concatenate(actions).astype(np.float32), "action_is_pad": np.concatenate(pad),
             "velocity": np.concatenate(velocity), "velocity_scale": velocity_scale,
-            "identities": list(identities), "fingerprint": ds.fingerprint()}
-
-
-def _stats(arrays: dict, config) -> dict:
-    """Normalization statistics of the training arrays for a PrivilegedConfig."""
-    from divla_drake.models.normalization import compute_stats
-
-    a = arrays["actions"]
-    if config.embodiment.action_frame == "relative":
-        a = a - arrays["state"][:, None, :]
-    rows = a.reshape(len(a), -1) if config.action_norm_per_step else a.reshape(-1, a.shape[-1])
-    return {"action": compute_stats(rows, config.action_norm),
-            "state": compute_stats(arrays["state"], config.state_norm)}
+            "identities": list(identities), "fingerprint": ds.fingerprint(), "dataset": ds}
 
 
 def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, batch_size: int = 256,
@@ -217,7 +199,8 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
                                   velocity_scale=arrays["velocity_scale"])
     torch.manual_seed(seed)
     model = PrivilegedPolicyNet(config)
-    model.set_normalization(**_stats(arrays, config))
+    model.set_normalization(**arrays["dataset"].normalization_stats(
+        config.action_norm, config.state_norm, config.embodiment.action_frame, per_step=config.action_norm_per_step))
     ema = PrivilegedPolicyNet(config).eval().requires_grad_(False)
     ema.load_state_dict(model.state_dict())
     ema.normalizer = model.normalizer

@@ -196,10 +196,8 @@ class DiVLA(nn.Module):
 
     def normalize_actions(self, chunks: torch.Tensor, embodiment: str, inverse: bool = False) -> torch.Tensor:
         """(B, H, D) chunks in the robot's action frame <-> normalized, per joint or per step."""
-        f = self.normalizer.unnormalize if inverse else self.normalizer.normalize
-        if not self.config.action_norm_per_step:
-            return f(chunks, embodiment, "action")
-        return f(chunks.flatten(-2), embodiment, "action").reshape(chunks.shape)
+        return self.normalizer.normalize_chunks(chunks, embodiment, per_step=self.config.action_norm_per_step,
+                                                inverse=inverse)
 
     def to_action_frame(self, actions: torch.Tensor, state: torch.Tensor, embodiment: str) -> torch.Tensor:
         """Raw (B, H, D) robot actions -> the frame the robot's head models (its action_frame)."""

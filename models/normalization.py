@@ -118,6 +118,15 @@ class Normalizer:
         self._check_dim(x, embodiment, key)
         return x.float() * scale + center
 
+    def normalize_chunks(self, chunks: torch.Tensor, embodiment: str, *, per_step: bool,
+                         inverse: bool = False) -> torch.Tensor:
+        """(..., H, D) action chunks <-> normalized, with statistics per joint (D of them) or, with
+        ``per_step``, per chunk step and joint (H x D)."""
+        f = self.unnormalize if inverse else self.normalize
+        if not per_step:
+            return f(chunks, embodiment, "action")
+        return f(chunks.flatten(-2), embodiment, "action").reshape(chunks.shape)
+
     def _check_dim(self, x, embodiment, key):
         if x.shape[-1] != self.dims[embodiment][key]:
             raise ValueError(

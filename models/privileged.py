@@ -135,13 +135,9 @@ class PrivilegedPolicyNet(nn.Module):
         if state.ndim != 2 or state.shape != (obs.shape[0], emb.state_dim):
             raise ValueError(f"state must be (B, {emb.state_dim}), got {tuple(state.shape)}")
 
-    def action_stats_view(self, chunks: torch.Tensor) -> torch.Tensor:
-        """(..., H, D) chunks in the model's action frame -> the rows its statistics are over."""
-        return chunks.flatten(-2) if self.config.action_norm_per_step else chunks
-
     def _norm_actions(self, chunks: torch.Tensor, inverse: bool = False) -> torch.Tensor:
-        f = self.normalizer.unnormalize if inverse else self.normalizer.normalize
-        return f(self.action_stats_view(chunks), self._emb, "action").reshape(chunks.shape)
+        return self.normalizer.normalize_chunks(chunks, self._emb, per_step=self.config.action_norm_per_step,
+                                                inverse=inverse)
 
     def _to_frame(self, actions: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         if self.config.embodiment.action_frame == "relative":

@@ -102,14 +102,15 @@ class PolicyAdapterBase(LeafSystem):
         return self._action_dim
 
     # -- helpers for subclasses -------------------------------------------------------------------
-    def observation(self, context) -> dict:
-        """Reads the inputs into the policy's observation dict (renders the cameras)."""
-        images = {}
-        for name, port in self.image_ports.items():
+    def observation(self, context, *, images: bool = True) -> dict:
+        """Reads the inputs into the policy's observation dict (renders the cameras, unless
+        ``images`` is False: then ``obs["images"]`` is empty)."""
+        views = {}
+        for name, port in (self.image_ports.items() if images else ()):
             img = port.Eval(context)
-            images[name] = np.array(img.data, copy=True)[:, :, :3]
+            views[name] = np.array(img.data, copy=True)[:, :, :3]
         joint_state = np.asarray(self.joint_state_port.Eval(context), float)
-        return {"images": images, "state": joint_state[:self._action_dim].copy(),
+        return {"images": views, "state": joint_state[:self._action_dim].copy(),
                 "joint_state": joint_state, "instruction": self.instruction_port.Eval(context),
                 "time": context.get_time()}
 

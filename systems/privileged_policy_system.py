@@ -16,6 +16,11 @@ from pydrake.math import RigidTransform
 from divla_drake.systems.policy_system import Policy, PolicySystem
 
 
+def object_poses(body_poses, bodies: Sequence[tuple[int, str]]) -> dict[str, np.ndarray]:
+    """{name: X_WO (4, 4)} of ``bodies`` ((BodyIndex as int, name)) from the plant's body poses."""
+    return {name: np.asarray(body_poses[i].GetAsMatrix4()) for i, name in bodies}
+
+
 class PrivilegedPolicySystem(PolicySystem):
     """PolicySystem whose observation includes the poses of the bodies it is given.
 
@@ -38,11 +43,8 @@ class PrivilegedPolicySystem(PolicySystem):
         self._bodies = [(int(i), str(name)) for i, name in bodies]
         self.body_poses_port = self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))
 
-    def observation(self, context) -> dict:
+    def observation(self, context, *, images: bool = False) -> dict:
         # No camera is rendered: the policy reads poses, and rendering is most of a query's cost.
-        joint_state = np.asarray(self.joint_state_port.Eval(context), float)
-        obs = {"images": {}, "state": joint_state[:self.action_dim].copy(), "joint_state": joint_state,
-               "instruction": self.instruction_port.Eval(context), "time": context.get_time()}
-        poses = self.body_poses_port.Eval(context)
-        obs["object_poses"] = {name: np.asarray(poses[i].GetAsMatrix4()) for i, name in self._bodies}
+        obs = super().observation(context, images=images)
+        obs["object_poses"] = object_poses(self.body_poses_port.Eval(context), self._bodies)
         return obs

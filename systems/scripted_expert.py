@@ -26,6 +26,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 
 from divla_drake.systems.policy_system import AdapterState, PolicyAdapterBase, play_chunk
+from divla_drake.systems.privileged_policy_system import object_poses
 
 OPEN_WIDTH = 0.08
 CLOSED_WIDTH = 0.0
@@ -140,11 +141,10 @@ class ScriptedExpert(PolicyAdapterBase):
         self._lead, self._handover_time, self._lead_steps = policy, float(handover_time), int(n_action_steps)
         self._lead_bodies = [(int(i), str(name)) for i, name in bodies]
 
-    def observation(self, context) -> dict:
-        obs = super().observation(context)
+    def observation(self, context, *, images: bool = True) -> dict:
+        obs = super().observation(context, images=images)
         if getattr(self._lead, "observes_object_poses", False):
-            poses = self._poses(context)
-            obs["object_poses"] = {name: np.asarray(poses[i].GetAsMatrix4()) for i, name in self._lead_bodies}
+            obs["object_poses"] = object_poses(self._poses(context), self._lead_bodies)
         return obs
 
     # -- geometry ---------------------------------------------------------------------------------
