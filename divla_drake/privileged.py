@@ -134,7 +134,7 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
         lr: float = 1e-4, warmup_steps: int = 200, weight_decay: float = 1e-6, ema_power: float = 0.75,
         seed: int = 0, ckpt_every: int = 1000, log_every: int = 50, threads: int = 2,
         hidden_dim: int = 256, action_norm: str = "min_max", per_step_norm: bool = False,
-        velocity: bool = False,
+        velocity: bool = False, slot_order: str = "nearest",
         stop_at: int | None = None, progress: bool = True) -> Path:
     """Trains a privileged policy on ``data`` into the checkpoint directory ``out``.
 
@@ -171,9 +171,11 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
     options = {"data": str(Path(data).resolve()), "steps": steps, "batch_size": batch_size, "lr": lr,
                "warmup_steps": warmup_steps, "weight_decay": weight_decay, "ema_power": ema_power,
                "seed": seed, "hidden_dim": hidden_dim, "action_norm": action_norm,
-               "per_step_norm": per_step_norm, "velocity": velocity}
-    if saved is not None and saved["options"] != options:
-        diff = {k: (saved["options"].get(k), v) for k, v in options.items() if saved["options"].get(k) != v}
+               "per_step_norm": per_step_norm, "velocity": velocity, "slot_order": slot_order}
+    # Runs from before --slot-order had the identity layout.
+    saved_options = None if saved is None else {"slot_order": "identity", **saved["options"]}
+    if saved is not None and saved_options != options:
+        diff = {k: (saved_options.get(k), v) for k, v in options.items() if saved_options.get(k) != v}
         raise UsageError(f"--resume with different options than the run in {out}: {diff} (saved, given)")
     config = None
     if saved is not None:
@@ -196,7 +198,7 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
         config = PrivilegedConfig(identities=tuple(arrays["identities"]), hidden_dim=hidden_dim,
                                   decoder=decoder, action_norm=action_norm,
                                   action_norm_per_step=per_step_norm,
-                                  velocity_scale=arrays["velocity_scale"])
+                                  velocity_scale=arrays["velocity_scale"], slot_order=slot_order)
     torch.manual_seed(seed)
     model = PrivilegedPolicyNet(config)
     model.set_normalization(**arrays["dataset"].normalization_stats(
@@ -329,6 +331,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="joint velocities in the observation (scaled by their std in the data)")
     p.add_argument("--per-step-norm", action="store_true",
                    help="statistics per chunk step, not pooled over the chunk (models/privileged.py)")
+    p.add_argument("--slot-order", default="nearest", choices=("nearest", "identity"),
+                   help="how the encoder sees the objects: nearest the tool first (default), or one "
+                        "block per identity (models/privileged.py, PrivilegedConfig.slot_order)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ckpt-every", type=int, default=1000)
     p.add_argument("--threads", type=int, default=2)
@@ -343,7 +348,7 @@ def main(argv: list[str] | None = None) -> int:
         run(args.data, steps=args.steps, out=args.out, resume=args.resume, batch_size=args.batch_size,
             lr=args.lr, warmup_steps=args.warmup_steps, hidden_dim=args.hidden_dim, seed=args.seed,
             action_norm=args.action_norm, per_step_norm=args.per_step_norm, velocity=args.velocity,
-            ckpt_every=args.ckpt_every, threads=args.threads, stop_at=args.stop_at)
+            slot_order=args.slot_order, ckpt_every=args.ckpt_every, threads=args.threads, stop_at=args.stop_at)
     except (UsageError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -28,7 +28,7 @@ from torch import nn
 
 from .action_decoder import ActionDecoder
 from .config import ConfigError, DecoderConfig, EmbodimentConfig
-from .config_io import _from_dict, config_to_dict
+from .config_io import _ADDED_LATER, _from_dict, config_to_dict
 from .normalization import Normalizer
 
 # present, world xyz over the workspace in [-1, 1], xyz in the tool frame / REL_SCALE (clipped to
@@ -42,6 +42,7 @@ OBJECT_FEATURES = 13
 WORKSPACE_LO = np.array([0.15, -0.60, -0.05])
 WORKSPACE_HI = np.array([0.85, 0.45, 0.45])
 REL_SCALE = 0.3
+SLOT_ORDERS = ("identity", "nearest")
 FILE_CONFIG, FILE_WEIGHTS, FILE_NORM, FILE_META = ("privileged.json", "model.safetensors",
                                                     "normalization.json", "meta.json")
 
@@ -82,9 +83,22 @@ class PrivilegedConfig:
     # depends on how fast they move, which the positions alone do not say (Diffusion Policy sees
     # two observation steps for the same reason).
     velocity_scale: tuple[float, ...] | None = None
+    # How the encoder sees the slots. "identity": one input block per identity, in `identities`
+    # order. "nearest": the `max_objects` present objects nearest the tool, nearest first, each
+    # with its identity as a one-hot. With ~100 demonstrations the identity layout lets the
+    # network key each episode by which objects it holds and barely follow where they are (a
+    # 5 cm shift of the object moves the approach ~1 cm); nearest-first puts the object being
+    # reached (the expert's "nearest" order) in the same block in every episode, so one set of
+    # weights learns the geometry from every grasp (the shift then moves it ~4 cm).
+    slot_order: str = "identity"
+    max_objects: int = 4
 
     def __post_init__(self):
         self.identities = tuple(self.identities)
+        if self.slot_order not in SLOT_ORDERS:
+            raise ConfigError(f"slot_order must be one of {SLOT_ORDERS}, got {self.slot_order!r}")
+        if self.max_objects < 1:
+            raise ConfigError(f"max_objects must be >= 1, got {self.max_objects}")
         if self.velocity_scale is not None:
             self.velocity_scale = tuple(float(v) for v in self.velocity_scale)
             if len(self.velocity_scale) != self.embodiment.state_dim or min(self.velocity_scale) <= 0:
@@ -97,8 +111,40 @@ class PrivilegedConfig:
 
     @property
     def obs_dim(self) -> int:
-        extra = 0 if self.velocity_scale is None else len(self.velocity_scale)
-        return len(self.identities) * OBJECT_FEATURES + extra
+        """Width of the observation vector the policy is given (identity slots, velocities)."""
+        return len(self.identities) * OBJECT_FEATURES + self._extra
+
+    @property
+    def encoder_dim(self) -> int:
+        """Width of what the encoder reads, after :func:`order_slots`."""
+        if self.slot_order == "identity":
+            return self.obs_dim
+        n = len(self.identities)
+        return min(self.max_objects, n) * (OBJECT_FEATURES + n) + self._extra
+
+    @property
+    def _extra(self) -> int:
+        return 0 if self.velocity_scale is None else len(self.velocity_scale)
+
+
+# Checkpoints from before the nearest-first slots had the identity layout.
+_ADDED_LATER.update({(PrivilegedConfig, "slot_order"): "identity", (PrivilegedConfig, "max_objects"): 4})
+
+
+def order_slots(obs: torch.Tensor, n_identities: int, max_objects: int) -> torch.Tensor:
+    """(B, n_identities * OBJECT_FEATURES [+ rest]) identity slots -> (B, K * (OBJECT_FEATURES +
+    n_identities) [+ rest]): the K = min(max_objects, n_identities) present objects nearest the
+    tool first (distance from the tool-frame features; ties in identity order), each followed by
+    its identity one-hot; absent entries are zeros."""
+    b, width = obs.shape[0], n_identities * OBJECT_FEATURES
+    slots = obs[:, :width].reshape(b, n_identities, OBJECT_FEATURES)
+    present = slots[..., 0]
+    distance = torch.linalg.vector_norm(slots[..., 4:7], dim=-1) + (1 - present) * 1e3
+    k = min(max_objects, n_identities)
+    idx = torch.argsort(distance, dim=1, stable=True)[:, :k]
+    picked = slots.gather(1, idx[..., None].expand(-1, -1, OBJECT_FEATURES))
+    onehot = nn.functional.one_hot(idx, n_identities).to(obs.dtype) * picked[..., :1]
+    return torch.cat([torch.cat([picked, onehot], -1).reshape(b, -1), obs[:, width:]], 1)
 
 
 class PrivilegedPolicyNet(nn.Module):
@@ -109,7 +155,7 @@ class PrivilegedPolicyNet(nn.Module):
         self.config = copy.deepcopy(config)
         cfg = self.config
         self.encoder = nn.Sequential(
-            nn.Linear(cfg.obs_dim, cfg.hidden_dim), nn.LayerNorm(cfg.hidden_dim), nn.Mish(),
+            nn.Linear(cfg.encoder_dim, cfg.hidden_dim), nn.LayerNorm(cfg.hidden_dim), nn.Mish(),
             nn.Linear(cfg.hidden_dim, cfg.hidden_dim), nn.LayerNorm(cfg.hidden_dim), nn.Mish(),
             nn.Linear(cfg.hidden_dim, cfg.cond_dim))
         self.decoder = ActionDecoder(cfg.decoder, cfg.cond_dim, None, (cfg.embodiment,))
@@ -135,6 +181,12 @@ class PrivilegedPolicyNet(nn.Module):
         if state.ndim != 2 or state.shape != (obs.shape[0], emb.state_dim):
             raise ValueError(f"state must be (B, {emb.state_dim}), got {tuple(state.shape)}")
 
+    def encode(self, obs: torch.Tensor) -> torch.Tensor:
+        """(B, obs_dim) observations -> (B, cond_dim) decoder condition."""
+        if self.config.slot_order == "nearest":
+            obs = order_slots(obs, len(self.config.identities), self.config.max_objects)
+        return self.encoder(obs)
+
     def _norm_actions(self, chunks: torch.Tensor, inverse: bool = False) -> torch.Tensor:
         return self.normalizer.normalize_chunks(chunks, self._emb, per_step=self.config.action_norm_per_step,
                                                 inverse=inverse)
@@ -150,7 +202,7 @@ class PrivilegedPolicyNet(nn.Module):
         obs, state = batch["obs"].float(), batch["state"].float()
         self._check(obs, state)
         actions = self._norm_actions(self._to_frame(batch["actions"], state))
-        cond = self.encoder(obs)
+        cond = self.encode(obs)
         return self.decoder.loss(actions, batch.get("action_is_pad"), cond,
                                  self.normalizer.normalize(state, self._emb, "state"), None, self._emb,
                                  generator)
@@ -161,7 +213,7 @@ class PrivilegedPolicyNet(nn.Module):
         """Raw (B, H, D) action chunks for (B, F) observations and raw (B, S) states."""
         obs, state = obs.float(), state.float()
         self._check(obs, state)
-        x = self.decoder.sample(self.encoder(obs), self.normalizer.normalize(state, self._emb, "state"),
+        x = self.decoder.sample(self.encode(obs), self.normalizer.normalize(state, self._emb, "state"),
                                 None, self._emb, generator)
         a = self._norm_actions(x, inverse=True)
         return a + state[:, None, :] if self.config.embodiment.action_frame == "relative" else a

@@ -11,6 +11,7 @@ from divla_drake.models.privileged import (
     PrivilegedConfig,
     PrivilegedPolicyNet,
     load_privileged,
+    order_slots,
     save_privileged,
     slot_features,
 )
@@ -42,6 +43,33 @@ def test_config_rejects_repeated_identities_and_too_many_executed_steps():
         PrivilegedConfig(identities=("cube",), decoder=SMALL, n_action_steps=5)
 
 
+def test_nearest_first_slots_put_the_object_by_the_tool_first_with_its_identity():
+    n = 3
+    obs = torch.zeros(2, n * OBJECT_FEATURES + 2)
+    for row, dists in enumerate([(0.5, 0.2, None), (None, 0.9, 0.1)]):  # tool-frame x of each identity
+        for j, d in enumerate(dists):
+            if d is not None:
+                obs[row, j * OBJECT_FEATURES] = 1.0
+                obs[row, j * OBJECT_FEATURES + 4] = d
+                obs[row, j * OBJECT_FEATURES + 1] = 10 * (j + 1)  # a tag to find the slot by
+    obs[:, -2:] = torch.tensor([7.0, 8.0])  # the velocities ride along at the end
+    out = order_slots(obs, n, max_objects=2)
+    width = OBJECT_FEATURES + n
+    assert out.shape == (2, 2 * width + 2)
+    first, second = out[:, :width], out[:, width:2 * width]
+    assert first[:, 1].tolist() == [20.0, 30.0] and second[:, 1].tolist() == [10.0, 20.0]
+    assert first[:, OBJECT_FEATURES:].tolist() == [[0, 1, 0], [0, 0, 1]]
+    assert second[:, OBJECT_FEATURES:].tolist() == [[1, 0, 0], [0, 1, 0]]
+    assert out[:, -2:].tolist() == [[7.0, 8.0]] * 2
+    # With one object, the second block is all zeros (no identity is absent-but-flagged).
+    one = order_slots(obs[:, :OBJECT_FEATURES].clone(), 1, max_objects=4)
+    assert one.shape == (2, OBJECT_FEATURES + 1) and one[1].abs().sum() == 0
+    cfg = _config(slot_order="nearest", max_objects=1)
+    assert cfg.obs_dim == 2 * OBJECT_FEATURES and cfg.encoder_dim == OBJECT_FEATURES + 2
+    with pytest.raises(ConfigError, match="slot_order"):
+        _config(slot_order="random")
+
+
 def _toy_batch(g, b=64):
     """Two objects; the chunk moves the 2-D "arm" from its state to the present object's x, y."""
     cfg = _config()
@@ -59,19 +87,20 @@ def _toy_batch(g, b=64):
             "action_is_pad": torch.zeros(b, 4, dtype=torch.bool)}
 
 
-def _toy_model():
+def _toy_model(**kw):
     from divla_drake.models.config import EmbodimentConfig
 
     torch.manual_seed(0)
-    model = PrivilegedPolicyNet(_config(embodiment=EmbodimentConfig("toy", 2, 2, action_frame="relative")))
+    model = PrivilegedPolicyNet(_config(embodiment=EmbodimentConfig("toy", 2, 2, action_frame="relative"), **kw))
     big = _toy_batch(torch.Generator().manual_seed(9), 2048)
     rel = (big["actions"] - big["state"][:, None]).reshape(-1, 2).numpy()
     model.set_normalization(action=compute_stats(rel, "min_max"), state=compute_stats(big["state"].numpy(), "min_max"))
     return model
 
 
-def test_it_learns_to_reach_the_object_it_is_shown():
-    model = _toy_model()
+@pytest.mark.parametrize("slot_order", ["identity", "nearest"])
+def test_it_learns_to_reach_the_object_it_is_shown(slot_order):
+    model = _toy_model(slot_order=slot_order)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     g = torch.Generator().manual_seed(0)
     for _ in range(400):
@@ -102,3 +131,22 @@ def test_checkpoint_round_trip_predicts_the_same_chunks(tmp_path):
         again.predict_action_chunk(batch["obs"][:, :10], batch["state"])
     with pytest.raises(FileNotFoundError, match="not a privileged-policy checkpoint"):
         load_privileged(tmp_path / "nothing")
+
+
+def test_a_checkpoint_from_before_the_slot_orders_loads_with_identity_slots(tmp_path):
+    import json
+
+    model = _toy_model(slot_order="nearest").eval()
+    save_privileged(model, tmp_path / "ckpt")
+    path = tmp_path / "ckpt" / "privileged.json"
+    cfg = json.loads(path.read_text())
+    assert cfg.pop("slot_order") == "nearest" and cfg.pop("max_objects") == 4
+    path.write_text(json.dumps(cfg))
+    with pytest.raises(RuntimeError, match="size mismatch"):  # its encoder reads the identity layout
+        load_privileged(tmp_path / "ckpt")
+    old = _toy_model()
+    save_privileged(old, tmp_path / "old")
+    cfg = json.loads((tmp_path / "old" / "privileged.json").read_text())
+    del cfg["slot_order"], cfg["max_objects"]
+    (tmp_path / "old" / "privileged.json").write_text(json.dumps(cfg))
+    assert load_privileged(tmp_path / "old").config.slot_order == "identity"
