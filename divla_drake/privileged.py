@@ -87,8 +87,30 @@ def read_joint_velocities(path: Path, t: np.ndarray) -> np.ndarray:
     return np.asarray(vs, np.float32)[i]
 
 
+def tcp_rows(kin, q: np.ndarray) -> np.ndarray:
+    """(..., 8) Panda joint rows [arm (7), gripper width] -> (..., TCP_DIM) tool-pose rows."""
+    from divla_drake.models.privileged import tcp_vector
+
+    q = np.asarray(q, float)
+    X = np.array([kin.fk(row[:7]) for row in q.reshape(-1, q.shape[-1])]).reshape(*q.shape[:-1], 4, 4)
+    return tcp_vector(X, q[..., 7])
+
+
+def joint_rows(kin, rows: np.ndarray, q_start: np.ndarray) -> np.ndarray:
+    """(H, TCP_DIM) tool-pose rows -> (H, 8) joint targets, by IK from ``q_start`` (7,) and then
+    from each row's solution (a continuous path; a row IK cannot reach gets its best iterate)."""
+    from divla_drake.models.privileged import pose_from_tcp_vector
+
+    X, width = pose_from_tcp_vector(rows)
+    out, q = [], np.asarray(q_start, float)
+    for X_i, w in zip(X, width):
+        q, _ = kin.ik(X_i, q)
+        out.append(np.append(q, w))
+    return np.asarray(out)
+
+
 def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool = True,
-                 velocity_scale=None) -> dict:
+                 velocity_scale=None, action_space: str = "joint") -> dict:
     """Every training sample of ``data`` in memory: obs (N, F), state (N, S), actions (N, H, D),
     action_is_pad (N, H), velocity (N, S), the identities (their slot order), and the
     EpisodeDataset they come from (its normalization statistics) with its fingerprint. ``velocity_scale``: "data" (each joint's velocity std), given scales, or None
@@ -124,8 +146,10 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
         velocity.append(vel[ks])
         actions.append(ep["actions"][_chunk_ticks(ks, n, horizon)])
         pad.append(ks[:, None] + np.arange(horizon) >= n)
-    return {"obs": np.stack(obs), "state": np.concatenate(state).astype(np.float32),
-            "actions": np.concatenate(actions).astype(np.float32), "action_is_pad": np.concatenate(pad),
+    state, actions = np.concatenate(state).astype(np.float32), np.concatenate(actions).astype(np.float32)
+    if action_space == "tcp":
+        state, actions = tcp_rows(kin, state), tcp_rows(kin, actions)
+    return {"obs": np.stack(obs), "state": state, "actions": actions, "action_is_pad": np.concatenate(pad),
             "velocity": np.concatenate(velocity), "velocity_scale": velocity_scale,
             "identities": list(identities), "fingerprint": ds.fingerprint(), "dataset": ds}
 
@@ -134,7 +158,7 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
         lr: float = 1e-4, warmup_steps: int = 200, weight_decay: float = 1e-6, ema_power: float = 0.75,
         seed: int = 0, ckpt_every: int = 1000, log_every: int = 50, threads: int = 2,
         hidden_dim: int = 256, action_norm: str = "min_max", per_step_norm: bool = False,
-        velocity: bool = False, slot_order: str = "nearest",
+        velocity: bool = False, slot_order: str = "nearest", action_space: str = "joint",
         stop_at: int | None = None, progress: bool = True) -> Path:
     """Trains a privileged policy on ``data`` into the checkpoint directory ``out``.
 
@@ -171,9 +195,11 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
     options = {"data": str(Path(data).resolve()), "steps": steps, "batch_size": batch_size, "lr": lr,
                "warmup_steps": warmup_steps, "weight_decay": weight_decay, "ema_power": ema_power,
                "seed": seed, "hidden_dim": hidden_dim, "action_norm": action_norm,
-               "per_step_norm": per_step_norm, "velocity": velocity, "slot_order": slot_order}
+               "per_step_norm": per_step_norm, "velocity": velocity, "slot_order": slot_order,
+               "action_space": action_space}
     # Runs from before --slot-order had the identity layout.
-    saved_options = None if saved is None else {"slot_order": "identity", **saved["options"]}
+    saved_options = None if saved is None else {"slot_order": "identity", "action_space": "joint",
+                                                **saved["options"]}
     if saved is not None and saved_options != options:
         diff = {k: (saved_options.get(k), v) for k, v in options.items() if saved_options.get(k) != v}
         raise UsageError(f"--resume with different options than the run in {out}: {diff} (saved, given)")
@@ -183,14 +209,16 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
 
         config = _from_dict(PrivilegedConfig, saved["config"], "")
     if config is None:
-        arrays = build_arrays(data, 16, progress=progress, velocity_scale="data" if velocity else None)
+        arrays = build_arrays(data, 16, progress=progress, velocity_scale="data" if velocity else None,
+                              action_space=action_space)
     else:
         arrays = build_arrays(data, config.decoder.horizon, config.identities, progress=progress,
-                              velocity_scale=config.velocity_scale)
+                              velocity_scale=config.velocity_scale, action_space=config.action_space)
     if saved is not None and saved["fingerprint"] != arrays["fingerprint"]:
         raise UsageError(f"--resume: the data in {data} changed since the run in {out} started")
     if config is None:
-        from divla_drake.models.config import DecoderConfig
+        from divla_drake.models.config import DecoderConfig, EmbodimentConfig
+        from divla_drake.models.privileged import TCP_DIM
 
         # Standardized chunks spread past +-1: clip DDIM's clean-chunk estimate at 5 std instead.
         decoder = DecoderConfig(prediction_type="sample",
@@ -198,11 +226,26 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
         config = PrivilegedConfig(identities=tuple(arrays["identities"]), hidden_dim=hidden_dim,
                                   decoder=decoder, action_norm=action_norm,
                                   action_norm_per_step=per_step_norm,
-                                  velocity_scale=arrays["velocity_scale"], slot_order=slot_order)
+                                  velocity_scale=arrays["velocity_scale"], slot_order=slot_order,
+                                  action_space=action_space,
+                                  **({"embodiment": EmbodimentConfig("franka", TCP_DIM, TCP_DIM, action_frame="relative")}
+                                     if action_space == "tcp" else {}))
     torch.manual_seed(seed)
     model = PrivilegedPolicyNet(config)
-    model.set_normalization(**arrays["dataset"].normalization_stats(
-        config.action_norm, config.state_norm, config.embodiment.action_frame, per_step=config.action_norm_per_step))
+    if config.action_space == "joint":
+        model.set_normalization(**arrays["dataset"].normalization_stats(
+            config.action_norm, config.state_norm, config.embodiment.action_frame,
+            per_step=config.action_norm_per_step))
+    else:  # tool-pose rows: the statistics of the arrays themselves (no padded rows)
+        from divla_drake.models.normalization import compute_stats
+
+        from divla_drake.models.privileged import relative_mask
+
+        rel = arrays["actions"] - arrays["state"][:, None, :] * relative_mask(config)
+        keep = ~arrays["action_is_pad"]
+        rel = rel.reshape(len(rel), -1) if config.action_norm_per_step else rel[keep]
+        model.set_normalization(action=compute_stats(rel, config.action_norm),
+                                state=compute_stats(arrays["state"], config.state_norm))
     ema = PrivilegedPolicyNet(config).eval().requires_grad_(False)
     ema.load_state_dict(model.state_dict())
     ema.normalizer = model.normalizer
@@ -309,9 +352,11 @@ class PrivilegedPolicy:
         velocity = None if cfg.velocity_scale is None else np.asarray(obs["joint_state"], float)[len(state):2 * len(state)]
         vec = observation_vector(cfg.identities, names, X[:, :3, 3], X[:, :3, :3], self._kin.fk(state[:7]),
                                  velocity, cfg.velocity_scale)
-        chunk = self.model.predict_action_chunk(torch.from_numpy(vec)[None], torch.from_numpy(state)[None],
+        tcp = cfg.action_space == "tcp"
+        model_state = tcp_rows(self._kin, state) if tcp else state
+        chunk = self.model.predict_action_chunk(torch.from_numpy(vec)[None], torch.from_numpy(model_state)[None],
                                                 generator=self._gen)[0].numpy()
-        return {"reasoning": "", "actions": chunk}
+        return {"reasoning": "", "actions": joint_rows(self._kin, chunk, state[:7]) if tcp else chunk}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -334,6 +379,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--slot-order", default="nearest", choices=("nearest", "identity"),
                    help="how the encoder sees the objects: nearest the tool first (default), or one "
                         "block per identity (models/privileged.py, PrivilegedConfig.slot_order)")
+    p.add_argument("--action-space", default="joint", choices=("joint", "tcp"),
+                   help="chunk rows: joint targets, or tool poses turned into joint targets by IK "
+                        "(models/privileged.py, PrivilegedConfig.action_space)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ckpt-every", type=int, default=1000)
     p.add_argument("--threads", type=int, default=2)
@@ -348,7 +396,7 @@ def main(argv: list[str] | None = None) -> int:
         run(args.data, steps=args.steps, out=args.out, resume=args.resume, batch_size=args.batch_size,
             lr=args.lr, warmup_steps=args.warmup_steps, hidden_dim=args.hidden_dim, seed=args.seed,
             action_norm=args.action_norm, per_step_norm=args.per_step_norm, velocity=args.velocity,
-            slot_order=args.slot_order, ckpt_every=args.ckpt_every, threads=args.threads, stop_at=args.stop_at)
+            slot_order=args.slot_order, action_space=args.action_space, ckpt_every=args.ckpt_every, threads=args.threads, stop_at=args.stop_at)
     except (UsageError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

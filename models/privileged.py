@@ -43,6 +43,29 @@ WORKSPACE_LO = np.array([0.15, -0.60, -0.05])
 WORKSPACE_HI = np.array([0.85, 0.45, 0.45])
 REL_SCALE = 0.3
 SLOT_ORDERS = ("identity", "nearest")
+ACTION_SPACES = ("joint", "tcp")
+TCP_DIM = 10  # xyz, the first two columns of the rotation, gripper width
+
+
+def tcp_vector(X: np.ndarray, width) -> np.ndarray:
+    """(..., 4, 4) tool poses and (...) gripper widths -> (..., TCP_DIM) float32 rows."""
+    X = np.asarray(X, float)
+    rot = np.swapaxes(X[..., :3, :2], -1, -2).reshape(*X.shape[:-2], 6)
+    return np.concatenate([X[..., :3, 3], rot, np.asarray(width, float)[..., None]], -1).astype(np.float32)
+
+
+def pose_from_tcp_vector(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of :func:`tcp_vector`: (..., 4, 4) poses (rotation re-orthonormalized by
+    Gram-Schmidt, as Zhou et al.) and (...) widths."""
+    v = np.asarray(v, float)
+    a, b = v[..., 3:6], v[..., 6:9]
+    x = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    y = b - (x * b).sum(-1, keepdims=True) * x
+    y = y / np.linalg.norm(y, axis=-1, keepdims=True)
+    X = np.zeros((*v.shape[:-1], 4, 4))
+    X[..., :3, 0], X[..., :3, 1], X[..., :3, 2] = x, y, np.cross(x, y)
+    X[..., :3, 3], X[..., 3, 3] = v[..., :3], 1.0
+    return X, v[..., 9]
 FILE_CONFIG, FILE_WEIGHTS, FILE_NORM, FILE_META = ("privileged.json", "model.safetensors",
                                                     "normalization.json", "meta.json")
 
@@ -92,17 +115,30 @@ class PrivilegedConfig:
     # weights learns the geometry from every grasp (the shift then moves it ~4 cm).
     slot_order: str = "identity"
     max_objects: int = 4
+    # What the chunk's rows are. "joint": joint targets (DiVLA's). "tcp": tool poses
+    # (:func:`tcp_vector`: xyz, 6D rotation, gripper width), the state being the current one, which
+    # the caller turns into joint targets by IK. A grasp needs the fingers within millimetres of
+    # the table; in joint space that is ~0.01 rad on the shoulder, a fraction of a percent of the
+    # normalized range, while in tool space it is one coordinate.
+    action_space: str = "joint"
 
     def __post_init__(self):
         self.identities = tuple(self.identities)
         if self.slot_order not in SLOT_ORDERS:
             raise ConfigError(f"slot_order must be one of {SLOT_ORDERS}, got {self.slot_order!r}")
+        if self.action_space not in ACTION_SPACES:
+            raise ConfigError(f"action_space must be one of {ACTION_SPACES}, got {self.action_space!r}")
+        if self.action_space == "tcp" and not (self.embodiment.action_dim == self.embodiment.state_dim == TCP_DIM):
+            raise ConfigError(f"action_space 'tcp' needs an embodiment with action_dim = state_dim = {TCP_DIM}, "
+                              f"got {self.embodiment}")
         if self.max_objects < 1:
             raise ConfigError(f"max_objects must be >= 1, got {self.max_objects}")
         if self.velocity_scale is not None:
             self.velocity_scale = tuple(float(v) for v in self.velocity_scale)
-            if len(self.velocity_scale) != self.embodiment.state_dim or min(self.velocity_scale) <= 0:
-                raise ConfigError(f"velocity_scale needs {self.embodiment.state_dim} positive entries, "
+            # Joint velocities: as many as the state has joints (with tool-pose states, the robot's).
+            n_joints = self.embodiment.state_dim if self.action_space == "joint" else len(self.velocity_scale)
+            if len(self.velocity_scale) != n_joints or min(self.velocity_scale) <= 0:
+                raise ConfigError(f"velocity_scale needs {n_joints} positive entries, "
                                   f"got {self.velocity_scale}")
         if not self.identities or len(set(self.identities)) != len(self.identities):
             raise ConfigError(f"identities must be non-empty and distinct, got {self.identities}")
@@ -128,7 +164,22 @@ class PrivilegedConfig:
 
 
 # Checkpoints from before the nearest-first slots had the identity layout.
-_ADDED_LATER.update({(PrivilegedConfig, "slot_order"): "identity", (PrivilegedConfig, "max_objects"): 4})
+_ADDED_LATER.update({(PrivilegedConfig, "slot_order"): "identity", (PrivilegedConfig, "max_objects"): 4,
+                     (PrivilegedConfig, "action_space"): "joint"})
+
+
+def relative_mask(config: PrivilegedConfig) -> np.ndarray:
+    """(D,) float32: 1 where a relative chunk is relative to the state, 0 where it is absolute.
+
+    With tool-pose rows the gripper width stays absolute: the measured fingers lag the command by
+    up to a second while they close, so a width relative to the measured one restarts the close
+    at every new chunk (the hand opens again before it has closed; seen in closed loop with
+    joint rows, where every dimension is relative).
+    """
+    mask = np.ones(config.embodiment.action_dim, np.float32)
+    if config.action_space == "tcp":
+        mask[TCP_DIM - 1] = 0.0
+    return mask
 
 
 def order_slots(obs: torch.Tensor, n_identities: int, max_objects: int) -> torch.Tensor:
@@ -193,8 +244,13 @@ class PrivilegedPolicyNet(nn.Module):
 
     def _to_frame(self, actions: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         if self.config.embodiment.action_frame == "relative":
-            return actions.float() - state.float()[:, None, :]
+            return actions.float() - self._offset(state)
         return actions.float()
+
+    def _offset(self, state: torch.Tensor) -> torch.Tensor:
+        """What a relative chunk is relative to: the state, (B, 1, D); with tool-pose rows, not in
+        the gripper width (:func:`relative_mask`)."""
+        return state.float()[:, None, :] * torch.from_numpy(relative_mask(self.config))
 
     def compute_loss(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
         """L_diff on a batch of ``obs`` (B, F), raw ``state`` (B, S), raw ``actions`` (B, H, D)
@@ -216,7 +272,7 @@ class PrivilegedPolicyNet(nn.Module):
         x = self.decoder.sample(self.encode(obs), self.normalizer.normalize(state, self._emb, "state"),
                                 None, self._emb, generator)
         a = self._norm_actions(x, inverse=True)
-        return a + state[:, None, :] if self.config.embodiment.action_frame == "relative" else a
+        return a + self._offset(state) if self.config.embodiment.action_frame == "relative" else a
 
 
 def save_privileged(model: PrivilegedPolicyNet, path: str | Path, metadata: dict | None = None) -> Path:

@@ -146,3 +146,27 @@ def test_a_privileged_lead_gets_the_object_poses_in_a_recovery_episode():
     assert record["error"] is None and record["expert_from_s"] == pytest.approx(0.9)
     assert len(lead.seen) == 2 and all(list(o["object_poses"]) == ["red_toy_car_0"] for o in lead.seen)
     assert record["objects"][0]["outcome"] == "correct"  # the expert sorted it after the handover
+
+
+def test_tool_pose_chunks_are_learned_from_joint_recordings_and_played_as_joint_targets(expert_dir, tmp_path):
+    from divla_drake.kinematics import PandaKinematics
+
+    kin = PandaKinematics()
+    arrays = privileged.build_arrays(expert_dir, 16, progress=False, action_space="tcp")
+    joint = privileged.build_arrays(expert_dir, 16, progress=False)
+    assert arrays["state"].shape[1] == 10 and arrays["actions"].shape[2] == 10
+    np.testing.assert_array_equal(arrays["obs"], joint["obs"])
+    np.testing.assert_allclose(arrays["actions"][..., 9], joint["actions"][..., 7], atol=1e-7)  # widths
+    # IK of the tool rows gives joint targets that put the tool where the expert's did.
+    q = privileged.joint_rows(kin, arrays["actions"][40], joint["state"][40, :7])
+    tool = np.array([kin.fk(row[:7])[:3, 3] for row in q])
+    assert np.abs(tool - arrays["actions"][40, :, :3]).max() < 1e-3
+
+    _run(expert_dir, tmp_path / "tcp", action_space="tcp")
+    policy = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "tcp")
+    assert policy.model.config.action_space == "tcp"
+    X = np.eye(4)
+    X[:3, 3] = [0.5, 0.1, 0.02]
+    obs = {"state": joint["state"][0].astype(float), "object_poses": {"x_0": X}}
+    a = policy.infer(obs)["actions"]
+    assert a.shape == (16, 8) and np.isfinite(a).all()

@@ -12,6 +12,9 @@ from divla_drake.models.privileged import (
     PrivilegedPolicyNet,
     load_privileged,
     order_slots,
+    pose_from_tcp_vector,
+    relative_mask,
+    tcp_vector,
     save_privileged,
     slot_features,
 )
@@ -150,3 +153,29 @@ def test_a_checkpoint_from_before_the_slot_orders_loads_with_identity_slots(tmp_
     del cfg["slot_order"], cfg["max_objects"]
     (tmp_path / "old" / "privileged.json").write_text(json.dumps(cfg))
     assert load_privileged(tmp_path / "old").config.slot_order == "identity"
+
+
+def test_tool_pose_rows_round_trip_and_keep_the_gripper_absolute():
+    Q, _ = np.linalg.qr(np.random.default_rng(2).normal(size=(5, 3, 3)))
+    Q[:, :, 2] *= np.sign(np.linalg.det(Q))[:, None]  # proper rotations
+    X = np.tile(np.eye(4), (5, 1, 1))
+    X[:, :3, :3] = Q
+    X[:, :3, 3] = np.random.default_rng(0).uniform(-1, 1, (5, 3))
+    v = tcp_vector(X, np.linspace(0, 0.08, 5))
+    assert v.shape == (5, 10)
+    back, width = pose_from_tcp_vector(v)
+    np.testing.assert_allclose(back, X, atol=1e-6)
+    np.testing.assert_allclose(width, np.linspace(0, 0.08, 5), atol=1e-7)
+    # A predicted row is not exactly orthonormal: Gram-Schmidt makes it a rotation again.
+    noisy, _ = pose_from_tcp_vector(v + np.random.default_rng(1).normal(0, 0.05, v.shape))
+    R = noisy[:, :3, :3]
+    np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.tile(np.eye(3), (5, 1, 1)), atol=1e-9)
+    assert np.allclose(np.linalg.det(R), 1.0)
+
+    from divla_drake.models.config import EmbodimentConfig
+
+    tcp = _config(action_space="tcp", embodiment=EmbodimentConfig("franka", 10, 10, action_frame="relative"))
+    assert relative_mask(tcp).tolist() == [1.0] * 9 + [0.0]
+    assert relative_mask(_config(embodiment=EmbodimentConfig("toy", 2, 2))).tolist() == [1.0, 1.0]
+    with pytest.raises(ConfigError, match="action_dim = state_dim = 10"):
+        _config(action_space="tcp")
