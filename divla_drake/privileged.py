@@ -238,7 +238,6 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
             per_step=config.action_norm_per_step))
     else:  # tool-pose rows: the statistics of the arrays themselves (no padded rows)
         from divla_drake.models.normalization import compute_stats
-
         from divla_drake.models.privileged import relative_mask
 
         rel = arrays["actions"] - arrays["state"][:, None, :] * relative_mask(config)

@@ -14,9 +14,9 @@ from divla_drake.models.privileged import (
     order_slots,
     pose_from_tcp_vector,
     relative_mask,
-    tcp_vector,
     save_privileged,
     slot_features,
+    tcp_vector,
 )
 
 SMALL = DecoderConfig(horizon=4, latent_action_dim=16, down_dims=(32,), diffusion_step_embed_dim=16,
