@@ -151,12 +151,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from divla_drake.episode import PolicyLoadError
+    from divla_drake.errors import ScenarioError
 
     args = build_parser().parse_args(argv)
     try:
         s = run(args.policy, setting=args.setting, episodes=args.episodes, seed=args.seed, shift=args.shift,
                 seconds=args.seconds, n_action_steps=args.n_action_steps, out=args.out)
-    except (UsageError, PolicyLoadError) as e:
+    except (UsageError, PolicyLoadError, ScenarioError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(format_summary(s))

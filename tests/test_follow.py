@@ -43,3 +43,10 @@ def test_the_expert_follows_the_object_and_a_blind_policy_does_not(tmp_path):
         assert abs(row["policy_gain"]) < 0.02, row
     with pytest.raises(UsageError, match="--shift"):
         follow.run(_Blind(), shift=0.0)
+
+
+def test_bad_input_is_one_line_and_status_2(capsys):
+    assert follow.main(["--policy", "no/such/ckpt", "--episodes", "1"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert follow.main(["--policy", "expert", "--setting", "seenn"]) == 2
+    assert "seen" in capsys.readouterr().err
