@@ -136,19 +136,22 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
         velocity_scale = tuple(float(s) for s in np.maximum(v.std(0), 1e-3))
     kin = PandaKinematics()  # the arm's base is the world origin in every station
     obs, state, actions, pad, velocity = [], [], [], [], []
+    from divla_drake.models.privileged import tcp_vector
+
+    tcp = action_space == "tcp"
     for ep, (names, xyz, R, vel) in zip(ds.episodes, poses):
         n = len(ep["t"])
         ks = np.arange(ep["start"], n)
-        for k in ks:
-            obs.append(observation_vector(identities, names, xyz[k], R[k], kin.fk(ep["state"][k][:7]),
-                                          vel[k], velocity_scale))
-        state.append(ep["state"][ks])
+        X_tool = [kin.fk(ep["state"][k][:7]) for k in ks]
+        obs += [observation_vector(identities, names, xyz[k], R[k], X, vel[k], velocity_scale)
+                for k, X in zip(ks, X_tool)]
+        # Tool rows once per tick, before chunking (each tick's action is in up to H chunks).
+        state.append(tcp_vector(np.array(X_tool), ep["state"][ks, 7]) if tcp else ep["state"][ks])
         velocity.append(vel[ks])
-        actions.append(ep["actions"][_chunk_ticks(ks, n, horizon)])
+        ep_actions = tcp_rows(kin, ep["actions"]) if tcp else ep["actions"]
+        actions.append(ep_actions[_chunk_ticks(ks, n, horizon)])
         pad.append(ks[:, None] + np.arange(horizon) >= n)
     state, actions = np.concatenate(state).astype(np.float32), np.concatenate(actions).astype(np.float32)
-    if action_space == "tcp":
-        state, actions = tcp_rows(kin, state), tcp_rows(kin, actions)
     return {"obs": np.stack(obs), "state": state, "actions": actions, "action_is_pad": np.concatenate(pad),
             "velocity": np.concatenate(velocity), "velocity_scale": velocity_scale,
             "identities": list(identities), "fingerprint": ds.fingerprint(), "dataset": ds}
@@ -197,9 +200,11 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
                "seed": seed, "hidden_dim": hidden_dim, "action_norm": action_norm,
                "per_step_norm": per_step_norm, "velocity": velocity, "slot_order": slot_order,
                "action_space": action_space}
-    # Runs from before --slot-order had the identity layout.
-    saved_options = None if saved is None else {"slot_order": "identity", "action_space": "joint",
-                                                **saved["options"]}
+    # Runs from before --slot-order / --action-space had what their checkpoints load with.
+    from divla_drake.models.config_io import _ADDED_LATER
+
+    legacy = {k: _ADDED_LATER[(PrivilegedConfig, k)] for k in ("slot_order", "action_space")}
+    saved_options = None if saved is None else {**legacy, **saved["options"]}
     if saved is not None and saved_options != options:
         diff = {k: (saved_options.get(k), v) for k, v in options.items() if saved_options.get(k) != v}
         raise UsageError(f"--resume with different options than the run in {out}: {diff} (saved, given)")
@@ -341,6 +346,8 @@ class PrivilegedPolicy:
     def infer(self, obs: dict) -> dict:
         import torch
 
+        from divla_drake.models.privileged import tcp_vector
+
         if "object_poses" not in obs:
             raise ValueError("the privileged policy needs obs['object_poses'] ({body: X_WO}); run it in a "
                              "station (make_station wires systems/privileged_policy_system.py)")
@@ -349,10 +356,11 @@ class PrivilegedPolicy:
         X = np.array([obs["object_poses"][k] for k in names], float).reshape(-1, 4, 4)
         cfg = self.model.config
         velocity = None if cfg.velocity_scale is None else np.asarray(obs["joint_state"], float)[len(state):2 * len(state)]
-        vec = observation_vector(cfg.identities, names, X[:, :3, 3], X[:, :3, :3], self._kin.fk(state[:7]),
+        X_tool = self._kin.fk(state[:7])
+        vec = observation_vector(cfg.identities, names, X[:, :3, 3], X[:, :3, :3], X_tool,
                                  velocity, cfg.velocity_scale)
         tcp = cfg.action_space == "tcp"
-        model_state = tcp_rows(self._kin, state) if tcp else state
+        model_state = tcp_vector(X_tool, state[7]) if tcp else state
         chunk = self.model.predict_action_chunk(torch.from_numpy(vec)[None], torch.from_numpy(model_state)[None],
                                                 generator=self._gen)[0].numpy()
         return {"reasoning": "", "actions": joint_rows(self._kin, chunk, state[:7]) if tcp else chunk}
@@ -395,7 +403,8 @@ def main(argv: list[str] | None = None) -> int:
         run(args.data, steps=args.steps, out=args.out, resume=args.resume, batch_size=args.batch_size,
             lr=args.lr, warmup_steps=args.warmup_steps, hidden_dim=args.hidden_dim, seed=args.seed,
             action_norm=args.action_norm, per_step_norm=args.per_step_norm, velocity=args.velocity,
-            slot_order=args.slot_order, action_space=args.action_space, ckpt_every=args.ckpt_every, threads=args.threads, stop_at=args.stop_at)
+            slot_order=args.slot_order, action_space=args.action_space, ckpt_every=args.ckpt_every,
+            threads=args.threads, stop_at=args.stop_at)
     except (UsageError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
