@@ -161,7 +161,7 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
         lr: float = 1e-4, warmup_steps: int = 200, weight_decay: float = 1e-6, ema_power: float = 0.75,
         seed: int = 0, ckpt_every: int = 1000, log_every: int = 50, threads: int = 2,
         hidden_dim: int = 256, action_norm: str = "min_max", per_step_norm: bool = False,
-        velocity: bool = False, slot_order: str = "nearest", action_space: str = "joint",
+        velocity: bool = False, slot_order: str = "nearest", action_space: str = "joint", denoiser: str = "unet",
         stop_at: int | None = None, progress: bool = True) -> Path:
     """Trains a privileged policy on ``data`` into the checkpoint directory ``out``.
 
@@ -199,11 +199,14 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
                "warmup_steps": warmup_steps, "weight_decay": weight_decay, "ema_power": ema_power,
                "seed": seed, "hidden_dim": hidden_dim, "action_norm": action_norm,
                "per_step_norm": per_step_norm, "velocity": velocity, "slot_order": slot_order,
-               "action_space": action_space}
+               "action_space": action_space, "denoiser": denoiser}
     # Runs from before --slot-order / --action-space had what their checkpoints load with.
     from divla_drake.models.config_io import _ADDED_LATER
 
+    from divla_drake.models.config import DecoderConfig
+
     legacy = {k: _ADDED_LATER[(PrivilegedConfig, k)] for k in ("slot_order", "action_space")}
+    legacy["denoiser"] = _ADDED_LATER[(DecoderConfig, "denoiser")]
     saved_options = None if saved is None else {**legacy, **saved["options"]}
     if saved is not None and saved_options != options:
         diff = {k: (saved_options.get(k), v) for k, v in options.items() if saved_options.get(k) != v}
@@ -222,11 +225,11 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
     if saved is not None and saved["fingerprint"] != arrays["fingerprint"]:
         raise UsageError(f"--resume: the data in {data} changed since the run in {out} started")
     if config is None:
-        from divla_drake.models.config import DecoderConfig, EmbodimentConfig
+        from divla_drake.models.config import EmbodimentConfig
         from divla_drake.models.privileged import TCP_DIM
 
         # Standardized chunks spread past +-1: clip DDIM's clean-chunk estimate at 5 std instead.
-        decoder = DecoderConfig(prediction_type="sample",
+        decoder = DecoderConfig(prediction_type="sample", denoiser=denoiser,
                                 clip_sample_range=1.0 if action_norm == "min_max" else 5.0)
         config = PrivilegedConfig(identities=tuple(arrays["identities"]), hidden_dim=hidden_dim,
                                   decoder=decoder, action_norm=action_norm,
@@ -389,6 +392,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--action-space", default="joint", choices=("joint", "tcp"),
                    help="chunk rows: joint targets, or tool poses turned into joint targets by IK "
                         "(models/privileged.py, PrivilegedConfig.action_space)")
+    p.add_argument("--denoiser", default="unet", choices=("unet", "mlp"),
+                   help="Diffusion Policy's 1D U-Net, or a residual MLP over the chunk, ~30x cheaper per "
+                        "CPU step (models/mlp_denoiser.py)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ckpt-every", type=int, default=1000)
     p.add_argument("--threads", type=int, default=2)
@@ -403,7 +409,8 @@ def main(argv: list[str] | None = None) -> int:
         run(args.data, steps=args.steps, out=args.out, resume=args.resume, batch_size=args.batch_size,
             lr=args.lr, warmup_steps=args.warmup_steps, hidden_dim=args.hidden_dim, seed=args.seed,
             action_norm=args.action_norm, per_step_norm=args.per_step_norm, velocity=args.velocity,
-            slot_order=args.slot_order, action_space=args.action_space, ckpt_every=args.ckpt_every,
+            slot_order=args.slot_order, action_space=args.action_space, denoiser=args.denoiser,
+            ckpt_every=args.ckpt_every,
             threads=args.threads, stop_at=args.stop_at)
     except (UsageError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -29,6 +29,7 @@ from torch import nn
 
 from .config import DecoderConfig, EmbodimentConfig
 from .reasoning_injection import ReasoningInjection
+from .mlp_denoiser import ConditionalMLPDenoiser
 from .unet1d import ConditionalUnet1D
 
 
@@ -87,15 +88,27 @@ class ActionDecoder(nn.Module):
         """
         super().__init__()
         self.cfg = cfg
-        self.unet = ConditionalUnet1D(
-            cfg.latent_action_dim,
-            cond_dim + cfg.state_embed_dim,
-            cfg.diffusion_step_embed_dim,
-            cfg.down_dims,
-            cfg.kernel_size,
-            cfg.n_groups,
-            cfg.cond_predict_scale,
-        )
+        # The attribute keeps its name for either denoiser (checkpoint keys, callers).
+        if cfg.denoiser == "mlp":
+            self.unet = ConditionalMLPDenoiser(
+                cfg.latent_action_dim,
+                cfg.horizon,
+                cond_dim + cfg.state_embed_dim,
+                cfg.diffusion_step_embed_dim,
+                cfg.mlp_width,
+                cfg.mlp_depth,
+                cfg.cond_predict_scale,
+            )
+        else:
+            self.unet = ConditionalUnet1D(
+                cfg.latent_action_dim,
+                cond_dim + cfg.state_embed_dim,
+                cfg.diffusion_step_embed_dim,
+                cfg.down_dims,
+                cfg.kernel_size,
+                cfg.n_groups,
+                cfg.cond_predict_scale,
+            )
         self.injection = None
         if reasoning_dim is not None:
             channels = [b.out_channels for b in self.unet.residual_blocks()]

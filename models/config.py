@@ -19,6 +19,7 @@ NORM_MODES = ("min_max", "mean_std")
 VIT_STEMS = ("patch", "conv")
 VISUAL_TOKEN_PATHS = ("resampler", "patches")
 PREDICTION_TYPES = ("epsilon", "sample")
+DENOISERS = ("unet", "mlp")
 # Area fraction of the random crop that training's augmentation takes of each view; inference
 # takes the centre crop of the same size (Diffusion Policy's CropRandomizer), so objects keep the
 # scale the network was trained on.
@@ -227,6 +228,12 @@ class DecoderConfig:
     down_dims: tuple[int, ...] = (48, 96, 192)
     kernel_size: int = 5
     n_groups: int = 8  # GroupNorm groups.
+    # "unet": Diffusion Policy's ConditionalUnet1D (down_dims, kernel_size, n_groups). "mlp": a
+    # residual MLP over the flattened chunk (mlp_width, mlp_depth; models/mlp_denoiser.py), ~30x
+    # cheaper per CPU training step, for runs that need hundreds of epochs on a CPU.
+    denoiser: str = "unet"
+    mlp_width: int = 512
+    mlp_depth: int = 4
     diffusion_step_embed_dim: int = 64
     cond_predict_scale: bool = True  # FiLM (scale and bias) from the global condition.
     state_embed_dim: int = 32  # per-embodiment state encoder output width.
@@ -267,6 +274,8 @@ class DecoderConfig:
                 d % self.n_groups == 0, f"channel width {d} must be divisible by {self.n_groups=}"
             )
         _check(self.kernel_size % 2 == 1, f"{self.kernel_size=} must be odd")
+        _check(self.denoiser in DENOISERS, f"{self.denoiser=} must be one of {DENOISERS}")
+        _check(self.mlp_width >= 1 and self.mlp_depth >= 1, f"{self.mlp_width=} and {self.mlp_depth=} must be >= 1")
         _check(
             1 <= self.num_inference_steps <= self.num_train_timesteps,
             f"{self.num_inference_steps=} must be in [1, {self.num_train_timesteps=}]",

@@ -25,6 +25,9 @@ _ADDED_LATER = {
     (DiVLAConfig, "eval_crop_area"): 1.0,
     (DiVLAConfig, "subgoal_weight"): 0.0,
     (DecoderConfig, "state_dropout"): 0.0,
+    (DecoderConfig, "denoiser"): "unet",
+    (DecoderConfig, "mlp_width"): 512,
+    (DecoderConfig, "mlp_depth"): 4,
     (DiVLAConfig, "action_norm_per_step"): False,
 }
 

@@ -162,9 +162,10 @@ def test_tool_pose_chunks_are_learned_from_joint_recordings_and_played_as_joint_
     tool = np.array([kin.fk(row[:7])[:3, 3] for row in q])
     assert np.abs(tool - arrays["actions"][40, :, :3]).max() < 1e-3
 
-    _run(expert_dir, tmp_path / "tcp", action_space="tcp")
+    # With the MLP denoiser, which long CPU runs use.
+    _run(expert_dir, tmp_path / "tcp", action_space="tcp", denoiser="mlp")
     policy = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "tcp")
-    assert policy.model.config.action_space == "tcp"
+    assert policy.model.config.action_space == "tcp" and policy.model.config.decoder.denoiser == "mlp"
     X = np.eye(4)
     X[:3, 3] = [0.5, 0.1, 0.02]
     obs = {"state": joint["state"][0].astype(float), "object_poses": {"x_0": X}}
