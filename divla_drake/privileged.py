@@ -200,10 +200,9 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
                "seed": seed, "hidden_dim": hidden_dim, "action_norm": action_norm,
                "per_step_norm": per_step_norm, "velocity": velocity, "slot_order": slot_order,
                "action_space": action_space, "denoiser": denoiser}
-    # Runs from before --slot-order / --action-space had what their checkpoints load with.
-    from divla_drake.models.config_io import _ADDED_LATER
-
+    # Runs from before --slot-order / --action-space / --denoiser had what their checkpoints load with.
     from divla_drake.models.config import DecoderConfig
+    from divla_drake.models.config_io import _ADDED_LATER
 
     legacy = {k: _ADDED_LATER[(PrivilegedConfig, k)] for k in ("slot_order", "action_space")}
     legacy["denoiser"] = _ADDED_LATER[(DecoderConfig, "denoiser")]

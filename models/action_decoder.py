@@ -28,8 +28,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from .config import DecoderConfig, EmbodimentConfig
-from .reasoning_injection import ReasoningInjection
 from .mlp_denoiser import ConditionalMLPDenoiser
+from .reasoning_injection import ReasoningInjection
 from .unet1d import ConditionalUnet1D
 
 
