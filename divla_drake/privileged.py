@@ -142,6 +142,8 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
     for ep, (names, xyz, R, vel) in zip(ds.episodes, poses):
         n = len(ep["t"])
         ks = np.arange(ep["start"], n)
+        if not len(ks):  # a recovery episode that ended before its handover: no expert labels
+            continue
         X_tool = [kin.fk(ep["state"][k][:7]) for k in ks]
         obs += [observation_vector(identities, names, xyz[k], R[k], X, vel[k], velocity_scale)
                 for k, X in zip(ks, X_tool)]

@@ -171,3 +171,23 @@ def test_tool_pose_chunks_are_learned_from_joint_recordings_and_played_as_joint_
     obs = {"state": joint["state"][0].astype(float), "object_poses": {"x_0": X}}
     a = policy.infer(obs)["actions"]
     assert a.shape == (16, 8) and np.isfinite(a).all()
+
+
+def test_a_recovery_episode_that_ended_before_its_handover_adds_no_samples(expert_dir, tmp_path):
+    """The lead can finish an episode before the handover time; it then has no expert labels."""
+    import json
+    import shutil
+
+    data = tmp_path / "data"
+    data.mkdir()
+    (entry,) = [json.loads(line) for line in (expert_dir / "index.jsonl").read_text().splitlines()]
+    shutil.copy(expert_dir / entry["file"], data / entry["file"])
+    late = {**entry, "file": "seen_seed200000_recovery.mcap", "seed": 200000, "lead": "ckpt",
+            "expert_from_s": entry["sim_time"] + 5.0}
+    shutil.copy(expert_dir / entry["file"], data / late["file"])
+    (data / "index.jsonl").write_text(json.dumps(entry) + "\n" + json.dumps(late) + "\n")
+    for space in ("joint", "tcp"):
+        alone = privileged.build_arrays(expert_dir, 16, progress=False, action_space=space)
+        both = privileged.build_arrays(data, 16, progress=False, action_space=space)
+        assert len(both["obs"]) == len(alone["obs"]) == len(both["state"]) == len(both["actions"])
+        np.testing.assert_array_equal(both["actions"], alone["actions"])
