@@ -1,4 +1,4 @@
-"""Benchmarks: ``python -m divla_drake.bench [sim|render|policy|eval|collect|all] [--json FILE]``.
+"""Benchmarks: ``python -m divla_drake.bench [sim|render|policy|decoder|eval|collect|all] [--json FILE]``.
 
 Each benchmark is an entry of :data:`BENCHMARKS`: a function that adds its options to an argparse
 sub-parser and a function ``run(args) -> dict`` that prints a table and returns a JSON-ready
@@ -25,6 +25,11 @@ diagram; the first frame (VTK start-up) is reported apart.
 what matters for timing), in three modes: generating the reasoning, reusing a cached reasoning,
 and no reasoning. "actions/s" is what the robot receives when it executes ``n_action_steps`` of
 each predicted chunk per query: ``n_action_steps / median latency``.
+
+``decoder``: the diffusion decoder alone (``--config``'s, on a 10-D tool-pose chunk and a 128-wide
+condition), per denoiser (the U-Net and the residual MLP, ``DecoderConfig.denoiser``): one
+training step (loss, backward, AdamW) at ``--batch-size`` and one DDIM sampling at batch 1, with
+the MLP's speed-up over the U-Net, both from the same run.
 
 ``eval``: evaluation throughput, episodes per minute of ``divla_drake.eval.run`` with the expert
 on setting "seen", seeds 0.., serially and with ``--workers 2`` (pool start-up included).
@@ -220,6 +225,80 @@ def run_policy(args: argparse.Namespace) -> dict[str, Any]:
     for n in notes:
         print(f"note: {n}")
     return {"benchmark": "policy", "machine": _machine(), "rows": rows, "notes": notes}
+
+
+# --------------------------------------------------------------------------- decoder
+DECODER_COLUMNS = [("denoiser", "denoiser", "{}"), ("params", "params", "{:,}"),
+                   ("train step ms", "train_step_ms", "{:.1f}"), ("samples/s", "samples_per_s", "{:.0f}"),
+                   ("DDIM ms", "ddim_ms", "{:.1f}"), ("train speed-up", "train_speedup", "{:.1f}x")]
+
+
+def bench_decoder(config: str = "tiny", *, batch_size: int = 256, steps: int = 5, repeats: int = 3,
+                  progress: bool = True) -> list[dict[str, Any]]:
+    """Median training-step and batch-1 sampling times of the config's decoder, per denoiser."""
+    import dataclasses
+
+    from divla_drake.models.action_decoder import ActionDecoder
+    from divla_drake.models.config import DENOISERS, EmbodimentConfig, get_config
+
+    base = dataclasses.replace(get_config(config).decoder, prediction_type="sample")
+    emb, cond_dim = EmbodimentConfig("franka", 10, 10, action_frame="relative"), 128
+    rows = []
+    bar = tqdm(total=len(DENOISERS) * repeats, desc="decoder", disable=not progress, leave=False)
+    for denoiser in DENOISERS:
+        cfg = dataclasses.replace(base, denoiser=denoiser)
+        torch.manual_seed(0)
+        dec = ActionDecoder(cfg, cond_dim, None, (emb,))
+        opt = torch.optim.AdamW(dec.parameters(), lr=1e-4)
+        g = torch.Generator().manual_seed(0)
+        actions = torch.rand(batch_size, cfg.horizon, emb.action_dim, generator=g) * 2 - 1
+        cond, state = torch.randn(batch_size, cond_dim, generator=g), torch.randn(batch_size, 10, generator=g)
+
+        def train_step():
+            loss = dec.loss(actions, None, cond, state, None, emb.name, generator=g)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+
+        train_step()  # warm-up (allocations, diffusers' first call)
+        step_s, ddim_s = [], []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                train_step()
+            step_s.append((time.perf_counter() - t0) / steps)
+            t0 = time.perf_counter()
+            dec.sample(cond[:1], state[:1], None, emb.name, generator=g)
+            ddim_s.append(time.perf_counter() - t0)
+            bar.update(1)
+        step = statistics.median(step_s)
+        rows.append({"denoiser": denoiser, "params": sum(p.numel() for p in dec.parameters()),
+                     "batch_size": batch_size, "train_step_ms": 1e3 * step, "samples_per_s": batch_size / step,
+                     "ddim_ms": 1e3 * statistics.median(ddim_s), "train_step_s": step_s})
+    bar.close()
+    unet = next(r for r in rows if r["denoiser"] == "unet")
+    for r in rows:
+        r["train_speedup"] = unet["train_step_ms"] / r["train_step_ms"]
+    return rows
+
+
+def configure_decoder(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--batch-size", type=int, default=None, help="decoder training batch (256; --quick: 32)")
+    # Shared with `policy` (under `all`, one option serves both).
+    if "--config" not in p._option_string_actions:
+        p.add_argument("--config", default="tiny", help="whose decoder settings to time (default: tiny)")
+        p.add_argument("--threads", type=int, default=2, help="torch CPU threads (machine: 2 cores)")
+
+
+def run_decoder(args: argparse.Namespace) -> dict[str, Any]:
+    torch.set_num_threads(args.threads)
+    batch = args.batch_size or (32 if args.quick else 256)
+    rows = bench_decoder(args.config, batch_size=batch, steps=1 if args.quick else 5, repeats=_repeats(args),
+                         progress=not args.no_progress)
+    _print_table(rows, f"diffusion decoder of '{args.config}': training step at batch {batch} (loss, backward, "
+                       f"AdamW) and DDIM sampling at batch 1; {torch.get_num_threads()} CPU threads, median of "
+                       f"{_repeats(args)} runs", DECODER_COLUMNS)
+    return {"benchmark": "decoder", "machine": _machine(), "rows": rows}
 
 
 # --------------------------------------------------------------------------- simulation, rendering
@@ -441,7 +520,7 @@ def run_collect(args: argparse.Namespace) -> dict[str, Any]:
 
 def run_all(args: argparse.Namespace) -> dict[str, Any]:
     results = {}
-    for name in ("sim", "render", "policy", "eval", "collect"):
+    for name in ("sim", "render", "policy", "decoder", "eval", "collect"):
         results[name] = BENCHMARKS[name].run(args)
         print()
     return {"benchmark": "all", "machine": _machine(), "results": results}
@@ -451,6 +530,8 @@ BENCHMARKS: dict[str, Benchmark] = {
     "sim": Benchmark("simulation real-time factor, project vs bare Drake", configure_scene, run_sim),
     "render": Benchmark("render time per frame and camera", configure_scene, run_render),
     "policy": Benchmark("DiVLA policy query latency", configure_policy, run_policy),
+    "decoder": Benchmark("diffusion decoder training step and sampling, U-Net vs MLP", configure_decoder,
+                         run_decoder),
     "eval": Benchmark("evaluation throughput, serial and 2 workers", configure_throughput, run_eval),
     "collect": Benchmark("collection (eval --record) throughput", configure_throughput, run_collect),
 }
@@ -476,7 +557,7 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--json", type=Path, default=None, help="also write the summary here")
         p.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
-    for name in ("repeats", "episodes", "frames", "queries"):
+    for name in ("repeats", "episodes", "frames", "queries", "batch_size"):
         value = getattr(args, name, None)
         if value is not None and value < 1:
             print(f"error: --{name} must be >= 1, got {value}", file=sys.stderr)

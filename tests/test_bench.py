@@ -39,6 +39,16 @@ def test_policy_quick(tmp_path, capsys):
     assert all(r["median_ms"] > 0 and r["n"] == 1 for r in data["rows"])
 
 
+def test_decoder_times_both_denoisers_in_one_run(tmp_path, capsys):
+    data, out = _run(["decoder", "--batch-size", "8"], tmp_path, capsys)
+    rows = {r["denoiser"]: r for r in data["rows"]}
+    assert set(rows) == {"unet", "mlp"}
+    for r in rows.values():
+        assert r["batch_size"] == 8 and r["train_step_ms"] > 0 and r["ddim_ms"] > 0 and r["params"] > 0
+        assert r["train_speedup"] == pytest.approx(rows["unet"]["train_step_ms"] / r["train_step_ms"])
+    assert rows["unet"]["train_speedup"] == pytest.approx(1.0) and "train speed-up" in out
+
+
 @pytest.mark.parametrize("name", ["eval", "collect"])
 def test_throughput_serial_and_two_workers(name, tmp_path, capsys):
     data, out = _run([name, "--episodes", "1"], tmp_path, capsys)
@@ -51,17 +61,18 @@ def test_throughput_serial_and_two_workers(name, tmp_path, capsys):
 
 def test_all_runs_every_benchmark_with_every_option(monkeypatch, tmp_path, capsys):
     calls = []
-    for name in ("sim", "render", "policy", "eval", "collect"):
+    for name in ("sim", "render", "policy", "decoder", "eval", "collect"):
         b = bench.BENCHMARKS[name]
 
         def fake(args, name=name):
             calls.append(name)
-            return {"benchmark": name, "args": [args.episodes, args.frames, args.queries]}
+            return {"benchmark": name, "args": [args.episodes, args.frames, args.queries, args.batch_size]}
 
         monkeypatch.setitem(bench.BENCHMARKS, name, bench.Benchmark(b.help, b.configure, fake))
-    data, _ = _run(["all", "--episodes", "2", "--frames", "4", "--queries", "5"], tmp_path, capsys)
-    assert calls == ["sim", "render", "policy", "eval", "collect"]
-    assert data["results"]["eval"]["args"] == [2, 4, 5]
+    data, _ = _run(["all", "--episodes", "2", "--frames", "4", "--queries", "5", "--batch-size", "6"],
+                   tmp_path, capsys)
+    assert calls == ["sim", "render", "policy", "decoder", "eval", "collect"]
+    assert data["results"]["eval"]["args"] == [2, 4, 5, 6]
 
 
 def test_bad_repeats_is_exit_2(capsys):
