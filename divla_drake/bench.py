@@ -233,12 +233,44 @@ DECODER_COLUMNS = [("denoiser", "denoiser", "{}"), ("params", "params", "{:,}"),
                    ("DDIM ms", "ddim_ms", "{:.1f}"), ("train speed-up", "train_speedup", "{:.1f}x")]
 
 
+def _time_decoder(cfg, emb, cond_dim: int, batch_size: int, steps: int, repeats: int, bar) -> dict[str, Any]:
+    from divla_drake.models.action_decoder import ActionDecoder
+
+    torch.manual_seed(0)
+    dec = ActionDecoder(cfg, cond_dim, None, (emb,))
+    opt = torch.optim.AdamW(dec.parameters(), lr=1e-4)
+    g = torch.Generator().manual_seed(0)
+    actions = torch.rand(batch_size, cfg.horizon, emb.action_dim, generator=g) * 2 - 1
+    cond, state = torch.randn(batch_size, cond_dim, generator=g), torch.randn(batch_size, emb.state_dim, generator=g)
+
+    def train_step():
+        loss = dec.loss(actions, None, cond, state, None, emb.name, generator=g)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    train_step()  # warm-up (allocations, diffusers' first call)
+    step_s, ddim_s = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            train_step()
+        step_s.append((time.perf_counter() - t0) / steps)
+        t0 = time.perf_counter()
+        dec.sample(cond[:1], state[:1], None, emb.name, generator=g)
+        ddim_s.append(time.perf_counter() - t0)
+        bar.update(1)
+    step = statistics.median(step_s)
+    return {"params": sum(p.numel() for p in dec.parameters()), "batch_size": batch_size,
+            "train_step_ms": 1e3 * step, "samples_per_s": batch_size / step,
+            "ddim_ms": 1e3 * statistics.median(ddim_s), "train_step_s": step_s}
+
+
 def bench_decoder(config: str = "tiny", *, batch_size: int = 256, steps: int = 5, repeats: int = 3,
                   progress: bool = True) -> list[dict[str, Any]]:
     """Median training-step and batch-1 sampling times of the config's decoder, per denoiser."""
     import dataclasses
 
-    from divla_drake.models.action_decoder import ActionDecoder
     from divla_drake.models.config import DENOISERS, EmbodimentConfig, get_config
 
     base = dataclasses.replace(get_config(config).decoder, prediction_type="sample")
@@ -246,35 +278,8 @@ def bench_decoder(config: str = "tiny", *, batch_size: int = 256, steps: int = 5
     rows = []
     bar = tqdm(total=len(DENOISERS) * repeats, desc="decoder", disable=not progress, leave=False)
     for denoiser in DENOISERS:
-        cfg = dataclasses.replace(base, denoiser=denoiser)
-        torch.manual_seed(0)
-        dec = ActionDecoder(cfg, cond_dim, None, (emb,))
-        opt = torch.optim.AdamW(dec.parameters(), lr=1e-4)
-        g = torch.Generator().manual_seed(0)
-        actions = torch.rand(batch_size, cfg.horizon, emb.action_dim, generator=g) * 2 - 1
-        cond, state = torch.randn(batch_size, cond_dim, generator=g), torch.randn(batch_size, 10, generator=g)
-
-        def train_step():
-            loss = dec.loss(actions, None, cond, state, None, emb.name, generator=g)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-
-        train_step()  # warm-up (allocations, diffusers' first call)
-        step_s, ddim_s = [], []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            for _ in range(steps):
-                train_step()
-            step_s.append((time.perf_counter() - t0) / steps)
-            t0 = time.perf_counter()
-            dec.sample(cond[:1], state[:1], None, emb.name, generator=g)
-            ddim_s.append(time.perf_counter() - t0)
-            bar.update(1)
-        step = statistics.median(step_s)
-        rows.append({"denoiser": denoiser, "params": sum(p.numel() for p in dec.parameters()),
-                     "batch_size": batch_size, "train_step_ms": 1e3 * step, "samples_per_s": batch_size / step,
-                     "ddim_ms": 1e3 * statistics.median(ddim_s), "train_step_s": step_s})
+        rows.append({"denoiser": denoiser, **_time_decoder(dataclasses.replace(base, denoiser=denoiser), emb,
+                                                            cond_dim, batch_size, steps, repeats, bar)})
     bar.close()
     unet = next(r for r in rows if r["denoiser"] == "unet")
     for r in rows:
