@@ -394,8 +394,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="chunk rows: joint targets, or tool poses turned into joint targets by IK "
                         "(models/privileged.py, PrivilegedConfig.action_space)")
     p.add_argument("--denoiser", default="unet", choices=("unet", "mlp"),
-                   help="Diffusion Policy's 1D U-Net, or a residual MLP over the chunk, ~30x cheaper per "
-                        "CPU step (models/mlp_denoiser.py)")
+                   help="Diffusion Policy's 1D U-Net, or a residual MLP over the chunk, ~4x cheaper per "
+                        "CPU step (models/mlp_denoiser.py; bench decoder)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ckpt-every", type=int, default=1000)
     p.add_argument("--threads", type=int, default=2)
@@ -411,8 +411,7 @@ def main(argv: list[str] | None = None) -> int:
             lr=args.lr, warmup_steps=args.warmup_steps, hidden_dim=args.hidden_dim, seed=args.seed,
             action_norm=args.action_norm, per_step_norm=args.per_step_norm, velocity=args.velocity,
             slot_order=args.slot_order, action_space=args.action_space, denoiser=args.denoiser,
-            ckpt_every=args.ckpt_every,
-            threads=args.threads, stop_at=args.stop_at)
+            ckpt_every=args.ckpt_every, threads=args.threads, stop_at=args.stop_at)
     except (UsageError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

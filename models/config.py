@@ -229,8 +229,8 @@ class DecoderConfig:
     kernel_size: int = 5
     n_groups: int = 8  # GroupNorm groups.
     # "unet": Diffusion Policy's ConditionalUnet1D (down_dims, kernel_size, n_groups). "mlp": a
-    # residual MLP over the flattened chunk (mlp_width, mlp_depth; models/mlp_denoiser.py), ~30x
-    # cheaper per CPU training step, for runs that need hundreds of epochs on a CPU.
+    # residual MLP over the flattened chunk (mlp_width, mlp_depth; models/mlp_denoiser.py), ~4x
+    # cheaper per CPU training step (`bench decoder`), for runs that need hundreds of epochs on a CPU.
     denoiser: str = "unet"
     mlp_width: int = 512
     mlp_depth: int = 4

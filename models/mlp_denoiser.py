@@ -1,7 +1,7 @@
 """A residual-MLP denoiser over the flattened action chunk, a drop-in for the 1D U-Net.
 
-The U-Net's small 1D convolutions are slow on a CPU (~0.6-0.9 s per batch-256 step at widths
-48/96/192, two threads), which caps a CPU run at a few tens of epochs; Diffusion Policy trains
+The U-Net's small 1D convolutions are slow on a CPU (0.94 s per batch-256 training step at widths
+48/96/192 on two threads, against 0.21 s for this MLP: `python -m divla_drake.bench decoder`), which caps a CPU run at a few tens of epochs; Diffusion Policy trains
 for thousands. An MLP over the whole chunk is the usual low-dimensional alternative (e.g. the
 IDQL and Diffuser line of work): a chunk of 16 x 32 latent values is one 512-wide vector, so a
 step costs a few dense matrix products. Same interface as :class:`ConditionalUnet1D`: every
@@ -16,7 +16,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from .unet1d import Film, SinusoidalPosEmb
+from .unet1d import Film, diffusion_step_encoder, step_condition
 
 
 class ConditionalResidualMLPBlock(nn.Module):
@@ -64,9 +64,7 @@ class ConditionalMLPDenoiser(nn.Module):
         super().__init__()
         dsed = diffusion_step_embed_dim
         self.horizon, self.input_dim = horizon, input_dim
-        self.diffusion_step_encoder = nn.Sequential(
-            SinusoidalPosEmb(dsed), nn.Linear(dsed, dsed * 4), nn.Mish(), nn.Linear(dsed * 4, dsed)
-        )
+        self.diffusion_step_encoder = diffusion_step_encoder(dsed)
         cond_dim = dsed + global_cond_dim
         self.input = nn.Linear(horizon * input_dim, width)
         self.blocks = nn.ModuleList(
@@ -88,9 +86,7 @@ class ConditionalMLPDenoiser(nn.Module):
         b, t_len, c = sample.shape
         if (t_len, c) != (self.horizon, self.input_dim):
             raise ValueError(f"sample must be (B, {self.horizon}, {self.input_dim}), got {tuple(sample.shape)}")
-        t = torch.as_tensor(timestep, device=sample.device)
-        t = t.expand(b) if t.ndim <= 1 and t.numel() == 1 else t
-        cond = torch.cat([self.diffusion_step_encoder(t.reshape(-1)), global_cond], dim=-1)
+        cond = step_condition(self.diffusion_step_encoder, timestep, global_cond)
         x = self.input(sample.reshape(b, -1))
         films = list(film) if film is not None else [None] * len(self.blocks)
         for block, f in zip(self.blocks, films, strict=True):

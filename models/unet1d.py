@@ -33,6 +33,19 @@ class SinusoidalPosEmb(nn.Module):
         return torch.cat([emb.sin(), emb.cos()], dim=-1)
 
 
+def diffusion_step_encoder(dim: int) -> nn.Sequential:
+    """Diffusion Policy's step encoder: sinusoidal embedding, then Linear-Mish-Linear to ``dim``."""
+    return nn.Sequential(SinusoidalPosEmb(dim), nn.Linear(dim, dim * 4), nn.Mish(), nn.Linear(dim * 4, dim))
+
+
+def step_condition(encoder: nn.Module, timestep, global_cond: torch.Tensor) -> torch.Tensor:
+    """(B, dsed + global_cond_dim): the encoded step (a scalar is broadcast to the batch) and the
+    global condition, which every residual block is FiLM-conditioned on."""
+    t = torch.as_tensor(timestep, device=global_cond.device)
+    t = t.expand(global_cond.shape[0]) if t.ndim <= 1 and t.numel() == 1 else t
+    return torch.cat([encoder(t.reshape(-1)), global_cond], dim=-1)
+
+
 class Conv1dBlock(nn.Module):
     """Conv1d -> GroupNorm -> Mish."""
 
@@ -117,9 +130,7 @@ class ConditionalUnet1D(nn.Module):
     ):
         super().__init__()
         dsed = diffusion_step_embed_dim
-        self.diffusion_step_encoder = nn.Sequential(
-            SinusoidalPosEmb(dsed), nn.Linear(dsed, dsed * 4), nn.Mish(), nn.Linear(dsed * 4, dsed)
-        )
+        self.diffusion_step_encoder = diffusion_step_encoder(dsed)
         cond_dim = dsed + global_cond_dim
         all_dims = [input_dim, *down_dims]
         in_out = list(itertools.pairwise(all_dims))
@@ -173,9 +184,7 @@ class ConditionalUnet1D(nn.Module):
             (B, T, input_dim).
         """
         x = sample.transpose(1, 2)  # (B, C, T)
-        t = torch.as_tensor(timestep, device=x.device)
-        t = t.expand(x.shape[0]) if t.ndim <= 1 and t.numel() == 1 else t
-        cond = torch.cat([self.diffusion_step_encoder(t.reshape(-1)), global_cond], dim=-1)
+        cond = step_condition(self.diffusion_step_encoder, timestep, global_cond)
         films = iter(film) if film is not None else None
 
         def nxt():
