@@ -35,9 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-# Before torch loads OpenMP: spin-waiting threads fight any other process for the 2 cores.
-# Measured (privileged trainer, batch 256): alone 140 ms/step active vs 146 passive; beside a
-# one-worker eval 434 vs 252. setdefault keeps a user's choice.
+# Before torch loads OpenMP (why, measured: divla_drake/privileged.py).
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from divla_drake.cli import UsageError, check_out_dir

@@ -23,19 +23,19 @@ print(seen[0] if seen else os.environ.get('OMP_WAIT_POLICY'))
 """
 
 
+def _policy_at_torch_load(module: str, env: dict) -> str:
+    out = subprocess.run([sys.executable, "-c", PROBE, module], env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout.strip().splitlines()[-1]
+
+
 @pytest.mark.parametrize("module", ["divla_drake.train", "divla_drake.privileged", "divla_drake.pretrain_vision",
                                     "divla_drake.eval", "divla_drake.serve", "divla_drake.bench"])
 def test_passive_before_torch_loads(module):
     env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
-    out = subprocess.run([sys.executable, "-c", PROBE, module], env=env, capture_output=True, text=True,
-                         timeout=120)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.strip().splitlines()[-1] == "PASSIVE"
+    assert _policy_at_torch_load(module, env) == "PASSIVE"
 
 
 def test_user_choice_kept():
-    env = {**os.environ, "OMP_WAIT_POLICY": "ACTIVE"}
-    out = subprocess.run([sys.executable, "-c", PROBE, "divla_drake.privileged"], env=env, capture_output=True,
-                         text=True, timeout=120)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.strip().splitlines()[-1] == "ACTIVE"
+    assert _policy_at_torch_load("divla_drake.privileged", {**os.environ, "OMP_WAIT_POLICY": "ACTIVE"}) == "ACTIVE"
