@@ -53,9 +53,10 @@ LOG_FILE = "train_log.csv"
 PLOT_FILE = "loss.png"
 LOG_FIELDS = ("step", "loss", "diffusion_loss", "ntp_loss", "lr", "wall_time")
 BASELINES = ("divla", "dp")
-# models.config.ACTION_FRAMES and PREDICTION_TYPES, without importing torch.
+# models.config.ACTION_FRAMES, PREDICTION_TYPES and DENOISERS, without importing torch.
 ACTION_FRAMES = ("absolute", "relative")
 PREDICTION_TYPES = ("epsilon", "sample")
+DENOISERS = ("unet", "mlp")
 NORM_MODES = ("min_max", "mean_std")
 # Options a resumed run must share with the run it continues (anything else may change).
 # The cache format is not among them: both formats give the same pixels.
@@ -221,7 +222,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         grad_clip: float = 1.0, ema_power: float = 0.75, stop_at: int | None = None,
         init: str | Path | None = None, embodiment: str | None = None,
         action_frame: str | None = None, diffusion_repeats: int = 1, keep_head: bool = False,
-        prediction_type: str | None = None, subgoal_weight: float | None = None,
+        prediction_type: str | None = None, denoiser: str | None = None, subgoal_weight: float | None = None,
         state_dropout: float | None = None, vision_init: str | Path | None = None, freeze_vision: bool = False,
         action_norm: str | None = None, per_step_norm: bool = False,
         progress: bool = True, quiet: bool = False) -> dict:
@@ -253,6 +254,11 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
     if prediction_type is not None and init is not None:
         raise UsageError("--prediction-type sets what the shared U-Net of a new model predicts; an "
                          "--init checkpoint keeps its own (drop one of them)")
+    if denoiser is not None and denoiser not in DENOISERS:
+        raise UsageError(f"--denoiser must be one of {', '.join(DENOISERS)}, got {denoiser!r}")
+    if denoiser is not None and init is not None:
+        raise UsageError("--denoiser sets a new model's action decoder; an --init checkpoint keeps "
+                         "its own (drop one of them)")
     if subgoal_weight is not None and not subgoal_weight >= 0:
         raise UsageError(f"--subgoal-weight must be >= 0, got {subgoal_weight}")
     if subgoal_weight is not None and init is not None:
@@ -281,6 +287,8 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         config, no_injection=no_injection, baseline=baseline)
     if prediction_type is not None:
         cfg.decoder = dataclasses.replace(cfg.decoder, prediction_type=prediction_type)
+    if denoiser is not None:
+        cfg.decoder = dataclasses.replace(cfg.decoder, denoiser=denoiser)
     if subgoal_weight is not None:
         cfg.subgoal_weight = float(subgoal_weight)
     if state_dropout is not None:
@@ -560,6 +568,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what the U-Net regresses (default: the config's 'epsilon', as Diffusion "
                         "Policy); 'sample' predicts the clean chunk at every noise level, so the "
                         "loss is the action error itself")
+    p.add_argument("--denoiser", default=None, choices=DENOISERS,
+                   help="the action decoder's denoiser (default: the config's 'unet', Diffusion "
+                        "Policy's 1D U-Net); 'mlp' is a residual MLP over the chunk, ~4x cheaper per "
+                        "training step (models/mlp_denoiser.py; bench decoder), as the privileged "
+                        "policy's best runs used")
     p.add_argument("--subgoal-weight", type=float, default=None, metavar="W",
                    help="add W * L_subgoal to the loss (not in the paper; default 0): an MLP on the "
                         "decoder's condition regresses the targets at the end of the current "
@@ -596,7 +609,7 @@ def main(argv: list[str] | None = None) -> int:
             device=args.device, cache=args.cache, augment=not args.no_augment,
             grad_clip=args.grad_clip, stop_at=args.stop_at, init=args.init,
             embodiment=args.embodiment, action_frame=args.action_frame,
-            prediction_type=args.prediction_type, subgoal_weight=args.subgoal_weight,
+            prediction_type=args.prediction_type, denoiser=args.denoiser, subgoal_weight=args.subgoal_weight,
             state_dropout=args.state_dropout, action_norm=args.action_norm,
             per_step_norm=args.per_step_norm, diffusion_repeats=args.diffusion_repeats, keep_head=args.keep_head,
             vision_init=args.vision_init, freeze_vision=args.freeze_vision,

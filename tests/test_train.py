@@ -242,6 +242,26 @@ def test_prediction_type_flag_sets_what_the_unet_regresses(expert_dir, tmp_path)
     _train(expert_dir, out, steps=3, resume=True, prediction_type="sample")
 
 
+@pytest.mark.slow
+def test_denoiser_flag_trains_and_infers_with_the_mlp_denoiser(expert_dir, tmp_path):
+    from divla_drake.models.mlp_denoiser import ConditionalMLPDenoiser
+
+    out = tmp_path / "mlp"
+    summary = _train(expert_dir, out, steps=3, stop_at=2, denoiser="mlp")
+    assert np.isfinite(float(summary["last"]["diffusion_loss"]))
+    policy = DiVLAPolicy.from_checkpoint(out, seed=0)
+    assert policy.model.config.decoder.denoiser == "mlp"
+    assert isinstance(policy.model.decoder.unet, ConditionalMLPDenoiser)
+    s = policy.image_size
+    obs = {"images": {c: np.zeros((s, s, 3), np.uint8) for c in policy.camera_names},
+           "state": np.full(8, 0.1), "instruction": "Sort all items into corresponding areas"}
+    assert np.isfinite(policy.infer(obs)["actions"]).all()
+    # The denoiser is part of the run's config: resuming without the flag is refused.
+    with pytest.raises(train.UsageError, match="config"):
+        _train(expert_dir, out, steps=3, resume=True)
+    assert _train(expert_dir, out, steps=3, resume=True, denoiser="mlp")["step"] == 3
+
+
 def test_eval_crop_follows_the_augmentation_and_old_runs_still_resume(expert_dir, tmp_path):
     from divla_drake.models.config import TRAIN_CROP_AREA
 
@@ -280,11 +300,16 @@ def test_prediction_type_flag_errors(tmp_path):
     from divla_drake.models import config
 
     # train.py mirrors these to stay importable without torch; they must not drift apart.
-    assert (train.PREDICTION_TYPES, train.ACTION_FRAMES) == (config.PREDICTION_TYPES, config.ACTION_FRAMES)
+    assert ((train.PREDICTION_TYPES, train.ACTION_FRAMES, train.DENOISERS)
+            == (config.PREDICTION_TYPES, config.ACTION_FRAMES, config.DENOISERS))
     with pytest.raises(train.UsageError, match="--prediction-type must be one of"):
         train.run(tmp_path, steps=1, out=tmp_path / "o", prediction_type="v")
     with pytest.raises(train.UsageError, match="an --init checkpoint keeps its own"):
         train.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, prediction_type="sample")
+    with pytest.raises(train.UsageError, match="--denoiser must be one of"):
+        train.run(tmp_path, steps=1, out=tmp_path / "o", denoiser="transformer")
+    with pytest.raises(train.UsageError, match="an --init checkpoint keeps its own"):
+        train.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, denoiser="mlp")
 
 
 def test_state_dropout_flag_sets_the_decoder_and_is_checked(expert_dir, tmp_path):
