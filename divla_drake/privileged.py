@@ -51,10 +51,12 @@ def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
 VELOCITY_CLIP = 5.0
 
 
-def observation_vector(identities, names, p_W, R_W, X_WT, velocity=None, velocity_scale=None) -> np.ndarray:
+def observation_vector(identities, names, p_W, R_W, X_WT, velocity=None, velocity_scale=None,
+                       absent_region=None) -> np.ndarray:
     """The flat observation (models/privileged.py) for bodies ``names`` at positions (m, 3) and
-    rotations (m, 3, 3), with the tool at X_WT; identities not in ``identities`` are ignored.
-    With ``velocity_scale``, the joint ``velocity`` divided by it follows."""
+    rotations (m, 3, 3), with the tool at X_WT; identities not in ``identities`` are ignored, and
+    objects in ``absent_region`` read as absent. With ``velocity_scale``, the joint ``velocity``
+    divided by it follows."""
     from divla_drake.models.privileged import OBJECT_FEATURES, slot_features
 
     slot = {n: j for j, n in enumerate(identities)}
@@ -62,7 +64,7 @@ def observation_vector(identities, names, p_W, R_W, X_WT, velocity=None, velocit
     for name, p, R in zip(names, p_W, R_W):
         j = slot.get(identity(name))
         if j is not None:
-            out[j] = slot_features(p, R, X_WT)
+            out[j] = slot_features(p, R, X_WT, absent_region)
     if velocity_scale is None:
         return out.reshape(-1)
     v = np.clip(np.asarray(velocity, float) / np.asarray(velocity_scale), -VELOCITY_CLIP, VELOCITY_CLIP)
@@ -115,8 +117,19 @@ def joint_rows(kin, rows: np.ndarray, q_start: np.ndarray) -> np.ndarray:
     return np.asarray(out)
 
 
+def sorted_region(scenario=None) -> tuple[float, ...]:
+    """The world box in which a sorting object counts as sorted (the monitor's ``sector_at``: the
+    box's footprint, from 3 cm below the table to 3 cm above its walls), for ``--hide-sorted``."""
+    from divla_drake.scenario import load_scenario
+    from divla_drake.sorting_scene import TABLE_TOP_Z, sorting_box
+
+    box = sorting_box(scenario if scenario is not None else load_scenario("sorting"))
+    (cx, cy), half = box.center, box.size / 2
+    return (cx - half, cy - half, TABLE_TOP_Z - 0.03, cx + half, cy + half, TABLE_TOP_Z + box.wall_height + 0.03)
+
+
 def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool = True,
-                 velocity_scale=None, action_space: str = "joint") -> dict:
+                 velocity_scale=None, action_space: str = "joint", absent_region=None) -> dict:
     """Every training sample of ``data`` in memory: obs (N, F), state (N, S), actions (N, H, D),
     action_is_pad (N, H), velocity (N, S), the identities (their slot order), and the
     EpisodeDataset they come from (its normalization statistics) with its fingerprint. ``velocity_scale``: "data" (each joint's velocity std), given scales, or None
@@ -151,7 +164,7 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
         if not len(ks):  # a recovery episode that ended before its handover: no expert labels
             continue
         X_tool = [kin.fk(ep["state"][k][:7]) for k in ks]
-        obs += [observation_vector(identities, names, xyz[k], R[k], X, vel[k], velocity_scale)
+        obs += [observation_vector(identities, names, xyz[k], R[k], X, vel[k], velocity_scale, absent_region)
                 for k, X in zip(ks, X_tool)]
         # Tool rows once per tick, before chunking (each tick's action is in up to H chunks).
         state.append(tcp_vector(np.array(X_tool), ep["state"][ks, 7]) if tcp else ep["state"][ks])
@@ -170,7 +183,7 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
         seed: int = 0, ckpt_every: int = 1000, log_every: int = 50, threads: int = 2,
         hidden_dim: int = 256, action_norm: str = "min_max", per_step_norm: bool = False,
         velocity: bool = False, slot_order: str = "nearest", action_space: str = "joint", denoiser: str = "unet",
-        stop_at: int | None = None, progress: bool = True) -> Path:
+        hide_sorted: bool = False, stop_at: int | None = None, progress: bool = True) -> Path:
     """Trains a privileged policy on ``data`` into the checkpoint directory ``out``.
 
     ``stop_at`` ends this call at that step of the ``steps``-long schedule (resume later).
@@ -207,13 +220,14 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
                "warmup_steps": warmup_steps, "weight_decay": weight_decay, "ema_power": ema_power,
                "seed": seed, "hidden_dim": hidden_dim, "action_norm": action_norm,
                "per_step_norm": per_step_norm, "velocity": velocity, "slot_order": slot_order,
-               "action_space": action_space, "denoiser": denoiser}
+               "action_space": action_space, "denoiser": denoiser, "hide_sorted": hide_sorted}
     # Runs from before --slot-order / --action-space / --denoiser had what their checkpoints load with.
     from divla_drake.models.config import DecoderConfig
     from divla_drake.models.config_io import _ADDED_LATER
 
     legacy = {k: _ADDED_LATER[(PrivilegedConfig, k)] for k in ("slot_order", "action_space")}
     legacy["denoiser"] = _ADDED_LATER[(DecoderConfig, "denoiser")]
+    legacy["hide_sorted"] = False
     saved_options = None if saved is None else {**legacy, **saved["options"]}
     if saved is not None and saved_options != options:
         diff = {k: (saved_options.get(k), v) for k, v in options.items() if saved_options.get(k) != v}
@@ -225,10 +239,11 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
         config = _from_dict(PrivilegedConfig, saved["config"], "")
     if config is None:
         arrays = build_arrays(data, 16, progress=progress, velocity_scale="data" if velocity else None,
-                              action_space=action_space)
+                              action_space=action_space, absent_region=sorted_region() if hide_sorted else None)
     else:
         arrays = build_arrays(data, config.decoder.horizon, config.identities, progress=progress,
-                              velocity_scale=config.velocity_scale, action_space=config.action_space)
+                              velocity_scale=config.velocity_scale, action_space=config.action_space,
+                              absent_region=config.absent_region)
     if saved is not None and saved["fingerprint"] != arrays["fingerprint"]:
         raise UsageError(f"--resume: the data in {data} changed since the run in {out} started")
     if config is None:
@@ -243,6 +258,7 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
                                   action_norm_per_step=per_step_norm,
                                   velocity_scale=arrays["velocity_scale"], slot_order=slot_order,
                                   action_space=action_space,
+                                  absent_region=sorted_region() if hide_sorted else None,
                                   **({"embodiment": EmbodimentConfig("franka", TCP_DIM, TCP_DIM, action_frame="relative")}
                                      if action_space == "tcp" else {}))
     torch.manual_seed(seed)
@@ -368,7 +384,7 @@ class PrivilegedPolicy:
         velocity = None if cfg.velocity_scale is None else np.asarray(obs["joint_state"], float)[len(state):2 * len(state)]
         X_tool = self._kin.fk(state[:7])
         vec = observation_vector(cfg.identities, names, X[:, :3, 3], X[:, :3, :3], X_tool,
-                                 velocity, cfg.velocity_scale)
+                                 velocity, cfg.velocity_scale, cfg.absent_region)
         tcp = cfg.action_space == "tcp"
         model_state = tcp_vector(X_tool, state[7]) if tcp else state
         chunk = self.model.predict_action_chunk(torch.from_numpy(vec)[None], torch.from_numpy(model_state)[None],
@@ -402,6 +418,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--denoiser", default="unet", choices=("unet", "mlp"),
                    help="Diffusion Policy's 1D U-Net, or a residual MLP over the chunk, ~4x cheaper per "
                         "CPU step (models/mlp_denoiser.py; bench decoder)")
+    p.add_argument("--hide-sorted", action="store_true",
+                   help="objects lying in the sorting box read as absent, so the slots hold only what "
+                        "is left to sort (PrivilegedConfig.absent_region)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ckpt-every", type=int, default=1000)
     p.add_argument("--threads", type=int, default=2)
@@ -417,6 +436,7 @@ def main(argv: list[str] | None = None) -> int:
             lr=args.lr, warmup_steps=args.warmup_steps, hidden_dim=args.hidden_dim, seed=args.seed,
             action_norm=args.action_norm, per_step_norm=args.per_step_norm, velocity=args.velocity,
             slot_order=args.slot_order, action_space=args.action_space, denoiser=args.denoiser,
+            hide_sorted=args.hide_sorted,
             ckpt_every=args.ckpt_every, threads=args.threads, stop_at=args.stop_at)
     except (UsageError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -70,12 +70,21 @@ FILE_CONFIG, FILE_WEIGHTS, FILE_NORM, FILE_META = ("privileged.json", "model.saf
                                                     "normalization.json", "meta.json")
 
 
-def slot_features(p_W: np.ndarray, R_W: np.ndarray, X_WT: np.ndarray) -> np.ndarray:
+def in_region(p_W: np.ndarray, region) -> bool:
+    """Whether world point p_W (3,) lies in the box ``region`` (x_lo, y_lo, z_lo, x_hi, y_hi, z_hi)."""
+    lo, hi = np.asarray(region[:3], float), np.asarray(region[3:], float)
+    return bool(np.all((p_W >= lo) & (p_W <= hi)))
+
+
+def slot_features(p_W: np.ndarray, R_W: np.ndarray, X_WT: np.ndarray, absent_region=None) -> np.ndarray:
     """One object's slot: (OBJECT_FEATURES,) float32 from its world position (3,), rotation
-    (3, 3) and the tool's world pose X_WT (4, 4). Outside the workspace it reads as absent."""
+    (3, 3) and the tool's world pose X_WT (4, 4). Outside the workspace, or inside
+    ``absent_region`` (:attr:`PrivilegedConfig.absent_region`), it reads as absent."""
     p_W = np.asarray(p_W, float)
     out = np.zeros(OBJECT_FEATURES, np.float32)
-    if not np.all((p_W >= WORKSPACE_LO) & (p_W <= WORKSPACE_HI)):
+    if not in_region(p_W, (*WORKSPACE_LO, *WORKSPACE_HI)):
+        return out
+    if absent_region is not None and in_region(p_W, absent_region):
         return out
     out[0] = 1.0
     out[1:4] = 2 * (p_W - WORKSPACE_LO) / (WORKSPACE_HI - WORKSPACE_LO) - 1
@@ -121,6 +130,11 @@ class PrivilegedConfig:
     # the table; in joint space that is ~0.01 rad on the shoulder, a fraction of a percent of the
     # normalized range, while in tool space it is one coordinate.
     action_space: str = "joint"
+    # A world box (x_lo, y_lo, z_lo, x_hi, y_hi, z_hi) in which objects read as absent, or None.
+    # Sorting's box: an object lying in it is done, but nearest-first it is the slot nearest the
+    # tool right after its release, so the policy would have to learn to skip its first slot
+    # exactly when it must choose the next object (privileged --hide-sorted).
+    absent_region: tuple[float, ...] | None = None
 
     def __post_init__(self):
         self.identities = tuple(self.identities)
@@ -131,6 +145,12 @@ class PrivilegedConfig:
         if self.action_space == "tcp" and not (self.embodiment.action_dim == self.embodiment.state_dim == TCP_DIM):
             raise ConfigError(f"action_space 'tcp' needs an embodiment with action_dim = state_dim = {TCP_DIM}, "
                               f"got {self.embodiment}")
+        if self.absent_region is not None:
+            self.absent_region = tuple(float(v) for v in self.absent_region)
+            r = self.absent_region
+            if len(r) != 6 or not all(lo < hi for lo, hi in zip(r[:3], r[3:])):
+                raise ConfigError(f"absent_region must be (x_lo, y_lo, z_lo, x_hi, y_hi, z_hi) with "
+                                  f"lo < hi, got {r}")
         if self.max_objects < 1:
             raise ConfigError(f"max_objects must be >= 1, got {self.max_objects}")
         if self.velocity_scale is not None:
@@ -165,7 +185,7 @@ class PrivilegedConfig:
 
 # Checkpoints from before the nearest-first slots had the identity layout.
 _ADDED_LATER.update({(PrivilegedConfig, "slot_order"): "identity", (PrivilegedConfig, "max_objects"): 4,
-                     (PrivilegedConfig, "action_space"): "joint"})
+                     (PrivilegedConfig, "action_space"): "joint", (PrivilegedConfig, "absent_region"): None})
 
 
 def relative_mask(config: PrivilegedConfig) -> np.ndarray:

@@ -136,6 +136,32 @@ def test_velocity_option_adds_the_scaled_joint_velocities_to_the_observation(exp
     assert still.shape == moving.shape == (16, 8) and not np.allclose(still, moving)
 
 
+def test_hide_sorted_drops_the_object_once_it_lies_in_the_box(expert_dir, tmp_path):
+    region = privileged.sorted_region()
+    seen = privileged.build_arrays(expert_dir, 16, progress=False)["obs"]
+    hidden = privileged.build_arrays(expert_dir, 16, progress=False, absent_region=region)["obs"]
+    present = hidden[:, 0] == 1.0
+    # The expert sorts the one object: present until it lies in its sector, then absent to the end.
+    assert present[0] and not present[-1] and seen[-1, 0] == 1.0
+    assert not present[np.argmin(present):].any()
+    np.testing.assert_array_equal(hidden[present], seen[present])
+    _run(expert_dir, tmp_path / "h", hide_sorted=True)
+    policy = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "h")
+    assert policy.model.config.absent_region == region
+    with pytest.raises(privileged.UsageError, match="different options"):
+        _run(expert_dir, tmp_path / "h", resume=True)
+    # At inference, an object in the box is the same as no object at all.
+    (name,) = policy.model.config.identities
+    X_box = np.eye(4)
+    X_box[:3, 3] = [(region[0] + region[3]) / 2, (region[1] + region[4]) / 2, 0.02]
+    q = np.array([0, -0.3, 0, -2.2, 0, 2.0, 0.8, 0.04])
+    chunks = []
+    for poses in ({f"{name}_0": X_box}, {}):
+        policy.reset(0)
+        chunks.append(policy.infer({"state": q, "object_poses": poses})["actions"])
+    np.testing.assert_array_equal(*chunks)
+
+
 def test_a_privileged_lead_gets_the_object_poses_in_a_recovery_episode():
     """collect --recovery-from with a privileged checkpoint: the expert's system plays the lead."""
     from divla_drake.episode import run_episode

@@ -39,6 +39,20 @@ def test_a_slot_holds_the_pose_in_the_world_and_tool_frames_and_reads_absent_off
     assert not slot_features([0.5, 0.1, -0.5], R, X_WT).any()  # fell off the table: all zeros
 
 
+def test_an_object_in_the_absent_region_reads_absent_and_the_region_is_checked():
+    X_WT = np.eye(4)
+    region = (0.3, -0.5, -0.03, 0.6, -0.2, 0.08)  # a box on the table
+    assert slot_features([0.45, -0.3, 0.02], np.eye(3), X_WT)[0] == 1.0
+    assert not slot_features([0.45, -0.3, 0.02], np.eye(3), X_WT, region).any()
+    # Carried above the box's walls, or beside it, it is still there.
+    assert slot_features([0.45, -0.3, 0.15], np.eye(3), X_WT, region)[0] == 1.0
+    assert slot_features([0.45, 0.1, 0.02], np.eye(3), X_WT, region)[0] == 1.0
+    assert _config(absent_region=list(region)).absent_region == region
+    for bad in ((0.3, -0.5, 0.0), (0.6, -0.5, -0.03, 0.3, -0.2, 0.08)):
+        with pytest.raises(ConfigError, match="absent_region"):
+            _config(absent_region=bad)
+
+
 def test_config_rejects_repeated_identities_and_too_many_executed_steps():
     with pytest.raises(ConfigError, match="distinct"):
         PrivilegedConfig(identities=("cube", "cube"))
