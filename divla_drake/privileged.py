@@ -117,15 +117,13 @@ def joint_rows(kin, rows: np.ndarray, q_start: np.ndarray) -> np.ndarray:
     return np.asarray(out)
 
 
-def sorted_region(scenario=None) -> tuple[float, ...]:
-    """The world box in which a sorting object counts as sorted (the monitor's ``sector_at``: the
-    box's footprint, from 3 cm below the table to 3 cm above its walls), for ``--hide-sorted``."""
+def sorted_region() -> tuple[float, ...]:
+    """The world box in which a sorting object counts as sorted (the monitor's ``sector_at``), for
+    ``--hide-sorted``."""
     from divla_drake.scenario import load_scenario
-    from divla_drake.sorting_scene import TABLE_TOP_Z, sorting_box
+    from divla_drake.sorting_scene import sorting_box
 
-    box = sorting_box(scenario if scenario is not None else load_scenario("sorting"))
-    (cx, cy), half = box.center, box.size / 2
-    return (cx - half, cy - half, TABLE_TOP_Z - 0.03, cx + half, cy + half, TABLE_TOP_Z + box.wall_height + 0.03)
+    return sorting_box(load_scenario("sorting")).interior()
 
 
 def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool = True,
@@ -238,8 +236,9 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
 
         config = _from_dict(PrivilegedConfig, saved["config"], "")
     if config is None:
+        absent_region = sorted_region() if hide_sorted else None
         arrays = build_arrays(data, 16, progress=progress, velocity_scale="data" if velocity else None,
-                              action_space=action_space, absent_region=sorted_region() if hide_sorted else None)
+                              action_space=action_space, absent_region=absent_region)
     else:
         arrays = build_arrays(data, config.decoder.horizon, config.identities, progress=progress,
                               velocity_scale=config.velocity_scale, action_space=config.action_space,
@@ -258,7 +257,7 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
                                   action_norm_per_step=per_step_norm,
                                   velocity_scale=arrays["velocity_scale"], slot_order=slot_order,
                                   action_space=action_space,
-                                  absent_region=sorted_region() if hide_sorted else None,
+                                  absent_region=absent_region,
                                   **({"embodiment": EmbodimentConfig("franka", TCP_DIM, TCP_DIM, action_frame="relative")}
                                      if action_space == "tcp" else {}))
     torch.manual_seed(seed)

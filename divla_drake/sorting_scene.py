@@ -45,17 +45,22 @@ class SortingBox:
         return np.array([self.center[0] + sx * q, self.center[1] + sy * q,
                          TABLE_TOP_Z + self.floor_thickness])
 
+    def interior(self, *, z_margin: float = 0.03) -> tuple[float, ...]:
+        """The world box (x_lo, y_lo, z_lo, x_hi, y_hi, z_hi) in which a point is in the box: its
+        footprint, from 3 cm below the table to ``z_margin`` above the walls."""
+        (cx, cy), half = self.center, self.size / 2
+        return (cx - half, cy - half, TABLE_TOP_Z - 0.03, cx + half, cy + half,
+                TABLE_TOP_Z + self.wall_height + z_margin)
+
     def sector_at(self, p_WO: np.ndarray, *, z_margin: float = 0.03) -> str | None:
         """Returns the sector whose interior holds point p_WO, or None if it is not in the box.
 
         A point above the walls (say, in the gripper over the box) is not in the box.
         """
+        lo, hi = np.reshape(self.interior(z_margin=z_margin), (2, 3))
+        if not np.all((lo <= p_WO[:3]) & (p_WO[:3] <= hi)):
+            return None
         dx, dy = p_WO[0] - self.center[0], p_WO[1] - self.center[1]
-        half = self.size / 2
-        if abs(dx) > half or abs(dy) > half:
-            return None
-        if not TABLE_TOP_Z - 0.03 <= p_WO[2] <= TABLE_TOP_Z + self.wall_height + z_margin:
-            return None
         signs = (1 if dx >= 0 else -1, 1 if dy >= 0 else -1)
         for category, s in SECTOR_SIGNS.items():
             if s == signs:
