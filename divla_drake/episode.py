@@ -26,10 +26,33 @@ def _load_checkpoint_policy(path: str):
 
 
 @lru_cache(maxsize=4)
-def _load_privileged_policy(path: str):
+def _load_privileged_policy(path: str, position_noise: float = 0.0):
     from divla_drake.privileged import PrivilegedPolicy
 
-    return PrivilegedPolicy.from_checkpoint(path)
+    return PrivilegedPolicy.from_checkpoint(path, position_noise=position_noise)
+
+
+# Options a checkpoint path takes as a query string ("ckpt/x?position_noise=0.02"), per kind.
+PRIVILEGED_OPTIONS = ("position_noise",)
+
+
+def _split_options(spec: str) -> tuple[str, dict[str, float]]:
+    """'PATH?key=value&...' -> (PATH, {key: float}); a path that exists as given has no options."""
+    from urllib.parse import parse_qsl
+
+    if "?" not in spec or Path(spec).exists():
+        return spec, {}
+    path, query = spec.rsplit("?", 1)
+    options = {}
+    for key, value in parse_qsl(query, keep_blank_values=True, strict_parsing=False):
+        if key not in PRIVILEGED_OPTIONS:
+            raise PolicyLoadError(f"unknown policy option {key!r} in {spec!r}; a privileged checkpoint "
+                                  f"takes {', '.join(PRIVILEGED_OPTIONS)} (e.g. {path}?position_noise=0.02)")
+        try:
+            options[key] = float(value)
+        except ValueError:
+            raise PolicyLoadError(f"policy option {key}={value!r} in {spec!r} is not a number") from None
+    return path, options
 
 
 def resolve_policy(spec: str):
@@ -37,7 +60,9 @@ def resolve_policy(spec: str):
 
     'expert' stays a string (the diagram builds the expert); 'ws://HOST:PORT[?timeout_s=N]'
     becomes a `RemotePolicy` client of `python -m divla_drake.serve` (it connects on first
-    use); a path loads a DiVLA checkpoint (or a privileged-policy one, divla_drake/privileged.py). Anything else (an object with ``infer(obs)``, built in
+    use); a path loads a DiVLA checkpoint (or a privileged-policy one, divla_drake/privileged.py,
+    which takes ``PATH?position_noise=SIGMA``: a perception error of SIGMA m per axis, fixed per
+    object and episode, on the object positions it sees). Anything else (an object with ``infer(obs)``, built in
     a notebook or a test) is passed on as it is.
     """
     if not isinstance(spec, (str, Path)):
@@ -52,6 +77,7 @@ def resolve_policy(spec: str):
             return shared_client(spec)
         except (ValueError, ImportError) as e:
             raise PolicyLoadError(str(e)) from None
+    spec, options = _split_options(spec)
     path = Path(spec)
     if not path.exists():
         raise PolicyLoadError(f"policy checkpoint {spec!r} does not exist; pass --policy expert or "
@@ -59,7 +85,13 @@ def resolve_policy(spec: str):
     from divla_drake.models.privileged import is_privileged_checkpoint
 
     if is_privileged_checkpoint(path):
-        return _load_privileged_policy(str(path.resolve()))
+        try:
+            return _load_privileged_policy(str(path.resolve()), **options)
+        except ValueError as e:
+            raise PolicyLoadError(f"{spec}: {e}") from None
+    if options:
+        raise PolicyLoadError(f"{spec} is a DiVLA checkpoint; the options {sorted(options)} apply to "
+                              f"privileged checkpoints (python -m divla_drake.privileged) only")
     return _load_checkpoint_policy(str(path.resolve()))
 
 

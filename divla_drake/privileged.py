@@ -21,6 +21,7 @@ import math
 import os
 import sys
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -347,19 +348,34 @@ class PrivilegedPolicy:
 
     observes_object_poses = True
 
-    def __init__(self, model, *, seed: int = 0):
+    def __init__(self, model, *, seed: int = 0, position_noise: float = 0.0):
+        """position_noise: the standard deviation (m, per axis) of a perception error, fixed per
+        object and episode, added to every object's position before the policy sees it."""
         import torch
 
         from divla_drake.kinematics import PandaKinematics
 
+        if not (math.isfinite(position_noise) and position_noise >= 0):
+            raise ValueError(f"position_noise must be a finite distance >= 0 in metres, got {position_noise}")
         self.model, self._kin = model, PandaKinematics()
         self._gen = torch.Generator().manual_seed(seed)
+        self.position_noise = float(position_noise)
+        self._episode_seed, self._offsets = int(seed), {}
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path) -> PrivilegedPolicy:
+    def from_checkpoint(cls, path: str | Path, *, position_noise: float = 0.0) -> PrivilegedPolicy:
         from divla_drake.models.privileged import load_privileged
 
-        return cls(load_privileged(path))
+        return cls(load_privileged(path), position_noise=position_noise)
+
+    def offset(self, name: str) -> np.ndarray:
+        """The perception error (3,) of body ``name`` in this episode. A camera's estimate of a
+        resting object is off by about the same amount in every frame, so it is drawn once per
+        (episode seed, body), from its own stream: the diffusion noise is the same as without it."""
+        if name not in self._offsets:
+            rng = np.random.default_rng([self._episode_seed, zlib.crc32(name.encode())])
+            self._offsets[name] = rng.normal(0.0, self.position_noise, 3)
+        return self._offsets[name]
 
     @property
     def n_action_steps(self) -> int:
@@ -367,6 +383,7 @@ class PrivilegedPolicy:
 
     def reset(self, seed: int) -> None:
         self._gen.manual_seed(int(seed))
+        self._episode_seed, self._offsets = int(seed), {}
 
     def infer(self, obs: dict) -> dict:
         import torch
@@ -379,6 +396,8 @@ class PrivilegedPolicy:
         state = np.asarray(obs["state"], np.float32)
         names = list(obs["object_poses"])
         X = np.array([obs["object_poses"][k] for k in names], float).reshape(-1, 4, 4)
+        if self.position_noise:
+            X[:, :3, 3] += np.array([self.offset(k) for k in names]).reshape(-1, 3)
         cfg = self.model.config
         velocity = None if cfg.velocity_scale is None else np.asarray(obs["joint_state"], float)[len(state):2 * len(state)]
         X_tool = self._kin.fk(state[:7])
