@@ -26,14 +26,14 @@ def _load_checkpoint_policy(path: str):
 
 
 @lru_cache(maxsize=4)
-def _load_privileged_policy(path: str, position_noise: float = 0.0):
+def _load_privileged_policy(path: str, position_noise: float = 0.0, yaw_noise: float = 0.0):
     from divla_drake.privileged import PrivilegedPolicy
 
-    return PrivilegedPolicy.from_checkpoint(path, position_noise=position_noise)
+    return PrivilegedPolicy.from_checkpoint(path, position_noise=position_noise, yaw_noise=yaw_noise)
 
 
 # Options a checkpoint path takes as a query string ("ckpt/x?position_noise=0.02"), per kind.
-PRIVILEGED_OPTIONS = ("position_noise",)
+PRIVILEGED_OPTIONS = ("position_noise", "yaw_noise")
 
 
 def _split_options(spec: str) -> tuple[str, dict[str, float]]:
@@ -61,8 +61,9 @@ def resolve_policy(spec: str):
     'expert' stays a string (the diagram builds the expert); 'ws://HOST:PORT[?timeout_s=N]'
     becomes a `RemotePolicy` client of `python -m divla_drake.serve` (it connects on first
     use); a path loads a DiVLA checkpoint (or a privileged-policy one, divla_drake/privileged.py,
-    which takes ``PATH?position_noise=SIGMA``: a perception error of SIGMA m per axis, fixed per
-    object and episode, on the object positions it sees). Anything else (an object with ``infer(obs)``, built in
+    which takes ``PATH?position_noise=SIGMA&yaw_noise=SIGMA``: a perception error of SIGMA m per
+    axis, and of SIGMA rad about the vertical, fixed per object and episode, on the object poses it
+    sees). Anything else (an object with ``infer(obs)``, built in
     a notebook or a test) is passed on as it is.
     """
     if not isinstance(spec, (str, Path)):

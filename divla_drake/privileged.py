@@ -348,34 +348,38 @@ class PrivilegedPolicy:
 
     observes_object_poses = True
 
-    def __init__(self, model, *, seed: int = 0, position_noise: float = 0.0):
-        """position_noise: the standard deviation (m, per axis) of a perception error, fixed per
-        object and episode, added to every object's position before the policy sees it."""
+    def __init__(self, model, *, seed: int = 0, position_noise: float = 0.0, yaw_noise: float = 0.0):
+        """position_noise (m, per axis) and yaw_noise (rad, about the world z axis): standard
+        deviations of a perception error, fixed per object and episode, on the object poses the
+        policy sees (0: the true poses)."""
         import torch
 
         from divla_drake.kinematics import PandaKinematics
 
-        if not (math.isfinite(position_noise) and position_noise >= 0):
-            raise ValueError(f"position_noise must be a finite distance >= 0 in metres, got {position_noise}")
+        for name, value in (("position_noise", position_noise), ("yaw_noise", yaw_noise)):
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be finite and >= 0 (metres, radians), got {value}")
         self.model, self._kin = model, PandaKinematics()
         self._gen = torch.Generator().manual_seed(seed)
-        self.position_noise = float(position_noise)
-        self._episode_seed, self._offsets = int(seed), {}
+        self.position_noise, self.yaw_noise = float(position_noise), float(yaw_noise)
+        self._episode_seed, self._errors = int(seed), {}
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, *, position_noise: float = 0.0) -> PrivilegedPolicy:
+    def from_checkpoint(cls, path: str | Path, **noise) -> PrivilegedPolicy:
+        """noise: ``position_noise`` and ``yaw_noise`` (see the constructor)."""
         from divla_drake.models.privileged import load_privileged
 
-        return cls(load_privileged(path), position_noise=position_noise)
+        return cls(load_privileged(path), **noise)
 
-    def offset(self, name: str) -> np.ndarray:
-        """The perception error (3,) of body ``name`` in this episode. A camera's estimate of a
-        resting object is off by about the same amount in every frame, so it is drawn once per
-        (episode seed, body), from its own stream: the diffusion noise is the same as without it."""
-        if name not in self._offsets:
-            rng = np.random.default_rng([self._episode_seed, zlib.crc32(name.encode())])
-            self._offsets[name] = rng.normal(0.0, self.position_noise, 3)
-        return self._offsets[name]
+    def pose_error(self, name: str) -> tuple[np.ndarray, float]:
+        """The perception error of body ``name`` in this episode: a position offset (3,) and a yaw
+        (rad). A camera's estimate of a resting object is off by about the same amount in every
+        frame, so it is drawn once per (episode seed, body), from its own stream: the diffusion
+        noise is the same as without it, and the offset the same with or without yaw noise."""
+        if name not in self._errors:
+            self._errors[name] = np.random.default_rng([self._episode_seed, zlib.crc32(name.encode())]).normal(size=4)
+        z = self._errors[name]
+        return self.position_noise * z[:3], self.yaw_noise * float(z[3])
 
     @property
     def n_action_steps(self) -> int:
@@ -383,7 +387,7 @@ class PrivilegedPolicy:
 
     def reset(self, seed: int) -> None:
         self._gen.manual_seed(int(seed))
-        self._episode_seed, self._offsets = int(seed), {}
+        self._episode_seed, self._errors = int(seed), {}
 
     def infer(self, obs: dict) -> dict:
         import torch
@@ -396,8 +400,12 @@ class PrivilegedPolicy:
         state = np.asarray(obs["state"], np.float32)
         names = list(obs["object_poses"])
         X = np.array([obs["object_poses"][k] for k in names], float).reshape(-1, 4, 4)
-        if self.position_noise:
-            X[:, :3, 3] += np.array([self.offset(k) for k in names]).reshape(-1, 3)
+        if self.position_noise or self.yaw_noise:
+            for i, k in enumerate(names):
+                dp, yaw = self.pose_error(k)
+                c, s = math.cos(yaw), math.sin(yaw)
+                X[i, :3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ X[i, :3, :3]
+                X[i, :3, 3] += dp
         cfg = self.model.config
         velocity = None if cfg.velocity_scale is None else np.asarray(obs["joint_state"], float)[len(state):2 * len(state)]
         X_tool = self._kin.fk(state[:7])

@@ -219,14 +219,14 @@ def test_a_recovery_episode_that_ended_before_its_handover_adds_no_samples(exper
         np.testing.assert_array_equal(both["actions"], alone["actions"])
 
 
-def test_position_noise_shifts_each_object_by_a_fixed_offset_per_episode(expert_dir, tmp_path):
+def test_pose_noise_moves_each_object_by_a_fixed_error_per_episode(expert_dir, tmp_path):
     from divla_drake.episode import PolicyLoadError, resolve_policy
     from divla_drake.eval import SHIPPED_CHECKPOINT
 
     _run(expert_dir, tmp_path / "p")
-    noisy = resolve_policy(f"{tmp_path / 'p'}?position_noise=0.02")
+    noisy = resolve_policy(f"{tmp_path / 'p'}?position_noise=0.02&yaw_noise=0.3")
     clean = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "p")
-    assert noisy.position_noise == 0.02 and clean.position_noise == 0.0
+    assert (noisy.position_noise, noisy.yaw_noise) == (0.02, 0.3) and clean.position_noise == clean.yaw_noise == 0
     (name,) = noisy.model.config.identities
     q = np.array([0, -0.3, 0, -2.2, 0, 2.0, 0.8, 0.04])
     X = np.eye(4)
@@ -234,29 +234,34 @@ def test_position_noise_shifts_each_object_by_a_fixed_offset_per_episode(expert_
     body = f"{name}_0"
     noisy.reset(7)
     a = noisy.infer({"state": q, "object_poses": {body: X}})["actions"]
-    offset = noisy.offset(body).copy()
-    assert 0 < np.abs(offset).max() < 0.1
-    # The noisy policy sees the object where the clean one would see it moved by the offset,
-    # and the diffusion noise is the same stream.
-    X_shifted = X.copy()
-    X_shifted[:3, 3] += offset
+    offset, yaw = noisy.pose_error(body)
+    assert 0 < np.abs(offset).max() < 0.1 and 0 < abs(yaw) < 1.5
+    # The noisy policy sees the object where the clean one would see it moved by the error (the
+    # yaw about the vertical), and the diffusion noise is the same stream.
+    X_seen = X.copy()
+    X_seen[:3, 3] += offset
+    X_seen[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
     clean.reset(7)
-    np.testing.assert_allclose(a, clean.infer({"state": q, "object_poses": {body: X_shifted}})["actions"], atol=1e-6)
+    np.testing.assert_allclose(a, clean.infer({"state": q, "object_poses": {body: X_seen}})["actions"], atol=1e-6)
     clean.reset(7)
     assert np.abs(a - clean.infer({"state": q, "object_poses": {body: X}})["actions"]).max() > 1e-4
-    # Fixed within the episode, redrawn (deterministically) with the next seed.
+    # Fixed within the episode, redrawn (deterministically) with the next seed; the offset does
+    # not depend on whether the yaw is perturbed.
     noisy.infer({"state": q, "object_poses": {body: X}})
-    np.testing.assert_array_equal(noisy.offset(body), offset)
+    np.testing.assert_array_equal(noisy.pose_error(body)[0], offset)
     noisy.reset(8)
-    other = noisy.offset(body).copy()
+    other = noisy.pose_error(body)[0]
     noisy.reset(7)
-    assert not np.allclose(other, offset) and np.array_equal(noisy.offset(body), offset)
+    assert not np.allclose(other, offset) and np.array_equal(noisy.pose_error(body)[0], offset)
+    only_position = resolve_policy(f"{tmp_path / 'p'}?position_noise=0.02")
+    only_position.reset(7)
+    assert np.array_equal(only_position.pose_error(body)[0], offset) and only_position.pose_error(body)[1] == 0
     # Bad options name the problem.
     with pytest.raises(PolicyLoadError, match="unknown policy option 'noise'"):
         resolve_policy(f"{tmp_path / 'p'}?noise=0.02")
     with pytest.raises(PolicyLoadError, match="not a number"):
         resolve_policy(f"{tmp_path / 'p'}?position_noise=two")
     with pytest.raises(PolicyLoadError, match=">= 0"):
-        resolve_policy(f"{tmp_path / 'p'}?position_noise=-1")
+        resolve_policy(f"{tmp_path / 'p'}?yaw_noise=-1")
     with pytest.raises(PolicyLoadError, match="privileged checkpoints"):
         resolve_policy(f"{SHIPPED_CHECKPOINT}?position_noise=0.02")
