@@ -61,8 +61,17 @@ def summarize(episodes: Iterable[dict], settings_order: Iterable[str]) -> dict:
         row = rows.get(ep["setting"]) or {"setting": ep["setting"], "episodes": 0, "objects": 0,
                                           "sorted": 0, "wall_time_s": 0.0, "sim_time_s": 0.0,
                                           "failed_episodes": 0, "succeeded_episodes": 0, "outcomes": {},
-                                          "_closest": [], "reasoning_phrases": 0, "reasoning_absent": 0}
+                                          "_closest": [], "reasoning_phrases": 0, "reasoning_absent": 0,
+                                          "placed_per_episode": {}, "multi_object_episodes": 0,
+                                          "second_placements": 0}
         row["episodes"] += 1
+        # A policy can place the first object of every episode and never a second (README, "One
+        # object per episode"); the per-object rate alone does not show it.
+        k = str(int(ep["n_correct"]))
+        row["placed_per_episode"][k] = row["placed_per_episode"].get(k, 0) + 1
+        if ep["n_objects"] >= 2:
+            row["multi_object_episodes"] += 1
+            row["second_placements"] += int(ep["n_correct"] >= 2)
         success = ep.get("success")
         if success is None:  # records written before episodes had a success flag
             success = ep["n_objects"] > 0 and ep["n_correct"] == ep["n_objects"]
@@ -96,6 +105,7 @@ def summarize(episodes: Iterable[dict], settings_order: Iterable[str]) -> dict:
         closest = sorted(row.pop("_closest"))
         row["closest_tcp_m_median"] = (float(np.median(closest)) if closest else None)
         row["reached_3cm"] = sum(d <= 0.03 for d in closest) if closest else None
+        row["placed_per_episode"] = dict(sorted(row["placed_per_episode"].items(), key=lambda kv: int(kv[0])))
         n = row["reasoning_phrases"]
         row["reasoning_absent_rate"] = row["reasoning_absent"] / n if n else None
         out.append(row)
@@ -118,12 +128,13 @@ def per_object_report(episodes: Iterable[dict]) -> list[dict]:
 
 
 def format_table(summary: dict, *, title: str) -> str:
-    """Per setting: objects placed and their rate, episodes succeeded and theirs, wall time and
+    """Per setting: objects placed and their rate, episodes succeeded and theirs, the episodes
+    of two or more objects that placed at least two ("2nd"), wall time and
     the median closest approach of a gripper's TCP to a goal object ("reach cm"), and the share of
     reasoning phrases that name an object not in the scene ("absent")."""
     width = max([16] + [len(r["setting"]) for r in summary["rows"]])
     header = (f"{'setting':<{width}} {'episodes':>8} {'objects':>8} {'placed':>7} {'success':>8} "
-              f"{'95% Wilson':>15} {'ep. ok':>7} {'ep. rate':>8} {'95% Wilson':>15} {'wall s':>8} "
+              f"{'95% Wilson':>15} {'ep. ok':>7} {'ep. rate':>8} {'95% Wilson':>15} {'2nd':>7} {'wall s':>8} "
               f"{'reach cm':>8} {'absent':>7}")
     lines = [title, header, "-" * len(header)]
     for r in summary["rows"]:
@@ -133,10 +144,12 @@ def format_table(summary: dict, *, title: str) -> str:
         reach = "-" if d is None else f"{100 * d:.1f}"
         a = r.get("reasoning_absent_rate")
         absent = "-" if a is None else f"{100 * a:.0f}%"
+        m = r.get("multi_object_episodes")
+        second = "-" if not m else f"{r['second_placements']}/{m}"
         lines.append(f"{r['setting']:<{width}} {r['episodes']:>8} {r['objects']:>8} {r['sorted']:>7} "
                      f"{100 * r['success_rate']:>7.1f}% {f'[{100 * lo:.1f}, {100 * hi:.1f}]':>15} "
                      f"{r['succeeded_episodes']:>7} {100 * r['episode_success_rate']:>7.1f}% "
-                     f"{f'[{100 * elo:.1f}, {100 * ehi:.1f}]':>15} {r['wall_time_s']:>8.1f} "
+                     f"{f'[{100 * elo:.1f}, {100 * ehi:.1f}]':>15} {second:>7} {r['wall_time_s']:>8.1f} "
                      f"{reach:>8} {absent:>7}")
     return "\n".join(lines)
 

@@ -48,3 +48,19 @@ def test_summary_and_table_carry_the_absent_share():
     # Records from before the field count no phrases.
     old = [{k: v for k, v in eps[0].items() if k != "reasoning_grounding"}]
     assert summarize(old, ["seen"])["rows"][0]["reasoning_absent_rate"] is None
+
+
+def test_summary_counts_placements_per_episode_and_second_placements():
+    def ep(n, k):
+        return {"setting": "seen", "n_objects": n, "n_correct": k, "wall_time_s": 1.0, "sim_time_s": 1.0,
+                "objects": [{"outcome": "correct"}] * k + [{"outcome": "untouched"}] * (n - k)}
+
+    # One object placed in every episode, a second only once: 4/6 per object looks fine,
+    # 1/3 second placements does not.
+    row = summarize([ep(1, 1), ep(2, 1), ep(3, 1), ep(2, 2)], ["seen"])["rows"][0]
+    assert row["placed_per_episode"] == {"1": 3, "2": 1}
+    assert (row["multi_object_episodes"], row["second_placements"]) == (3, 1)
+    header, _, line = format_table({"rows": [row]}, title="t").splitlines()[1:]
+    assert "2nd" in header.split() and "1/3" in line.split()
+    single = summarize([ep(1, 0)], ["seen"])["rows"][0]
+    assert single["placed_per_episode"] == {"0": 1} and " - " in format_table({"rows": [single]}, title="t")
