@@ -59,6 +59,9 @@ from divla_drake.models.vision import crop_size
 DEFAULT_CAMERAS = ("front", "side", "wrist")
 HORIZON = 16
 CACHE_FORMATS = ("frames", "jpeg")
+# EpisodeDataset(cache=NO_IMAGES): the per-tick arrays only, read without decoding a frame and
+# without writing a cache, for learners that see no views (divla_drake/privileged.py).
+NO_IMAGES = "none"
 _CACHE_VERSION = 1
 
 
@@ -185,7 +188,8 @@ def build_cache(mcap_path: str | Path, cache_dir: str | Path, *, image_size: int
                     and list(meta["camera_names"]) == list(camera_names)):
                 return meta_path
     cache_dir.mkdir(parents=True, exist_ok=True)
-    episode = read_episode(mcap_path)
+    # The JPEG cache copies the recorded bytes (_raw_jpegs): decoding them here would be wasted.
+    episode = read_episode(mcap_path, images=fmt == "frames")
     arrays = episode_arrays(episode, camera_names)
     n = len(arrays["t"])
     tmp = pixels_path.with_suffix(f".tmp{os.getpid()}.npy")  # np.save insists on ".npy"
@@ -214,6 +218,18 @@ def build_cache(mcap_path: str | Path, cache_dir: str | Path, *, image_size: int
              instruction=np.array(arrays["instruction"]), start=np.array(arrays["start"]), **extra)
     os.replace(meta_tmp, meta_path)
     return meta_path
+
+
+def _episode_meta(mcap_path: Path, camera_names: Sequence[str]) -> dict:
+    """The per-tick arrays of one episode (what a cache's meta file holds), no frame decoded."""
+    from divla_drake.systems.mcap_recorder import read_episode
+
+    try:
+        episode = read_episode(mcap_path, images=False)
+    except ValueError as e:
+        raise DatasetError(str(e)) from None
+    arrays = episode_arrays(episode, camera_names)
+    return arrays | {"start": np.array(arrays["start"]), "instruction": np.array(arrays["instruction"])}
 
 
 def augment_views(views: torch.Tensor, generator: torch.Generator | None = None, *,
@@ -292,8 +308,9 @@ class EpisodeDataset(Dataset):
             cache_dir: where caches live (default ``{data_dir}/cache``).
             progress: show a progress bar while caches are built.
         """
-        if cache not in CACHE_FORMATS:
-            raise DatasetError(f"unknown cache format {cache!r}; choose one of {CACHE_FORMATS}")
+        if cache not in (*CACHE_FORMATS, NO_IMAGES):
+            raise DatasetError(f"unknown cache format {cache!r}; choose one of {CACHE_FORMATS} "
+                               f"(or {NO_IMAGES!r}: no views)")
         self.data_dir = Path(data_dir)
         self.entries = load_index(self.data_dir)
         self.image_size, self.horizon, self.augment = int(image_size), int(horizon), augment
@@ -302,7 +319,12 @@ class EpisodeDataset(Dataset):
         from tqdm import tqdm
 
         self.episodes: list[dict] = []
-        for entry in tqdm(self.entries, desc="dataset cache", unit="ep", disable=not progress):
+        for entry in tqdm(self.entries, desc="dataset cache" if cache != NO_IMAGES else "episodes",
+                          unit="ep", disable=not progress):
+            if cache == NO_IMAGES:
+                self.episodes.append(_episode_meta(self.data_dir / entry["file"], self.camera_names)
+                                     | {"file": entry["file"]})
+                continue
             meta_path = build_cache(self.data_dir / entry["file"], self.cache_dir,
                                     image_size=self.image_size, camera_names=self.camera_names,
                                     fmt=cache)
@@ -338,6 +360,9 @@ class EpisodeDataset(Dataset):
                 "image_size": self.image_size, "cameras": list(self.camera_names)}
 
     def _views(self, e: int, k: int) -> torch.Tensor:
+        if self.cache == NO_IMAGES:
+            raise DatasetError(f"this dataset of {self.data_dir} was opened without views "
+                               f"(cache={NO_IMAGES!r}); open it with cache='jpeg' or 'frames' to read them")
         if self._pixels[e] is None:
             # Opened lazily, so every DataLoader worker process maps the file itself.
             pixels_path, _ = cache_paths(self.cache_dir, self.episodes[e]["file"], self.image_size,

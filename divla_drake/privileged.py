@@ -135,12 +135,12 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
     (no velocity in obs); the scales used are returned as ``velocity_scale``."""
     from tqdm import tqdm
 
-    from divla_drake.dataset import EpisodeDataset, _chunk_ticks, recorded_cameras
+    from divla_drake.dataset import NO_IMAGES, EpisodeDataset, _chunk_ticks, recorded_cameras
     from divla_drake.kinematics import PandaKinematics
 
-    # The JPEG cache: its metadata holds the ticks, states and actions; no frame is decoded here.
+    # The ticks, states and actions only: no frame is decoded (image_size is only fingerprinted).
     ds = EpisodeDataset(data, image_size=96, camera_names=recorded_cameras(data), horizon=horizon,
-                        cache="jpeg", progress=progress)
+                        cache=NO_IMAGES, progress=progress)
     poses = []
     for ep in tqdm(ds.episodes, desc="object poses", unit="ep", disable=not progress):
         t, names, xyz, quat = read_object_poses(ds.data_dir / ep["file"], rotations=True)

@@ -244,8 +244,11 @@ class _JsonDecoderFactory(DecoderFactory):
         return json.loads if message_encoding == "json" else None
 
 
-def read_episode(path) -> dict:
+def read_episode(path, *, images: bool = True) -> dict:
     """Decodes an episode written by McapRecorder.
+
+    With ``images=False`` the JPEG frames are not decoded (60% of the cost) and ``frames`` is
+    None; their times are still read.
 
     Returns a dict (times ``t`` in seconds, (K,) float arrays):
         images: {camera: {"t": (K,), "frames": (K, H, W, 3) uint8 RGB}}
@@ -264,21 +267,24 @@ def read_episode(path) -> dict:
     with open(path, "rb") as f:  # A missing file stays a FileNotFoundError.
         try:
             raw = _collect(make_reader(f, validate_crcs=True, decoder_factories=[
-                ProtobufDecoderFactory(), _JsonDecoderFactory()]))
+                ProtobufDecoderFactory(), _JsonDecoderFactory()]), images=images)
         except Exception as e:  # Anything from a damaged file: mcap, zstd, protobuf, json, JPEG.
             raise ValueError(f"{path} is not a readable MCAP episode: {type(e).__name__}: {e}; "
                              "re-record it") from e
     return _assemble(raw)  # Outside the try: a bug here must not read as a damaged file.
 
 
-def _collect(reader) -> dict:
-    """Decodes every message into per-topic lists of (t, ...) rows."""
+def _collect(reader, *, images: bool = True) -> dict:
+    """Decodes every message into per-topic lists of (t, ...) rows (images: decode the JPEGs)."""
     raw = {"images": {}, "joint_state": [], "desired_state": [], "action": [], "reasoning": [],
            "object_poses": [], "instruction": None, "outcomes": None}
     state_keys = {JOINT_STATE_TOPIC: "joint_state", DESIRED_STATE_TOPIC: "desired_state"}
     for _, channel, message, decoded in reader.iter_decoded_messages(log_time_order=True):
         t, topic = message.log_time * 1e-9, channel.topic
         if topic.startswith("/camera/"):
+            if not images:
+                raw["images"].setdefault(decoded.frame_id, []).append((t, None))
+                continue
             bgr = cv2.imdecode(np.frombuffer(decoded.data, np.uint8), cv2.IMREAD_COLOR)
             if bgr is None:
                 raise ValueError(f"undecodable JPEG on {topic} at t={t}")
@@ -309,7 +315,7 @@ def _assemble(raw: dict) -> dict:
     """Stacks the rows of _collect into the arrays that read_episode documents."""
     out = {key: raw[key] for key in ("reasoning", "instruction", "outcomes", "metadata")}
     out["images"] = {cam: {"t": np.array([t for t, _ in rows]),
-                           "frames": np.stack([frame for _, frame in rows])}
+                           "frames": None if rows[0][1] is None else np.stack([frame for _, frame in rows])}
                      for cam, rows in raw["images"].items()}
     for key in ("joint_state", "desired_state"):
         rows = raw[key]

@@ -111,6 +111,22 @@ def test_frames_cache_is_the_resized_recording_and_jpeg_cache_agrees(expert_dir,
     assert meta.stat().st_mtime_ns == mtime
 
 
+def test_a_dataset_without_views_has_the_same_ticks_and_writes_no_cache(expert_dir, dataset, recorded, tmp_path):
+    plain = read_episode(expert_dir / f"seen_seed{ONE_OBJECT_SEED}.mcap", images=False)
+    for cam, views in recorded["images"].items():
+        assert plain["images"][cam]["frames"] is None
+        np.testing.assert_array_equal(plain["images"][cam]["t"], views["t"])
+    meta = EpisodeDataset(expert_dir, image_size=SIZE, cache="none", cache_dir=tmp_path / "c", progress=False)
+    assert not (tmp_path / "c").exists()
+    assert meta.fingerprint() == dataset.fingerprint() and np.array_equal(meta.samples, dataset.samples)
+    (a,), (b,) = meta.episodes, dataset.episodes
+    for key in ("t", "state", "actions", "reasoning", "start", "instruction", "subtask_end"):
+        np.testing.assert_array_equal(a[key], b[key])
+    assert meta.texts() == dataset.texts()
+    with pytest.raises(DatasetError, match="without views"):
+        meta[0]
+
+
 def test_augmentation_changes_pixels_keeps_shape_and_is_seeded(expert_dir):
     train = EpisodeDataset(expert_dir, image_size=SIZE, augment=True, progress=False)
     plain = EpisodeDataset(expert_dir, image_size=SIZE, progress=False)[3]["images"]
