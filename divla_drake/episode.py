@@ -26,14 +26,27 @@ def _load_checkpoint_policy(path: str):
 
 
 @lru_cache(maxsize=4)
-def _load_privileged_policy(path: str, position_noise: float = 0.0, yaw_noise: float = 0.0):
+def _load_privileged_policy(path: str, position_noise: float = 0.0, yaw_noise: float = 0.0,
+                            localizer: str | None = None):
     from divla_drake.privileged import PrivilegedPolicy
 
-    return PrivilegedPolicy.from_checkpoint(path, position_noise=position_noise, yaw_noise=yaw_noise)
+    policy = PrivilegedPolicy.from_checkpoint(path, position_noise=position_noise, yaw_noise=yaw_noise)
+    if localizer is None:
+        return policy
+    from divla_drake.localizer import LocalizedPolicy, Localizer
+
+    if position_noise or yaw_noise:
+        raise ValueError("position_noise and yaw_noise simulate perception; with a localizer the "
+                         "perception is real: pass one or the other")
+    if not Path(localizer).exists():
+        raise ValueError(f"localizer {localizer!r} does not exist; train one with python -m divla_drake.localizer")
+    return LocalizedPolicy(policy, Localizer.load(localizer))
 
 
-# Options a checkpoint path takes as a query string ("ckpt/x?position_noise=0.02"), per kind.
-PRIVILEGED_OPTIONS = ("position_noise", "yaw_noise")
+# Options a checkpoint path takes as a query string ("ckpt/x?position_noise=0.02"), per kind;
+# all are numbers but the localizer, a path.
+PRIVILEGED_OPTIONS = ("position_noise", "yaw_noise", "localizer")
+PATH_OPTIONS = ("localizer",)
 
 
 def _split_options(spec: str) -> tuple[str, dict[str, float]]:
@@ -48,6 +61,9 @@ def _split_options(spec: str) -> tuple[str, dict[str, float]]:
         if key not in PRIVILEGED_OPTIONS:
             raise PolicyLoadError(f"unknown policy option {key!r} in {spec!r}; a privileged checkpoint "
                                   f"takes {', '.join(PRIVILEGED_OPTIONS)} (e.g. {path}?position_noise=0.02)")
+        if key in PATH_OPTIONS:
+            options[key] = str(Path(value).resolve())  # resolved: one cache entry per checkpoint
+            continue
         try:
             options[key] = float(value)
         except ValueError:
@@ -63,7 +79,8 @@ def resolve_policy(spec: str):
     use); a path loads a DiVLA checkpoint (or a privileged-policy one, divla_drake/privileged.py,
     which takes ``PATH?position_noise=SIGMA&yaw_noise=SIGMA``: a perception error of SIGMA m per
     axis, and of SIGMA rad about the vertical, fixed per object and episode, on the object poses it
-    sees). Anything else (an object with ``infer(obs)``, built in
+    sees; or ``PATH?localizer=LOC``: the poses estimated from the camera views by the localizer
+    LOC, divla_drake/localizer.py, instead of the true ones). Anything else (an object with ``infer(obs)``, built in
     a notebook or a test) is passed on as it is.
     """
     if not isinstance(spec, (str, Path)):

@@ -231,7 +231,8 @@ def make_station(scenario: StationScenario, layout, policy="expert", *, record: 
             policy, bodies=[(int(b.index()), b.name()) for b in bodies],
             n_action_steps=n_action_steps or getattr(policy, "n_action_steps", 8), **common)
     elif hasattr(policy, "infer"):
-        policy_system = PolicySystem(policy, n_action_steps=n_action_steps or 8, **common)
+        policy_system = PolicySystem(policy, n_action_steps=n_action_steps or getattr(policy, "n_action_steps", 8),
+                                     **common)
     else:
         raise TypeError(f"policy must be 'expert', an object with infer(obs), or a PolicyAdapterBase; "
                         f"got {type(policy).__name__}")

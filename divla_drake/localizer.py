@@ -1,0 +1,412 @@
+"""A two-stage camera baseline: a heatmap localizer feeding the privileged policy.
+
+Not DiVLA. The privileged policy (divla_drake/privileged.py) sorts from the objects' true poses;
+this replaces those poses by estimates from the camera views, so the pair is a policy that sees
+what DiVLA sees (the views and the joint state) and tells how far a perception stage good to a
+few millimetres gets, where DiVLA-tiny's own encoders localize to ~10 cm (README).
+
+Stage one, models/localizer.py, finds each object identity in each view (a point and a
+camera-frame rotation, and whether it is in view). Stage two here turns those into world poses:
+the rays of the views it is seen in (the fixed cameras' poses from the scenario, the wrist
+camera's through the arm's forward kinematics) meet in a least-squares point, with a weak prior
+on the identity's resting height that fixes depth when one view sees it; the rotations, taken
+to the world frame, are averaged.
+
+    python -m divla_drake.localizer --data data/near224 --steps 3000 --out ckpt/localizer
+    python -m divla_drake.eval sorting --policy 'ckpt/priv?localizer=ckpt/localizer' ...
+
+``--out`` gets ``localizer.pt`` (weights, identities, cameras, resting heights), a CSV log and
+``metrics.json``: the held-out episodes' errors in the world, after triangulation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import pickle
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+# Before torch loads OpenMP (why, measured: divla_drake/privileged.py).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+from divla_drake.cli import UsageError, check_out_dir
+from divla_drake.models.privileged import WORKSPACE_HI, WORKSPACE_LO
+from divla_drake.pretrain_vision import (
+    camera_mounts,
+    camera_poses,
+    identity,
+    project,
+    read_object_poses,
+)
+
+LOCALIZER_FILE = "localizer.pt"
+LOG_FIELDS = ["step", "loss", "ce", "point", "rotation", "lr", "wall_s"]
+VISIBLE_THRESHOLD = 0.5  # a view counts where the localizer gives the object at least this
+PRIOR_WEIGHT = 1e-3  # of the resting-height prior against one view's ray (both m^2): lifted by 12 cm, a pull of ~0.1 mm
+JPEG_QUALITY = 90  # the recorder's: inference sees the views as training did
+
+
+# -- labels ------------------------------------------------------------------------------------
+def camera_rotations(R_W: np.ndarray, X_WC: np.ndarray) -> np.ndarray:
+    """Rotations (M, 3, 3) in the world -> their first two columns in each camera's frame (V, M, 6),
+    in the order of models/privileged.py's slot features (column 0, then column 1)."""
+    R_C = np.einsum("vji,mjk->vmik", X_WC[:, :3, :3], R_W)  # R_WC^T R_WO
+    return np.swapaxes(R_C[..., :2], -1, -2).reshape(*R_C.shape[:2], 6)
+
+
+def episode_labels(path: Path, t_img: np.ndarray, q: np.ndarray, cameras, identities, kin, mounts):
+    """Per tick of one episode: image points (K, V, M, 2) in [0, 1] of the full view (NaN: not in
+    view, or outside the workspace), camera-frame rotations (K, V, M, 6), world positions
+    (K, M, 3) and rotations (K, M, 3, 3) (NaN rows: absent)."""
+    from divla_drake.privileged import _quat_to_matrix
+
+    t, names, xyz, quat = read_object_poses(path, rotations=True)
+    i = np.clip(np.searchsorted(t, t_img + 1e-6, side="right") - 1, 0, len(t) - 1)  # as object_labels
+    slot = {n: j for j, n in enumerate(identities)}
+    k_n, v_n, m_n = len(t_img), len(cameras), len(identities)
+    uv = np.full((k_n, v_n, m_n, 2), np.nan, np.float32)
+    rot = np.zeros((k_n, v_n, m_n, 6), np.float32)
+    p_W = np.full((k_n, m_n, 3), np.nan)
+    R_W = np.full((k_n, m_n, 3, 3), np.nan)
+    cols = [(c, slot[identity(n)]) for c, n in enumerate(names) if identity(n) in slot]
+    if not cols:
+        return uv, rot, p_W, R_W
+    src, dst = (list(x) for x in zip(*cols))
+    for k in range(k_n):
+        p = xyz[i[k]][src]
+        R = _quat_to_matrix(quat[i[k]][src])
+        inside = np.all((p >= WORKSPACE_LO) & (p <= WORKSPACE_HI), axis=1)
+        X_WC = camera_poses(cameras, mounts, kin.fk(q[k][:7]))
+        pts = project(cameras, X_WC, p, crop_area=1.0)
+        pts[:, ~inside] = np.nan
+        uv[k][:, dst] = pts
+        rot[k][:, dst] = camera_rotations(R, X_WC)
+        p_W[k, dst] = np.where(inside[:, None], p, np.nan)
+        R_W[k, dst] = np.where(inside[:, None, None], R, np.nan)
+    return uv, rot, p_W, R_W
+
+
+# -- stage two: views -> world ------------------------------------------------------------------
+def pixel_rays(cameras, X_WC: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Unit world directions (V, M, 3) of image points uv (V, M, 2) in [0, 1] of the full view
+    (the inverse of ``project(..., crop_area=1.0)``)."""
+    d = np.empty((*uv.shape[:2], 3))
+    for i, spec in enumerate(cameras):
+        f = spec.height / 2 / np.tan(np.deg2rad(spec.fov_y_deg) / 2)
+        d_C = np.stack([(uv[i, :, 0] * spec.width - spec.width / 2) / f,
+                        (uv[i, :, 1] * spec.height - spec.height / 2) / f, np.ones(uv.shape[1])], -1)
+        d[i] = d_C @ X_WC[i, :3, :3].T
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def triangulate(origins: np.ndarray, dirs: np.ndarray, weights: np.ndarray, z_prior: float,
+                prior_weight: float = PRIOR_WEIGHT) -> np.ndarray:
+    """The point (3,) nearest (weighted least squares) to rays origins[i] + s dirs[i] (V, 3), with a
+    weak pull of its height to ``z_prior``: with one ray it is where that ray meets the height."""
+    A = prior_weight * np.diag([0.0, 0.0, 1.0])
+    b = np.array([0.0, 0.0, prior_weight * z_prior])
+    for o, d, w in zip(origins, dirs, weights):
+        P = w * (np.eye(3) - np.outer(d, d))
+        A, b = A + P, b + P @ o
+    return np.linalg.solve(A, b)
+
+
+def gram_schmidt(six: np.ndarray) -> np.ndarray:
+    """A 6-D rotation (column 0, column 1) -> a rotation matrix (3, 3)."""
+    x = six[:3] / max(np.linalg.norm(six[:3]), 1e-9)
+    y = six[3:] - (x @ six[3:]) * x
+    y = y / max(np.linalg.norm(y), 1e-9)
+    return np.stack([x, y, np.cross(x, y)], 1)
+
+
+class Localizer:
+    """A trained localizer: camera views (and the arm's joint positions, for the wrist camera's
+    pose) -> {identity: X_WO (4, 4)} of the objects it finds."""
+
+    def __init__(self, net, *, identities, cameras, z_rest, meta: dict | None = None):
+        from divla_drake.kinematics import PandaKinematics
+
+        self.net, self.identities, self.cameras = net.eval(), list(identities), list(cameras)
+        self.z_rest, self.meta = np.asarray(z_rest, float), dict(meta or {})
+        self._mounts, self._kin = camera_mounts(self.cameras), PandaKinematics()
+
+    @classmethod
+    def load(cls, path: str | Path) -> Localizer:
+        import torch
+
+        from divla_drake.models.localizer import HeatmapLocalizer
+        from divla_drake.scenario import CameraSpec
+
+        path = Path(path)
+        file = path / LOCALIZER_FILE if path.is_dir() else path
+        if not file.is_file():
+            raise ValueError(f"{path} holds no {LOCALIZER_FILE}; train one with python -m divla_drake.localizer")
+        try:
+            ckpt = torch.load(file, map_location="cpu", weights_only=True)
+            cfg = ckpt["config"]
+            net = HeatmapLocalizer(len(cfg["identities"]), len(cfg["cameras"]), width=cfg["width"])
+            net.load_state_dict(ckpt["state_dict"])
+        except (KeyError, TypeError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
+            raise ValueError(f"{file} is not a readable localizer checkpoint ({type(e).__name__}: {e}); "
+                             "retrain it with python -m divla_drake.localizer") from None
+        return cls(net, identities=cfg["identities"], cameras=[CameraSpec(**c) for c in cfg["cameras"]],
+                   z_rest=cfg["z_rest"], meta=ckpt.get("meta"))
+
+    def predict(self, views: np.ndarray) -> dict[str, np.ndarray]:
+        """views (B, V, H, W, 3) or (B, V, 3, H, W) uint8 -> the net's outputs as arrays."""
+        import torch
+
+        x = torch.from_numpy(np.ascontiguousarray(views))
+        if x.shape[-1] == 3:
+            x = x.permute(0, 1, 4, 2, 3)
+        with torch.no_grad():
+            return {k: v.numpy().astype(float) for k, v in self.net(x).items()}
+
+    def world_poses(self, out: dict, q_arm: np.ndarray, b: int = 0) -> dict[str, np.ndarray]:
+        """Sample ``b`` of :meth:`predict`'s output, the arm at ``q_arm`` -> {identity: X_WO}."""
+        X_WC = camera_poses(self.cameras, self._mounts, self._kin.fk(np.asarray(q_arm, float)[:7]))
+        vis, uv, rot = out["visible"][b], out["uv"][b], out["rot"][b]  # (V, M), (V, M, 2), (V, M, 6)
+        dirs = pixel_rays(self.cameras, X_WC, uv)
+        poses = {}
+        for m, name in enumerate(self.identities):
+            w = np.where(vis[:, m] >= VISIBLE_THRESHOLD, vis[:, m], 0.0)
+            if not w.any():
+                continue
+            X = np.eye(4)
+            X[:3, 3] = triangulate(X_WC[:, :3, 3], dirs[:, m], w, self.z_rest[m])
+            R_W = [np.concatenate([X_WC[v, :3, :3] @ rot[v, m, :3], X_WC[v, :3, :3] @ rot[v, m, 3:]])
+                   for v in range(len(w))]
+            X[:3, :3] = gram_schmidt(np.average(R_W, axis=0, weights=w))
+            poses[name] = X
+        return poses
+
+    def __call__(self, images: dict[str, np.ndarray], q_arm: np.ndarray) -> dict[str, np.ndarray]:
+        """{camera: (H, W, 3) uint8 RGB} as a station renders them -> {identity: X_WO}."""
+        import cv2
+
+        missing = [c.name for c in self.cameras if c.name not in images]
+        if missing:
+            raise ValueError(f"the localizer needs the views {missing}; the station renders {sorted(images)}")
+        views = []
+        for c in self.cameras:
+            # Through the recorder's JPEG round trip: the training views were compressed.
+            ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(images[c.name][..., ::-1]),
+                                   [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+            views.append(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
+        return self.world_poses(self.predict(np.stack(views)[None]), q_arm)
+
+
+class LocalizedPolicy:
+    """The privileged policy fed by a localizer instead of the plant: an ``infer(obs)`` policy on
+    the views and the joint state alone (a plain PolicySystem renders the cameras for it)."""
+
+    observes_object_poses = False
+
+    def __init__(self, policy, localizer: Localizer):
+        unknown = sorted(set(policy.model.config.identities) - set(localizer.identities))
+        if unknown:
+            raise ValueError(f"the localizer does not know the identities {unknown} the policy observes; "
+                             "train it on the policy's data")
+        self.policy, self.localizer = policy, localizer
+        self.last_poses: dict[str, np.ndarray] = {}
+
+    @property
+    def n_action_steps(self) -> int:
+        return self.policy.n_action_steps
+
+    def reset(self, seed: int) -> None:
+        self.policy.reset(seed)
+        self.last_poses = {}
+
+    def infer(self, obs: dict) -> dict:
+        self.last_poses = self.localizer(obs["images"], np.asarray(obs["state"], float)[:7])
+        return self.policy.infer({**obs, "object_poses": self.last_poses})
+
+
+# -- training ----------------------------------------------------------------------------------
+def _cosine(step: int, steps: int, warmup: int) -> float:
+    if step < warmup:
+        return (step + 1) / warmup
+    return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, steps - warmup))))
+
+
+def load_labels(data_dir, *, cameras, stride: int, progress: bool = True):
+    """The dataset (full-size JPEG views) and labels of every ``stride``-th tick after the settle."""
+    from tqdm import tqdm
+
+    from divla_drake.dataset import EpisodeDataset
+    from divla_drake.kinematics import PandaKinematics
+
+    size = cameras[0].width
+    if any((c.width, c.height) != (size, size) for c in cameras):
+        raise UsageError(f"the localizer takes square views of one size; the cameras are "
+                         f"{[(c.name, c.width, c.height) for c in cameras]}")
+    ds = EpisodeDataset(data_dir, image_size=size, camera_names=[c.name for c in cameras], cache="jpeg",
+                        progress=progress)
+    keep = np.flatnonzero((ds.samples[:, 1] - np.array([ds.episodes[e]["start"] for e in ds.samples[:, 0]]))
+                          % stride == 0)
+    names = set()
+    for entry in ds.entries:
+        names |= {identity(o["body"]) for o in entry.get("objects", [])}
+    identities = sorted(names)
+    kin, mounts = PandaKinematics(), camera_mounts(cameras)
+    labels = {"uv": [], "rot": [], "p_W": [], "R_W": []}
+    by_episode = {}
+    for j in keep:
+        by_episode.setdefault(int(ds.samples[j, 0]), []).append(int(ds.samples[j, 1]))
+    for e, ticks in tqdm(by_episode.items(), desc="labels", unit="ep", disable=not progress):
+        ep = ds.episodes[e]
+        out = episode_labels(ds.data_dir / ep["file"], ep["t"][ticks], ep["state"][ticks], cameras,
+                             identities, kin, mounts)
+        for key, arr in zip(labels, out):
+            labels[key].append(arr)
+    labels = {k: np.concatenate(v) for k, v in labels.items()}
+    samples = np.array([(e, k) for e, ticks in by_episode.items() for k in ticks], np.int64)
+    return ds, identities, samples, labels
+
+
+def evaluate(loc: Localizer, ds, samples, labels, *, batch: int = 8) -> dict:
+    """World errors of ``loc`` over ``samples``: position (median, p90, per identity), rotation
+    angle, and how often a present object is missed or an absent one reported."""
+    pos_err, ang_err, per_id, missed, ghosts, n_present, n_absent = [], [], {}, 0, 0, 0, 0
+    for s in range(0, len(samples), batch):
+        idx = range(s, min(s + batch, len(samples)))
+        views = np.stack([ds._views(*samples[i]).numpy() for i in idx])
+        out = loc.predict(views)
+        for b, i in enumerate(idx):
+            e, k = samples[i]
+            poses = loc.world_poses(out, ds.episodes[e]["state"][k], b)
+            for m, name in enumerate(loc.identities):
+                truth = labels["p_W"][i, m]
+                if np.isnan(truth[0]):
+                    n_absent += 1
+                    ghosts += name in poses
+                    continue
+                n_present += 1
+                if name not in poses:
+                    missed += 1
+                    continue
+                d = float(np.linalg.norm(poses[name][:3, 3] - truth))
+                pos_err.append(d)
+                per_id.setdefault(name, []).append(d)
+                R = poses[name][:3, :3].T @ labels["R_W"][i, m]
+                ang_err.append(float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))))
+    pos = np.array(pos_err) if pos_err else np.array([np.nan])
+    return {"samples": len(samples), "position_median_m": float(np.median(pos)),
+            "position_p90_m": float(np.percentile(pos, 90)), "position_mean_m": float(pos.mean()),
+            "rotation_median_deg": float(np.median(ang_err)) if ang_err else float("nan"),
+            "missed": missed, "present": n_present, "ghosts": ghosts, "absent": n_absent,
+            "per_identity_median_m": {k: float(np.median(v)) for k, v in sorted(per_id.items())}}
+
+
+def run(data_dir, *, steps: int, out, batch_size: int = 8, lr: float = 1e-3, width: int = 32,
+        stride: int = 2, val_episodes: int = 12, seed: int = 0, scenario: str = "sorting",
+        log_every: int = 50, threads: int = 2, progress: bool = True) -> dict:
+    import torch
+    from tqdm import tqdm
+
+    from divla_drake.dataset import augment_views, recorded_cameras
+    from divla_drake.models.localizer import HeatmapLocalizer, localizer_loss
+    from divla_drake.scenario import load_scenario
+
+    if steps < 1 or batch_size < 1 or stride < 1 or val_episodes < 0:
+        raise UsageError(f"{steps=}, {batch_size=} and {stride=} must be >= 1 and {val_episodes=} >= 0")
+    out = Path(out)
+    check_out_dir(out)
+    torch.set_num_threads(threads)
+    torch.manual_seed(seed)
+    specs = {c.name: c for c in load_scenario(scenario).cameras}
+    recorded = recorded_cameras(data_dir)
+    missing = [c for c in recorded if c not in specs]
+    if missing:
+        raise UsageError(f"cameras {missing} of {data_dir} are not in scenario {scenario!r} "
+                         f"({', '.join(specs)}); pass the --scenario the data was collected with")
+    cameras = [specs[c] for c in recorded]
+    ds, identities, samples, labels = load_labels(data_dir, cameras=cameras, stride=stride, progress=progress)
+    n_ep = len(ds.episodes)
+    if val_episodes >= n_ep:
+        raise UsageError(f"--val-episodes {val_episodes} leaves no training episode of the {n_ep}")
+    val = samples[:, 0] >= n_ep - val_episodes
+    train_idx, val_idx = np.flatnonzero(~val), np.flatnonzero(val)
+    # Resting height per identity: where a one-view estimate's depth comes from.
+    z0 = labels["p_W"][train_idx, :, 2]
+    z_rest = [float(np.nanmedian(z0[:, m])) if np.isfinite(z0[:, m]).any() else 0.0 for m in range(len(identities))]
+
+    net = HeatmapLocalizer(len(identities), len(cameras), width=width)
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _cosine(s, steps, min(200, steps // 10 + 1)))
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
+    log_path = out / "log.csv"
+    t0 = time.time()
+    with open(log_path, "w", newline="") as f:
+        writer = csv.DictWriter(f, LOG_FIELDS)
+        writer.writeheader()
+        net.train()
+        for step in tqdm(range(steps), desc="localizer", unit="step", disable=not progress):
+            idx = rng.choice(train_idx, batch_size, replace=False)
+            views = torch.stack([augment_views(ds._views(*samples[i]), gen, crop_area=1.0) for i in idx])
+            out_ = net(views)
+            losses = localizer_loss(out_, torch.from_numpy(labels["uv"][idx]), torch.from_numpy(labels["rot"][idx]))
+            opt.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            opt.step()
+            sched.step()
+            if step % log_every == 0 or step == steps - 1:
+                writer.writerow({"step": step, **{k: f"{v.item():.5f}" for k, v in losses.items()},
+                                 "lr": f"{sched.get_last_lr()[0]:.2e}", "wall_s": f"{time.time() - t0:.1f}"})
+                f.flush()
+    config = {"identities": identities, "cameras": [dataclasses.asdict(c) for c in cameras], "width": width,
+              "z_rest": z_rest}
+    meta = {"data": str(data_dir), "steps": steps, "batch_size": batch_size, "lr": lr, "stride": stride,
+            "seed": seed, "train_samples": int(len(train_idx)), "val_episodes": val_episodes,
+            "wall_s": round(time.time() - t0, 1)}
+    torch.save({"state_dict": net.state_dict(), "config": config, "meta": meta}, out / LOCALIZER_FILE)
+    loc = Localizer(net, identities=identities, cameras=cameras, z_rest=z_rest, meta=meta)
+    metrics = {"val": evaluate(loc, ds, samples[val_idx], {k: v[val_idx] for k, v in labels.items()})
+               if len(val_idx) else None, **meta}
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    print(json.dumps(metrics, indent=1))
+    return metrics
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m divla_drake.localizer", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, help="a divla_drake.collect directory")
+    p.add_argument("--out", required=True, help="checkpoint directory")
+    p.add_argument("--steps", type=int, required=True)
+    p.add_argument("--batch-size", type=int, default=8, help="samples per step (each with every view)")
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--width", type=int, default=32, help="channels of the net's first stage")
+    p.add_argument("--stride", type=int, default=2, help="use every N-th tick (neighbours look alike)")
+    p.add_argument("--val-episodes", type=int, default=12, help="the last N episodes are held out")
+    p.add_argument("--scenario", default="sorting", help="named sorting scenario of the data (camera poses)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from divla_drake.dataset import DatasetError
+
+    args = build_parser().parse_args(argv)
+    try:
+        run(args.data, steps=args.steps, out=args.out, batch_size=args.batch_size, lr=args.lr, width=args.width,
+            stride=args.stride, val_episodes=args.val_episodes, seed=args.seed, scenario=args.scenario,
+            threads=args.threads)
+    except (UsageError, DatasetError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

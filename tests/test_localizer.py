@@ -1,0 +1,112 @@
+"""The two-stage camera baseline (divla_drake/localizer.py): its labels and geometry agree with
+the recorded poses, its checkpoint loads into a policy on views alone, and bad input is named."""
+
+import numpy as np
+import pytest
+import torch
+
+from divla_drake import localizer, privileged
+from divla_drake.episode import PolicyLoadError, resolve_policy
+from divla_drake.kinematics import PandaKinematics
+from divla_drake.models.localizer import HeatmapLocalizer
+from divla_drake.pretrain_vision import camera_mounts, camera_poses, project
+from divla_drake.scenario import load_scenario
+
+Q = np.array([0.1, -0.4, 0.0, -2.3, 0.0, 2.0, 0.8, 0.04])
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    torch.set_num_threads(1)
+
+
+def _views_at(q):
+    cameras = load_scenario("sorting").cameras
+    return cameras, camera_poses(cameras, camera_mounts(cameras), PandaKinematics().fk(q[:7]))
+
+
+def test_the_rays_of_projected_points_meet_at_them_and_one_ray_meets_the_prior_height():
+    cameras, X_WC = _views_at(Q)
+    rng = np.random.default_rng(0)
+    p = rng.uniform([0.35, -0.3, 0.0], [0.65, 0.25, 0.1], (20, 3))
+    uv = project(cameras, X_WC, p, crop_area=1.0)
+    seen = ~np.isnan(uv[..., 0])
+    assert seen[:2].all()  # the fixed cameras see the whole table
+    dirs = localizer.pixel_rays(cameras, X_WC, np.nan_to_num(uv))
+    for m in range(len(p)):
+        w = seen[:, m].astype(float)
+        est = localizer.triangulate(X_WC[:, :3, 3], dirs[:, m], w, z_prior=0.5, prior_weight=0.0)
+        np.testing.assert_allclose(est, p[m], atol=1e-6)
+        # One view: depth from the height prior.
+        one = localizer.triangulate(X_WC[:1, :3, 3], dirs[:1, m], np.ones(1), z_prior=p[m, 2])
+        np.testing.assert_allclose(one, p[m], atol=1e-6)
+
+
+def test_true_labels_give_back_the_recorded_poses(expert_dir):
+    """Labels -> world poses is the identity: image points, camera-frame rotations and the
+    wrist camera's pose through FK are one consistent geometry."""
+    cameras = load_scenario("sorting").cameras
+    ds, ids, samples, labels = localizer.load_labels(expert_dir, cameras=cameras, stride=3, progress=False)
+    assert len(ids) == 1 and labels["uv"].shape == (len(samples), 3, 1, 2)
+    loc = localizer.Localizer(HeatmapLocalizer(1, 3, width=8), identities=ids, cameras=cameras,
+                              z_rest=[float(np.nanmedian(labels["p_W"][:, 0, 2]))])
+    checked = 0
+    for i, (e, k) in enumerate(samples):
+        seen = ~np.isnan(labels["uv"][i, :, 0, 0])
+        out = {"visible": seen[None, :, None].astype(float), "uv": np.nan_to_num(labels["uv"][i:i + 1]),
+               "rot": labels["rot"][i:i + 1].astype(float)}
+        poses = loc.world_poses(out, ds.episodes[e]["state"][k])
+        if not seen.any():
+            assert poses == {}
+            continue
+        X = poses[ids[0]]
+        tol = 5e-4 if seen.sum() > 1 else 0.05  # the weak height prior pulls a lifted object by ~0.1 mm
+        np.testing.assert_allclose(X[:3, 3], labels["p_W"][i, 0], atol=tol)
+        np.testing.assert_allclose(X[:3, :3], labels["R_W"][i, 0], atol=1e-5)
+        checked += seen.sum() > 1
+    assert checked > 10
+
+
+def test_a_trained_localizer_drives_the_privileged_policy_from_the_views(expert_dir, tmp_path):
+    metrics = localizer.run(expert_dir, steps=2, out=tmp_path / "loc", batch_size=2, width=8, stride=10,
+                            val_episodes=0, threads=1, progress=False)
+    assert metrics["val"] is None and (tmp_path / "loc" / "log.csv").is_file()
+    privileged.run(expert_dir, out=tmp_path / "p", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
+    policy = resolve_policy(f"{tmp_path / 'p'}?localizer={tmp_path / 'loc'}")
+    assert isinstance(policy, localizer.LocalizedPolicy) and not policy.observes_object_poses
+
+    from pydrake.systems.analysis import Simulator
+
+    from divla_drake.scenario import SortingScenario
+    from divla_drake.sorting_scene import sample_layout
+    from divla_drake.station import make_station
+    from divla_drake.systems.privileged_policy_system import PrivilegedPolicySystem
+
+    scenario = SortingScenario().replace(setting="seen")
+    station = make_station(scenario, sample_layout(scenario, 3), policy)
+    assert not isinstance(station.policy, PrivilegedPolicySystem)  # no plant poses for it
+    seen = []
+    infer = policy.localizer.__call__
+    policy.localizer = type("Spy", (), {"__call__": lambda self, images, q: seen.append(images) or infer(images, q)})()
+    sim = Simulator(station.diagram)
+    station.initialize(sim.get_mutable_context())
+    policy.reset(3)
+    sim.AdvanceTo(scenario.settle_time + 0.85)
+    assert len(seen) == 2 and sorted(seen[0]) == ["front", "side", "wrist"]
+    assert seen[0]["front"].shape == (224, 224, 3) and seen[0]["front"].dtype == np.uint8
+    assert set(policy.last_poses) <= set(policy.policy.model.config.identities)
+
+
+def test_bad_localizer_options_name_the_problem(expert_dir, tmp_path):
+    privileged.run(expert_dir, out=tmp_path / "p", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
+    with pytest.raises(PolicyLoadError, match="does not exist"):
+        resolve_policy(f"{tmp_path / 'p'}?localizer={tmp_path / 'nowhere'}")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(PolicyLoadError, match="holds no localizer.pt"):
+        resolve_policy(f"{tmp_path / 'p'}?localizer={tmp_path / 'empty'}")
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "localizer.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(PolicyLoadError, match="not a readable localizer checkpoint"):
+        resolve_policy(f"{tmp_path / 'p'}?localizer={tmp_path / 'bad'}")
+    with pytest.raises(PolicyLoadError, match="one or the other"):
+        resolve_policy(f"{tmp_path / 'p'}?localizer={tmp_path / 'bad'}&position_noise=0.01")
