@@ -229,7 +229,11 @@ def _episode_meta(mcap_path: Path, camera_names: Sequence[str]) -> dict:
     except ValueError as e:
         raise DatasetError(str(e)) from None
     arrays = episode_arrays(episode, camera_names)
-    return arrays | {"start": np.array(arrays["start"]), "instruction": np.array(arrays["instruction"])}
+    # Kept, since they are decoded anyway: the privileged trainer reads them (one pass per file).
+    js = episode["joint_state"]
+    return arrays | {"start": np.array(arrays["start"]), "instruction": np.array(arrays["instruction"]),
+                     "object_poses": episode["object_poses"],
+                     "joint_velocity": {"t": js["t"], "velocity": js["velocity"]}}
 
 
 def augment_views(views: torch.Tensor, generator: torch.Generator | None = None, *,

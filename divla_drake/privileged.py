@@ -32,7 +32,7 @@ import numpy as np
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from divla_drake.cli import UsageError, check_out_dir
-from divla_drake.pretrain_vision import identity, read_object_poses
+from divla_drake.pretrain_vision import identity
 
 STATE_FILE = "train_state.pt"
 
@@ -72,30 +72,6 @@ def observation_vector(identities, names, p_W, R_W, X_WT, velocity=None, velocit
     return np.concatenate([out.reshape(-1), v.astype(np.float32)])
 
 
-def read_joint_velocities(path: Path, t: np.ndarray) -> np.ndarray:
-    """The recorded joint velocities (K, nq) of one episode at the image ticks ``t``, read as the
-    dataset reads the positions (the last joint state at or before each tick)."""
-    from mcap.reader import make_reader
-    from mcap_protobuf.decoder import DecoderFactory
-
-    from divla_drake.systems.mcap_recorder import JOINT_STATE_TOPIC
-
-    ts, vs = [], []
-    try:
-        with open(path, "rb") as f:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            for _, _, message, decoded in reader.iter_decoded_messages(topics=[JOINT_STATE_TOPIC],
-                                                                       log_time_order=True):
-                ts.append(message.log_time * 1e-9)
-                vs.append([j.velocity for j in decoded.joints])
-    except Exception as e:  # noqa: BLE001 - any damage reads as "unusable episode"
-        raise UsageError(f"{path} is not a readable MCAP episode ({type(e).__name__}: {e}); re-collect it") from None
-    if not ts:
-        raise UsageError(f"{path} has no {JOINT_STATE_TOPIC} messages; re-collect it")
-    i = np.clip(np.searchsorted(np.array(ts), np.asarray(t) + 1e-6, side="right") - 1, 0, None)
-    return np.asarray(vs, np.float32)[i]
-
-
 def tcp_rows(kin, q: np.ndarray) -> np.ndarray:
     """(..., 8) Panda joint rows [arm (7), gripper width] -> (..., TCP_DIM) tool-pose rows."""
     from divla_drake.models.privileged import tcp_vector
@@ -133,7 +109,6 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
     action_is_pad (N, H), velocity (N, S), the identities (their slot order), and the
     EpisodeDataset they come from (its normalization statistics) with its fingerprint. ``velocity_scale``: "data" (each joint's velocity std), given scales, or None
     (no velocity in obs); the scales used are returned as ``velocity_scale``."""
-    from tqdm import tqdm
 
     from divla_drake.dataset import NO_IMAGES, EpisodeDataset, _chunk_ticks, recorded_cameras
     from divla_drake.kinematics import PandaKinematics
@@ -142,11 +117,15 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
     ds = EpisodeDataset(data, image_size=96, camera_names=recorded_cameras(data), horizon=horizon,
                         cache=NO_IMAGES, progress=progress)
     poses = []
-    for ep in tqdm(ds.episodes, desc="object poses", unit="ep", disable=not progress):
-        t, names, xyz, quat = read_object_poses(ds.data_dir / ep["file"], rotations=True)
+    for ep in ds.episodes:
+        # The dataset decoded the poses and velocities with the rest of each file.
+        op, jv = ep["object_poses"], ep["joint_velocity"]
+        if not len(op["t"]):
+            raise UsageError(f"{ds.data_dir / ep['file']} has no object poses; re-collect it")
+        t, names, xyz, quat = op["t"], list(op["names"]), op["poses"][..., :3], op["poses"][..., 3:]
         i = np.clip(np.searchsorted(t, ep["t"] + 1e-6, side="right") - 1, 0, len(t) - 1)
-        poses.append((names, xyz[i], _quat_to_matrix(quat[i]),
-                      read_joint_velocities(ds.data_dir / ep["file"], ep["t"])))
+        j = np.clip(np.searchsorted(jv["t"], ep["t"] + 1e-6, side="right") - 1, 0, None)
+        poses.append((names, xyz[i], _quat_to_matrix(quat[i]), np.asarray(jv["velocity"], np.float32)[j]))
     if identities is None:
         identities = sorted({identity(n) for names, _, _, _ in poses for n in names})
     if isinstance(velocity_scale, str) and velocity_scale == "data":
