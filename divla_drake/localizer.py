@@ -238,8 +238,9 @@ def _cosine(step: int, steps: int, warmup: int) -> float:
     return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, steps - warmup))))
 
 
-def load_labels(data_dir, *, cameras, stride: int, progress: bool = True):
-    """The dataset (full-size JPEG views) and labels of every ``stride``-th tick after the settle."""
+def load_labels(data_dir, *, cameras, stride: int, identities=None, progress: bool = True):
+    """The dataset (full-size JPEG views) and labels of every ``stride``-th tick after the settle;
+    ``identities`` (default: every one in the data, sorted) fixes the label slots."""
     from tqdm import tqdm
 
     from divla_drake.dataset import EpisodeDataset
@@ -253,10 +254,9 @@ def load_labels(data_dir, *, cameras, stride: int, progress: bool = True):
                         progress=progress)
     keep = np.flatnonzero((ds.samples[:, 1] - np.array([ds.episodes[e]["start"] for e in ds.samples[:, 0]]))
                           % stride == 0)
-    names = set()
-    for entry in ds.entries:
-        names |= {identity(o["body"]) for o in entry.get("objects", [])}
-    identities = sorted(names)
+    if identities is None:
+        identities = sorted({identity(o["body"]) for entry in ds.entries for o in entry.get("objects", [])})
+    identities = list(identities)
     kin, mounts = PandaKinematics(), camera_mounts(cameras)
     labels = {"uv": [], "rot": [], "p_W": [], "R_W": []}
     by_episode = {}
@@ -274,13 +274,14 @@ def load_labels(data_dir, *, cameras, stride: int, progress: bool = True):
 
 
 def evaluate(loc: Localizer, ds, samples, labels, *, batch: int = 8) -> dict:
-    """World errors of ``loc`` over ``samples``: position (median, p90, per identity), rotation
-    angle, and how often a present object is missed or an absent one reported."""
-    pos_err, ang_err, per_id, missed, ghosts, n_present, n_absent = [], [], {}, 0, 0, 0, 0
+    """World errors of ``loc`` over ``samples``: position (3-D and in the table plane; median,
+    p90, per identity; resting objects apart from lifted ones), rotation angle, and how often a
+    present object is missed or an absent one reported."""
+    err, xy, rest, lifted, ang, per_id = [], [], [], [], [], {}
+    missed = ghosts = n_present = n_absent = 0
     for s in range(0, len(samples), batch):
         idx = range(s, min(s + batch, len(samples)))
-        views = np.stack([ds._views(*samples[i]).numpy() for i in idx])
-        out = loc.predict(views)
+        out = loc.predict(np.stack([ds._views(*samples[i]).numpy() for i in idx]))
         for b, i in enumerate(idx):
             e, k = samples[i]
             poses = loc.world_poses(out, ds.episodes[e]["state"][k], b)
@@ -294,17 +295,36 @@ def evaluate(loc: Localizer, ds, samples, labels, *, batch: int = 8) -> dict:
                 if name not in poses:
                     missed += 1
                     continue
-                d = float(np.linalg.norm(poses[name][:3, 3] - truth))
-                pos_err.append(d)
-                per_id.setdefault(name, []).append(d)
+                d = poses[name][:3, 3] - truth
+                err.append(float(np.linalg.norm(d)))
+                xy.append(float(np.linalg.norm(d[:2])))
+                (rest if truth[2] < loc.z_rest[m] + 0.02 else lifted).append(err[-1])
+                per_id.setdefault(name, []).append(err[-1])
                 R = poses[name][:3, :3].T @ labels["R_W"][i, m]
-                ang_err.append(float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))))
-    pos = np.array(pos_err) if pos_err else np.array([np.nan])
-    return {"samples": len(samples), "position_median_m": float(np.median(pos)),
-            "position_p90_m": float(np.percentile(pos, 90)), "position_mean_m": float(pos.mean()),
-            "rotation_median_deg": float(np.median(ang_err)) if ang_err else float("nan"),
-            "missed": missed, "present": n_present, "ghosts": ghosts, "absent": n_absent,
-            "per_identity_median_m": {k: float(np.median(v)) for k, v in sorted(per_id.items())}}
+                ang.append(float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))))
+
+    def q(values, pct):
+        return float(np.percentile(values, pct)) if values else float("nan")
+
+    return {"samples": len(samples), "position_median_m": q(err, 50), "position_p90_m": q(err, 90),
+            "xy_median_m": q(xy, 50), "resting_median_m": q(rest, 50), "resting": len(rest),
+            "lifted_median_m": q(lifted, 50), "lifted": len(lifted), "rotation_median_deg": q(ang, 50),
+            "rotation_p90_deg": q(ang, 90), "missed": missed, "present": n_present, "ghosts": ghosts,
+            "absent": n_absent, "per_identity_median_m": {k: q(v, 50) for k, v in sorted(per_id.items())}}
+
+
+def evaluate_checkpoint(path, data_dir, *, episodes: int | None = None, stride: int = 2,
+                        progress: bool = True) -> dict:
+    """:func:`evaluate` of the localizer at ``path`` on the last ``episodes`` episodes of
+    ``data_dir`` (all: None), e.g. a held-out collection."""
+    try:
+        loc = Localizer.load(path)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    ds, identities, samples, labels = load_labels(data_dir, cameras=loc.cameras, stride=stride,
+                                                  identities=loc.identities, progress=progress)
+    keep = samples[:, 0] >= len(ds.episodes) - (episodes or len(ds.episodes))
+    return evaluate(loc, ds, samples[keep], {k: v[keep] for k, v in labels.items()})
 
 
 def run(data_dir, *, steps: int, out, batch_size: int = 8, lr: float = 1e-3, width: int = 32,
@@ -381,8 +401,10 @@ def run(data_dir, *, steps: int, out, batch_size: int = 8, lr: float = 1e-3, wid
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m divla_drake.localizer", description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True, help="a divla_drake.collect directory")
-    p.add_argument("--out", required=True, help="checkpoint directory")
-    p.add_argument("--steps", type=int, required=True)
+    p.add_argument("--out", help="checkpoint directory (training)")
+    p.add_argument("--steps", type=int, help="training steps")
+    p.add_argument("--evaluate", metavar="CKPT", help="instead of training, print the world errors of the "
+                   "localizer CKPT on the last --val-episodes episodes of --data (0: all)")
     p.add_argument("--batch-size", type=int, default=8, help="samples per step (each with every view)")
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--width", type=int, default=32, help="channels of the net's first stage")
@@ -397,8 +419,16 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from divla_drake.dataset import DatasetError
 
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.evaluate is None and (args.out is None or args.steps is None):
+        parser.error("training needs --out and --steps (or pass --evaluate CKPT)")
     try:
+        if args.evaluate is not None:
+            metrics = evaluate_checkpoint(args.evaluate, args.data, episodes=args.val_episodes or None,
+                                          stride=args.stride)
+            print(json.dumps(metrics, indent=1))
+            return 0
         run(args.data, steps=args.steps, out=args.out, batch_size=args.batch_size, lr=args.lr, width=args.width,
             stride=args.stride, val_episodes=args.val_episodes, seed=args.seed, scenario=args.scenario,
             threads=args.threads)

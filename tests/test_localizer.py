@@ -71,6 +71,9 @@ def test_a_trained_localizer_drives_the_privileged_policy_from_the_views(expert_
     metrics = localizer.run(expert_dir, steps=2, out=tmp_path / "loc", batch_size=2, width=8, stride=10,
                             val_episodes=0, threads=1, progress=False)
     assert metrics["val"] is None and (tmp_path / "loc" / "log.csv").is_file()
+    errors = localizer.evaluate_checkpoint(tmp_path / "loc", expert_dir, stride=10, progress=False)
+    assert errors["present"] > 0 and errors["missed"] + errors["resting"] + errors["lifted"] == errors["present"]
+    assert localizer.main(["--data", str(expert_dir), "--evaluate", str(tmp_path / "nowhere")]) == 2
     privileged.run(expert_dir, out=tmp_path / "p", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
     policy = resolve_policy(f"{tmp_path / 'p'}?localizer={tmp_path / 'loc'}")
     assert isinstance(policy, localizer.LocalizedPolicy) and not policy.observes_object_poses
