@@ -329,7 +329,11 @@ def evaluate_checkpoint(path, data_dir, *, episodes: int | None = None, stride: 
 
 def run(data_dir, *, steps: int, out, batch_size: int = 8, lr: float = 1e-3, width: int = 32,
         stride: int = 2, val_episodes: int = 12, seed: int = 0, scenario: str = "sorting",
-        log_every: int = 50, threads: int = 2, progress: bool = True) -> dict:
+        rot_weight: float = 0.2, init: str | Path | None = None, log_every: int = 50, threads: int = 2,
+        progress: bool = True) -> dict:
+    """Trains a localizer on ``data_dir`` into ``out`` (module docstring); ``init``: start from the
+    weights of that localizer checkpoint (same data identities and cameras), e.g. to fine-tune
+    with another ``rot_weight``."""
     import torch
     from tqdm import tqdm
 
@@ -361,6 +365,18 @@ def run(data_dir, *, steps: int, out, batch_size: int = 8, lr: float = 1e-3, wid
     z_rest = [float(np.nanmedian(z0[:, m])) if np.isfinite(z0[:, m]).any() else 0.0 for m in range(len(identities))]
 
     net = HeatmapLocalizer(len(identities), len(cameras), width=width)
+    if init is not None:
+        try:
+            start = Localizer.load(init)
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+        if start.identities != identities or [c.name for c in start.cameras] != [c.name for c in cameras]:
+            raise UsageError(f"--init {init} was trained on identities {start.identities} and cameras "
+                             f"{[c.name for c in start.cameras]}; {data_dir} has {identities} and "
+                             f"{[c.name for c in cameras]}")
+        width = start.net.width
+        net = HeatmapLocalizer(len(identities), len(cameras), width=width)
+        net.load_state_dict(start.net.state_dict())
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _cosine(s, steps, min(200, steps // 10 + 1)))
     rng = np.random.default_rng(seed)
@@ -375,7 +391,8 @@ def run(data_dir, *, steps: int, out, batch_size: int = 8, lr: float = 1e-3, wid
             idx = rng.choice(train_idx, batch_size, replace=False)
             views = torch.stack([augment_views(ds._views(*samples[i]), gen, crop_area=1.0) for i in idx])
             out_ = net(views)
-            losses = localizer_loss(out_, torch.from_numpy(labels["uv"][idx]), torch.from_numpy(labels["rot"][idx]))
+            losses = localizer_loss(out_, torch.from_numpy(labels["uv"][idx]), torch.from_numpy(labels["rot"][idx]),
+                                    rot_weight=rot_weight)
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
             opt.step()
@@ -387,6 +404,7 @@ def run(data_dir, *, steps: int, out, batch_size: int = 8, lr: float = 1e-3, wid
     config = {"identities": identities, "cameras": [dataclasses.asdict(c) for c in cameras], "width": width,
               "z_rest": z_rest}
     meta = {"data": str(data_dir), "steps": steps, "batch_size": batch_size, "lr": lr, "stride": stride,
+            "rot_weight": rot_weight, "init": None if init is None else str(init),
             "seed": seed, "train_samples": int(len(train_idx)), "val_episodes": val_episodes,
             "wall_s": round(time.time() - t0, 1)}
     torch.save({"state_dict": net.state_dict(), "config": config, "meta": meta}, out / LOCALIZER_FILE)
@@ -411,6 +429,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stride", type=int, default=2, help="use every N-th tick (neighbours look alike)")
     p.add_argument("--val-episodes", type=int, default=12, help="the last N episodes are held out")
     p.add_argument("--scenario", default="sorting", help="named sorting scenario of the data (camera poses)")
+    p.add_argument("--rot-weight", type=float, default=0.2, help="weight of the rotation loss")
+    p.add_argument("--init", metavar="CKPT", help="start from this localizer's weights (fine-tuning)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
     return p
@@ -431,7 +451,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         run(args.data, steps=args.steps, out=args.out, batch_size=args.batch_size, lr=args.lr, width=args.width,
             stride=args.stride, val_episodes=args.val_episodes, seed=args.seed, scenario=args.scenario,
-            threads=args.threads)
+            rot_weight=args.rot_weight, init=args.init, threads=args.threads)
     except (UsageError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

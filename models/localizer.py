@@ -36,7 +36,7 @@ class HeatmapLocalizer(nn.Module):
         super().__init__()
         if num_objects < 1 or num_views < 1:
             raise ValueError(f"{num_objects=} and {num_views=} must be >= 1")
-        self.num_objects, self.num_views = num_objects, num_views
+        self.num_objects, self.num_views, self.width = num_objects, num_views, width
         w = width
         # The view's one-hot enters as constant channels: one net serves the fixed and the wrist
         # cameras, whose images look nothing alike.

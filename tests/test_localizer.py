@@ -71,6 +71,12 @@ def test_a_trained_localizer_drives_the_privileged_policy_from_the_views(expert_
     metrics = localizer.run(expert_dir, steps=2, out=tmp_path / "loc", batch_size=2, width=8, stride=10,
                             val_episodes=0, threads=1, progress=False)
     assert metrics["val"] is None and (tmp_path / "loc" / "log.csv").is_file()
+    # Fine-tuning starts from the checkpoint's weights; a mismatched one is named.
+    tuned = localizer.run(expert_dir, steps=1, out=tmp_path / "tuned", batch_size=2, stride=10, val_episodes=0,
+                          threads=1, progress=False, init=tmp_path / "loc", rot_weight=1.0, lr=0.0)
+    assert tuned["init"] == str(tmp_path / "loc") and tuned["rot_weight"] == 1.0
+    a, b = (torch.load(d / "localizer.pt", weights_only=True)["state_dict"] for d in (tmp_path / "loc", tmp_path / "tuned"))
+    assert torch.equal(a["heat.weight"], b["heat.weight"])  # lr 0: the start weights, unchanged
     errors = localizer.evaluate_checkpoint(tmp_path / "loc", expert_dir, stride=10, progress=False)
     assert errors["present"] > 0 and errors["missed"] + errors["resting"] + errors["lifted"] == errors["present"]
     assert localizer.main(["--data", str(expert_dir), "--evaluate", str(tmp_path / "nowhere")]) == 2
