@@ -62,10 +62,57 @@ def camera_rotations(R_W: np.ndarray, X_WC: np.ndarray) -> np.ndarray:
     return np.swapaxes(R_C[..., :2], -1, -2).reshape(*R_C.shape[:2], 6)
 
 
-def episode_labels(path: Path, t_img: np.ndarray, q: np.ndarray, cameras, identities, kin, mounts):
+def camera_yaws(X_WC: np.ndarray) -> np.ndarray:
+    """Per view (V,): the heading in the table plane of the camera's x axis (image right), which
+    no camera here points up or down."""
+    return np.arctan2(X_WC[:, 1, 0], X_WC[:, 0, 0])
+
+
+def yaw_features(R_W: np.ndarray, X_WC: np.ndarray) -> np.ndarray:
+    """Upright objects' rotations (M, 3, 3) -> per view (V, M, 4): cos, sin of the yaw relative to
+    the camera's heading, and of twice it. A shape that looks the same turned half a turn has no
+    learnable yaw, only a learnable double yaw (the 6-D target averaged to zero on them), and a
+    parallel grasp is the same both ways."""
+    d = np.arctan2(R_W[:, 1, 0], R_W[:, 0, 0])[None] - camera_yaws(X_WC)[:, None]
+    return np.stack([np.cos(d), np.sin(d), np.cos(2 * d), np.sin(2 * d)], -1)
+
+
+ROTATIONS = {"yaw": 4, "6d": 6}  # label kind -> features per view and identity
+
+
+def rotation_features(kind: str, R_W: np.ndarray, X_WC: np.ndarray) -> np.ndarray:
+    if kind not in ROTATIONS:
+        raise ValueError(f"unknown rotation labels {kind!r}; choose one of {sorted(ROTATIONS)}")
+    return yaw_features(R_W, X_WC) if kind == "yaw" else camera_rotations(R_W, X_WC)
+
+
+def decode_rotation(kind: str, rot: np.ndarray, w: np.ndarray, X_WC: np.ndarray) -> np.ndarray:
+    """One identity's per-view features (V, F) and view weights (V,) -> a world rotation (3, 3)."""
+    if kind == "6d":
+        R_W = [np.concatenate([X_WC[v, :3, :3] @ rot[v, :3], X_WC[v, :3, :3] @ rot[v, 3:6]]) for v in range(len(w))]
+        return gram_schmidt(np.average(R_W, axis=0, weights=w))
+    psi = camera_yaws(X_WC)
+    # Each view's votes turned into the world frame, weighted by its confidence and their length.
+    one = np.sum(w[:, None] * _rotate2(rot[:, :2], psi), 0)
+    two = np.sum(w[:, None] * _rotate2(rot[:, 2:4], 2 * psi), 0)
+    half = np.arctan2(two[1], two[0]) / 2
+    # The double angle fixes the yaw up to a half turn; the single one picks the half.
+    heading = np.arctan2(one[1], one[0])
+    yaw = half if np.cos(half - heading) >= 0 else half + np.pi
+    c, s_ = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _rotate2(xy: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.stack([c * xy[:, 0] - s * xy[:, 1], s * xy[:, 0] + c * xy[:, 1]], -1)
+
+
+def episode_labels(path: Path, t_img: np.ndarray, q: np.ndarray, cameras, identities, kin, mounts,
+                   rotation: str = "yaw"):
     """Per tick of one episode: image points (K, V, M, 2) in [0, 1] of the full view (NaN: not in
-    view, or outside the workspace), camera-frame rotations (K, V, M, 6), world positions
-    (K, M, 3) and rotations (K, M, 3, 3) (NaN rows: absent)."""
+    view, or outside the workspace), camera-frame rotation features (K, V, M, F) (``rotation``:
+    :data:`ROTATIONS`), world positions (K, M, 3) and rotations (K, M, 3, 3) (NaN rows: absent)."""
     from divla_drake.privileged import _quat_to_matrix
 
     t, names, xyz, quat = read_object_poses(path, rotations=True)
@@ -73,7 +120,7 @@ def episode_labels(path: Path, t_img: np.ndarray, q: np.ndarray, cameras, identi
     slot = {n: j for j, n in enumerate(identities)}
     k_n, v_n, m_n = len(t_img), len(cameras), len(identities)
     uv = np.full((k_n, v_n, m_n, 2), np.nan, np.float32)
-    rot = np.zeros((k_n, v_n, m_n, 6), np.float32)
+    rot = np.zeros((k_n, v_n, m_n, ROTATIONS[rotation]), np.float32)
     p_W = np.full((k_n, m_n, 3), np.nan)
     R_W = np.full((k_n, m_n, 3, 3), np.nan)
     cols = [(c, slot[identity(n)]) for c, n in enumerate(names) if identity(n) in slot]
@@ -88,7 +135,7 @@ def episode_labels(path: Path, t_img: np.ndarray, q: np.ndarray, cameras, identi
         pts = project(cameras, X_WC, p, crop_area=1.0)
         pts[:, ~inside] = np.nan
         uv[k][:, dst] = pts
-        rot[k][:, dst] = camera_rotations(R, X_WC)
+        rot[k][:, dst] = rotation_features(rotation, R, X_WC)
         p_W[k, dst] = np.where(inside[:, None], p, np.nan)
         R_W[k, dst] = np.where(inside[:, None, None], R, np.nan)
     return uv, rot, p_W, R_W
@@ -131,10 +178,13 @@ class Localizer:
     """A trained localizer: camera views (and the arm's joint positions, for the wrist camera's
     pose) -> {identity: X_WO (4, 4)} of the objects it finds."""
 
-    def __init__(self, net, *, identities, cameras, z_rest, meta: dict | None = None):
+    def __init__(self, net, *, identities, cameras, z_rest, rotation: str = "yaw", meta: dict | None = None):
         from divla_drake.kinematics import PandaKinematics
 
+        if ROTATIONS.get(rotation) != net.rot_dim:
+            raise ValueError(f"rotation labels {rotation!r} need {ROTATIONS.get(rotation)} features; the net has {net.rot_dim}")
         self.net, self.identities, self.cameras = net.eval(), list(identities), list(cameras)
+        self.rotation = rotation
         self.z_rest, self.meta = np.asarray(z_rest, float), dict(meta or {})
         self._mounts, self._kin = camera_mounts(self.cameras), PandaKinematics()
 
@@ -152,13 +202,15 @@ class Localizer:
         try:
             ckpt = torch.load(file, map_location="cpu", weights_only=True)
             cfg = ckpt["config"]
-            net = HeatmapLocalizer(len(cfg["identities"]), len(cfg["cameras"]), width=cfg["width"])
+            rotation = cfg.get("rotation", "6d")  # the first checkpoints had only 6-D labels
+            net = HeatmapLocalizer(len(cfg["identities"]), len(cfg["cameras"]), width=cfg["width"],
+                                   rot_dim=ROTATIONS[rotation])
             net.load_state_dict(ckpt["state_dict"])
         except (KeyError, TypeError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
             raise ValueError(f"{file} is not a readable localizer checkpoint ({type(e).__name__}: {e}); "
                              "retrain it with python -m divla_drake.localizer") from None
         return cls(net, identities=cfg["identities"], cameras=[CameraSpec(**c) for c in cfg["cameras"]],
-                   z_rest=cfg["z_rest"], meta=ckpt.get("meta"))
+                   z_rest=cfg["z_rest"], rotation=rotation, meta=ckpt.get("meta"))
 
     def predict(self, views: np.ndarray) -> dict[str, np.ndarray]:
         """views (B, V, H, W, 3) or (B, V, 3, H, W) uint8 -> the net's outputs as arrays."""
@@ -173,7 +225,7 @@ class Localizer:
     def world_poses(self, out: dict, q_arm: np.ndarray, b: int = 0) -> dict[str, np.ndarray]:
         """Sample ``b`` of :meth:`predict`'s output, the arm at ``q_arm`` -> {identity: X_WO}."""
         X_WC = camera_poses(self.cameras, self._mounts, self._kin.fk(np.asarray(q_arm, float)[:7]))
-        vis, uv, rot = out["visible"][b], out["uv"][b], out["rot"][b]  # (V, M), (V, M, 2), (V, M, 6)
+        vis, uv, rot = out["visible"][b], out["uv"][b], out["rot"][b]  # (V, M), (V, M, 2), (V, M, F)
         dirs = pixel_rays(self.cameras, X_WC, uv)
         poses = {}
         for m, name in enumerate(self.identities):
@@ -182,9 +234,7 @@ class Localizer:
                 continue
             X = np.eye(4)
             X[:3, 3] = triangulate(X_WC[:, :3, 3], dirs[:, m], w, self.z_rest[m])
-            R_W = [np.concatenate([X_WC[v, :3, :3] @ rot[v, m, :3], X_WC[v, :3, :3] @ rot[v, m, 3:]])
-                   for v in range(len(w))]
-            X[:3, :3] = gram_schmidt(np.average(R_W, axis=0, weights=w))
+            X[:3, :3] = decode_rotation(self.rotation, rot[:, m], w, X_WC)
             poses[name] = X
         return poses
 
@@ -238,7 +288,7 @@ def _cosine(step: int, steps: int, warmup: int) -> float:
     return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, steps - warmup))))
 
 
-def load_labels(data_dir, *, cameras, stride: int, identities=None, progress: bool = True):
+def load_labels(data_dir, *, cameras, stride: int, identities=None, rotation: str = "yaw", progress: bool = True):
     """The dataset (full-size JPEG views) and labels of every ``stride``-th tick after the settle;
     ``identities`` (default: every one in the data, sorted) fixes the label slots."""
     from tqdm import tqdm
@@ -265,7 +315,7 @@ def load_labels(data_dir, *, cameras, stride: int, identities=None, progress: bo
     for e, ticks in tqdm(by_episode.items(), desc="labels", unit="ep", disable=not progress):
         ep = ds.episodes[e]
         out = episode_labels(ds.data_dir / ep["file"], ep["t"][ticks], ep["state"][ticks], cameras,
-                             identities, kin, mounts)
+                             identities, kin, mounts, rotation)
         for key, arr in zip(labels, out):
             labels[key].append(arr)
     labels = {k: np.concatenate(v) for k, v in labels.items()}
@@ -322,14 +372,15 @@ def evaluate_checkpoint(path, data_dir, *, episodes: int | None = None, stride: 
     except ValueError as e:
         raise UsageError(str(e)) from None
     ds, identities, samples, labels = load_labels(data_dir, cameras=loc.cameras, stride=stride,
-                                                  identities=loc.identities, progress=progress)
+                                                  identities=loc.identities, rotation=loc.rotation,
+                                                  progress=progress)
     keep = samples[:, 0] >= len(ds.episodes) - (episodes or len(ds.episodes))
     return evaluate(loc, ds, samples[keep], {k: v[keep] for k, v in labels.items()})
 
 
 def run(data_dir, *, steps: int, out, batch_size: int = 8, lr: float = 1e-3, width: int = 32,
         stride: int = 2, val_episodes: int = 12, seed: int = 0, scenario: str = "sorting",
-        rot_weight: float = 0.2, init: str | Path | None = None, log_every: int = 50, threads: int = 2,
+        rotation: str = "yaw", rot_weight: float = 0.2, init: str | Path | None = None, log_every: int = 50, threads: int = 2,
         progress: bool = True) -> dict:
     """Trains a localizer on ``data_dir`` into ``out`` (module docstring); ``init``: start from the
     weights of that localizer checkpoint (same data identities and cameras), e.g. to fine-tune
@@ -354,7 +405,10 @@ def run(data_dir, *, steps: int, out, batch_size: int = 8, lr: float = 1e-3, wid
         raise UsageError(f"cameras {missing} of {data_dir} are not in scenario {scenario!r} "
                          f"({', '.join(specs)}); pass the --scenario the data was collected with")
     cameras = [specs[c] for c in recorded]
-    ds, identities, samples, labels = load_labels(data_dir, cameras=cameras, stride=stride, progress=progress)
+    if rotation not in ROTATIONS:
+        raise UsageError(f"--rotation {rotation!r}: choose one of {sorted(ROTATIONS)}")
+    ds, identities, samples, labels = load_labels(data_dir, cameras=cameras, stride=stride, rotation=rotation,
+                                                  progress=progress)
     n_ep = len(ds.episodes)
     if val_episodes >= n_ep:
         raise UsageError(f"--val-episodes {val_episodes} leaves no training episode of the {n_ep}")
@@ -364,7 +418,7 @@ def run(data_dir, *, steps: int, out, batch_size: int = 8, lr: float = 1e-3, wid
     z0 = labels["p_W"][train_idx, :, 2]
     z_rest = [float(np.nanmedian(z0[:, m])) if np.isfinite(z0[:, m]).any() else 0.0 for m in range(len(identities))]
 
-    net = HeatmapLocalizer(len(identities), len(cameras), width=width)
+    net = HeatmapLocalizer(len(identities), len(cameras), width=width, rot_dim=ROTATIONS[rotation])
     if init is not None:
         try:
             start = Localizer.load(init)
@@ -375,8 +429,11 @@ def run(data_dir, *, steps: int, out, batch_size: int = 8, lr: float = 1e-3, wid
                              f"{[c.name for c in start.cameras]}; {data_dir} has {identities} and "
                              f"{[c.name for c in cameras]}")
         width = start.net.width
-        net = HeatmapLocalizer(len(identities), len(cameras), width=width)
-        net.load_state_dict(start.net.state_dict())
+        net = HeatmapLocalizer(len(identities), len(cameras), width=width, rot_dim=ROTATIONS[rotation])
+        # Everything but a rotation head of another label kind (its shape differs) carries over.
+        own = net.state_dict()
+        net.load_state_dict({k: v for k, v in start.net.state_dict().items() if v.shape == own[k].shape},
+                            strict=False)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _cosine(s, steps, min(200, steps // 10 + 1)))
     rng = np.random.default_rng(seed)
@@ -402,13 +459,13 @@ def run(data_dir, *, steps: int, out, batch_size: int = 8, lr: float = 1e-3, wid
                                  "lr": f"{sched.get_last_lr()[0]:.2e}", "wall_s": f"{time.time() - t0:.1f}"})
                 f.flush()
     config = {"identities": identities, "cameras": [dataclasses.asdict(c) for c in cameras], "width": width,
-              "z_rest": z_rest}
+              "z_rest": z_rest, "rotation": rotation}
     meta = {"data": str(data_dir), "steps": steps, "batch_size": batch_size, "lr": lr, "stride": stride,
-            "rot_weight": rot_weight, "init": None if init is None else str(init),
+            "rotation": rotation, "rot_weight": rot_weight, "init": None if init is None else str(init),
             "seed": seed, "train_samples": int(len(train_idx)), "val_episodes": val_episodes,
             "wall_s": round(time.time() - t0, 1)}
     torch.save({"state_dict": net.state_dict(), "config": config, "meta": meta}, out / LOCALIZER_FILE)
-    loc = Localizer(net, identities=identities, cameras=cameras, z_rest=z_rest, meta=meta)
+    loc = Localizer(net, identities=identities, cameras=cameras, z_rest=z_rest, rotation=rotation, meta=meta)
     metrics = {"val": evaluate(loc, ds, samples[val_idx], {k: v[val_idx] for k, v in labels.items()})
                if len(val_idx) else None, **meta}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
@@ -429,6 +486,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stride", type=int, default=2, help="use every N-th tick (neighbours look alike)")
     p.add_argument("--val-episodes", type=int, default=12, help="the last N episodes are held out")
     p.add_argument("--scenario", default="sorting", help="named sorting scenario of the data (camera poses)")
+    p.add_argument("--rotation", default="yaw", choices=sorted(ROTATIONS),
+                   help="rotation labels: the yaw of upright objects (and twice it), or 6-D camera-frame")
     p.add_argument("--rot-weight", type=float, default=0.2, help="weight of the rotation loss")
     p.add_argument("--init", metavar="CKPT", help="start from this localizer's weights (fine-tuning)")
     p.add_argument("--seed", type=int, default=0)
@@ -451,7 +510,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         run(args.data, steps=args.steps, out=args.out, batch_size=args.batch_size, lr=args.lr, width=args.width,
             stride=args.stride, val_episodes=args.val_episodes, seed=args.seed, scenario=args.scenario,
-            rot_weight=args.rot_weight, init=args.init, threads=args.threads)
+            rotation=args.rotation, rot_weight=args.rot_weight, init=args.init, threads=args.threads)
     except (UsageError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

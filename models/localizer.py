@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from torch import nn
 
 STRIDE = 4  # output grid cell, input pixels
-ROT_DIM = 6  # the first two columns of the rotation matrix (Zhou et al. 2019)
+ROT_DIM = 6  # default: the first two columns of the rotation matrix (Zhou et al. 2019)
 
 
 def _block(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
@@ -30,13 +30,14 @@ def _block(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
 
 class HeatmapLocalizer(nn.Module):
     """Images (B, V, 3, H, W) uint8 -> per view and identity: logits over the grid cells and
-    "absent", image points in [0, 1]^2 and camera-frame rotations (6-D)."""
+    "absent", image points in [0, 1]^2 and camera-frame rotation features (``rot_dim`` of them: the
+    labels say what they mean)."""
 
-    def __init__(self, num_objects: int, num_views: int, width: int = 32):
+    def __init__(self, num_objects: int, num_views: int, width: int = 32, rot_dim: int = ROT_DIM):
         super().__init__()
         if num_objects < 1 or num_views < 1:
             raise ValueError(f"{num_objects=} and {num_views=} must be >= 1")
-        self.num_objects, self.num_views, self.width = num_objects, num_views, width
+        self.num_objects, self.num_views, self.width, self.rot_dim = num_objects, num_views, width, rot_dim
         w = width
         # The view's one-hot enters as constant channels: one net serves the fixed and the wrist
         # cameras, whose images look nothing alike.
@@ -52,7 +53,7 @@ class HeatmapLocalizer(nn.Module):
         m = num_objects
         self.heat = nn.Conv2d(2 * w, m, 1)
         self.offset = nn.Conv2d(2 * w, 2 * m, 1)
-        self.rot = nn.Conv2d(2 * w, ROT_DIM * m, 1)
+        self.rot = nn.Conv2d(2 * w, rot_dim * m, 1)
         self.absent = nn.Linear(4 * w, m)  # from the pooled context: is this identity in view?
 
     def forward(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -79,7 +80,7 @@ class HeatmapLocalizer(nn.Module):
         absent = self.absent(f3.mean((2, 3)))[..., None]  # (BV, M, 1)
         logits = torch.cat([cells, absent], -1)
         offset = torch.tanh(self.offset(y)).reshape(b * v, m, 2, gh * gw) * 0.5 + 0.5  # in the cell
-        rot = self.rot(y).reshape(b * v, m, ROT_DIM, gh * gw)
+        rot = self.rot(y).reshape(b * v, m, self.rot_dim, gh * gw)
         p = torch.softmax(cells, -1)  # where, given that it is in view
         iy, ix = torch.meshgrid(torch.arange(gh, device=y.device), torch.arange(gw, device=y.device), indexing="ij")
         u = ((ix.reshape(-1) + offset[:, :, 0]) * p).sum(-1) / gw
@@ -96,7 +97,7 @@ def localizer_loss(out: dict, uv: torch.Tensor, rot: torch.Tensor, *, rot_weight
     Args:
         out: :meth:`HeatmapLocalizer.forward`'s output.
         uv: (B, V, M, 2) true image points in [0, 1], NaN where not in view.
-        rot: (B, V, M, 6) true camera-frame rotations.
+        rot: (B, V, M, rot_dim) true camera-frame rotation features.
     """
     logits = out["logits"]
     p = logits.shape[-1] - 1

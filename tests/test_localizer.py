@@ -42,13 +42,18 @@ def test_the_rays_of_projected_points_meet_at_them_and_one_ray_meets_the_prior_h
         np.testing.assert_allclose(one, p[m], atol=1e-6)
 
 
-def test_true_labels_give_back_the_recorded_poses(expert_dir):
-    """Labels -> world poses is the identity: image points, camera-frame rotations and the
-    wrist camera's pose through FK are one consistent geometry."""
+@pytest.mark.parametrize("rotation", sorted(localizer.ROTATIONS))
+def test_true_labels_give_back_the_recorded_poses(expert_dir, rotation):
+    """Labels -> world poses is the identity: image points, camera-frame rotation features and
+    the wrist camera's pose through FK are one consistent geometry (the objects stand upright,
+    so the yaw labels lose nothing either)."""
     cameras = load_scenario("sorting").cameras
-    ds, ids, samples, labels = localizer.load_labels(expert_dir, cameras=cameras, stride=3, progress=False)
+    ds, ids, samples, labels = localizer.load_labels(expert_dir, cameras=cameras, stride=3, rotation=rotation,
+                                                     progress=False)
     assert len(ids) == 1 and labels["uv"].shape == (len(samples), 3, 1, 2)
-    loc = localizer.Localizer(HeatmapLocalizer(1, 3, width=8), identities=ids, cameras=cameras,
+    assert labels["rot"].shape == (len(samples), 3, 1, localizer.ROTATIONS[rotation])
+    net = HeatmapLocalizer(1, 3, width=8, rot_dim=localizer.ROTATIONS[rotation])
+    loc = localizer.Localizer(net, identities=ids, cameras=cameras, rotation=rotation,
                               z_rest=[float(np.nanmedian(labels["p_W"][:, 0, 2]))])
     checked = 0
     for i, (e, k) in enumerate(samples):
@@ -62,9 +67,30 @@ def test_true_labels_give_back_the_recorded_poses(expert_dir):
         X = poses[ids[0]]
         tol = 5e-4 if seen.sum() > 1 else 0.05  # the weak height prior pulls a lifted object by ~0.1 mm
         np.testing.assert_allclose(X[:3, 3], labels["p_W"][i, 0], atol=tol)
-        np.testing.assert_allclose(X[:3, :3], labels["R_W"][i, 0], atol=1e-5)
+        R = labels["R_W"][i, 0]
+        if rotation == "6d":
+            np.testing.assert_allclose(X[:3, :3], R, atol=1e-5)
+        else:  # the yaw is exact; only the tilt (up to ~9 degrees, in the hand) is dropped
+            d = np.arctan2(X[1, 0], X[0, 0]) - np.arctan2(R[1, 0], R[0, 0])
+            assert abs(np.angle(np.exp(1j * d))) < 1e-6
+            off = np.arccos(np.clip((np.trace(X[:3, :3].T @ R) - 1) / 2, -1, 1))
+            assert off <= np.arccos(np.clip(R[2, 2], -1, 1)) * 1.5 + 1e-6
         checked += seen.sum() > 1
     assert checked > 10
+
+
+def test_yaw_votes_resolve_the_half_turn_from_the_single_angle_and_name_a_bad_kind():
+    _, X_WC = _views_at(Q)
+    for yaw in (0.3, 2.0, -2.8):
+        R = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+        f = localizer.yaw_features(R[None], X_WC)[:, 0]  # (V, 4)
+        np.testing.assert_allclose(localizer.decode_rotation("yaw", f, np.ones(3), X_WC), R, atol=1e-9)
+        # A symmetric-looking object: no single-angle vote, faint evidence for one half.
+        weak = f.copy()
+        weak[:, :2] *= 0.05
+        np.testing.assert_allclose(localizer.decode_rotation("yaw", weak, np.ones(3), X_WC), R, atol=1e-9)
+    with pytest.raises(ValueError, match="unknown rotation labels 'euler'"):
+        localizer.rotation_features("euler", R[None], X_WC)
 
 
 def test_a_trained_localizer_drives_the_privileged_policy_from_the_views(expert_dir, tmp_path):
