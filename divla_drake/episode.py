@@ -27,11 +27,13 @@ def _load_checkpoint_policy(path: str):
 
 @lru_cache(maxsize=4)
 def _load_privileged_policy(path: str, position_noise: float = 0.0, yaw_noise: float = 0.0,
-                            localizer: str | None = None):
+                            localizer: str | None = None, track: float = 1.0):
     from divla_drake.privileged import PrivilegedPolicy
 
     policy = PrivilegedPolicy.from_checkpoint(path, position_noise=position_noise, yaw_noise=yaw_noise)
     if localizer is None:
+        if track != 1.0:
+            raise ValueError("track applies to a localizer's estimates: pass localizer=LOC with it")
         return policy
     from divla_drake.localizer import LocalizedPolicy, Localizer
 
@@ -40,12 +42,12 @@ def _load_privileged_policy(path: str, position_noise: float = 0.0, yaw_noise: f
                          "perception is real: pass one or the other")
     if not Path(localizer).exists():
         raise ValueError(f"localizer {localizer!r} does not exist; train one with python -m divla_drake.localizer")
-    return LocalizedPolicy(policy, Localizer.load(localizer))
+    return LocalizedPolicy(policy, Localizer.load(localizer), track=bool(track))
 
 
 # Options a checkpoint path takes as a query string ("ckpt/x?position_noise=0.02"), per kind;
 # all are numbers but the localizer, a path.
-PRIVILEGED_OPTIONS = ("position_noise", "yaw_noise", "localizer")
+PRIVILEGED_OPTIONS = ("position_noise", "yaw_noise", "localizer", "track")
 PATH_OPTIONS = ("localizer",)
 
 
@@ -80,7 +82,8 @@ def resolve_policy(spec: str):
     which takes ``PATH?position_noise=SIGMA&yaw_noise=SIGMA``: a perception error of SIGMA m per
     axis, and of SIGMA rad about the vertical, fixed per object and episode, on the object poses it
     sees; or ``PATH?localizer=LOC``: the poses estimated from the camera views by the localizer
-    LOC, divla_drake/localizer.py, instead of the true ones). Anything else (an object with ``infer(obs)``, built in
+    LOC, divla_drake/localizer.py, instead of the true ones, kept across queries unless
+    ``&track=0``). Anything else (an object with ``infer(obs)``, built in
     a notebook or a test) is passed on as it is.
     """
     if not isinstance(spec, (str, Path)):

@@ -30,6 +30,7 @@ import os
 import pickle
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -256,17 +257,24 @@ class Localizer:
 
 class LocalizedPolicy:
     """The privileged policy fed by a localizer instead of the plant: an ``infer(obs)`` policy on
-    the views and the joint state alone (a plain PolicySystem renders the cameras for it)."""
+    the views and the joint state alone (a plain PolicySystem renders the cameras for it).
+
+    With ``track`` (the default) it keeps what a scene cannot change between queries: objects do
+    not appear or vanish, so an identity counts as in the scene while more than half of this
+    episode's queries found it (one view's false detection, in ~3% of the views of an absent
+    identity on held-out episodes, would otherwise show the policy a phantom in a quarter of the
+    frames), and one hidden for a query (the arm in front of it) stays where it was last seen.
+    """
 
     observes_object_poses = False
 
-    def __init__(self, policy, localizer: Localizer):
+    def __init__(self, policy, localizer: Localizer, *, track: bool = True):
         unknown = sorted(set(policy.model.config.identities) - set(localizer.identities))
         if unknown:
             raise ValueError(f"the localizer does not know the identities {unknown} the policy observes; "
                              "train it on the policy's data")
-        self.policy, self.localizer = policy, localizer
-        self.last_poses: dict[str, np.ndarray] = {}
+        self.policy, self.localizer, self.track = policy, localizer, track
+        self.reset(0)
 
     @property
     def n_action_steps(self) -> int:
@@ -274,10 +282,22 @@ class LocalizedPolicy:
 
     def reset(self, seed: int) -> None:
         self.policy.reset(seed)
-        self.last_poses = {}
+        self.last_poses: dict[str, np.ndarray] = {}  # what the policy saw at the last query
+        self.detected: dict[str, np.ndarray] = {}  # what the localizer found at the last query
+        self._found: Counter[str] = Counter()  # queries that found each identity
+        self._queries = 0
+        self._memory: dict[str, np.ndarray] = {}
 
     def infer(self, obs: dict) -> dict:
-        self.last_poses = self.localizer(obs["images"], np.asarray(obs["state"], float)[:7])
+        self.detected = self.localizer(obs["images"], np.asarray(obs["state"], float)[:7])
+        if self.track:
+            self._queries += 1
+            for name in self.detected:
+                self._found[name] += 1
+            self._memory.update(self.detected)
+            self.last_poses = {k: X for k, X in self._memory.items() if 2 * self._found[k] > self._queries}
+        else:
+            self.last_poses = dict(self.detected)
         return self.policy.infer({**obs, "object_poses": self.last_poses})
 
 

@@ -145,3 +145,38 @@ def test_bad_localizer_options_name_the_problem(expert_dir, tmp_path):
         resolve_policy(f"{tmp_path / 'p'}?localizer={tmp_path / 'bad'}")
     with pytest.raises(PolicyLoadError, match="one or the other"):
         resolve_policy(f"{tmp_path / 'p'}?localizer={tmp_path / 'bad'}&position_noise=0.01")
+
+
+def test_tracking_keeps_hidden_objects_and_drops_one_off_detections(expert_dir, tmp_path):
+    privileged.run(expert_dir, out=tmp_path / "p", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
+    priv = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "p")
+    (name,) = priv.model.config.identities
+    X, ghost = np.eye(4), np.eye(4)
+    X[:3, 3], ghost[:3, 3] = [0.5, 0.1, 0.02], [0.4, -0.2, 0.02]
+    frames = [{name: X}, {name: X, "phantom": ghost}, {}, {name: X, "phantom": ghost}]
+
+    class Scripted:
+        identities = [name, "phantom"]
+
+        def __init__(self):
+            self.i = 0
+
+        def __call__(self, images, q):
+            self.i += 1
+            return frames[self.i - 1]
+
+    obs = {"images": {}, "state": Q, "joint_state": np.concatenate([Q, np.zeros(8)])}
+    seen = []
+    for track in (True, False):
+        policy = localizer.LocalizedPolicy(priv, Scripted(), track=track)
+        policy.reset(1)
+        seen.append([])
+        for _ in frames:
+            policy.infer(obs)
+            seen[-1].append(sorted(policy.last_poses))
+    # Tracked: the object stays while the arm hides it (query 3); the phantom, found in 2 of 4
+    # queries, never has a majority. Untracked: exactly what each query found.
+    assert seen[0] == [[name], [name], [name], [name]]
+    assert seen[1] == [[name], ["phantom", name], [], ["phantom", name]]
+    with pytest.raises(PolicyLoadError, match="pass localizer=LOC"):
+        resolve_policy(f"{tmp_path / 'p'}?track=0")
