@@ -51,6 +51,10 @@ from divla_drake.pretrain_vision import (
 LOCALIZER_FILE = "localizer.pt"
 LOG_FIELDS = ["step", "loss", "ce", "point", "rotation", "lr", "wall_s"]
 VISIBLE_THRESHOLD = 0.5  # a view counts where the localizer gives the object at least this
+RAY_TOLERANCE = 0.02  # m: a view whose ray passes farther from the others' point is an outlier
+DUPLICATE_RADIUS = 0.03  # m: two identities found closer than this are one object seen twice
+HELD_WIDTH = 0.07  # m: a gripper closed below this (it opens to 0.08) may hold an object
+HAND_RADIUS = 0.05  # m: a one-view ray this close to the closed gripper's TCP is of the held object
 PRIOR_WEIGHT = 1e-3  # of the resting-height prior against one view's ray (both m^2): lifted by 12 cm, a pull of ~0.1 mm
 JPEG_QUALITY = 90  # the recorder's: inference sees the views as training did
 
@@ -167,6 +171,27 @@ def triangulate(origins: np.ndarray, dirs: np.ndarray, weights: np.ndarray, z_pr
     return np.linalg.solve(A, b)
 
 
+def robust_triangulate(origins: np.ndarray, dirs: np.ndarray, weights: np.ndarray, z_prior: float,
+                       tolerance: float = RAY_TOLERANCE):
+    """:func:`triangulate`, dropping the view whose ray passes farthest from the point while one
+    passes farther than ``tolerance`` (a held object is often found in the wrong place by one
+    view). Returns the point and the weights used, or None for the point where the last two views
+    still disagree."""
+    w = np.asarray(weights, float).copy()
+    while True:
+        p = triangulate(origins, dirs, w, z_prior)
+        used = np.flatnonzero(w > 0)
+        if len(used) < 2:
+            return p, w
+        off = p - origins[used]
+        r = np.linalg.norm(off - (off * dirs[used]).sum(-1, keepdims=True) * dirs[used], axis=-1)
+        if r.max() <= tolerance:
+            return p, w
+        if len(used) == 2:
+            return None, w
+        w[used[np.argmax(r)]] = 0.0
+
+
 def gram_schmidt(six: np.ndarray) -> np.ndarray:
     """A 6-D rotation (column 0, column 1) -> a rotation matrix (3, 3)."""
     x = six[:3] / max(np.linalg.norm(six[:3]), 1e-9)
@@ -186,6 +211,9 @@ class Localizer:
             raise ValueError(f"rotation labels {rotation!r} need {ROTATIONS.get(rotation)} features; the net has {net.rot_dim}")
         self.net, self.identities, self.cameras = net.eval(), list(identities), list(cameras)
         self.rotation = rotation
+        # Of world_poses' last estimates: their views' summed weights, and which views they used.
+        self.confidence: dict[str, float] = {}
+        self.views: dict[str, list[str]] = {}
         self.z_rest, self.meta = np.asarray(z_rest, float), dict(meta or {})
         self._mounts, self._kin = camera_mounts(self.cameras), PandaKinematics()
 
@@ -223,23 +251,42 @@ class Localizer:
         with torch.no_grad():
             return {k: v.numpy().astype(float) for k, v in self.net(x).items()}
 
-    def world_poses(self, out: dict, q_arm: np.ndarray, b: int = 0) -> dict[str, np.ndarray]:
-        """Sample ``b`` of :meth:`predict`'s output, the arm at ``q_arm`` -> {identity: X_WO}."""
-        X_WC = camera_poses(self.cameras, self._mounts, self._kin.fk(np.asarray(q_arm, float)[:7]))
+    def world_poses(self, out: dict, q: np.ndarray, b: int = 0) -> dict[str, np.ndarray]:
+        """Sample ``b`` of :meth:`predict`'s output, the arm at ``q`` (7 joints, or 8 with the
+        gripper width) -> {identity: X_WO}.
+
+        A view alone gives a ray; the depth along it comes from the identity's resting height, or,
+        when the gripper is closed and the ray passes within HAND_RADIUS of its TCP, from the TCP:
+        a held object is one view's sight more often than not (the fingers hide it from the rest),
+        and it is not at its resting height."""
+        q = np.asarray(q, float)
+        X_WT = self._kin.fk(q[:7])
+        X_WC = camera_poses(self.cameras, self._mounts, X_WT)
+        held = len(q) > 7 and q[7] < HELD_WIDTH
         vis, uv, rot = out["visible"][b], out["uv"][b], out["rot"][b]  # (V, M), (V, M, 2), (V, M, F)
         dirs = pixel_rays(self.cameras, X_WC, uv)
-        poses = {}
+        poses, self.confidence, self.views = {}, {}, {}
         for m, name in enumerate(self.identities):
             w = np.where(vis[:, m] >= VISIBLE_THRESHOLD, vis[:, m], 0.0)
             if not w.any():
                 continue
+            p, w = robust_triangulate(X_WC[:, :3, 3], dirs[:, m], w, self.z_rest[m])
+            if p is None:
+                continue
+            used = np.flatnonzero(w > 0)
+            if held and len(used) == 1:
+                o, d = X_WC[used[0], :3, 3], dirs[used[0], m]
+                near = o + ((X_WT[:3, 3] - o) @ d) * d  # the ray's point nearest the TCP
+                if np.linalg.norm(near - X_WT[:3, 3]) < HAND_RADIUS:
+                    p = near
             X = np.eye(4)
-            X[:3, 3] = triangulate(X_WC[:, :3, 3], dirs[:, m], w, self.z_rest[m])
+            X[:3, 3] = p
             X[:3, :3] = decode_rotation(self.rotation, rot[:, m], w, X_WC)
-            poses[name] = X
+            poses[name], self.confidence[name] = X, float(w.sum())
+            self.views[name] = [self.cameras[v].name for v in used]
         return poses
 
-    def __call__(self, images: dict[str, np.ndarray], q_arm: np.ndarray) -> dict[str, np.ndarray]:
+    def __call__(self, images: dict[str, np.ndarray], q: np.ndarray) -> dict[str, np.ndarray]:
         """{camera: (H, W, 3) uint8 RGB} as a station renders them -> {identity: X_WO}."""
         import cv2
 
@@ -252,7 +299,7 @@ class Localizer:
             ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(images[c.name][..., ::-1]),
                                    [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
             views.append(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
-        return self.world_poses(self.predict(np.stack(views)[None]), q_arm)
+        return self.world_poses(self.predict(np.stack(views)[None]), q)
 
 
 class LocalizedPolicy:
@@ -263,7 +310,8 @@ class LocalizedPolicy:
     not appear or vanish, so an identity counts as in the scene while more than half of this
     episode's queries found it (one view's false detection, in ~3% of the views of an absent
     identity on held-out episodes, would otherwise show the policy a phantom in a quarter of the
-    frames), and one hidden for a query (the arm in front of it) stays where it was last seen.
+    frames), one hidden for a query (the arm in front of it) stays where it was last seen, and two
+    identities found within DUPLICATE_RADIUS of each other are one object.
     """
 
     observes_object_poses = False
@@ -289,7 +337,17 @@ class LocalizedPolicy:
         self._memory: dict[str, np.ndarray] = {}
 
     def infer(self, obs: dict) -> dict:
-        self.detected = self.localizer(obs["images"], np.asarray(obs["state"], float)[:7])
+        found = self.localizer(obs["images"], np.asarray(obs["state"], float)[:8])
+        if self.track:
+            # One object found as two identities (the white glove also as the white lamb): the one
+            # this episode has found more often, then the surer one, explains the other away.
+            conf = getattr(self.localizer, "confidence", {})
+            self.detected = {}
+            for k in sorted(found, key=lambda k: (-self._found[k], -conf.get(k, 0.0), k)):
+                if all(np.linalg.norm(found[k][:3, 3] - X[:3, 3]) > DUPLICATE_RADIUS for X in self.detected.values()):
+                    self.detected[k] = found[k]
+        else:
+            self.detected = found
         if self.track:
             self._queries += 1
             for name in self.detected:
