@@ -42,6 +42,38 @@ def test_the_rays_of_projected_points_meet_at_them_and_one_ray_meets_the_prior_h
         np.testing.assert_allclose(one, p[m], atol=1e-6)
 
 
+def test_an_outlying_view_is_dropped_and_two_that_disagree_give_nothing():
+    cameras, X_WC = _views_at(Q)
+    p = np.array([0.5, -0.05, 0.02])
+    wrong = p + [0.08, 0.05, 0.0]
+    uv = project(cameras, X_WC, np.stack([p, wrong]), crop_area=1.0)
+    assert not np.isnan(uv[:2]).any()
+    uv[2, 0] = [0.1, 0.1]  # the wrist view finds it elsewhere
+    dirs = localizer.pixel_rays(cameras, X_WC, np.nan_to_num(uv[:, :1]))[:, 0]
+    est, w = localizer.robust_triangulate(X_WC[:, :3, 3], dirs, np.ones(3), z_prior=0.0)
+    np.testing.assert_allclose(est, p, atol=1e-4)
+    assert list(w) == [1.0, 1.0, 0.0]
+    est, _ = localizer.robust_triangulate(X_WC[1:, :3, 3], dirs[1:], np.ones(2), z_prior=0.0)
+    assert est is None
+
+
+def test_a_held_object_seen_by_one_view_is_put_at_the_tcp_not_on_the_table():
+    grasp = np.array([0.069, 0.378, -0.061, -2.385, 0.06, 2.761, 0.742, 0.0])  # TCP 6 cm over (0.5, 0)
+    cameras, X_WC = _views_at(grasp)
+    tcp = PandaKinematics().fk(grasp[:7])[:3, 3]
+    uv = project(cameras, X_WC, tcp[None], crop_area=1.0)  # (V, 1, 2)
+    assert not np.isnan(uv[0, 0, 0])
+    out = {"visible": np.array([[[1.0], [0.0], [0.0]]]), "uv": np.nan_to_num(uv)[None],
+           "rot": np.tile([1.0, 0.0, 1.0, 0.0], (1, 3, 1, 1))}
+    loc = localizer.Localizer(HeatmapLocalizer(1, 3, width=8, rot_dim=4), identities=["x"], cameras=cameras,
+                              z_rest=[0.0])
+    closed, opened = grasp.copy(), grasp.copy()
+    closed[7], opened[7] = 0.02, 0.08
+    np.testing.assert_allclose(loc.world_poses(out, closed)["x"][:3, 3], tcp, atol=1e-6)
+    assert loc.views == {"x": ["front"]}
+    assert abs(loc.world_poses(out, opened)["x"][2, 3]) < 1e-3  # open: it rests on the table
+
+
 @pytest.mark.parametrize("rotation", sorted(localizer.ROTATIONS))
 def test_true_labels_give_back_the_recorded_poses(expert_dir, rotation):
     """Labels -> world poses is the identity: image points, camera-frame rotation features and
@@ -153,10 +185,12 @@ def test_tracking_keeps_hidden_objects_and_drops_one_off_detections(expert_dir, 
     (name,) = priv.model.config.identities
     X, ghost = np.eye(4), np.eye(4)
     X[:3, 3], ghost[:3, 3] = [0.5, 0.1, 0.02], [0.4, -0.2, 0.02]
-    frames = [{name: X}, {name: X, "phantom": ghost}, {}, {name: X, "phantom": ghost}]
+    twin = X.copy()
+    twin[:3, 3] += [0.01, 0.0, 0.0]  # the same object found as a second identity
+    frames = [{name: X}, {name: X, "phantom": ghost}, {}, {name: X, "phantom": ghost, "twin": twin}]
 
     class Scripted:
-        identities = [name, "phantom"]
+        identities = [name, "phantom", "twin"]
 
         def __init__(self):
             self.i = 0
@@ -175,8 +209,9 @@ def test_tracking_keeps_hidden_objects_and_drops_one_off_detections(expert_dir, 
             policy.infer(obs)
             seen[-1].append(sorted(policy.last_poses))
     # Tracked: the object stays while the arm hides it (query 3); the phantom, found in 2 of 4
-    # queries, never has a majority. Untracked: exactly what each query found.
+    # queries, never has a majority; the twin is explained away by the object found more often.
+    # Untracked: exactly what each query found.
     assert seen[0] == [[name], [name], [name], [name]]
-    assert seen[1] == [[name], ["phantom", name], [], ["phantom", name]]
+    assert seen[1] == [[name], ["phantom", name], [], ["phantom", name, "twin"]]
     with pytest.raises(PolicyLoadError, match="pass localizer=LOC"):
         resolve_policy(f"{tmp_path / 'p'}?track=0")
