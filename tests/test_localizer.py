@@ -215,3 +215,42 @@ def test_tracking_keeps_hidden_objects_and_drops_one_off_detections(expert_dir, 
     assert seen[1] == [[name], ["phantom", name], [], ["phantom", name, "twin"]]
     with pytest.raises(PolicyLoadError, match="pass localizer=LOC"):
         resolve_policy(f"{tmp_path / 'p'}?track=0")
+
+
+def test_a_resting_objects_estimates_are_averaged_and_its_yaw_voted_until_it_moves(expert_dir, tmp_path):
+    privileged.run(expert_dir, out=tmp_path / "p", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
+    priv = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "p")
+    (name,) = priv.model.config.identities
+
+    def pose(xyz, yaw):
+        X = np.eye(4)
+        X[:3, 3] = xyz
+        X[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+        return X
+
+    p = np.array([0.5, 0.1, 0.02])
+    frames = [pose(p, 0.3), pose(p + [0.01, 0, 0], 0.3 + np.pi), pose(p + [0.005, 0.006, 0], 0.3),
+              pose(p + [0.1, 0, 0.1], 1.0)]  # then lifted: it moved
+
+    class Scripted:
+        rotation, identities = "yaw", [name]
+
+        def __init__(self):
+            self.i = 0
+
+        def __call__(self, images, q):
+            self.i += 1
+            return {name: frames[self.i - 1]}
+
+    policy = localizer.LocalizedPolicy(priv, Scripted())
+    policy.reset(0)
+    obs = {"images": {}, "state": Q, "joint_state": np.concatenate([Q, np.zeros(8)])}
+    seen = []
+    for _ in frames:
+        policy.infer(obs)
+        seen.append(policy.last_poses[name])
+    np.testing.assert_allclose(seen[1][:3, 3], p + [0.005, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(seen[2][:3, 3], p + [0.005, 0.002, 0], atol=1e-9)
+    # Two of three queries say 0.3, one says half a turn more: 0.3 wins, not the average.
+    np.testing.assert_allclose(seen[2][:3, :3], pose(p, 0.3)[:3, :3], atol=1e-9)
+    np.testing.assert_allclose(seen[3], frames[3], atol=1e-9)
