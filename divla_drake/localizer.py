@@ -53,8 +53,6 @@ LOG_FIELDS = ["step", "loss", "ce", "point", "rotation", "lr", "wall_s"]
 VISIBLE_THRESHOLD = 0.5  # a view counts where the localizer gives the object at least this
 RAY_TOLERANCE = 0.02  # m: a view whose ray passes farther from the others' point is an outlier
 DUPLICATE_RADIUS = 0.03  # m: two identities found closer than this are one object seen twice
-MOVE_RADIUS = 0.02  # m: an estimate this far from an object's remembered place means it moved
-MEMORY_LENGTH = 10  # queries a resting object's estimates are averaged over, at most
 HELD_WIDTH = 0.07  # m: a gripper closed below this (it opens to 0.08) may hold an object
 HAND_RADIUS = 0.05  # m: a one-view ray this close to the closed gripper's TCP is of the held object
 PRIOR_WEIGHT = 1e-3  # of the resting-height prior against one view's ray (both m^2): lifted by 12 cm, a pull of ~0.1 mm
@@ -312,9 +310,8 @@ class LocalizedPolicy:
     not appear or vanish, so an identity counts as in the scene while more than half of this
     episode's queries found it (one view's false detection, in ~3% of the views of an absent
     identity on held-out episodes, would otherwise show the policy a phantom in a quarter of the
-    frames), one hidden for a query (the arm in front of it) stays where it was last seen, two
-    identities found within DUPLICATE_RADIUS of each other are one object, and a resting object's
-    estimates are averaged (its yaw's half turn decided by a vote of the queries).
+    frames), one hidden for a query (the arm in front of it) stays where it was last seen, and two
+    identities found within DUPLICATE_RADIUS of each other are one object.
     """
 
     observes_object_poses = False
@@ -337,33 +334,7 @@ class LocalizedPolicy:
         self.detected: dict[str, np.ndarray] = {}  # what the localizer found at the last query
         self._found: Counter[str] = Counter()  # queries that found each identity
         self._queries = 0
-        self._memory: dict[str, dict] = {}  # per identity: last estimate, mean place, yaw votes
-
-    def _remember(self, name: str, X: np.ndarray) -> None:
-        """Folds an estimate into the identity's memory: averaged with the earlier ones while the
-        object stays within MOVE_RADIUS of their mean (at rest, the estimates scatter about its
-        place, and a yaw's half turn is voted on), restarted when it moves (when carried)."""
-        yaw = np.arctan2(X[1, 0], X[0, 0])
-        votes = np.array([np.cos(yaw), np.sin(yaw), np.cos(2 * yaw), np.sin(2 * yaw)])
-        mem = self._memory.get(name)
-        if mem is None or np.linalg.norm(X[:3, 3] - mem["p"]) > MOVE_RADIUS:
-            self._memory[name] = {"X": X, "p": X[:3, 3].copy(), "n": 1, "votes": votes}
-            return
-        n = min(mem["n"] + 1, MEMORY_LENGTH)
-        mem["p"] += (X[:3, 3] - mem["p"]) / n
-        mem["votes"] += (votes - mem["votes"]) / n
-        mem["X"], mem["n"] = X, n
-
-    def _recall(self, name: str) -> np.ndarray:
-        mem = self._memory[name]
-        X = mem["X"].copy()
-        X[:3, 3] = mem["p"]
-        if getattr(self.localizer, "rotation", "yaw") == "yaw":  # upright: the voted yaw
-            one, two = mem["votes"][:2], mem["votes"][2:]
-            half = np.arctan2(two[1], two[0]) / 2
-            yaw = half if np.cos(half - np.arctan2(one[1], one[0])) >= 0 else half + np.pi
-            X[:3, :3] = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
-        return X
+        self._memory: dict[str, np.ndarray] = {}
 
     def infer(self, obs: dict) -> dict:
         found = self.localizer(obs["images"], np.asarray(obs["state"], float)[:8])
@@ -381,9 +352,8 @@ class LocalizedPolicy:
             self._queries += 1
             for name in self.detected:
                 self._found[name] += 1
-            for name, X in self.detected.items():
-                self._remember(name, X)
-            self.last_poses = {k: self._recall(k) for k in self._memory if 2 * self._found[k] > self._queries}
+            self._memory.update(self.detected)
+            self.last_poses = {k: X for k, X in self._memory.items() if 2 * self._found[k] > self._queries}
         else:
             self.last_poses = dict(self.detected)
         return self.policy.infer({**obs, "object_poses": self.last_poses})
