@@ -25,7 +25,6 @@ import argparse
 import csv
 import dataclasses
 import json
-import math
 import os
 import pickle
 import sys
@@ -43,6 +42,7 @@ from divla_drake.models.privileged import WORKSPACE_HI, WORKSPACE_LO
 from divla_drake.pretrain_vision import (
     camera_mounts,
     camera_poses,
+    focal_px,
     identity,
     project,
     read_object_poses,
@@ -152,7 +152,7 @@ def pixel_rays(cameras, X_WC: np.ndarray, uv: np.ndarray) -> np.ndarray:
     (the inverse of ``project(..., crop_area=1.0)``)."""
     d = np.empty((*uv.shape[:2], 3))
     for i, spec in enumerate(cameras):
-        f = spec.height / 2 / np.tan(np.deg2rad(spec.fov_y_deg) / 2)
+        f = focal_px(spec)
         d_C = np.stack([(uv[i, :, 0] * spec.width - spec.width / 2) / f,
                         (uv[i, :, 1] * spec.height - spec.height / 2) / f, np.ones(uv.shape[1])], -1)
         d[i] = d_C @ X_WC[i, :3, :3].T
@@ -346,26 +346,17 @@ class LocalizedPolicy:
             for k in sorted(found, key=lambda k: (-self._found[k], -conf.get(k, 0.0), k)):
                 if all(np.linalg.norm(found[k][:3, 3] - X[:3, 3]) > DUPLICATE_RADIUS for X in self.detected.values()):
                     self.detected[k] = found[k]
-        else:
-            self.detected = found
-        if self.track:
             self._queries += 1
             for name in self.detected:
                 self._found[name] += 1
             self._memory.update(self.detected)
             self.last_poses = {k: X for k, X in self._memory.items() if 2 * self._found[k] > self._queries}
         else:
-            self.last_poses = dict(self.detected)
+            self.detected, self.last_poses = found, dict(found)
         return self.policy.infer({**obs, "object_poses": self.last_poses})
 
 
 # -- training ----------------------------------------------------------------------------------
-def _cosine(step: int, steps: int, warmup: int) -> float:
-    if step < warmup:
-        return (step + 1) / warmup
-    return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, steps - warmup))))
-
-
 def load_labels(data_dir, *, cameras, stride: int, identities=None, rotation: str = "yaw", progress: bool = True):
     """The dataset (full-size JPEG views) and labels of every ``stride``-th tick after the settle;
     ``identities`` (default: every one in the data, sorted) fixes the label slots."""
@@ -469,6 +460,7 @@ def run(data_dir, *, steps: int, out, batch_size: int = 8, lr: float = 1e-3, wid
     from divla_drake.dataset import augment_views, recorded_cameras
     from divla_drake.models.localizer import HeatmapLocalizer, localizer_loss
     from divla_drake.scenario import load_scenario
+    from divla_drake.train import lr_factor
 
     if steps < 1 or batch_size < 1 or stride < 1 or val_episodes < 0:
         raise UsageError(f"{steps=}, {batch_size=} and {stride=} must be >= 1 and {val_episodes=} >= 0")
@@ -513,7 +505,7 @@ def run(data_dir, *, steps: int, out, batch_size: int = 8, lr: float = 1e-3, wid
         net.load_state_dict({k: v for k, v in start.net.state_dict().items() if v.shape == own[k].shape},
                             strict=False)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _cosine(s, steps, min(200, steps // 10 + 1)))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, min(200, steps // 10 + 1), steps))
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
     log_path = out / "log.csv"

@@ -169,6 +169,11 @@ def camera_poses(cameras, mounts: list[np.ndarray], X_WT: np.ndarray) -> np.ndar
     return np.stack([X if spec.parent == "world" else X_WT @ X for spec, X in zip(cameras, mounts)])
 
 
+def focal_px(spec) -> float:
+    """A camera's focal length in pixels, as Drake's CameraInfo derives it from the vertical FOV."""
+    return spec.height / 2 / np.tan(np.deg2rad(spec.fov_y_deg) / 2)
+
+
 def project(cameras, X_WC: np.ndarray, p_W: np.ndarray, *, crop_area: float) -> np.ndarray:
     """Pixel (u, v) / size in [0, 1] of world points (M, 3) in each view (V, M, 2), as the views
     appear after inference's centre crop; NaN behind a camera or outside the image."""
@@ -177,7 +182,7 @@ def project(cameras, X_WC: np.ndarray, p_W: np.ndarray, *, crop_area: float) -> 
     out = np.full((len(cameras), len(p_W), 2), np.nan)
     for i, spec in enumerate(cameras):
         p_C = (p_W - X_WC[i, :3, 3]) @ X_WC[i, :3, :3]  # R^T (p - p_C)
-        f = spec.height / 2 / np.tan(np.deg2rad(spec.fov_y_deg) / 2)  # Drake's CameraInfo
+        f = focal_px(spec)
         with np.errstate(divide="ignore", invalid="ignore"):
             u = f * p_C[:, 0] / p_C[:, 2] + spec.width / 2 - 0.5
             v = f * p_C[:, 1] / p_C[:, 2] + spec.height / 2 - 0.5
