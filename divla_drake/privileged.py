@@ -35,6 +35,7 @@ from divla_drake.cli import UsageError, check_out_dir
 from divla_drake.pretrain_vision import identity
 
 STATE_FILE = "train_state.pt"
+ENCODERS = ("mlp", "lm")
 
 
 def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -106,7 +107,7 @@ def sorted_region() -> tuple[float, ...]:
 def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool = True,
                  velocity_scale=None, action_space: str = "joint", absent_region=None) -> dict:
     """Every training sample of ``data`` in memory: obs (N, F), state (N, S), actions (N, H, D),
-    action_is_pad (N, H), velocity (N, S), the identities (their slot order), and the
+    action_is_pad (N, H), velocity (N, S), instruction and reasoning (N strings each), the identities (their slot order), and the
     EpisodeDataset they come from (its normalization statistics) with its fingerprint. ``velocity_scale``: "data" (each joint's velocity std), given scales, or None
     (no velocity in obs); the scales used are returned as ``velocity_scale``."""
 
@@ -132,7 +133,7 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
         v = np.concatenate([vel[ep["start"]:] for ep, (_, _, _, vel) in zip(ds.episodes, poses)])
         velocity_scale = tuple(float(s) for s in np.maximum(v.std(0), 1e-3))
     kin = PandaKinematics()  # the arm's base is the world origin in every station
-    obs, state, actions, pad, velocity = [], [], [], [], []
+    obs, state, actions, pad, velocity, instruction, reasoning = [], [], [], [], [], [], []
     from divla_drake.models.privileged import tcp_vector
 
     tcp = action_space == "tcp"
@@ -147,12 +148,15 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
         # Tool rows once per tick, before chunking (each tick's action is in up to H chunks).
         state.append(tcp_vector(np.array(X_tool), ep["state"][ks, 7]) if tcp else ep["state"][ks])
         velocity.append(vel[ks])
+        instruction += [ep["instruction"]] * len(ks)
+        reasoning += [str(r) for r in ep["reasoning"][ks]]
         ep_actions = tcp_rows(kin, ep["actions"]) if tcp else ep["actions"]
         actions.append(ep_actions[_chunk_ticks(ks, n, horizon)])
         pad.append(ks[:, None] + np.arange(horizon) >= n)
     state, actions = np.concatenate(state).astype(np.float32), np.concatenate(actions).astype(np.float32)
     return {"obs": np.stack(obs), "state": state, "actions": actions, "action_is_pad": np.concatenate(pad),
             "velocity": np.concatenate(velocity), "velocity_scale": velocity_scale,
+            "instruction": instruction, "reasoning": reasoning,
             "identities": list(identities), "fingerprint": ds.fingerprint(), "dataset": ds}
 
 
@@ -161,8 +165,13 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
         seed: int = 0, ckpt_every: int = 1000, log_every: int = 50, threads: int = 2,
         hidden_dim: int = 256, action_norm: str = "min_max", per_step_norm: bool = False,
         velocity: bool = False, slot_order: str = "nearest", action_space: str = "joint", denoiser: str = "unet",
-        hide_sorted: bool = False, stop_at: int | None = None, progress: bool = True) -> Path:
+        hide_sorted: bool = False, encoder: str = "mlp", reasoning_injection: bool = True,
+        stop_at: int | None = None, progress: bool = True) -> Path:
     """Trains a privileged policy on ``data`` into the checkpoint directory ``out``.
+
+    ``encoder="lm"`` trains DiVLA over object tokens instead (models/object_divla.py: reasoning
+    generation, action tokens, reasoning injection unless ``reasoning_injection=False``; the loss
+    L_diff + 10 L_ntp), on the expert's subtask phrases.
 
     ``stop_at`` ends this call at that step of the ``steps``-long schedule (resume later).
     """
@@ -181,6 +190,12 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
         plot_losses,
     )
 
+    if encoder not in ENCODERS:
+        raise UsageError(f"--encoder must be one of {ENCODERS}, got {encoder!r}")
+    if encoder == "mlp" and not reasoning_injection:
+        raise UsageError("--no-reasoning-injection needs --encoder lm (the MLP encoder has no reasoning)")
+    if encoder == "lm" and slot_order != "nearest":
+        raise UsageError("--encoder lm reads one token per slot: it needs --slot-order nearest")
     if min(steps, batch_size, ckpt_every, log_every, threads) <= 0 or not lr > 0:
         raise UsageError(f"--steps, --batch-size, --ckpt-every, --log-every, --threads and --lr must be "
                          f"> 0 (got {steps=}, {batch_size=}, {ckpt_every=}, {log_every=}, {threads=}, {lr=})")
@@ -198,14 +213,15 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
                "warmup_steps": warmup_steps, "weight_decay": weight_decay, "ema_power": ema_power,
                "seed": seed, "hidden_dim": hidden_dim, "action_norm": action_norm,
                "per_step_norm": per_step_norm, "velocity": velocity, "slot_order": slot_order,
-               "action_space": action_space, "denoiser": denoiser, "hide_sorted": hide_sorted}
+               "action_space": action_space, "denoiser": denoiser, "hide_sorted": hide_sorted,
+               "encoder": encoder, "reasoning_injection": reasoning_injection}
     # Runs from before --slot-order / --action-space / --denoiser had what their checkpoints load with.
     from divla_drake.models.config import DecoderConfig
     from divla_drake.models.config_io import _ADDED_LATER
 
     legacy = {k: _ADDED_LATER[(PrivilegedConfig, k)] for k in ("slot_order", "action_space")}
     legacy["denoiser"] = _ADDED_LATER[(DecoderConfig, "denoiser")]
-    legacy["hide_sorted"] = False
+    legacy.update(hide_sorted=False, encoder="mlp", reasoning_injection=True)
     saved_options = None if saved is None else {**legacy, **saved["options"]}
     if saved is not None and saved_options != options:
         diff = {k: (saved_options.get(k), v) for k, v in options.items() if saved_options.get(k) != v}
@@ -227,7 +243,7 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
         raise UsageError(f"--resume: the data in {data} changed since the run in {out} started")
     if config is None:
         from divla_drake.models.config import EmbodimentConfig
-        from divla_drake.models.privileged import TCP_DIM
+        from divla_drake.models.privileged import TCP_DIM, ObjectLMConfig
 
         # Standardized chunks spread past +-1: clip DDIM's clean-chunk estimate at 5 std instead.
         decoder = DecoderConfig(prediction_type="sample", denoiser=denoiser,
@@ -238,10 +254,27 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
                                   velocity_scale=arrays["velocity_scale"], slot_order=slot_order,
                                   action_space=action_space,
                                   absent_region=absent_region,
+                                  lm=ObjectLMConfig(reasoning_injection=reasoning_injection)
+                                  if encoder == "lm" else None,
                                   **({"embodiment": EmbodimentConfig("franka", TCP_DIM, TCP_DIM, action_frame="relative")}
                                      if action_space == "tcp" else {}))
     torch.manual_seed(seed)
-    model = PrivilegedPolicyNet(config)
+    text = None
+    if config.lm is not None:
+        from divla_drake.models.object_divla import ObjectDiVLA, clone_for_ema
+        from divla_drake.models.tokenizer import WordTokenizer, collate_text
+
+        # The same data builds the same vocabulary (WordTokenizer.build is deterministic), so a
+        # resumed run needs no saved tokenizer; each distinct text is tokenized once.
+        tokenizer = WordTokenizer.build(arrays["instruction"] + arrays["reasoning"])
+        pairs = sorted(set(zip(arrays["instruction"], arrays["reasoning"])))
+        row = {pair: i for i, pair in enumerate(pairs)}
+        text = collate_text(tokenizer, [a for a, _ in pairs], [b for _, b in pairs],
+                            max_len=config.lm.max_text_len, add_eos=True)
+        text["row"] = torch.tensor([row[pair] for pair in zip(arrays["instruction"], arrays["reasoning"])])
+        model = ObjectDiVLA(config, tokenizer)
+    else:
+        model = PrivilegedPolicyNet(config)
     if config.action_space == "joint":
         model.set_normalization(**arrays["dataset"].normalization_stats(
             config.action_norm, config.state_norm, config.embodiment.action_frame,
@@ -255,9 +288,12 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
         rel = rel.reshape(len(rel), -1) if config.action_norm_per_step else rel[keep]
         model.set_normalization(action=compute_stats(rel, config.action_norm),
                                 state=compute_stats(arrays["state"], config.state_norm))
-    ema = PrivilegedPolicyNet(config).eval().requires_grad_(False)
-    ema.load_state_dict(model.state_dict())
-    ema.normalizer = model.normalizer
+    if text is not None:
+        ema = clone_for_ema(model)
+    else:
+        ema = PrivilegedPolicyNet(config).eval().requires_grad_(False)
+        ema.load_state_dict(model.state_dict())
+        ema.normalizer = model.normalizer
     optimizer = torch.optim.AdamW(model.parameters(), lr=lr, betas=(0.95, 0.999), weight_decay=weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, warmup_steps, steps))
     step, wall0 = 0, 0.0
@@ -292,10 +328,19 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
     while step < end:
         gen = torch.Generator().manual_seed(seed * 1_000_003 + step)
         idx = torch.randint(0, n, (batch_size,), generator=gen)
-        loss = model.compute_loss({k: v[idx] for k, v in tensors.items()}, generator=gen)
+        batch = {k: v[idx] for k, v in tensors.items()}
+        if text is not None:
+            r = text["row"][idx]
+            batch.update(_trim_left_pad({k: text[k][r] for k in ("input_ids", "attention_mask", "labels")}))
+        out_loss = model.compute_loss(batch, generator=gen)
+        if isinstance(out_loss, dict):
+            loss, diff, ntp = out_loss["loss"], out_loss["diffusion_loss"].item(), out_loss["ntp_loss"].item()
+        else:
+            loss = out_loss
+            diff, ntp = loss.item(), 0.0
         value = loss.item()
         if not math.isfinite(value):
-            raise RuntimeError(f"L_diff is {value} at step {step}; lower --lr")
+            raise RuntimeError(f"the loss is {value} at step {step}; lower --lr")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -306,11 +351,12 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
         with torch.no_grad():
             for p_ema, p in zip(ema.parameters(), model.parameters()):
                 p_ema.mul_(d).add_(p.detach(), alpha=1.0 - d)
-        window.append([value, value, 0.0, scheduler.get_last_lr()[0]])
+        window.append([value, diff, ntp, scheduler.get_last_lr()[0]])
         bar.update(1)
         if step % log_every == 0 or step == end:
             _log_window(log_path, step, window, time.perf_counter() - t0)
-            bar.set_postfix(L_diff=f"{np.mean([w[1] for w in window]):.4f}")
+            bar.set_postfix(L_diff=f"{np.mean([w[1] for w in window]):.4f}",
+                            **({"L_ntp": f"{np.mean([w[2] for w in window]):.4f}"} if text is not None else {}))
             window = []
         if step % ckpt_every == 0 or step == end:
             save(step, time.perf_counter() - t0)
@@ -319,6 +365,13 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
     print(f"privileged policy: {step} steps, {n} samples, {len(arrays['identities'])} identities; "
           f"checkpoint {out}; log {log_path}")
     return out
+
+
+def _trim_left_pad(text: dict) -> dict:
+    """Drops the leading columns that are padding in every row of a left-padded text batch."""
+    real = text["attention_mask"].any(0)
+    first = int(real.nonzero()[0]) if bool(real.any()) else 0
+    return {k: v[:, first:] for k, v in text.items()}
 
 
 class PrivilegedPolicy:
@@ -392,9 +445,14 @@ class PrivilegedPolicy:
                                  velocity, cfg.velocity_scale, cfg.absent_region)
         tcp = cfg.action_space == "tcp"
         model_state = tcp_vector(X_tool, state[7]) if tcp else state
-        chunk = self.model.predict_action_chunk(torch.from_numpy(vec)[None], torch.from_numpy(model_state)[None],
-                                                generator=self._gen)[0].numpy()
-        return {"reasoning": "", "actions": joint_rows(self._kin, chunk, state[:7]) if tcp else chunk}
+        obs_t, state_t = torch.from_numpy(vec)[None], torch.from_numpy(model_state)[None]
+        reasoning = ""
+        if cfg.lm is not None:  # DiVLA over object tokens: it reasons, then acts
+            out = self.model.predict(obs_t, state_t, [str(obs.get("instruction", ""))], generator=self._gen)
+            chunk, reasoning = out["actions"][0].numpy(), out["reasoning"][0]
+        else:
+            chunk = self.model.predict_action_chunk(obs_t, state_t, generator=self._gen)[0].numpy()
+        return {"reasoning": reasoning, "actions": joint_rows(self._kin, chunk, state[:7]) if tcp else chunk}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -426,6 +484,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hide-sorted", action="store_true",
                    help="objects lying in the sorting box read as absent, so the slots hold only what "
                         "is left to sort (PrivilegedConfig.absent_region)")
+    p.add_argument("--encoder", default="mlp", choices=ENCODERS,
+                   help="mlp: the privileged policy; lm: DiVLA over object tokens (reasoning, action "
+                        "tokens, reasoning injection; models/object_divla.py)")
+    p.add_argument("--no-reasoning-injection", action="store_true",
+                   help="with --encoder lm: the ablation (no FiLM from the reasoning embedding)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ckpt-every", type=int, default=1000)
     p.add_argument("--threads", type=int, default=2)
@@ -441,7 +504,8 @@ def main(argv: list[str] | None = None) -> int:
             lr=args.lr, warmup_steps=args.warmup_steps, hidden_dim=args.hidden_dim, seed=args.seed,
             action_norm=args.action_norm, per_step_norm=args.per_step_norm, velocity=args.velocity,
             slot_order=args.slot_order, action_space=args.action_space, denoiser=args.denoiser,
-            hide_sorted=args.hide_sorted,
+            hide_sorted=args.hide_sorted, encoder=args.encoder,
+            reasoning_injection=not args.no_reasoning_injection,
             ckpt_every=args.ckpt_every, threads=args.threads, stop_at=args.stop_at)
     except (UsageError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -94,6 +94,32 @@ def slot_features(p_W: np.ndarray, R_W: np.ndarray, X_WT: np.ndarray, absent_reg
 
 
 @dataclass
+class ObjectLMConfig:
+    """The LM of models.object_divla.ObjectDiVLA (PrivilegedConfig.lm; None: the MLP encoder)."""
+
+    # Sized for a CPU step of ~0.15 s at batch 256 (a 128-wide, 4-layer LM with 4x MLPs: 0.4 s).
+    width: int = 96
+    layers: int = 3
+    heads: int = 4
+    mlp_ratio: int = 2
+    num_action_tokens: int = 4
+    reasoning_injection: bool = True
+    ntp_weight: float = 10.0  # alpha of the paper
+    max_text_len: int = 32
+    max_reasoning_tokens: int = 16
+    max_positions: int = 96
+
+    def __post_init__(self):
+        if self.width % self.heads:
+            raise ConfigError(f"lm.width ({self.width}) must be a multiple of lm.heads ({self.heads})")
+        if min(self.layers, self.num_action_tokens, self.max_text_len, self.max_reasoning_tokens) < 1:
+            raise ConfigError(f"lm.layers, num_action_tokens, max_text_len and max_reasoning_tokens must be "
+                              f">= 1, got {self}")
+        if self.ntp_weight < 0:
+            raise ConfigError(f"lm.ntp_weight must be >= 0, got {self.ntp_weight}")
+
+
+@dataclass
 class PrivilegedConfig:
     """The privileged policy: which identities it observes, its encoder and its decoder."""
 
@@ -135,6 +161,8 @@ class PrivilegedConfig:
     # tool right after its release, so the policy would have to learn to skip its first slot
     # exactly when it must choose the next object (privileged --hide-sorted).
     absent_region: tuple[float, ...] | None = None
+    # DiVLA's LM over object tokens instead of the MLP encoder (models/object_divla.py), or None.
+    lm: ObjectLMConfig | None = None
 
     def __post_init__(self):
         self.identities = tuple(self.identities)
@@ -185,7 +213,8 @@ class PrivilegedConfig:
 
 # Checkpoints from before the nearest-first slots had the identity layout.
 _ADDED_LATER.update({(PrivilegedConfig, "slot_order"): "identity", (PrivilegedConfig, "max_objects"): 4,
-                     (PrivilegedConfig, "action_space"): "joint", (PrivilegedConfig, "absent_region"): None})
+                     (PrivilegedConfig, "action_space"): "joint", (PrivilegedConfig, "absent_region"): None,
+                     (PrivilegedConfig, "lm"): None})
 
 
 def relative_mask(config: PrivilegedConfig) -> np.ndarray:
@@ -304,6 +333,8 @@ def save_privileged(model: PrivilegedPolicyNet, path: str | Path, metadata: dict
               str(path / FILE_WEIGHTS))
     (path / FILE_NORM).write_text(json.dumps(model.normalizer.to_dict()))
     (path / FILE_META).write_text(json.dumps({"kind": "privileged", **(metadata or {})}, indent=1))
+    if model.config.lm is not None:  # models/object_divla.py: its word tokenizer
+        model.tokenizer.save(path)
     return path
 
 
@@ -319,7 +350,13 @@ def load_privileged(path: str | Path) -> PrivilegedPolicyNet:
         raise FileNotFoundError(f"{path} is not a privileged-policy checkpoint: {missing} missing; "
                                 "train one with python -m divla_drake.privileged --out DIR")
     config = _from_dict(PrivilegedConfig, json.loads((path / FILE_CONFIG).read_text()), "")
-    model = PrivilegedPolicyNet(config)
+    if config.lm is not None:
+        from .object_divla import ObjectDiVLA
+        from .tokenizer import load_tokenizer
+
+        model = ObjectDiVLA(config, load_tokenizer(path))
+    else:
+        model = PrivilegedPolicyNet(config)
     model.load_state_dict(load_file(str(path / FILE_WEIGHTS)))
     model.normalizer = Normalizer.from_dict(json.loads((path / FILE_NORM).read_text()))
     return model.eval()

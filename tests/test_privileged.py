@@ -265,3 +265,30 @@ def test_pose_noise_moves_each_object_by_a_fixed_error_per_episode(expert_dir, t
         resolve_policy(f"{tmp_path / 'p'}?yaw_noise=-1")
     with pytest.raises(PolicyLoadError, match="privileged checkpoints"):
         resolve_policy(f"{SHIPPED_CHECKPOINT}?position_noise=0.02")
+
+
+def test_divla_over_object_tokens_trains_on_the_subtask_phrases_resumes_exactly_and_reasons(expert_dir, tmp_path):
+    kw = dict(encoder="lm", action_space="tcp", denoiser="mlp", hide_sorted=True)
+    _run(expert_dir, tmp_path / "whole", **kw)
+    _run(expert_dir, tmp_path / "split", stop_at=2, **kw)
+    _run(expert_dir, tmp_path / "split", resume=True, **kw)
+    whole = load_file(str(tmp_path / "whole" / "model.safetensors"))
+    split = load_file(str(tmp_path / "split" / "model.safetensors"))
+    assert any(k.startswith("blocks.") for k in whole) and not any(k.startswith("encoder.") for k in whole)
+    assert all(torch.equal(whole[k], split[k]) for k in whole)
+    header, *rows = (tmp_path / "whole" / "train_log.csv").read_text().splitlines()
+    loss, diff, ntp = (float(v) for v in rows[-1].split(",")[1:4])
+    assert ntp > 0 and loss == pytest.approx(diff + 10 * ntp, rel=1e-3)  # L = L_diff + 10 L_ntp
+    arrays = privileged.build_arrays(expert_dir, 16, progress=False)
+    assert len(arrays["reasoning"]) == len(arrays["obs"]) and "" not in set(arrays["reasoning"])
+    policy = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "whole")
+    X = np.eye(4)
+    X[:3, 3] = [0.5, 0.1, 0.02]
+    out = policy.infer({"state": arrays["state"][0].astype(float), "joint_state": np.zeros(16),
+                        "object_poses": {"x_0": X}, "instruction": str(arrays["instruction"][0])})
+    assert out["actions"].shape == (16, 8) and np.isfinite(out["actions"]).all()
+    assert isinstance(out["reasoning"], str)  # whatever 4 steps taught it, decoded words
+    with pytest.raises(privileged.UsageError, match="different options"):
+        _run(expert_dir, tmp_path / "whole", resume=True, **{**kw, "reasoning_injection": False})
+    with pytest.raises(privileged.UsageError, match="needs --encoder lm"):
+        _run(expert_dir, tmp_path / "x", reasoning_injection=False)

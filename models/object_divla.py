@@ -1,0 +1,186 @@
+"""DiVLA over object tokens: the paper's reasoning-and-action pipeline on a perception front end.
+
+The image DiVLA-tiny (models/divla.py) must learn to see from ~100 demonstrations on a CPU, and
+does not (README, "Trained policies"). This variant keeps everything of DiVLA after the vision
+encoder and replaces the encoder by object tokens, one per object slot of the privileged
+observation (models/privileged.py: position, tool-frame offset, rotation, identity), which a
+frozen perception module fills from the cameras at run time (divla_drake/localizer.py) or the
+simulator gives as ground truth in training:
+
+``[object tokens][velocity token][instruction][reasoning][eos][K action tokens]`` through a small
+causal LM; L_ntp on the reasoning and eos (the expert's subtask phrase); the K action tokens'
+final hidden states, through the two-layer LayerNorm projection, condition the diffusion decoder;
+the eos hidden state (the reasoning embedding) FiLM-modulates it (reasoning injection, off for the
+ablation); L = L_diff + ntp_weight * L_ntp with ntp_weight = 10 (paper §3.2). The decoder, action
+frame and per-embodiment head are those of the privileged policy (the same ActionDecoder).
+
+Positions are counted over the real tokens only, so left padding inside the sequence does not move
+them. Generation is greedy and recomputes the (short) sequence per token: a few dozen tokens
+through a 4-layer, 128-wide LM cost less than the cache bookkeeping.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .action_decoder import ActionDecoder
+from .config import ConfigError
+from .divla import ActionTokenProjection
+from .lm import Block, _init_weights
+from .privileged import OBJECT_FEATURES, PrivilegedConfig, PrivilegedPolicyNet, order_slots
+from .tokenizer import IGNORE_INDEX, TextTokenizer, collate_text
+
+
+class ObjectDiVLA(PrivilegedPolicyNet):
+    """DiVLA's LM, action tokens, projection and reasoning injection over object tokens."""
+
+    def __init__(self, config: PrivilegedConfig, tokenizer: TextTokenizer):
+        if config.lm is None:
+            raise ConfigError("ObjectDiVLA needs config.lm (an ObjectLMConfig)")
+        if config.slot_order != "nearest":
+            raise ConfigError("ObjectDiVLA reads one token per slot: it needs slot_order='nearest'")
+        super().__init__(config)
+        cfg, lm = self.config, self.config.lm
+        del self.encoder  # the MLP of the privileged policy; the LM replaces it
+        self.tokenizer = tokenizer
+        n_id = len(cfg.identities)
+        self.n_slots = min(cfg.max_objects, n_id)
+        self.slot_in = nn.Linear(OBJECT_FEATURES + n_id, lm.width)
+        self.velocity_in = nn.Linear(cfg._extra, lm.width) if cfg._extra else None
+        self.tok_emb = nn.Embedding(tokenizer.vocab_size, lm.width)
+        self.pos_emb = nn.Embedding(lm.max_positions, lm.width)
+        self.blocks = nn.ModuleList(Block(lm.width, lm.heads, lm.mlp_ratio, 0.0) for _ in range(lm.layers))
+        self.ln_f = nn.LayerNorm(lm.width)
+        self.lm_head = nn.Linear(lm.width, tokenizer.vocab_size, bias=False)
+        self.apply(_init_weights)
+        self.action_tokens = nn.Parameter(torch.randn(lm.num_action_tokens, lm.width) * 0.02)
+        if cfg.cond_dim % lm.num_action_tokens:
+            raise ConfigError(f"cond_dim ({cfg.cond_dim}) must be a multiple of lm.num_action_tokens "
+                              f"({lm.num_action_tokens})")
+        # Each action token projects to cond_dim / K, flattened to cond_dim: the decoder the same
+        # size as the privileged policy's (a 4x wider condition doubled its CPU step).
+        self.projection = ActionTokenProjection(lm.width, cfg.cond_dim // lm.num_action_tokens)
+        self.decoder = ActionDecoder(cfg.decoder, cfg.cond_dim,
+                                     lm.width if lm.reasoning_injection else None, (cfg.embodiment,))
+
+    # ------------------------------------------------------------------ the LM
+    def _prefix(self, obs: torch.Tensor) -> torch.Tensor:
+        """(B, obs_dim) -> (B, P, d) object tokens (and the velocity token)."""
+        z = order_slots(obs, len(self.config.identities), self.config.max_objects)
+        b, w = z.shape[0], self.n_slots * (OBJECT_FEATURES + len(self.config.identities))
+        tokens = [self.slot_in(z[:, :w].reshape(b, self.n_slots, -1))]
+        if self.velocity_in is not None:
+            tokens.append(self.velocity_in(z[:, w:])[:, None])
+        return torch.cat(tokens, 1)
+
+    def _run(self, obs, ids, mask, with_actions: bool) -> tuple[torch.Tensor, int, int]:
+        """Hidden states (B, T, d) of [prefix][text][action tokens?] and the text span (start, end)."""
+        prefix = self._prefix(obs)
+        b, p = prefix.shape[:2]
+        parts = [prefix, self.tok_emb(ids)]
+        keep = [torch.ones(b, p, dtype=torch.bool, device=ids.device), mask.bool()]
+        if with_actions:
+            k = self.config.lm.num_action_tokens
+            parts.append(self.action_tokens.expand(b, -1, -1))
+            keep.append(torch.ones(b, k, dtype=torch.bool, device=ids.device))
+        x, keep = torch.cat(parts, 1), torch.cat(keep, 1)
+        t = x.shape[1]
+        if t > self.config.lm.max_positions:
+            raise ValueError(f"sequence of {t} tokens exceeds lm.max_positions={self.config.lm.max_positions}")
+        pos = (keep.long().cumsum(1) - 1).clamp(min=0)
+        x = x + self.pos_emb(pos)
+        causal = torch.ones(t, t, dtype=torch.bool, device=x.device).tril()
+        # A pad row attends to itself only (no NaN); real tokens never attend to pads.
+        allowed = (causal[None] & keep[:, None, :]) | torch.eye(t, dtype=torch.bool, device=x.device)[None]
+        allowed = allowed[:, None]
+        for block in self.blocks:
+            x, _ = block(x, allowed, None)
+        return self.ln_f(x), p, p + ids.shape[1]
+
+    def _condition(self, h: torch.Tensor, text_end: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        cond = self.projection(h[:, text_end:].float()).flatten(1)
+        reasoning = h[:, text_end - 1].float() if self.decoder.injection is not None else None
+        return cond, reasoning
+
+    # ------------------------------------------------------------------ training
+    def compute_loss(self, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """L = L_diff + ntp_weight * L_ntp on ``obs``, ``state``, ``actions``, ``action_is_pad`` as the
+        privileged policy's, plus ``input_ids``, ``attention_mask``, ``labels`` from
+        :func:`models.tokenizer.collate_text` (left padded, ending with eos)."""
+        obs, state = batch["obs"].float(), batch["state"].float()
+        self._check(obs, state)
+        ids, mask, labels = batch["input_ids"], batch["attention_mask"], batch["labels"]
+        if not bool((ids[:, -1] == self.tokenizer.eos_id).all()):
+            raise ValueError("every text row must end with the end-of-reasoning token; build it with "
+                             "collate_text(..., add_eos=True)")
+        h, start, end = self._run(obs, ids, mask, with_actions=True)
+        logits = self.lm_head(h[:, start:end - 1]).float()
+        target = labels[:, 1:]
+        ntp = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), target.reshape(-1), ignore_index=IGNORE_INDEX) \
+            if bool((target != IGNORE_INDEX).any()) else logits.new_zeros(())
+        cond, reasoning = self._condition(h, end)
+        actions = self._norm_actions(self._to_frame(batch["actions"], state))
+        diff = self.decoder.loss(actions, batch.get("action_is_pad"), cond,
+                                 self.normalizer.normalize(state, self._emb, "state"), reasoning, self._emb, generator)
+        return {"loss": diff + self.config.lm.ntp_weight * ntp, "diffusion_loss": diff, "ntp_loss": ntp}
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def generate_reasoning(self, obs: torch.Tensor, instructions: list[str]) -> list[list[int]]:
+        """Greedy reasoning ids (without eos) per row, at most lm.max_reasoning_tokens."""
+        lm, eos = self.config.lm, self.tokenizer.eos_id
+        out: list[list[int]] = [[] for _ in instructions]
+        done = [False] * len(instructions)
+        for _ in range(lm.max_reasoning_tokens):
+            text = collate_text(self.tokenizer, instructions, out, max_len=lm.max_text_len, add_eos=False)
+            h, _, end = self._run(obs, text["input_ids"], text["attention_mask"], with_actions=False)
+            nxt = self.lm_head(h[:, end - 1]).argmax(-1).tolist()
+            for i, tok in enumerate(nxt):
+                if not done[i]:
+                    if tok == eos or len(out[i]) + len(self.tokenizer.encode_prompt(instructions[i])) + 1 >= lm.max_text_len:
+                        done[i] = True
+                    else:
+                        out[i].append(int(tok))
+            if all(done):
+                break
+        return out
+
+    @torch.no_grad()
+    def predict(self, obs: torch.Tensor, state: torch.Tensor, instructions: list[str],
+                generator: torch.Generator | None = None, reasoning: list | None = None) -> dict:
+        """Reasoning (generated, or the given ids/texts) and raw (B, H, D) action chunks."""
+        obs, state = obs.float(), state.float()
+        self._check(obs, state)
+        if len(instructions) != obs.shape[0]:
+            raise ValueError(f"{len(instructions)} instructions for a batch of {obs.shape[0]}")
+        if reasoning is None:
+            ids = self.generate_reasoning(obs, instructions)
+        else:
+            ids = [self.tokenizer.encode_reasoning(r) if isinstance(r, str) else list(r) for r in reasoning]
+        text = collate_text(self.tokenizer, instructions, ids, max_len=self.config.lm.max_text_len, add_eos=True)
+        h, _, end = self._run(obs, text["input_ids"], text["attention_mask"], with_actions=True)
+        cond, emb = self._condition(h, end)
+        x = self.decoder.sample(cond, self.normalizer.normalize(state, self._emb, "state"), emb, self._emb, generator)
+        a = self._norm_actions(x, inverse=True)
+        if self.config.embodiment.action_frame == "relative":
+            a = a + self._offset(state)
+        return {"actions": a, "reasoning_ids": ids, "reasoning": [self.tokenizer.decode(r) for r in ids]}
+
+    def predict_action_chunk(self, obs, state, generator=None, instructions=None):
+        if instructions is None:
+            raise ValueError("ObjectDiVLA needs the instructions (one per row) to generate its reasoning")
+        return self.predict(obs, state, instructions, generator)["actions"]
+
+    def encode(self, obs):  # the privileged policy's single-vector condition has no meaning here
+        raise NotImplementedError("ObjectDiVLA conditions on action tokens; use predict()")
+
+
+def clone_for_ema(model: ObjectDiVLA) -> ObjectDiVLA:
+    ema = ObjectDiVLA(copy.deepcopy(model.config), model.tokenizer).eval().requires_grad_(False)
+    ema.load_state_dict(model.state_dict())
+    ema.normalizer = model.normalizer
+    return ema

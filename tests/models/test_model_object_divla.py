@@ -1,0 +1,122 @@
+"""DiVLA over object tokens: it learns to name and reach the object, pads do not move it, its
+checkpoint round-trips, and its config rejects what it cannot build."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from divla_drake.models.config import ConfigError, DecoderConfig
+from divla_drake.models.normalization import compute_stats
+from divla_drake.models.object_divla import ObjectDiVLA
+from divla_drake.models.privileged import (
+    OBJECT_FEATURES,
+    ObjectLMConfig,
+    PrivilegedConfig,
+    load_privileged,
+    save_privileged,
+)
+from divla_drake.models.tokenizer import WordTokenizer, collate_text
+
+SMALL = DecoderConfig(horizon=4, latent_action_dim=16, down_dims=(32,), diffusion_step_embed_dim=16,
+                      state_embed_dim=8, head_hidden_dim=32, prediction_type="sample", denoiser="mlp",
+                      mlp_width=64, mlp_depth=2)
+LM = ObjectLMConfig(width=32, layers=2, heads=2, num_action_tokens=2, max_text_len=16)
+INSTRUCTION = "sort the items"
+TOKENIZER = WordTokenizer.build([INSTRUCTION, "grab the cube", "grab the key"])
+
+
+def _config(**kw):
+    return PrivilegedConfig(identities=("cube", "key"), decoder=SMALL, hidden_dim=32, cond_dim=16,
+                            n_action_steps=2, slot_order="nearest", max_objects=2, lm=LM, **kw)
+
+
+def _toy(n, gen):
+    """One present object of a random identity at a random place; the reasoning names it and the
+    chunk is its position (constant rows)."""
+    which = torch.randint(0, 2, (n,), generator=gen)
+    xy = torch.rand(n, 2, generator=gen) * 2 - 1
+    obs = torch.zeros(n, 2 * OBJECT_FEATURES)
+    for i in range(n):
+        s = int(which[i]) * OBJECT_FEATURES
+        obs[i, s] = 1.0
+        obs[i, s + 1:s + 3] = xy[i]
+        obs[i, s + 4:s + 6] = xy[i]  # its tool-frame offset: nearest-first sorts by it
+        obs[i, s + 7], obs[i, s + 11] = 1.0, 1.0  # identity rotation columns
+    actions = torch.cat([xy, torch.zeros(n, 6)], 1)[:, None].expand(n, 4, 8).contiguous()
+    names = ["grab the cube" if int(w) == 0 else "grab the key" for w in which]
+    return obs, actions, names
+
+
+def _model(seed=0, **kw):
+    torch.manual_seed(seed)
+    model = ObjectDiVLA(_config(**kw), TOKENIZER)
+    lo, hi = -np.ones(8, np.float32), np.ones(8, np.float32)
+    model.set_normalization(action=compute_stats(np.stack([lo, hi]), "min_max"),
+                            state=compute_stats(np.stack([lo, hi]), "min_max"))
+    return model
+
+
+def test_it_learns_to_name_the_object_and_to_reach_where_it_lies():
+    model = _model()
+    gen = torch.Generator().manual_seed(0)
+    # The transformer finds the slot token's position after ~600 steps (500: still ~0.4 off).
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    for _ in range(800):
+        obs, actions, names = _toy(64, gen)
+        text = collate_text(TOKENIZER, [INSTRUCTION] * 64, names, max_len=16)
+        out = model.compute_loss({"obs": obs, "state": torch.zeros(64, 8), "actions": actions, **text},
+                                 generator=gen)
+        assert set(out) == {"loss", "diffusion_loss", "ntp_loss"}
+        torch.testing.assert_close(out["loss"], out["diffusion_loss"] + 10.0 * out["ntp_loss"])
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+    model.eval()
+    obs, actions, names = _toy(32, gen)
+    pred = model.predict(obs, torch.zeros(32, 8), [INSTRUCTION] * 32, generator=torch.Generator().manual_seed(1))
+    assert pred["reasoning"] == names
+    err = (pred["actions"][:, :, :2] - actions[:, :, :2]).abs().mean()
+    assert err < 0.15, err  # positions lie in [-1, 1]: an untrained model is ~0.5 off
+
+
+def test_left_padding_does_not_move_a_row():
+    model = _model().eval()
+    obs, _, _ = _toy(2, torch.Generator().manual_seed(3))
+    alone = model.predict(obs[:1], torch.zeros(1, 8), [INSTRUCTION], reasoning=["grab the cube"],
+                          generator=torch.Generator().manual_seed(0))
+    # Next to a longer row, the first is left padded by three tokens.
+    both = model.predict(obs, torch.zeros(2, 8), [INSTRUCTION] * 2,
+                         reasoning=["grab the cube", "grab the key the key the key"],
+                         generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(both["actions"][:1], alone["actions"], atol=1e-5, rtol=1e-5)
+
+
+def test_the_ablation_has_no_injection_and_the_checkpoint_round_trips(tmp_path):
+    assert _model().decoder.injection is not None
+    model = _model(seed=1)
+    off = ObjectDiVLA(dataclasses.replace(_config(), lm=dataclasses.replace(LM, reasoning_injection=False)),
+                      TOKENIZER)
+    assert off.decoder.injection is None
+    save_privileged(model, tmp_path / "ck")
+    again = load_privileged(tmp_path / "ck")
+    assert isinstance(again, ObjectDiVLA) and again.tokenizer.itos == TOKENIZER.itos
+    obs, _, _ = _toy(3, torch.Generator().manual_seed(5))
+    a = model.eval().predict(obs, torch.zeros(3, 8), [INSTRUCTION] * 3, generator=torch.Generator().manual_seed(2))
+    b = again.predict(obs, torch.zeros(3, 8), [INSTRUCTION] * 3, generator=torch.Generator().manual_seed(2))
+    assert a["reasoning"] == b["reasoning"]
+    torch.testing.assert_close(a["actions"], b["actions"])
+    with pytest.raises(ValueError, match="instructions"):
+        again.predict_action_chunk(obs, torch.zeros(3, 8))
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(ConfigError, match="multiple of lm.heads"):
+        ObjectLMConfig(width=30, heads=4)
+    with pytest.raises(ConfigError, match="needs config.lm"):
+        ObjectDiVLA(dataclasses.replace(_config(), lm=None), TOKENIZER)
+    with pytest.raises(ConfigError, match="slot_order"):
+        ObjectDiVLA(dataclasses.replace(_config(), slot_order="identity"), TOKENIZER)
+    with pytest.raises(ConfigError, match="num_action_tokens"):
+        ObjectDiVLA(dataclasses.replace(_config(), cond_dim=15), TOKENIZER)
