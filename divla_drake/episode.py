@@ -198,6 +198,8 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
     policy_obj = resolve_policy(policy)
     if hasattr(policy_obj, "reset"):
         policy_obj.reset(seed)
+    if hasattr(policy_obj, "use_cameras"):  # a localizer triangulates with the cameras that render
+        policy_obj.use_cameras(scenario.cameras)
     station = make_station(scenario, layout, policy_obj, record=record_path is not None,
                            n_action_steps=n_action_steps, intervene=intervene)
     expert_from = None

@@ -241,6 +241,24 @@ class Localizer:
         return cls(net, identities=cfg["identities"], cameras=[CameraSpec(**c) for c in cfg["cameras"]],
                    z_rest=cfg["z_rest"], rotation=rotation, meta=ckpt.get("meta"))
 
+    def use_cameras(self, cameras) -> None:
+        """Triangulates with these camera specs (a station's, e.g. under --camera-shift) instead
+        of the training ones: the calibration of the cameras that took the views. The net's view
+        order stays its training order; every trained camera must be there, at the trained size."""
+        given = {c.name: c for c in cameras}
+        specs = []
+        for old in self.cameras:
+            new = given.get(old.name)
+            if new is None:
+                raise ValueError(f"the localizer was trained on camera {old.name!r}, which the station "
+                                 f"does not have (it has {sorted(given)})")
+            if (new.width, new.height, new.fov_y_deg) != (old.width, old.height, old.fov_y_deg):
+                raise ValueError(f"camera {old.name!r}: the localizer was trained at {old.width}x{old.height}, "
+                                 f"fov {old.fov_y_deg} deg; the station's is {new.width}x{new.height}, "
+                                 f"fov {new.fov_y_deg} deg")
+            specs.append(new)
+        self.cameras, self._mounts = specs, camera_mounts(specs)
+
     def predict(self, views: np.ndarray) -> dict[str, np.ndarray]:
         """views (B, V, H, W, 3) or (B, V, 3, H, W) uint8 -> the net's outputs as arrays."""
         import torch
@@ -335,6 +353,10 @@ class LocalizedPolicy:
         self._found: Counter[str] = Counter()  # queries that found each identity
         self._queries = 0
         self._memory: dict[str, np.ndarray] = {}
+
+    def use_cameras(self, cameras) -> None:
+        """The station's camera specs (divla_drake.episode passes them before each episode)."""
+        self.localizer.use_cameras(cameras)
 
     def infer(self, obs: dict) -> dict:
         found = self.localizer(obs["images"], np.asarray(obs["state"], float)[:8])

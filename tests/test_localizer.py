@@ -1,6 +1,8 @@
 """The two-stage camera baseline (divla_drake/localizer.py): its labels and geometry agree with
 the recorded poses, its checkpoint loads into a policy on views alone, and bad input is named."""
 
+import types
+
 import numpy as np
 import pytest
 import torch
@@ -72,6 +74,32 @@ def test_a_held_object_seen_by_one_view_is_put_at_the_tcp_not_on_the_table():
     np.testing.assert_allclose(loc.world_poses(out, closed)["x"][:3, 3], tcp, atol=1e-6)
     assert loc.views == {"x": ["front"]}
     assert abs(loc.world_poses(out, opened)["x"][2, 3]) < 1e-3  # open: it rests on the table
+
+
+def test_a_station_with_moved_cameras_hands_the_localizer_their_calibration():
+    shifted = load_scenario("sorting").with_camera_shift().cameras
+    trained, _ = _views_at(Q)
+    X_WC = camera_poses(shifted, camera_mounts(shifted), PandaKinematics().fk(Q[:7]))
+    p = np.array([0.5, -0.05, 0.0])
+    uv = project(shifted, X_WC, p[None], crop_area=1.0)  # where the moved cameras see it
+    seen = ~np.isnan(uv[:, 0, 0])
+    assert seen[:2].all()
+    out = {"visible": seen[None, :, None].astype(float), "uv": np.nan_to_num(uv)[None],
+           "rot": np.tile([1.0, 0.0, 1.0, 0.0], (1, 3, 1, 1))}
+    loc = localizer.Localizer(HeatmapLocalizer(1, 3, width=8, rot_dim=4), identities=["x"], cameras=trained,
+                              z_rest=[0.0])
+    assert loc.world_poses(out, Q) == {} or np.linalg.norm(loc.world_poses(out, Q)["x"][:3, 3] - p) > 0.02
+    stub = types.SimpleNamespace(model=types.SimpleNamespace(config=types.SimpleNamespace(identities=["x"])),
+                                 reset=lambda seed: None)
+    policy = localizer.LocalizedPolicy(stub, loc)
+    policy.use_cameras(list(reversed(shifted)))  # matched by name, not order
+    assert [c.name for c in loc.cameras] == [c.name for c in trained]
+    np.testing.assert_allclose(loc.world_poses(out, Q)["x"][:3, 3], p, atol=1e-4)
+    with pytest.raises(ValueError, match="trained on camera 'front'"):
+        loc.use_cameras(shifted[1:])
+    small = [type(c)(**{**vars(c), "width": 112, "height": 112}) for c in shifted]
+    with pytest.raises(ValueError, match="trained at 224x224"):
+        loc.use_cameras(small)
 
 
 @pytest.mark.parametrize("rotation", sorted(localizer.ROTATIONS))
