@@ -166,13 +166,15 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
         hidden_dim: int = 256, action_norm: str = "min_max", per_step_norm: bool = False,
         velocity: bool = False, slot_order: str = "nearest", action_space: str = "joint", denoiser: str = "unet",
         hide_sorted: bool = False, encoder: str = "mlp", reasoning_injection: bool = True,
-        stop_at: int | None = None, progress: bool = True) -> Path:
+        init: str | Path | None = None, stop_at: int | None = None, progress: bool = True) -> Path:
     """Trains a privileged policy on ``data`` into the checkpoint directory ``out``.
 
     ``encoder="lm"`` trains DiVLA over object tokens instead (models/object_divla.py: reasoning
     generation, action tokens, reasoning injection unless ``reasoning_injection=False``; the loss
     L_diff + 10 L_ntp), on the expert's subtask phrases.
 
+    ``init``: start from the weights of that checkpoint (same options; parameters it lacks, such
+    as a newer model's, keep their fresh initialisation), with a fresh optimizer and schedule.
     ``stop_at`` ends this call at that step of the ``steps``-long schedule (resume later).
     """
     import torch
@@ -214,14 +216,15 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
                "seed": seed, "hidden_dim": hidden_dim, "action_norm": action_norm,
                "per_step_norm": per_step_norm, "velocity": velocity, "slot_order": slot_order,
                "action_space": action_space, "denoiser": denoiser, "hide_sorted": hide_sorted,
-               "encoder": encoder, "reasoning_injection": reasoning_injection}
+               "encoder": encoder, "reasoning_injection": reasoning_injection,
+               "init": None if init is None else str(Path(init).resolve())}
     # Runs from before --slot-order / --action-space / --denoiser had what their checkpoints load with.
     from divla_drake.models.config import DecoderConfig
     from divla_drake.models.config_io import _ADDED_LATER
 
     legacy = {k: _ADDED_LATER[(PrivilegedConfig, k)] for k in ("slot_order", "action_space")}
     legacy["denoiser"] = _ADDED_LATER[(DecoderConfig, "denoiser")]
-    legacy.update(hide_sorted=False, encoder="mlp", reasoning_injection=True)
+    legacy.update(hide_sorted=False, encoder="mlp", reasoning_injection=True, init=None)
     saved_options = None if saved is None else {**legacy, **saved["options"]}
     if saved is not None and saved_options != options:
         diff = {k: (saved_options.get(k), v) for k, v in options.items() if saved_options.get(k) != v}
@@ -297,6 +300,8 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
     optimizer = torch.optim.AdamW(model.parameters(), lr=lr, betas=(0.95, 0.999), weight_decay=weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, warmup_steps, steps))
     step, wall0 = 0, 0.0
+    if saved is None and init is not None:
+        _load_init(model, ema, init)
     if saved is not None:
         model.load_state_dict(saved["model"])
         ema.load_state_dict(saved["ema"])
@@ -365,6 +370,28 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
     print(f"privileged policy: {step} steps, {n} samples, {len(arrays['identities'])} identities; "
           f"checkpoint {out}; log {log_path}")
     return out
+
+
+def _load_init(model, ema, path) -> None:
+    """Copies a checkpoint's weights into model and ema; only parameters the checkpoint lacks may
+    stay as initialised, and every tensor it has must fit."""
+    from safetensors.torch import load_file
+
+    from divla_drake.models.privileged import FILE_WEIGHTS
+
+    file = Path(path) / FILE_WEIGHTS
+    if not file.is_file():
+        raise UsageError(f"--init {path}: no {FILE_WEIGHTS}; pass a python -m divla_drake.privileged checkpoint")
+    weights = load_file(str(file))
+    own = model.state_dict()
+    bad = [k for k, v in weights.items() if k not in own or own[k].shape != v.shape]
+    if bad:
+        raise UsageError(f"--init {path}: tensors that do not fit this model (other options?): {bad[:5]}")
+    missing = sorted(set(own) - set(weights))
+    for m in (model, ema):
+        m.load_state_dict(weights, strict=False)
+    if missing:
+        print(f"--init {path}: freshly initialised: {missing}", file=sys.stderr)
 
 
 def _trim_left_pad(text: dict) -> dict:
@@ -489,6 +516,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "tokens, reasoning injection; models/object_divla.py)")
     p.add_argument("--no-reasoning-injection", action="store_true",
                    help="with --encoder lm: the ablation (no FiLM from the reasoning embedding)")
+    p.add_argument("--init", default=None, metavar="CKPT",
+                   help="start from this checkpoint's weights (a fresh optimizer and schedule)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ckpt-every", type=int, default=1000)
     p.add_argument("--threads", type=int, default=2)
@@ -505,7 +534,7 @@ def main(argv: list[str] | None = None) -> int:
             action_norm=args.action_norm, per_step_norm=args.per_step_norm, velocity=args.velocity,
             slot_order=args.slot_order, action_space=args.action_space, denoiser=args.denoiser,
             hide_sorted=args.hide_sorted, encoder=args.encoder,
-            reasoning_injection=not args.no_reasoning_injection,
+            reasoning_injection=not args.no_reasoning_injection, init=args.init,
             ckpt_every=args.ckpt_every, threads=args.threads, stop_at=args.stop_at)
     except (UsageError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -51,12 +51,15 @@ class ObjectDiVLA(PrivilegedPolicyNet):
         self.n_slots = min(cfg.max_objects, n_id)
         self.slot_in = nn.Linear(OBJECT_FEATURES + n_id, lm.width)
         self.velocity_in = nn.Linear(cfg._extra, lm.width) if cfg._extra else None
+        self.state_in = nn.Linear(cfg.embodiment.state_dim, lm.width) if lm.state_token else None
         self.tok_emb = nn.Embedding(tokenizer.vocab_size, lm.width)
         self.pos_emb = nn.Embedding(lm.max_positions, lm.width)
         self.blocks = nn.ModuleList(Block(lm.width, lm.heads, lm.mlp_ratio, 0.0) for _ in range(lm.layers))
         self.ln_f = nn.LayerNorm(lm.width)
         self.lm_head = nn.Linear(lm.width, tokenizer.vocab_size, bias=False)
         self.apply(_init_weights)
+        if self.state_in is not None:  # zero: a model fine-tuned from one without it starts the same
+            nn.init.zeros_(self.state_in.weight)
         self.action_tokens = nn.Parameter(torch.randn(lm.num_action_tokens, lm.width) * 0.02)
         if cfg.cond_dim % lm.num_action_tokens:
             raise ConfigError(f"cond_dim ({cfg.cond_dim}) must be a multiple of lm.num_action_tokens "
@@ -68,18 +71,24 @@ class ObjectDiVLA(PrivilegedPolicyNet):
                                      lm.width if lm.reasoning_injection else None, (cfg.embodiment,))
 
     # ------------------------------------------------------------------ the LM
-    def _prefix(self, obs: torch.Tensor) -> torch.Tensor:
-        """(B, obs_dim) -> (B, P, d) object tokens (and the velocity token)."""
+    def _prefix(self, obs: torch.Tensor, state_n: torch.Tensor) -> torch.Tensor:
+        """(B, obs_dim), normalized (B, S) state -> (B, P, d) object tokens, then one token of the
+        joint velocities and the robot state."""
         z = order_slots(obs, len(self.config.identities), self.config.max_objects)
         b, w = z.shape[0], self.n_slots * (OBJECT_FEATURES + len(self.config.identities))
         tokens = [self.slot_in(z[:, :w].reshape(b, self.n_slots, -1))]
-        if self.velocity_in is not None:
-            tokens.append(self.velocity_in(z[:, w:])[:, None])
+        # The state joins the velocity token (its own token without velocities): zero-initialised,
+        # it leaves a model trained without it unchanged, every position included.
+        extra = None if self.velocity_in is None else self.velocity_in(z[:, w:])
+        if self.state_in is not None:
+            extra = self.state_in(state_n) if extra is None else extra + self.state_in(state_n)
+        if extra is not None:
+            tokens.append(extra[:, None])
         return torch.cat(tokens, 1)
 
-    def _run(self, obs, ids, mask, with_actions: bool) -> tuple[torch.Tensor, int, int]:
+    def _run(self, obs, state_n, ids, mask, with_actions: bool) -> tuple[torch.Tensor, int, int]:
         """Hidden states (B, T, d) of [prefix][text][action tokens?] and the text span (start, end)."""
-        prefix = self._prefix(obs)
+        prefix = self._prefix(obs, state_n)
         b, p = prefix.shape[:2]
         parts = [prefix, self.tok_emb(ids)]
         keep = [torch.ones(b, p, dtype=torch.bool, device=ids.device), mask.bool()]
@@ -117,27 +126,27 @@ class ObjectDiVLA(PrivilegedPolicyNet):
         if not bool((ids[:, -1] == self.tokenizer.eos_id).all()):
             raise ValueError("every text row must end with the end-of-reasoning token; build it with "
                              "collate_text(..., add_eos=True)")
-        h, start, end = self._run(obs, ids, mask, with_actions=True)
+        state_n = self.normalizer.normalize(state, self._emb, "state")
+        h, start, end = self._run(obs, state_n, ids, mask, with_actions=True)
         logits = self.lm_head(h[:, start:end - 1]).float()
         target = labels[:, 1:]
         ntp = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), target.reshape(-1), ignore_index=IGNORE_INDEX) \
             if bool((target != IGNORE_INDEX).any()) else logits.new_zeros(())
         cond, reasoning = self._condition(h, end)
         actions = self._norm_actions(self._to_frame(batch["actions"], state))
-        diff = self.decoder.loss(actions, batch.get("action_is_pad"), cond,
-                                 self.normalizer.normalize(state, self._emb, "state"), reasoning, self._emb, generator)
+        diff = self.decoder.loss(actions, batch.get("action_is_pad"), cond, state_n, reasoning, self._emb, generator)
         return {"loss": diff + self.config.lm.ntp_weight * ntp, "diffusion_loss": diff, "ntp_loss": ntp}
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
-    def generate_reasoning(self, obs: torch.Tensor, instructions: list[str]) -> list[list[int]]:
+    def generate_reasoning(self, obs: torch.Tensor, state_n: torch.Tensor, instructions: list[str]) -> list[list[int]]:
         """Greedy reasoning ids (without eos) per row, at most lm.max_reasoning_tokens."""
         lm, eos = self.config.lm, self.tokenizer.eos_id
         out: list[list[int]] = [[] for _ in instructions]
         done = [False] * len(instructions)
         for _ in range(lm.max_reasoning_tokens):
             text = collate_text(self.tokenizer, instructions, out, max_len=lm.max_text_len, add_eos=False)
-            h, _, end = self._run(obs, text["input_ids"], text["attention_mask"], with_actions=False)
+            h, _, end = self._run(obs, state_n, text["input_ids"], text["attention_mask"], with_actions=False)
             nxt = self.lm_head(h[:, end - 1]).argmax(-1).tolist()
             for i, tok in enumerate(nxt):
                 if not done[i]:
@@ -157,14 +166,15 @@ class ObjectDiVLA(PrivilegedPolicyNet):
         self._check(obs, state)
         if len(instructions) != obs.shape[0]:
             raise ValueError(f"{len(instructions)} instructions for a batch of {obs.shape[0]}")
+        state_n = self.normalizer.normalize(state, self._emb, "state")
         if reasoning is None:
-            ids = self.generate_reasoning(obs, instructions)
+            ids = self.generate_reasoning(obs, state_n, instructions)
         else:
             ids = [self.tokenizer.encode_reasoning(r) if isinstance(r, str) else list(r) for r in reasoning]
         text = collate_text(self.tokenizer, instructions, ids, max_len=self.config.lm.max_text_len, add_eos=True)
-        h, _, end = self._run(obs, text["input_ids"], text["attention_mask"], with_actions=True)
+        h, _, end = self._run(obs, state_n, text["input_ids"], text["attention_mask"], with_actions=True)
         cond, emb = self._condition(h, end)
-        x = self.decoder.sample(cond, self.normalizer.normalize(state, self._emb, "state"), emb, self._emb, generator)
+        x = self.decoder.sample(cond, state_n, emb, self._emb, generator)
         a = self._norm_actions(x, inverse=True)
         if self.config.embodiment.action_frame == "relative":
             a = a + self._offset(state)

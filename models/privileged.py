@@ -108,6 +108,10 @@ class ObjectLMConfig:
     max_text_len: int = 32
     max_reasoning_tokens: int = 16
     max_positions: int = 96
+    # The normalized robot state (tool pose, gripper width) in the prefix. The image
+    # DiVLA sees the gripper; object tokens do not, and without it the LM cannot tell "grabbing"
+    # from "placing" (it said "placing" beside an open, empty gripper in closed loop).
+    state_token: bool = True
 
     def __post_init__(self):
         if self.width % self.heads:
@@ -214,7 +218,8 @@ class PrivilegedConfig:
 # Checkpoints from before the nearest-first slots had the identity layout.
 _ADDED_LATER.update({(PrivilegedConfig, "slot_order"): "identity", (PrivilegedConfig, "max_objects"): 4,
                      (PrivilegedConfig, "action_space"): "joint", (PrivilegedConfig, "absent_region"): None,
-                     (PrivilegedConfig, "lm"): None})
+                     (PrivilegedConfig, "lm"): None,
+                     (ObjectLMConfig, "state_token"): False})
 
 
 def relative_mask(config: PrivilegedConfig) -> np.ndarray:

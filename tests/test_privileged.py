@@ -292,3 +292,9 @@ def test_divla_over_object_tokens_trains_on_the_subtask_phrases_resumes_exactly_
         _run(expert_dir, tmp_path / "whole", resume=True, **{**kw, "reasoning_injection": False})
     with pytest.raises(privileged.UsageError, match="needs --encoder lm"):
         _run(expert_dir, tmp_path / "x", reasoning_injection=False)
+    # --init: a fresh schedule from those weights (the first loss is that of the trained model).
+    _run(expert_dir, tmp_path / "ft", init=tmp_path / "whole", **kw)
+    ft = load_file(str(tmp_path / "ft" / "model.safetensors"))
+    assert ft.keys() == whole.keys() and not all(torch.equal(ft[k], whole[k]) for k in ft)
+    with pytest.raises(privileged.UsageError, match="do not fit"):
+        _run(expert_dir, tmp_path / "ft2", init=tmp_path / "whole", action_space="tcp", denoiser="mlp")

@@ -28,8 +28,9 @@ TOKENIZER = WordTokenizer.build([INSTRUCTION, "grab the cube", "grab the key"])
 
 
 def _config(**kw):
+    kw = {"lm": LM, **kw}
     return PrivilegedConfig(identities=("cube", "key"), decoder=SMALL, hidden_dim=32, cond_dim=16,
-                            n_action_steps=2, slot_order="nearest", max_objects=2, lm=LM, **kw)
+                            n_action_steps=2, slot_order="nearest", max_objects=2, **kw)
 
 
 def _toy(n, gen):
@@ -120,3 +121,26 @@ def test_config_errors_name_the_field():
         ObjectDiVLA(dataclasses.replace(_config(), slot_order="identity"), TOKENIZER)
     with pytest.raises(ConfigError, match="num_action_tokens"):
         ObjectDiVLA(dataclasses.replace(_config(), cond_dim=15), TOKENIZER)
+
+
+def test_the_state_token_starts_at_zero_so_an_older_model_fine_tunes_from_where_it_was():
+    # With joint velocities the state joins their token (without, it is a token of its own).
+    vel = dict(velocity_scale=(1.0,) * 8)
+    old = ObjectDiVLA(_config(**vel, lm=dataclasses.replace(LM, state_token=False)), TOKENIZER)
+    new = _model(**vel)
+    assert new.config.lm.state_token and old.state_in is None
+    missing = new.load_state_dict(old.state_dict(), strict=False).missing_keys
+    assert sorted(missing) == ["state_in.bias", "state_in.weight"]
+    new.normalizer = old.normalizer = _model().normalizer
+    obs, _, _ = _toy(3, torch.Generator().manual_seed(4))
+    obs = torch.cat([obs, torch.rand(3, 8)], 1)
+    state = torch.rand(3, 8)
+    a, b = (m.eval().predict(obs, state, [INSTRUCTION] * 3, reasoning=["grab the key"] * 3,
+                             generator=torch.Generator().manual_seed(0))["actions"] for m in (old, new))
+    torch.testing.assert_close(a, b)
+    # Once trained, what the LM reads changes with the state (the gripper's width, say).
+    with torch.no_grad():
+        new.state_in.weight.normal_()
+    h1, _, _ = new._run(obs, state, torch.tensor([[1, 2, 3]] * 3), torch.ones(3, 3), with_actions=True)
+    h2, _, _ = new._run(obs, state * 0, torch.tensor([[1, 2, 3]] * 3), torch.ones(3, 3), with_actions=True)
+    assert not torch.allclose(h1[:, -1], h2[:, -1])
