@@ -27,10 +27,11 @@ def _load_checkpoint_policy(path: str):
 
 @lru_cache(maxsize=4)
 def _load_privileged_policy(path: str, position_noise: float = 0.0, yaw_noise: float = 0.0,
-                            localizer: str | None = None, track: float = 1.0):
+                            localizer: str | None = None, track: float = 1.0, hold: float = 1.0):
     from divla_drake.privileged import PrivilegedPolicy
 
-    policy = PrivilegedPolicy.from_checkpoint(path, position_noise=position_noise, yaw_noise=yaw_noise)
+    policy = PrivilegedPolicy.from_checkpoint(path, position_noise=position_noise, yaw_noise=yaw_noise,
+                                              hold=hold)
     if localizer is None:
         if track != 1.0:
             raise ValueError("track applies to a localizer's estimates: pass localizer=LOC with it")
@@ -47,7 +48,7 @@ def _load_privileged_policy(path: str, position_noise: float = 0.0, yaw_noise: f
 
 # Options a checkpoint path takes as a query string ("ckpt/x?position_noise=0.02"), per kind;
 # all are numbers but the localizer, a path.
-PRIVILEGED_OPTIONS = ("position_noise", "yaw_noise", "localizer", "track")
+PRIVILEGED_OPTIONS = ("position_noise", "yaw_noise", "localizer", "track", "hold")
 PATH_OPTIONS = ("localizer",)
 
 

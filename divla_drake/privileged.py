@@ -407,10 +407,13 @@ class PrivilegedPolicy:
 
     observes_object_poses = True
 
-    def __init__(self, model, *, seed: int = 0, position_noise: float = 0.0, yaw_noise: float = 0.0):
+    def __init__(self, model, *, seed: int = 0, position_noise: float = 0.0, yaw_noise: float = 0.0,
+                 hold: float = 1.0):
         """position_noise (m, per axis) and yaw_noise (rad, about the world z axis): standard
         deviations of a perception error, fixed per object and episode, on the object poses the
-        policy sees (0: the true poses)."""
+        policy sees (0: the true poses). hold (object-token DiVLA only): a newly generated phrase
+        replaces the current one once it came out of ``hold`` queries in a row (1: every query's
+        own phrase), a hysteresis against a phrase that flips at a subtask boundary."""
         import torch
 
         from divla_drake.kinematics import PandaKinematics
@@ -421,6 +424,11 @@ class PrivilegedPolicy:
         self.model, self._kin = model, PandaKinematics()
         self._gen = torch.Generator().manual_seed(seed)
         self.position_noise, self.yaw_noise = float(position_noise), float(yaw_noise)
+        if not (hold >= 1 and float(hold).is_integer()):
+            raise ValueError(f"hold must be a whole number of queries >= 1, got {hold}")
+        if hold > 1 and getattr(model.config, "lm", None) is None:
+            raise ValueError("hold applies to a policy that reasons (an --encoder lm checkpoint)")
+        self.hold, self._phrase, self._pending = int(hold), None, (None, 0)
         self._episode_seed, self._errors = int(seed), {}
 
     @classmethod
@@ -447,6 +455,7 @@ class PrivilegedPolicy:
     def reset(self, seed: int) -> None:
         self._gen.manual_seed(int(seed))
         self._episode_seed, self._errors = int(seed), {}
+        self._phrase, self._pending = None, (None, 0)
 
     def infer(self, obs: dict) -> dict:
         import torch
@@ -475,7 +484,19 @@ class PrivilegedPolicy:
         obs_t, state_t = torch.from_numpy(vec)[None], torch.from_numpy(model_state)[None]
         reasoning = ""
         if cfg.lm is not None:  # DiVLA over object tokens: it reasons, then acts
-            out = self.model.predict(obs_t, state_t, [str(obs.get("instruction", ""))], generator=self._gen)
+            instruction = [str(obs.get("instruction", ""))]
+            given = None
+            if self.hold > 1:
+                new = tuple(self.model.generate_reasoning(
+                    obs_t.float(), self.model.normalizer.normalize(state_t.float(), self.model._emb, "state"),
+                    instruction)[0])
+                seen, count = self._pending
+                count = count + 1 if new == seen else 1
+                self._pending = (new, count)
+                if self._phrase is None or count >= self.hold:
+                    self._phrase = new
+                given = [list(self._phrase)]
+            out = self.model.predict(obs_t, state_t, instruction, generator=self._gen, reasoning=given)
             chunk, reasoning = out["actions"][0].numpy(), out["reasoning"][0]
         else:
             chunk = self.model.predict_action_chunk(obs_t, state_t, generator=self._gen)[0].numpy()

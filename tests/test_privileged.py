@@ -292,6 +292,20 @@ def test_divla_over_object_tokens_trains_on_the_subtask_phrases_resumes_exactly_
         _run(expert_dir, tmp_path / "whole", resume=True, **{**kw, "reasoning_injection": False})
     with pytest.raises(privileged.UsageError, match="needs --encoder lm"):
         _run(expert_dir, tmp_path / "x", reasoning_injection=False)
+    # hold=K: a new phrase takes over only after K queries in a row produced it.
+    held = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "whole", hold=3)
+    phrases = iter([[5], [6], [6], [6], [5]])
+    held.model.generate_reasoning = lambda *a, **k: [next(phrases)]
+    given = []
+    predict = held.model.predict
+    held.model.predict = lambda *a, reasoning=None, **k: given.append(reasoning[0]) or predict(*a, reasoning=reasoning, **k)
+    obs = {"state": arrays["state"][0].astype(float), "joint_state": np.zeros(16), "object_poses": {"x_0": X},
+           "instruction": str(arrays["instruction"][0])}
+    for _ in range(5):
+        held.infer(obs)
+    assert given == [[5], [5], [5], [6], [6]]
+    with pytest.raises(ValueError, match="hold"):
+        privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "whole", hold=1.5)
     # --init: a fresh schedule from those weights (the first loss is that of the trained model).
     _run(expert_dir, tmp_path / "ft", init=tmp_path / "whole", **kw)
     ft = load_file(str(tmp_path / "ft" / "model.safetensors"))
