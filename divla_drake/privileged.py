@@ -107,9 +107,10 @@ def sorted_region() -> tuple[float, ...]:
 def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool = True,
                  velocity_scale=None, action_space: str = "joint", absent_region=None) -> dict:
     """Every training sample of ``data`` in memory: obs (N, F), state (N, S), actions (N, H, D),
-    action_is_pad (N, H), velocity (N, S), instruction and reasoning (N strings each), the identities (their slot order), and the
-    EpisodeDataset they come from (its normalization statistics) with its fingerprint. ``velocity_scale``: "data" (each joint's velocity std), given scales, or None
-    (no velocity in obs); the scales used are returned as ``velocity_scale``."""
+    action_is_pad (N, H), velocity (N, S), instruction and reasoning (N strings each), the
+    identities (their slot order), and the EpisodeDataset they come from (its normalization
+    statistics) with its fingerprint. ``velocity_scale``: "data" (each joint's velocity std), given
+    scales, or None (no velocity in obs); the scales used are returned as ``velocity_scale``."""
 
     from divla_drake.dataset import NO_IMAGES, EpisodeDataset, _chunk_ticks, recorded_cameras
     from divla_drake.kinematics import PandaKinematics

@@ -16,7 +16,7 @@ frame and per-embodiment head are those of the privileged policy (the same Actio
 
 Positions are counted over the real tokens only, so left padding inside the sequence does not move
 them. Generation is greedy and recomputes the (short) sequence per token: a few dozen tokens
-through a 4-layer, 128-wide LM cost less than the cache bookkeeping.
+through a 3-layer, 96-wide LM cost less than the cache bookkeeping.
 """
 
 from __future__ import annotations
