@@ -7,7 +7,7 @@ observation (models/privileged.py: position, tool-frame offset, rotation, identi
 frozen perception module fills from the cameras at run time (divla_drake/localizer.py) or the
 simulator gives as ground truth in training:
 
-``[object tokens][velocity token][instruction][reasoning][eos][K action tokens]`` through a small
+``[object tokens][velocity + state token][instruction][reasoning][eos][K action tokens]`` through a small
 causal LM; L_ntp on the reasoning and eos (the expert's subtask phrase); the K action tokens'
 final hidden states, through the two-layer LayerNorm projection, condition the diffusion decoder;
 the eos hidden state (the reasoning embedding) FiLM-modulates it (reasoning injection, off for the
