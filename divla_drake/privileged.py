@@ -488,9 +488,7 @@ class PrivilegedPolicy:
             instruction = [str(obs.get("instruction", ""))]
             given = None
             if self.hold > 1:
-                new = tuple(self.model.generate_reasoning(
-                    obs_t.float(), self.model.normalizer.normalize(state_t.float(), self.model._emb, "state"),
-                    instruction)[0])
+                new = tuple(self.model.generate_reasoning(obs_t, state_t, instruction)[0])
                 seen, count = self._pending
                 count = count + 1 if new == seen else 1
                 self._pending = (new, count)

@@ -31,11 +31,11 @@ from .action_decoder import ActionDecoder
 from .config import ConfigError
 from .divla import ActionTokenProjection
 from .lm import Block, _init_weights
-from .privileged import OBJECT_FEATURES, PrivilegedConfig, PrivilegedPolicyNet, order_slots
+from .privileged import OBJECT_FEATURES, PrivilegedConfig, SlotPolicy, order_slots
 from .tokenizer import IGNORE_INDEX, TextTokenizer, collate_text
 
 
-class ObjectDiVLA(PrivilegedPolicyNet):
+class ObjectDiVLA(SlotPolicy):
     """DiVLA's LM, action tokens, projection and reasoning injection over object tokens."""
 
     def __init__(self, config: PrivilegedConfig, tokenizer: TextTokenizer):
@@ -45,7 +45,6 @@ class ObjectDiVLA(PrivilegedPolicyNet):
             raise ConfigError("ObjectDiVLA reads one token per slot: it needs slot_order='nearest'")
         super().__init__(config)
         cfg, lm = self.config, self.config.lm
-        del self.encoder  # the MLP of the privileged policy; the LM replaces it
         self.tokenizer = tokenizer
         n_id = len(cfg.identities)
         self.n_slots = min(cfg.max_objects, n_id)
@@ -139,23 +138,31 @@ class ObjectDiVLA(PrivilegedPolicyNet):
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
-    def generate_reasoning(self, obs: torch.Tensor, state_n: torch.Tensor, instructions: list[str]) -> list[list[int]]:
-        """Greedy reasoning ids (without eos) per row, at most lm.max_reasoning_tokens."""
+    def generate_reasoning(self, obs: torch.Tensor, state: torch.Tensor, instructions: list[str]) -> list[list[int]]:
+        """Greedy reasoning ids (without eos) per row for raw (B, S) states, at most
+        lm.max_reasoning_tokens and what fits lm.max_text_len."""
+        return self._generate(obs.float(), self.normalizer.normalize(state.float(), self._emb, "state"),
+                              instructions)
+
+    def _generate(self, obs, state_n, instructions) -> list[list[int]]:
         lm, eos = self.config.lm, self.tokenizer.eos_id
+        # Room for reasoning per row: the text cap less the prompt and the eos to come.
+        room = [lm.max_text_len - len(self.tokenizer.encode_prompt(i)) - 1 for i in instructions]
         out: list[list[int]] = [[] for _ in instructions]
-        done = [False] * len(instructions)
+        done = [r <= 0 for r in room]
         for _ in range(lm.max_reasoning_tokens):
-            text = collate_text(self.tokenizer, instructions, out, max_len=lm.max_text_len, add_eos=False)
-            h, _, end = self._run(obs, state_n, text["input_ids"], text["attention_mask"], with_actions=False)
-            nxt = self.lm_head(h[:, end - 1]).argmax(-1).tolist()
-            for i, tok in enumerate(nxt):
-                if not done[i]:
-                    if tok == eos or len(out[i]) + len(self.tokenizer.encode_prompt(instructions[i])) + 1 >= lm.max_text_len:
-                        done[i] = True
-                    else:
-                        out[i].append(int(tok))
             if all(done):
                 break
+            text = collate_text(self.tokenizer, instructions, out, max_len=lm.max_text_len, add_eos=False)
+            h, _, end = self._run(obs, state_n, text["input_ids"], text["attention_mask"], with_actions=False)
+            for i, tok in enumerate(self.lm_head(h[:, end - 1]).argmax(-1).tolist()):
+                if done[i]:
+                    continue
+                if tok == eos:
+                    done[i] = True
+                else:
+                    out[i].append(int(tok))
+                    done[i] = len(out[i]) >= room[i]
         return out
 
     @torch.no_grad()
@@ -168,25 +175,21 @@ class ObjectDiVLA(PrivilegedPolicyNet):
             raise ValueError(f"{len(instructions)} instructions for a batch of {obs.shape[0]}")
         state_n = self.normalizer.normalize(state, self._emb, "state")
         if reasoning is None:
-            ids = self.generate_reasoning(obs, state_n, instructions)
+            ids = self._generate(obs, state_n, instructions)
         else:
             ids = [self.tokenizer.encode_reasoning(r) if isinstance(r, str) else list(r) for r in reasoning]
         text = collate_text(self.tokenizer, instructions, ids, max_len=self.config.lm.max_text_len, add_eos=True)
         h, _, end = self._run(obs, state_n, text["input_ids"], text["attention_mask"], with_actions=True)
         cond, emb = self._condition(h, end)
         x = self.decoder.sample(cond, state_n, emb, self._emb, generator)
-        a = self._norm_actions(x, inverse=True)
-        if self.config.embodiment.action_frame == "relative":
-            a = a + self._offset(state)
-        return {"actions": a, "reasoning_ids": ids, "reasoning": [self.tokenizer.decode(r) for r in ids]}
+        return {"actions": self._raw_actions(x, state), "reasoning_ids": ids,
+                "reasoning": [self.tokenizer.decode(r) for r in ids]}
 
     def predict_action_chunk(self, obs, state, generator=None, instructions=None):
+        """Raw (B, H, D) chunks, the reasoning generated on the way (needs the instructions)."""
         if instructions is None:
             raise ValueError("ObjectDiVLA needs the instructions (one per row) to generate its reasoning")
         return self.predict(obs, state, instructions, generator)["actions"]
-
-    def encode(self, obs):  # the privileged policy's single-vector condition has no meaning here
-        raise NotImplementedError("ObjectDiVLA conditions on action tokens; use predict()")
 
 
 def clone_for_ema(model: ObjectDiVLA) -> ObjectDiVLA:

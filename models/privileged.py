@@ -252,21 +252,16 @@ def order_slots(obs: torch.Tensor, n_identities: int, max_objects: int) -> torch
     return torch.cat([torch.cat([picked, onehot], -1).reshape(b, -1), obs[:, width:]], 1)
 
 
-class PrivilegedPolicyNet(nn.Module):
-    """MLP over (object slots, normalized state) -> condition -> DiVLA's ActionDecoder."""
+class SlotPolicy(nn.Module):
+    """What the privileged policy and DiVLA over object tokens (models/object_divla.py) share:
+    the config, the normalizer, the observation check and the action frame."""
 
     def __init__(self, config: PrivilegedConfig):
         super().__init__()
         self.config = copy.deepcopy(config)
-        cfg = self.config
-        self.encoder = nn.Sequential(
-            nn.Linear(cfg.encoder_dim, cfg.hidden_dim), nn.LayerNorm(cfg.hidden_dim), nn.Mish(),
-            nn.Linear(cfg.hidden_dim, cfg.hidden_dim), nn.LayerNorm(cfg.hidden_dim), nn.Mish(),
-            nn.Linear(cfg.hidden_dim, cfg.cond_dim))
-        self.decoder = ActionDecoder(cfg.decoder, cfg.cond_dim, None, (cfg.embodiment,))
-        emb = cfg.embodiment
-        width = emb.action_dim * (cfg.decoder.horizon if cfg.action_norm_per_step else 1)
-        self.normalizer = Normalizer({"action": cfg.action_norm, "state": cfg.state_norm},
+        emb = self.config.embodiment
+        width = emb.action_dim * (self.config.decoder.horizon if self.config.action_norm_per_step else 1)
+        self.normalizer = Normalizer({"action": self.config.action_norm, "state": self.config.state_norm},
                                      {emb.name: {"action": width, "state": emb.state_dim}})
 
     @property
@@ -286,12 +281,6 @@ class PrivilegedPolicyNet(nn.Module):
         if state.ndim != 2 or state.shape != (obs.shape[0], emb.state_dim):
             raise ValueError(f"state must be (B, {emb.state_dim}), got {tuple(state.shape)}")
 
-    def encode(self, obs: torch.Tensor) -> torch.Tensor:
-        """(B, obs_dim) observations -> (B, cond_dim) decoder condition."""
-        if self.config.slot_order == "nearest":
-            obs = order_slots(obs, len(self.config.identities), self.config.max_objects)
-        return self.encoder(obs)
-
     def _norm_actions(self, chunks: torch.Tensor, inverse: bool = False) -> torch.Tensor:
         return self.normalizer.normalize_chunks(chunks, self._emb, per_step=self.config.action_norm_per_step,
                                                 inverse=inverse)
@@ -305,6 +294,30 @@ class PrivilegedPolicyNet(nn.Module):
         """What a relative chunk is relative to: the state, (B, 1, D); with tool-pose rows, not in
         the gripper width (:func:`relative_mask`)."""
         return state.float()[:, None, :] * torch.from_numpy(relative_mask(self.config))
+
+    def _raw_actions(self, x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """The decoder's normalized (B, H, D) chunk -> raw chunks, given the raw (B, S) state."""
+        a = self._norm_actions(x, inverse=True)
+        return a + self._offset(state) if self.config.embodiment.action_frame == "relative" else a
+
+
+class PrivilegedPolicyNet(SlotPolicy):
+    """MLP over (object slots, normalized state) -> condition -> DiVLA's ActionDecoder."""
+
+    def __init__(self, config: PrivilegedConfig):
+        super().__init__(config)
+        cfg = self.config
+        self.encoder = nn.Sequential(
+            nn.Linear(cfg.encoder_dim, cfg.hidden_dim), nn.LayerNorm(cfg.hidden_dim), nn.Mish(),
+            nn.Linear(cfg.hidden_dim, cfg.hidden_dim), nn.LayerNorm(cfg.hidden_dim), nn.Mish(),
+            nn.Linear(cfg.hidden_dim, cfg.cond_dim))
+        self.decoder = ActionDecoder(cfg.decoder, cfg.cond_dim, None, (cfg.embodiment,))
+
+    def encode(self, obs: torch.Tensor) -> torch.Tensor:
+        """(B, obs_dim) observations -> (B, cond_dim) decoder condition."""
+        if self.config.slot_order == "nearest":
+            obs = order_slots(obs, len(self.config.identities), self.config.max_objects)
+        return self.encoder(obs)
 
     def compute_loss(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
         """L_diff on a batch of ``obs`` (B, F), raw ``state`` (B, S), raw ``actions`` (B, H, D)
@@ -325,11 +338,10 @@ class PrivilegedPolicyNet(nn.Module):
         self._check(obs, state)
         x = self.decoder.sample(self.encode(obs), self.normalizer.normalize(state, self._emb, "state"),
                                 None, self._emb, generator)
-        a = self._norm_actions(x, inverse=True)
-        return a + self._offset(state) if self.config.embodiment.action_frame == "relative" else a
+        return self._raw_actions(x, state)
 
 
-def save_privileged(model: PrivilegedPolicyNet, path: str | Path, metadata: dict | None = None) -> Path:
+def save_privileged(model: SlotPolicy, path: str | Path, metadata: dict | None = None) -> Path:
     """Writes the config, weights, statistics and metadata into the directory ``path``."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
@@ -347,7 +359,7 @@ def is_privileged_checkpoint(path: str | Path) -> bool:
     return (Path(path) / FILE_CONFIG).is_file()
 
 
-def load_privileged(path: str | Path) -> PrivilegedPolicyNet:
+def load_privileged(path: str | Path) -> SlotPolicy:
     """Rebuilds a model written by :func:`save_privileged`, in eval mode."""
     path = Path(path)
     missing = [f for f in (FILE_CONFIG, FILE_WEIGHTS, FILE_NORM) if not (path / f).is_file()]

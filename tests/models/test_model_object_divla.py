@@ -62,9 +62,10 @@ def _model(seed=0, **kw):
 def test_it_learns_to_name_the_object_and_to_reach_where_it_lies():
     model = _model()
     gen = torch.Generator().manual_seed(0)
-    # The transformer finds the slot token's position after ~600 steps (500: still ~0.4 off).
+    # The transformer finds the slot token's position suddenly, after 900-1400 steps depending on
+    # the initialisation (seeds 0-2; before that it stays ~0.65 off): 1600 leaves a margin.
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    for _ in range(800):
+    for _ in range(1600):
         obs, actions, names = _toy(64, gen)
         text = collate_text(TOKENIZER, [INSTRUCTION] * 64, names, max_len=16)
         out = model.compute_loss({"obs": obs, "state": torch.zeros(64, 8), "actions": actions, **text},
