@@ -167,12 +167,13 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
         hidden_dim: int = 256, action_norm: str = "min_max", per_step_norm: bool = False,
         velocity: bool = False, slot_order: str = "nearest", action_space: str = "joint", denoiser: str = "unet",
         hide_sorted: bool = False, encoder: str = "mlp", reasoning_injection: bool = True,
-        init: str | Path | None = None, stop_at: int | None = None, progress: bool = True) -> Path:
+        slot_skip: bool = False, init: str | Path | None = None, stop_at: int | None = None, progress: bool = True) -> Path:
     """Trains a privileged policy on ``data`` into the checkpoint directory ``out``.
 
     ``encoder="lm"`` trains DiVLA over object tokens instead (models/object_divla.py: reasoning
     generation, action tokens, reasoning injection unless ``reasoning_injection=False``; the loss
-    L_diff + 10 L_ntp), on the expert's subtask phrases.
+    L_diff + 10 L_ntp), on the expert's subtask phrases; ``slot_skip`` lets its decoder also read
+    the slots through the MLP encoder (ObjectLMConfig.slot_skip).
 
     ``init``: start from the weights of that checkpoint (same options; parameters it lacks, such
     as a newer model's, keep their fresh initialisation), with a fresh optimizer and schedule.
@@ -197,6 +198,8 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
         raise UsageError(f"--encoder must be one of {ENCODERS}, got {encoder!r}")
     if encoder == "mlp" and not reasoning_injection:
         raise UsageError("--no-reasoning-injection needs --encoder lm (the MLP encoder has no reasoning)")
+    if encoder == "mlp" and slot_skip:
+        raise UsageError("--slot-skip needs --encoder lm (the MLP encoder already reads the slots)")
     if encoder == "lm" and slot_order != "nearest":
         raise UsageError("--encoder lm reads one token per slot: it needs --slot-order nearest")
     if min(steps, batch_size, ckpt_every, log_every, threads) <= 0 or not lr > 0:
@@ -217,7 +220,7 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
                "seed": seed, "hidden_dim": hidden_dim, "action_norm": action_norm,
                "per_step_norm": per_step_norm, "velocity": velocity, "slot_order": slot_order,
                "action_space": action_space, "denoiser": denoiser, "hide_sorted": hide_sorted,
-               "encoder": encoder, "reasoning_injection": reasoning_injection,
+               "encoder": encoder, "reasoning_injection": reasoning_injection, "slot_skip": slot_skip,
                "init": None if init is None else str(Path(init).resolve())}
     # Runs from before --slot-order / --action-space / --denoiser had what their checkpoints load with.
     from divla_drake.models.config import DecoderConfig
@@ -225,7 +228,7 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
 
     legacy = {k: _ADDED_LATER[(PrivilegedConfig, k)] for k in ("slot_order", "action_space")}
     legacy["denoiser"] = _ADDED_LATER[(DecoderConfig, "denoiser")]
-    legacy.update(hide_sorted=False, encoder="mlp", reasoning_injection=True, init=None)
+    legacy.update(hide_sorted=False, encoder="mlp", reasoning_injection=True, slot_skip=False, init=None)
     saved_options = None if saved is None else {**legacy, **saved["options"]}
     if saved is not None and saved_options != options:
         diff = {k: (saved_options.get(k), v) for k, v in options.items() if saved_options.get(k) != v}
@@ -258,7 +261,7 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
                                   velocity_scale=arrays["velocity_scale"], slot_order=slot_order,
                                   action_space=action_space,
                                   absent_region=absent_region,
-                                  lm=ObjectLMConfig(reasoning_injection=reasoning_injection)
+                                  lm=ObjectLMConfig(reasoning_injection=reasoning_injection, slot_skip=slot_skip)
                                   if encoder == "lm" else None,
                                   **({"embodiment": EmbodimentConfig("franka", TCP_DIM, TCP_DIM, action_frame="relative")}
                                      if action_space == "tcp" else {}))
@@ -536,6 +539,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "tokens, reasoning injection; models/object_divla.py)")
     p.add_argument("--no-reasoning-injection", action="store_true",
                    help="with --encoder lm: the ablation (no FiLM from the reasoning embedding)")
+    p.add_argument("--slot-skip", action="store_true",
+                   help="with --encoder lm: the decoder also reads the slots through the MLP encoder, "
+                        "beside the action tokens (a departure from the paper; ObjectLMConfig.slot_skip)")
     p.add_argument("--init", default=None, metavar="CKPT",
                    help="start from this checkpoint's weights (a fresh optimizer and schedule)")
     p.add_argument("--seed", type=int, default=0)
@@ -554,7 +560,7 @@ def main(argv: list[str] | None = None) -> int:
             action_norm=args.action_norm, per_step_norm=args.per_step_norm, velocity=args.velocity,
             slot_order=args.slot_order, action_space=args.action_space, denoiser=args.denoiser,
             hide_sorted=args.hide_sorted, encoder=args.encoder,
-            reasoning_injection=not args.no_reasoning_injection, init=args.init,
+            reasoning_injection=not args.no_reasoning_injection, slot_skip=args.slot_skip, init=args.init,
             ckpt_every=args.ckpt_every, threads=args.threads, stop_at=args.stop_at)
     except (UsageError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -12,7 +12,9 @@ causal LM; L_ntp on the reasoning and eos (the expert's subtask phrase); the K a
 final hidden states, through the two-layer LayerNorm projection, condition the diffusion decoder;
 the eos hidden state (the reasoning embedding) FiLM-modulates it (reasoning injection, off for the
 ablation); L = L_diff + ntp_weight * L_ntp with ntp_weight = 10 (paper §3.2). The decoder, action
-frame and per-embodiment head are those of the privileged policy (the same ActionDecoder).
+frame and per-embodiment head are those of the privileged policy (the same ActionDecoder). With
+``lm.slot_skip`` the decoder's condition also adds the privileged policy's MLP over the slots (a
+departure from the paper, whose decoder sees the scene only through the action tokens).
 
 Positions are counted over the real tokens only, so left padding inside the sequence does not move
 them. Generation is greedy and recomputes the (short) sequence per token: a few dozen tokens
@@ -31,7 +33,7 @@ from .action_decoder import ActionDecoder
 from .config import ConfigError
 from .divla import ActionTokenProjection
 from .lm import Block, _init_weights
-from .privileged import OBJECT_FEATURES, PrivilegedConfig, SlotPolicy, order_slots
+from .privileged import OBJECT_FEATURES, PrivilegedConfig, SlotPolicy, order_slots, slot_encoder
 from .tokenizer import IGNORE_INDEX, TextTokenizer, collate_text
 
 
@@ -68,6 +70,8 @@ class ObjectDiVLA(SlotPolicy):
         self.projection = ActionTokenProjection(lm.width, cfg.cond_dim // lm.num_action_tokens)
         self.decoder = ActionDecoder(cfg.decoder, cfg.cond_dim,
                                      lm.width if lm.reasoning_injection else None, (cfg.embodiment,))
+        # Built last, so the other weights draw the same initialisation with or without it.
+        self.slot_mlp = slot_encoder(cfg) if lm.slot_skip else None
 
     # ------------------------------------------------------------------ the LM
     def _prefix(self, obs: torch.Tensor, state_n: torch.Tensor) -> torch.Tensor:
@@ -109,8 +113,12 @@ class ObjectDiVLA(SlotPolicy):
             x, _ = block(x, allowed, None)
         return self.ln_f(x), p, p + ids.shape[1]
 
-    def _condition(self, h: torch.Tensor, text_end: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def _condition(self, h: torch.Tensor, text_end: int,
+                   obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         cond = self.projection(h[:, text_end:].float()).flatten(1)
+        if self.slot_mlp is not None:
+            n = len(self.config.identities)
+            cond = cond + self.slot_mlp(order_slots(obs, n, self.config.max_objects))
         reasoning = h[:, text_end - 1].float() if self.decoder.injection is not None else None
         return cond, reasoning
 
@@ -131,7 +139,7 @@ class ObjectDiVLA(SlotPolicy):
         target = labels[:, 1:]
         ntp = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), target.reshape(-1), ignore_index=IGNORE_INDEX) \
             if bool((target != IGNORE_INDEX).any()) else logits.new_zeros(())
-        cond, reasoning = self._condition(h, end)
+        cond, reasoning = self._condition(h, end, obs)
         actions = self._norm_actions(self._to_frame(batch["actions"], state))
         diff = self.decoder.loss(actions, batch.get("action_is_pad"), cond, state_n, reasoning, self._emb, generator)
         return {"loss": diff + self.config.lm.ntp_weight * ntp, "diffusion_loss": diff, "ntp_loss": ntp}
@@ -180,7 +188,7 @@ class ObjectDiVLA(SlotPolicy):
             ids = [self.tokenizer.encode_reasoning(r) if isinstance(r, str) else list(r) for r in reasoning]
         text = collate_text(self.tokenizer, instructions, ids, max_len=self.config.lm.max_text_len, add_eos=True)
         h, _, end = self._run(obs, state_n, text["input_ids"], text["attention_mask"], with_actions=True)
-        cond, emb = self._condition(h, end)
+        cond, emb = self._condition(h, end, obs)
         x = self.decoder.sample(cond, state_n, emb, self._emb, generator)
         return {"actions": self._raw_actions(x, state), "reasoning_ids": ids,
                 "reasoning": [self.tokenizer.decode(r) for r in ids]}

@@ -112,6 +112,11 @@ class ObjectLMConfig:
     # DiVLA sees the gripper; object tokens do not, and without it the LM cannot tell "grabbing"
     # from "placing" (it said "placing" beside an open, empty gripper in closed loop).
     state_token: bool = True
+    # The decoder also reads the slots, through the privileged policy's MLP encoder, its output
+    # added to the action tokens' condition. A departure from the paper (its decoder sees the
+    # objects only through the action tokens): without it the LM-conditioned decoder reached
+    # 6-8 cm from the goal object in closed loop where the MLP over the same slots reached 2 cm.
+    slot_skip: bool = False
 
     def __post_init__(self):
         if self.width % self.heads:
@@ -219,7 +224,7 @@ class PrivilegedConfig:
 _ADDED_LATER.update({(PrivilegedConfig, "slot_order"): "identity", (PrivilegedConfig, "max_objects"): 4,
                      (PrivilegedConfig, "action_space"): "joint", (PrivilegedConfig, "absent_region"): None,
                      (PrivilegedConfig, "lm"): None,
-                     (ObjectLMConfig, "state_token"): False})
+                     (ObjectLMConfig, "state_token"): False, (ObjectLMConfig, "slot_skip"): False})
 
 
 def relative_mask(config: PrivilegedConfig) -> np.ndarray:
@@ -250,6 +255,13 @@ def order_slots(obs: torch.Tensor, n_identities: int, max_objects: int) -> torch
     picked = slots.gather(1, idx[..., None].expand(-1, -1, OBJECT_FEATURES))
     onehot = nn.functional.one_hot(idx, n_identities).to(obs.dtype) * picked[..., :1]
     return torch.cat([torch.cat([picked, onehot], -1).reshape(b, -1), obs[:, width:]], 1)
+
+
+def slot_encoder(config: PrivilegedConfig) -> nn.Sequential:
+    """The MLP over the ordered slots (and velocities) -> (B, cond_dim) decoder condition."""
+    h = config.hidden_dim
+    return nn.Sequential(nn.Linear(config.encoder_dim, h), nn.LayerNorm(h), nn.Mish(),
+                         nn.Linear(h, h), nn.LayerNorm(h), nn.Mish(), nn.Linear(h, config.cond_dim))
 
 
 class SlotPolicy(nn.Module):
@@ -307,10 +319,7 @@ class PrivilegedPolicyNet(SlotPolicy):
     def __init__(self, config: PrivilegedConfig):
         super().__init__(config)
         cfg = self.config
-        self.encoder = nn.Sequential(
-            nn.Linear(cfg.encoder_dim, cfg.hidden_dim), nn.LayerNorm(cfg.hidden_dim), nn.Mish(),
-            nn.Linear(cfg.hidden_dim, cfg.hidden_dim), nn.LayerNorm(cfg.hidden_dim), nn.Mish(),
-            nn.Linear(cfg.hidden_dim, cfg.cond_dim))
+        self.encoder = slot_encoder(cfg)
         self.decoder = ActionDecoder(cfg.decoder, cfg.cond_dim, None, (cfg.embodiment,))
 
     def encode(self, obs: torch.Tensor) -> torch.Tensor:

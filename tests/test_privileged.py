@@ -67,6 +67,8 @@ def test_training_resumes_exactly_and_its_checkpoint_is_a_seeded_policy(expert_d
     assert a.shape == (16, 8) and np.isfinite(a).all() and np.array_equal(a, policy.infer(obs)["actions"])
     with pytest.raises(ValueError, match="object_poses"):
         policy.infer({"state": obs["state"]})
+    with pytest.raises(ValueError, match="policy that reasons"):
+        privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "whole", hold=3)
 
 
 class _Recorder:
@@ -312,3 +314,10 @@ def test_divla_over_object_tokens_trains_on_the_subtask_phrases_resumes_exactly_
     assert ft.keys() == whole.keys() and not all(torch.equal(ft[k], whole[k]) for k in ft)
     with pytest.raises(privileged.UsageError, match="do not fit"):
         _run(expert_dir, tmp_path / "ft2", init=tmp_path / "whole", action_space="tcp", denoiser="mlp")
+    # --slot-skip from those weights: only the new MLP starts fresh.
+    _run(expert_dir, tmp_path / "skip", init=tmp_path / "whole", slot_skip=True, **kw)
+    skip = load_file(str(tmp_path / "skip" / "model.safetensors"))
+    assert {k for k in skip if not k.startswith("slot_mlp.")} == set(whole) and len(skip) > len(whole)
+    assert privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "skip").model.config.lm.slot_skip
+    with pytest.raises(privileged.UsageError, match="--slot-skip needs --encoder lm"):
+        _run(expert_dir, tmp_path / "x", slot_skip=True)

@@ -145,3 +145,43 @@ def test_the_state_token_starts_at_zero_so_an_older_model_fine_tunes_from_where_
     h1, _, _ = new._run(obs, state, torch.tensor([[1, 2, 3]] * 3), torch.ones(3, 3), with_actions=True)
     h2, _, _ = new._run(obs, state * 0, torch.tensor([[1, 2, 3]] * 3), torch.ones(3, 3), with_actions=True)
     assert not torch.allclose(h1[:, -1], h2[:, -1])
+
+
+def _reach_error(model, steps, seed=0):
+    """Mean position error of the given-reasoning chunk after ``steps`` of the toy."""
+    gen = torch.Generator().manual_seed(seed)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    for _ in range(steps):
+        obs, actions, names = _toy(64, gen)
+        text = collate_text(TOKENIZER, [INSTRUCTION] * 64, names, max_len=16)
+        loss = model.compute_loss({"obs": obs, "state": torch.zeros(64, 8), "actions": actions, **text},
+                                  generator=gen)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    obs, actions, names = _toy(32, gen)
+    pred = model.eval().predict(obs, torch.zeros(32, 8), [INSTRUCTION] * 32, reasoning=names,
+                                generator=torch.Generator().manual_seed(1))
+    return float((pred["actions"][:, :, :2] - actions[:, :, :2]).abs().mean())
+
+
+def test_the_slot_skip_lets_the_decoder_read_where_the_object_lies_before_the_lm_does():
+    skip = _model(lm=dataclasses.replace(LM, slot_skip=True))
+    plain = _model()
+    assert skip.slot_mlp is not None and plain.slot_mlp is None
+    # Built last: every other weight starts as without it.
+    for k, v in plain.state_dict().items():
+        assert torch.equal(v, skip.state_dict()[k]), k
+    # Measured at 400 steps, seeds 0-2: 0.52-0.55 without the skip (the LM has not found the slot
+    # token yet), 0.008 with it.
+    assert _reach_error(skip, 300) < 0.1
+    assert _reach_error(plain, 300) > 0.3
+
+
+def test_a_model_without_the_slot_skip_initialises_one_with_it(tmp_path):
+    old = _model(seed=2)
+    save_privileged(old, tmp_path / "old")
+    new = ObjectDiVLA(dataclasses.replace(_config(), lm=dataclasses.replace(LM, slot_skip=True)), TOKENIZER)
+    missing = new.load_state_dict(load_privileged(tmp_path / "old").state_dict(), strict=False).missing_keys
+    assert missing and all(k.startswith("slot_mlp.") for k in missing)
+    assert load_privileged(tmp_path / "old").config.lm.slot_skip is False
