@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from functools import lru_cache
 from pathlib import Path
@@ -50,6 +51,26 @@ def _load_privileged_policy(path: str, position_noise: float = 0.0, yaw_noise: f
 # all are numbers but the localizer, a path.
 PRIVILEGED_OPTIONS = ("position_noise", "yaw_noise", "localizer", "track", "hold")
 PATH_OPTIONS = ("localizer",)
+
+
+# A directory that pairs a privileged-format policy with the localizer it was evaluated behind, so
+# one path names a camera-only policy (the shipped sorting default): {"policy": DIR, "localizer": DIR},
+# both relative to the file. Options given with the path override the pairing's.
+PIPELINE_FILE = "pipeline.json"
+
+
+def _read_pipeline(path: Path, options: dict) -> tuple[Path, dict]:
+    file = path / PIPELINE_FILE
+    try:
+        spec = json.loads(file.read_text())
+        policy, localizer = path / spec["policy"], path / spec["localizer"]
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise PolicyLoadError(f"{file} is not a policy pipeline ({e}); it holds "
+                              '{"policy": "DIR", "localizer": "DIR"}, relative to it') from None
+    for part in (policy, localizer):
+        if not part.exists():
+            raise PolicyLoadError(f"{file} names {part}, which does not exist")
+    return policy, {"localizer": str(localizer.resolve()), **options}
 
 
 def _split_options(spec: str) -> tuple[str, dict[str, float]]:
@@ -104,6 +125,8 @@ def resolve_policy(spec: str):
     if not path.exists():
         raise PolicyLoadError(f"policy checkpoint {spec!r} does not exist; pass --policy expert or "
                               f"the directory of a trained checkpoint")
+    if (path / PIPELINE_FILE).is_file():
+        path, options = _read_pipeline(path, options)
     from divla_drake.models.privileged import is_privileged_checkpoint
 
     if is_privileged_checkpoint(path):

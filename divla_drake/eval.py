@@ -30,10 +30,14 @@ from divla_drake.tasks import TASKS, get_task
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 DEFAULT_POLICY = "expert"
-# The shipped DiVLA-tiny (trained on sorting demonstrations, see its MODEL_CARD.md) is the default
-# policy of the task it was trained for; the other tasks default to their scripted expert.
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "divla_tiny"
-TASK_DEFAULT_POLICIES = {"sorting": str(SHIPPED_CHECKPOINT)}
+CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
+# The end-to-end DiVLA-tiny (pixels in; see its MODEL_CARD.md): the VQA probe's default.
+SHIPPED_CHECKPOINT = CHECKPOINTS / "divla_tiny"
+# The sorting default: DiVLA-tiny over object tokens behind the camera localizer, a pipeline
+# directory (episode.PIPELINE_FILE) that sees only the views and the joint state; the other tasks
+# default to their scripted expert.
+SORTING_CHECKPOINT = CHECKPOINTS / "divla_tiny_objects"
+TASK_DEFAULT_POLICIES = {"sorting": str(SORTING_CHECKPOINT)}
 
 
 def default_policy(task: str) -> str:
@@ -142,7 +146,8 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
     Args:
         policy: "expert", a checkpoint directory, or "ws://HOST:PORT[?timeout_s=N]" (a policy
             server; its n_action_steps is the default of `n_action_steps`); None: the task's
-            default (`default_policy`: the shipped DiVLA-tiny for sorting, else the expert).
+            default (`default_policy`: the shipped DiVLA-tiny over object tokens for sorting, else
+            the expert).
         workers: processes (or, with `ray=True`, the local Ray instance's CPUs; 1 means all).
         ray: False; True for a local Ray instance; or a cluster address for `ray.init`.
         resume: keep the episodes already in out/episodes.jsonl without an error and run only
@@ -322,7 +327,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-shift", action="store_true",
                    help="move the cameras to the scenario's shifted_cameras (view-shift experiment)")
     p.add_argument("--policy", default=None,
-                   help="default: the shipped DiVLA-tiny for sorting (and vqa), the expert otherwise; "
+                   help="default: the shipped DiVLA-tiny (object tokens behind the localizer) for sorting, "
+                        "the end-to-end DiVLA-tiny for vqa, the expert otherwise; "
                         "'expert', a DiVLA checkpoint directory, or ws://HOST:PORT[?timeout_s=N], a "
                         "`python -m divla_drake.serve` policy server (timeout_s: per reply, default 30)")
     p.add_argument("--setting", default="all", help="a setting of the task, or 'all'")

@@ -132,12 +132,29 @@ def test_bad_scenario_field_exit_2(tmp_path, capsys):
     assert len(err.splitlines()) == 1 and "time_stp" in err
 
 
-def test_sorting_defaults_to_the_shipped_checkpoint():
+def test_sorting_defaults_to_the_shipped_object_token_divla_behind_its_localizer():
+    from divla_drake.episode import resolve_policy
+    from divla_drake.localizer import LocalizedPolicy
+
+    assert divla_eval.default_policy("sorting") == str(divla_eval.SORTING_CHECKPOINT)
+    assert divla_eval.default_policy("bin_picking") == "expert"
+    assert (divla_eval.SORTING_CHECKPOINT / "MODEL_CARD.md").is_file()
+    policy = resolve_policy(divla_eval.default_policy("sorting"))
+    assert isinstance(policy, LocalizedPolicy) and not policy.observes_object_poses and policy.track
+    lm = policy.policy.model.config.lm
+    assert lm.reasoning_injection and lm.ntp_weight == 10.0 and lm.slot_skip
+    policy.reset(0)
+    views = {c: np.zeros((224, 224, 3), np.uint8) for c in ("front", "side", "wrist")}
+    q = np.append(np.array([0.0, -0.4, 0.0, -2.3, 0.0, 2.0, 0.8]), 0.08)  # the station's joint_state: q, then v
+    out = policy.infer({"images": views, "state": q, "joint_state": np.append(q, np.zeros(8)),
+                        "instruction": "Sort all items into corresponding areas"})
+    assert out["actions"].shape[0] == 16 and np.isfinite(out["actions"]).all() and out["reasoning"]
+
+
+def test_vqa_defaults_to_the_end_to_end_checkpoint():
     from divla_drake.models.checkpoint import read_metadata
     from divla_drake.models.policy import DiVLAPolicy
 
-    assert divla_eval.default_policy("sorting") == str(divla_eval.SHIPPED_CHECKPOINT)
-    assert divla_eval.default_policy("bin_picking") == "expert"
     meta = read_metadata(divla_eval.SHIPPED_CHECKPOINT)
     assert meta["weights"] == "ema" and meta["step"] > 0
     assert (divla_eval.SHIPPED_CHECKPOINT / "MODEL_CARD.md").is_file()

@@ -207,6 +207,28 @@ def test_bad_localizer_options_name_the_problem(expert_dir, tmp_path):
         resolve_policy(f"{tmp_path / 'p'}?localizer={tmp_path / 'bad'}&position_noise=0.01")
 
 
+def test_a_pipeline_directory_pairs_a_policy_with_its_localizer(expert_dir, tmp_path):
+    import json
+
+    from divla_drake.episode import PIPELINE_FILE
+
+    pipe = tmp_path / "pipe"
+    privileged.run(expert_dir, out=pipe / "policy", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
+    localizer.run(expert_dir, steps=1, out=pipe / "localizer", batch_size=2, width=8, stride=10, val_episodes=0,
+                  threads=1, progress=False)
+    (pipe / PIPELINE_FILE).write_text(json.dumps({"policy": "policy", "localizer": "localizer"}))
+    policy = resolve_policy(str(pipe))
+    assert isinstance(policy, localizer.LocalizedPolicy) and policy.track
+    assert list(policy.policy.model.config.identities) == list(policy.localizer.identities)
+    assert not resolve_policy(f"{pipe}?track=0").track  # options still apply to the pairing
+    (pipe / PIPELINE_FILE).write_text(json.dumps({"policy": "policy", "localizer": "elsewhere"}))
+    with pytest.raises(PolicyLoadError, match="elsewhere, which does not exist"):
+        resolve_policy(str(pipe))
+    (pipe / PIPELINE_FILE).write_text(json.dumps({"policy": "policy"}))
+    with pytest.raises(PolicyLoadError, match="is not a policy pipeline"):
+        resolve_policy(str(pipe))
+
+
 def test_tracking_keeps_hidden_objects_and_drops_one_off_detections(expert_dir, tmp_path):
     privileged.run(expert_dir, out=tmp_path / "p", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
     priv = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "p")
