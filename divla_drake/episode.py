@@ -70,6 +70,10 @@ def _read_pipeline(path: Path, options: dict) -> tuple[Path, dict]:
     for part in (policy, localizer):
         if not part.exists():
             raise PolicyLoadError(f"{file} names {part}, which does not exist")
+    simulated = sorted({"position_noise", "yaw_noise"} & set(options))
+    if simulated:
+        raise PolicyLoadError(f"{path} sees through its localizer; {', '.join(simulated)} simulate perception "
+                              f"on the true poses: pass them to its policy alone, {policy}?{simulated[0]}=...")
     return policy, {"localizer": str(localizer.resolve()), **options}
 
 

@@ -221,6 +221,8 @@ def test_a_pipeline_directory_pairs_a_policy_with_its_localizer(expert_dir, tmp_
     assert isinstance(policy, localizer.LocalizedPolicy) and policy.track
     assert list(policy.policy.model.config.identities) == list(policy.localizer.identities)
     assert not resolve_policy(f"{pipe}?track=0").track  # options still apply to the pairing
+    with pytest.raises(PolicyLoadError, match=r"pass them to its policy alone, .*policy\?position_noise"):
+        resolve_policy(f"{pipe}?position_noise=0.02")
     (pipe / PIPELINE_FILE).write_text(json.dumps({"policy": "policy", "localizer": "elsewhere"}))
     with pytest.raises(PolicyLoadError, match="elsewhere, which does not exist"):
         resolve_policy(str(pipe))
