@@ -149,7 +149,7 @@ class RemotePolicy:
                                  f"running?", connection_lost=connection_lost)
 
     def _connect(self) -> None:
-        from websockets.exceptions import InvalidHandshake, InvalidURI
+        from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
         from websockets.sync.client import connect
 
         self.close()
@@ -165,8 +165,10 @@ class RemotePolicy:
                 break
             except InvalidURI as e:
                 raise RemotePolicyError(f"policy URL {self.url!r} is not a websocket URL ({e})") from None
-            except (OSError, TimeoutError, InvalidHandshake):
-                # The server may still be starting (loading its checkpoint): retry until the deadline.
+            except (OSError, TimeoutError, InvalidHandshake, ConnectionClosed):
+                # The server may still be starting (loading its checkpoint), or be dying between its
+                # TCP accept and the handshake (sending the request then raises ConnectionClosed):
+                # retry until the deadline.
                 if time.monotonic() + 0.2 >= deadline:
                     raise self._gone(f"did not answer within {self.timeout_s:g} s") from None
                 time.sleep(0.2)

@@ -131,6 +131,25 @@ def test_killed_server_is_a_clear_bounded_error(checkpoint, tmp_path):
         assert time.monotonic() - t0 < 15
 
 
+def test_a_connection_dropped_during_the_handshake_is_retried_then_a_clear_error(monkeypatch):
+    # A server killed between its TCP accept and the handshake makes the request's send raise
+    # ConnectionClosedError inside websockets' connect (seen once in CI, under load).
+    from websockets.exceptions import ConnectionClosedError
+    from websockets.sync import client as ws_client
+
+    calls = []
+
+    def dropped(*args, **kwargs):
+        calls.append(args[0])
+        raise ConnectionClosedError(None, None)
+
+    monkeypatch.setattr(ws_client, "connect", dropped)
+    url = "ws://127.0.0.1:9"
+    with pytest.raises(RemotePolicyError, match=re.escape(f"policy server {url} did not answer within 0.5 s; {HINT}")):
+        RemotePolicy(url, timeout_s=0.5).reset(0)
+    assert len(calls) >= 2 and set(calls) == {url}  # retried until the deadline, not given up at once
+
+
 def test_eval_through_server_matches_in_process_and_survives_its_death(checkpoint, tmp_path):
     short = tmp_path / "short.yaml"
     short.write_text(SHORT)
