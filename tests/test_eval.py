@@ -155,22 +155,23 @@ def test_sorting_defaults_to_the_shipped_object_token_divla_behind_its_localizer
 def test_the_shipped_comparison_models_are_what_their_names_say(name, injection):
     """The ablation and the Diffusion Policy baseline of the README's comparison, behind the
     default's own localizer: the ablation is the default's LM without the FiLM path, DP has no LM."""
-    from divla_drake.episode import resolve_policy
+    from divla_drake.episode import _read_pipeline, resolve_policy
     from divla_drake.localizer import LocalizedPolicy
+    from divla_drake.models.checkpoint import read_metadata
 
     path = divla_eval.CHECKPOINTS / name
     assert (path / "MODEL_CARD.md").is_file()
     policy = resolve_policy(str(path))
     assert isinstance(policy, LocalizedPolicy) and not policy.observes_object_poses
-    spec = json.loads((path / "pipeline.json").read_text())
-    assert (path / spec["localizer"]).resolve() == (divla_eval.SORTING_CHECKPOINT / "localizer").resolve()
+    policy_dir, options = _read_pipeline(path, {})
+    assert options["localizer"] == str((divla_eval.SORTING_CHECKPOINT / "localizer").resolve())
     lm = policy.policy.model.config.lm
     if injection is None:
         assert lm is None
     else:
         assert lm.reasoning_injection is injection and lm.slot_skip and lm.ntp_weight == 10.0
     # Same data and budget as the default: two stages, the second 10000 steps from the first.
-    meta = json.loads((path / "policy" / "meta.json").read_text())
+    meta = read_metadata(policy_dir)
     assert meta["step"] == 10000 and meta["options"]["lr"] == 3e-4 and meta["samples"] == 44958
 
 
