@@ -17,7 +17,7 @@ Writes to --out:
   --out), ``seed``, ``setting``, ``objects``, ``outcomes``, ``n_correct``, ``n_objects``,
   ``sim_time``, ``wall_time``, ``error`` and ``ok`` (no error and every object correct). Failed
   episodes keep their file for inspection (Foxglove), but ``ok=false`` excludes them from training
-  (divla_drake/dataset.py reads only ``ok`` lines).
+  (divla_drake/data/dataset.py reads only ``ok`` lines).
 
 Recovery data (``--recovery-from CKPT``, DAgger-style): in each episode the learned policy CKPT
 drives for a seeded random time (``--handover LO,HI`` seconds after the settle period), then the

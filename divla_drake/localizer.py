@@ -39,11 +39,11 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from divla_drake.cli import UsageError, check_out_dir
 from divla_drake.models.privileged import WORKSPACE_HI, WORKSPACE_LO
+from divla_drake.perception.labels import identity
 from divla_drake.pretrain_vision import (
     camera_mounts,
     camera_poses,
     focal_px,
-    identity,
     project,
     read_object_poses,
 )
@@ -118,7 +118,7 @@ def episode_labels(path: Path, t_img: np.ndarray, q: np.ndarray, cameras, identi
     """Per tick of one episode: image points (K, V, M, 2) in [0, 1] of the full view (NaN: not in
     view, or outside the workspace), camera-frame rotation features (K, V, M, F) (``rotation``:
     :data:`ROTATIONS`), world positions (K, M, 3) and rotations (K, M, 3, 3) (NaN rows: absent)."""
-    from divla_drake.privileged import _quat_to_matrix
+    from divla_drake.perception.geometry import quat_to_matrix
 
     t, names, xyz, quat = read_object_poses(path, rotations=True)
     i = np.clip(np.searchsorted(t, t_img + 1e-6, side="right") - 1, 0, len(t) - 1)  # as object_labels
@@ -134,7 +134,7 @@ def episode_labels(path: Path, t_img: np.ndarray, q: np.ndarray, cameras, identi
     src, dst = (list(x) for x in zip(*cols))
     for k in range(k_n):
         p = xyz[i[k]][src]
-        R = _quat_to_matrix(quat[i[k]][src])
+        R = quat_to_matrix(quat[i[k]][src])
         inside = np.all((p >= WORKSPACE_LO) & (p <= WORKSPACE_HI), axis=1)
         X_WC = camera_poses(cameras, mounts, kin.fk(q[k][:7]))
         pts = project(cameras, X_WC, p, crop_area=1.0)
@@ -384,7 +384,7 @@ def load_labels(data_dir, *, cameras, stride: int, identities=None, rotation: st
     ``identities`` (default: every one in the data, sorted) fixes the label slots."""
     from tqdm import tqdm
 
-    from divla_drake.dataset import EpisodeDataset
+    from divla_drake.data.dataset import EpisodeDataset
     from divla_drake.kinematics import PandaKinematics
 
     size = cameras[0].width
@@ -479,7 +479,7 @@ def run(data_dir, *, steps: int, out, batch_size: int = 8, lr: float = 1e-3, wid
     import torch
     from tqdm import tqdm
 
-    from divla_drake.dataset import augment_views, recorded_cameras
+    from divla_drake.data.dataset import augment_views, recorded_cameras
     from divla_drake.models.localizer import HeatmapLocalizer, localizer_loss
     from divla_drake.scenario import load_scenario
     from divla_drake.train import lr_factor
@@ -588,7 +588,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from divla_drake.dataset import DatasetError
+    from divla_drake.data.dataset import DatasetError
 
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -64,7 +64,7 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
     """Scores ``samples`` frames of ``data`` (or, with ``at_tick``, each episode's first frame at
     that tick or later), with ``swap_views`` also under another episode's views (module
     docstring); returns (and with ``out`` writes) the summary."""
-    from divla_drake.dataset import DatasetError, EpisodeDataset
+    from divla_drake.data.dataset import DatasetError, EpisodeDataset
     from divla_drake.models.checkpoint import CheckpointError
     from divla_drake.models.policy import DiVLAPolicy
 

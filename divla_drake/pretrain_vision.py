@@ -28,7 +28,6 @@ import argparse
 import csv
 import json
 import os
-import re
 import sys
 import time
 from pathlib import Path
@@ -39,6 +38,7 @@ import numpy as np
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from divla_drake.cli import UsageError, check_out_dir
+from divla_drake.perception.labels import identity
 
 # The workspace positions are normalized over (outside it an object counts as absent) and the
 # scale of positions in the TCP frame, shared with the privileged policy.
@@ -46,11 +46,6 @@ from divla_drake.models.privileged import REL_SCALE, WORKSPACE_HI, WORKSPACE_LO
 
 VISION_FILE = "vision.pt"
 LOG_FIELDS = ["step", "loss", "presence", "position", "patch_ce", "patch_offset", "lr", "wall_s"]
-
-
-def identity(body_name: str) -> str:
-    """An object's identity from its body name: the spec name without the layout's index."""
-    return re.sub(r"_\d+$", "", body_name)
 
 
 def read_object_poses(path: Path, *, rotations: bool = False):
@@ -317,7 +312,7 @@ def run(data: str | Path, *, config: str = "tiny", steps: int, out: str | Path,
     import torch
     from tqdm import tqdm
 
-    from divla_drake.dataset import DatasetError, EpisodeDataset, augment_views
+    from divla_drake.data.dataset import DatasetError, EpisodeDataset, augment_views
     from divla_drake.models.divla import build_model
     from divla_drake.models.object_head import ObjectQueryHead, PatchHead, object_loss, patch_loss
     from divla_drake.scenario import load_scenario

@@ -32,21 +32,11 @@ import numpy as np
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from divla_drake.cli import UsageError, check_out_dir
-from divla_drake.pretrain_vision import identity
+from divla_drake.perception.geometry import quat_to_matrix
+from divla_drake.perception.labels import identity
 
 STATE_FILE = "train_state.pt"
 ENCODERS = ("mlp", "lm")
-
-
-def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(..., 4) quaternions w x y z -> (..., 3, 3) rotation matrices (normalized first: the
-    recorded ones drift off unit length by up to ~1e-3)."""
-    q = np.asarray(q, float)
-    w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
 
 
 # Scaled joint velocities are clipped to this many scales (a collision spike is not information).
@@ -112,7 +102,7 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
     statistics) with its fingerprint. ``velocity_scale``: "data" (each joint's velocity std), given
     scales, or None (no velocity in obs); the scales used are returned as ``velocity_scale``."""
 
-    from divla_drake.dataset import NO_IMAGES, EpisodeDataset, _chunk_ticks, recorded_cameras
+    from divla_drake.data.dataset import NO_IMAGES, EpisodeDataset, chunk_ticks, recorded_cameras
     from divla_drake.kinematics import PandaKinematics
 
     # The ticks, states and actions only: no frame is decoded (image_size is only fingerprinted).
@@ -127,7 +117,7 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
         t, names, xyz, quat = op["t"], list(op["names"]), op["poses"][..., :3], op["poses"][..., 3:]
         i = np.clip(np.searchsorted(t, ep["t"] + 1e-6, side="right") - 1, 0, len(t) - 1)
         j = np.clip(np.searchsorted(jv["t"], ep["t"] + 1e-6, side="right") - 1, 0, None)
-        poses.append((names, xyz[i], _quat_to_matrix(quat[i]), np.asarray(jv["velocity"], np.float32)[j]))
+        poses.append((names, xyz[i], quat_to_matrix(quat[i]), np.asarray(jv["velocity"], np.float32)[j]))
     if identities is None:
         identities = sorted({identity(n) for names, _, _, _ in poses for n in names})
     if isinstance(velocity_scale, str) and velocity_scale == "data":
@@ -152,7 +142,7 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
         instruction += [ep["instruction"]] * len(ks)
         reasoning += [str(r) for r in ep["reasoning"][ks]]
         ep_actions = tcp_rows(kin, ep["actions"]) if tcp else ep["actions"]
-        actions.append(ep_actions[_chunk_ticks(ks, n, horizon)])
+        actions.append(ep_actions[chunk_ticks(ks, n, horizon)])
         pad.append(ks[:, None] + np.arange(horizon) >= n)
     state, actions = np.concatenate(state).astype(np.float32), np.concatenate(actions).astype(np.float32)
     return {"obs": np.stack(obs), "state": state, "actions": actions, "action_is_pad": np.concatenate(pad),
@@ -184,12 +174,12 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
 
     from divla_drake.models.config_io import config_to_dict
     from divla_drake.models.privileged import PrivilegedConfig, PrivilegedPolicyNet, save_privileged
-    from divla_drake.train import (
+    from divla_drake.training.common import (
         LOG_FIELDS,
         LOG_FILE,
         PLOT_FILE,
-        _log_window,
         ema_decay,
+        log_window,
         lr_factor,
         plot_losses,
     )
@@ -363,7 +353,7 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
         window.append([value, diff, ntp, scheduler.get_last_lr()[0]])
         bar.update(1)
         if step % log_every == 0 or step == end:
-            _log_window(log_path, step, window, time.perf_counter() - t0)
+            log_window(log_path, step, window, time.perf_counter() - t0)
             bar.set_postfix(L_diff=f"{np.mean([w[1] for w in window]):.4f}",
                             **({"L_ntp": f"{np.mean([w[2] for w in window]):.4f}"} if text is not None else {}))
             window = []
@@ -551,7 +541,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from divla_drake.dataset import DatasetError
+    from divla_drake.data.dataset import DatasetError
 
     args = build_parser().parse_args(argv)
     try:

@@ -32,10 +32,8 @@ import argparse
 import copy
 import csv
 import dataclasses
-import math
 import os
 import random
-import signal
 import sys
 import time
 from pathlib import Path
@@ -46,12 +44,20 @@ import numpy as np
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from divla_drake.cli import UsageError, check_out_dir
-from divla_drake.dataset import CACHE_FORMATS, DatasetError, load_index, recorded_cameras
+from divla_drake.training.common import (
+    LOG_FIELDS,
+    LOG_FILE,
+    PLOT_FILE,
+    StopOnInterrupt,
+    ema_decay,
+    log_window,
+    lr_factor,
+    plot_losses,
+    read_log,
+)
+from divla_drake.data.dataset import CACHE_FORMATS, DatasetError, load_index, recorded_cameras
 
 STATE_FILE = "train_state.pt"
-LOG_FILE = "train_log.csv"
-PLOT_FILE = "loss.png"
-LOG_FIELDS = ("step", "loss", "diffusion_loss", "ntp_loss", "lr", "wall_time")
 BASELINES = ("divla", "dp")
 # models.config.ACTION_FRAMES, PREDICTION_TYPES and DENOISERS, without importing torch.
 ACTION_FRAMES = ("absolute", "relative")
@@ -112,84 +118,6 @@ def resolve_config(name, *, no_injection: bool = False, baseline: str = "divla")
         return get_config(full)
     except KeyError as e:
         raise UsageError(f"--config: {e.args[0]}") from None
-
-
-def ema_decay(step: int, power: float, max_decay: float = 0.9999) -> float:
-    """Diffusion Policy's EMA warmup: 1 - (1 + step)^-power, so early weights fade out quickly."""
-    return 0.0 if step <= 0 else min(max_decay, 1.0 - (1.0 + step) ** -power)
-
-
-def lr_factor(step: int, warmup: int, total: int) -> float:
-    """Linear warmup to 1, then cosine decay to 0 at ``total`` (scheduler step = optimizer step)."""
-    if step < warmup:
-        return (step + 1) / warmup
-    progress = (step - warmup) / max(1, total - warmup)
-    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
-
-
-
-
-def _read_log(path: Path, up_to_step: int) -> list[dict]:
-    if not path.is_file():
-        return []
-    with path.open() as f:
-        return [r for r in csv.DictReader(f) if int(r["step"]) <= up_to_step]
-
-
-def _log_window(path: Path, step: int, window: list[list[float]], wall: float) -> None:
-    """Appends one CSV row: the means of [loss, diffusion_loss, ntp_loss, lr] over the window."""
-    mean = np.mean(window, axis=0)
-    row = dict(zip(LOG_FIELDS, [step, *(f"{m:.6g}" for m in mean), f"{wall:.3f}"]))
-    with path.open("a", newline="") as f:
-        csv.DictWriter(f, LOG_FIELDS).writerow(row)
-
-
-def plot_losses(log_path: Path, png_path: Path) -> None:
-    """L_diff and L_ntp of ``train_log.csv`` against the step (log scale) into a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = _read_log(log_path, sys.maxsize)
-    if not rows:
-        return
-    step = [int(r["step"]) for r in rows]
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
-    for ax, key, title in zip(axes, ("diffusion_loss", "ntp_loss"), ("L_diff", "L_ntp")):
-        values = [float(r[key]) for r in rows]
-        ax.plot(step, values)
-        if min(values) > 0:
-            ax.set_yscale("log")
-        ax.set_title(title)
-        ax.set_xlabel("step")
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(png_path, dpi=100)
-    plt.close(fig)
-
-
-class _StopOnInterrupt:
-    """Turns the first Ctrl-C into a request to stop after the current step.
-
-    A step interrupted half-way (noise drawn, weights half-updated) cannot be saved and resumed
-    exactly; the loop finishes the step, then saves. A second Ctrl-C interrupts at once.
-    """
-
-    def __init__(self):
-        self.requested = False
-        try:
-            self._previous = signal.signal(signal.SIGINT, self._handle)
-        except ValueError:  # not the main thread: no graceful stop
-            self._previous = None
-
-    def _handle(self, signum, frame):
-        self.requested = True
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-
-    def restore(self) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
 
 
 def _save(out: Path, model, ema_model, optimizer, scheduler, noise_gen, step: int, options: dict,
@@ -332,7 +260,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
     import torch
     from tqdm import tqdm
 
-    from divla_drake.dataset import Collate, EpisodeDataset, StreamSampler
+    from divla_drake.data.dataset import Collate, EpisodeDataset, StreamSampler
     from divla_drake.models.config_io import config_to_dict
     from divla_drake.models.divla import build_model
     from divla_drake.models.normalization import Normalizer
@@ -447,7 +375,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
                                          persistent_workers=num_workers > 0)
 
     log_path = out / LOG_FILE
-    kept = _read_log(log_path, step)  # drop rows logged after the checkpoint we resume from
+    kept = read_log(log_path, step)  # drop rows logged after the checkpoint we resume from
     with log_path.open("w", newline="") as f:
         csv.DictWriter(f, LOG_FIELDS).writeheader()
         csv.DictWriter(f, LOG_FIELDS).writerows(kept)
@@ -457,7 +385,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
     model.train()
     bar = tqdm(total=end, initial=step, desc=f"train {cfg.name}", unit="step", disable=not progress,
                file=sys.stderr)
-    stop = _StopOnInterrupt()
+    stop = StopOnInterrupt()
     t_last = time.perf_counter()  # wall_time counts data loading and steps, not checkpoint writes
     try:
         for batch in loader:
@@ -485,7 +413,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
             window.append([losses[k].item() for k in ("loss", "diffusion_loss", "ntp_loss")] + [lr_now])
             bar.update(1)
             if step % log_every == 0 or step == end:
-                _log_window(log_path, step, window, wall)
+                log_window(log_path, step, window, wall)
                 bar.set_postfix_str(f"loss {window[-1][0]:.4f} diff {window[-1][1]:.4f} "
                                     f"ntp {window[-1][2]:.4f} lr {lr_now:.2e}"
                                     + (f" subgoal {losses['subgoal_loss'].item():.4f}"
@@ -500,12 +428,12 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         stop.restore()
         bar.close()
     if window:  # steps since the last row (an interrupted run)
-        _log_window(log_path, step, window, wall)
+        log_window(log_path, step, window, wall)
     if stop.requested:
         print(f"\ninterrupted: saving step {step}; continue with --resume", file=sys.stderr)
     _save(out, model, ema_model, optimizer, scheduler, noise_gen, step, options, fingerprint, wall, meta)
     plot_losses(log_path, out / PLOT_FILE)
-    rows = _read_log(log_path, step)
+    rows = read_log(log_path, step)
     ran = step - start_step
     summary = {"step": step, "steps": steps, "out": str(out), "n_samples": len(dataset),
                "n_episodes": len(dataset.episodes), "first": rows[0] if rows else None,

@@ -31,7 +31,7 @@ def crop_size(h: int, w: int, area: float) -> tuple[int, int]:
 
 def center_crop_views(images: torch.Tensor, area: float) -> torch.Tensor:
     """The centre crop of ``area`` of every view, resized back to its size: the inference-time
-    twin of training's random crop (``divla_drake.dataset.augment_views``), with the same crop
+    twin of training's random crop (``divla_drake.data.dataset.augment_views``), with the same crop
     side rounding and bilinear resize, and uint8 rounding for uint8 input.
 
     Args:

@@ -105,7 +105,7 @@ def test_a_constant_14_d_action_drives_each_arm_to_it():
 
 
 def test_recorder_writes_the_14_d_action_and_joint_state(tmp_path):
-    from divla_drake.dataset import episode_arrays
+    from divla_drake.data.dataset import episode_arrays
     from divla_drake.systems.mcap_recorder import read_episode
 
     scenario = _scenario()

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from divla_drake.dataset import (
+from divla_drake.data.dataset import (
     Collate,
     DatasetError,
     EpisodeDataset,
@@ -82,7 +82,7 @@ def test_pad_mask_repeats_the_last_action(dataset):
 
 
 def test_subgoal_is_the_command_at_the_end_of_the_subtask(dataset):
-    from divla_drake.dataset import subtask_ends
+    from divla_drake.data.dataset import subtask_ends
 
     assert subtask_ends(np.array(["a", "a", "b", "a"])).tolist() == [1, 1, 2, 3]
     samples = [dataset[i] for i in range(len(dataset))]

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from divla_drake import collect, pretrain_vision, train
-from divla_drake.dataset import EpisodeDataset
+from divla_drake.data.dataset import EpisodeDataset
 from divla_drake.models.checkpoint import load_checkpoint
 from divla_drake.models.object_head import ObjectQueryHead, object_loss
 from divla_drake.models.testing import micro_config

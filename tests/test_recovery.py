@@ -11,7 +11,7 @@ import pytest
 from pydrake.systems.analysis import Simulator
 
 from divla_drake import collect
-from divla_drake.dataset import EpisodeDataset
+from divla_drake.data.dataset import EpisodeDataset
 from divla_drake.eval import SHIPPED_CHECKPOINT
 from divla_drake.scenario import SortingScenario
 from divla_drake.sorting_scene import sample_layout

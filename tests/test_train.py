@@ -9,7 +9,7 @@ import torch
 from safetensors.torch import load_file
 
 from divla_drake import train
-from divla_drake.dataset import EpisodeDataset
+from divla_drake.data.dataset import EpisodeDataset
 from divla_drake.models.checkpoint import load_checkpoint, read_metadata
 from divla_drake.models.policy import DiVLAPolicy
 from divla_drake.models.testing import micro_config

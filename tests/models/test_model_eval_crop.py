@@ -5,7 +5,7 @@ import dataclasses
 import pytest
 import torch
 
-from divla_drake.dataset import augment_views
+from divla_drake.data.dataset import augment_views
 from divla_drake.models.config import ConfigError, get_config
 from divla_drake.models.config_io import config_from_dict, config_to_dict
 from divla_drake.models.testing import fake_batch, make_untrained_model, micro_config

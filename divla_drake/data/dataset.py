@@ -282,7 +282,7 @@ def subtask_ends(reasoning: np.ndarray) -> np.ndarray:
     return last[np.searchsorted(last, np.arange(n))]
 
 
-def _chunk_ticks(k, n: int, horizon: int) -> np.ndarray:
+def chunk_ticks(k, n: int, horizon: int) -> np.ndarray:
     """Ticks of the action chunk starting at tick(s) k: k, ..., k + H - 1, past-the-end ones
     repeating the episode's last tick (the pad convention); (..., H) for k of shape (...)."""
     return np.minimum(np.asarray(k)[..., None] + np.arange(horizon), n - 1)
@@ -396,7 +396,7 @@ class EpisodeDataset(Dataset):
         return {
             "images": images,
             "state": torch.from_numpy(ep["state"][k].copy()),
-            "actions": torch.from_numpy(ep["actions"][_chunk_ticks(k, n, self.horizon)]),
+            "actions": torch.from_numpy(ep["actions"][chunk_ticks(k, n, self.horizon)]),
             "action_is_pad": torch.from_numpy(steps >= n),
             "subgoal": torch.from_numpy(ep["actions"][ep["subtask_end"][k]]),
             "instruction": ep["instruction"],
@@ -422,7 +422,7 @@ class EpisodeDataset(Dataset):
             chunks = []  # (N, H, D): every sample's chunk, relative to its state if asked
             for ep in self.episodes:
                 k = np.arange(ep["start"], len(ep["t"]))
-                c = ep["actions"][_chunk_ticks(k, len(ep["t"]), self.horizon)]
+                c = ep["actions"][chunk_ticks(k, len(ep["t"]), self.horizon)]
                 chunks.append(c - ep["state"][k][:, None] if action_frame == "relative" else c)
             chunks = np.concatenate(chunks)
             actions = chunks.reshape(len(chunks), -1) if per_step else chunks.reshape(-1, chunks.shape[-1])

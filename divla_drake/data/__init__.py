@@ -1,0 +1,1 @@
+"""Recorded demonstrations: the episode index and the training dataset over it."""

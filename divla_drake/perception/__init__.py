@@ -1,0 +1,1 @@
+"""Camera-side geometry and labels: rotations, projection, triangulation, object identities."""

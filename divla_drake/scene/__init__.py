@@ -1,0 +1,1 @@
+"""Scene geometry shared by every task: shapes, solids, cameras."""

@@ -1,0 +1,1 @@
+"""The trainers, and the schedules, EMA and logging they share."""
