@@ -45,40 +45,13 @@ import time
 from pathlib import Path
 
 from divla_drake.cli import UsageError, check_out_dir, one_thread, worker_init
+from divla_drake.data.index import INDEX_FILE, episode_filename, read_index
 from divla_drake.scenario import ScenarioError, load_scenario, nearest
 from divla_drake.tasks import TASKS, get_task
 
 DEFAULT_SEED = 100_000
 RECOVERY_SEED = 200_000
 DEFAULT_HANDOVER = (1.0, 10.0)
-INDEX_FILE = "index.jsonl"
-
-
-
-
-def read_index(out: str | Path) -> dict[tuple[str, int], dict]:
-    """Reads ``index.jsonl``; the last line of each (setting, seed) wins.
-
-    Lines are appended, so a re-recorded episode's newer line replaces the older one. A truncated
-    last line (the process was killed while writing it) is ignored: that episode runs again.
-    """
-    path = Path(out) / INDEX_FILE
-    entries: dict[tuple[str, int], dict] = {}
-    if not path.is_file():
-        return entries
-    for line in path.read_text().splitlines():
-        try:
-            entry = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        entries[(entry["setting"], int(entry["seed"]))] = entry
-    return entries
-
-
-def episode_filename(setting: str, seed: int, kind: str = "expert") -> str:
-    return f"{setting}_seed{seed}.mcap" if kind == "expert" else f"{setting}_seed{seed}_{kind}.mcap"
-
-
 def handover_time(seed: int, window: tuple[float, float] = DEFAULT_HANDOVER) -> float:
     """The seeded handover of a recovery episode: seconds after the settle period, in `window`."""
     import numpy as np

@@ -38,79 +38,20 @@ import numpy as np
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from divla_drake.cli import UsageError, check_out_dir
+from divla_drake.data.poses import read_object_poses
 from divla_drake.models.privileged import WORKSPACE_HI, WORKSPACE_LO
+from divla_drake.perception.camera import camera_mounts, camera_poses, project
 from divla_drake.perception.labels import identity
-from divla_drake.pretrain_vision import (
-    camera_mounts,
-    camera_poses,
-    focal_px,
-    project,
-    read_object_poses,
-)
+from divla_drake.perception.rotation import ROTATIONS, decode_rotation, rotation_features
+from divla_drake.perception.triangulation import pixel_rays, robust_triangulate
 
 LOCALIZER_FILE = "localizer.pt"
 LOG_FIELDS = ["step", "loss", "ce", "point", "rotation", "lr", "wall_s"]
 VISIBLE_THRESHOLD = 0.5  # a view counts where the localizer gives the object at least this
-RAY_TOLERANCE = 0.02  # m: a view whose ray passes farther from the others' point is an outlier
 DUPLICATE_RADIUS = 0.03  # m: two identities found closer than this are one object seen twice
 HELD_WIDTH = 0.07  # m: a gripper closed below this (it opens to 0.08) may hold an object
 HAND_RADIUS = 0.05  # m: a one-view ray this close to the closed gripper's TCP is of the held object
-PRIOR_WEIGHT = 1e-3  # of the resting-height prior against one view's ray (both m^2): lifted by 12 cm, a pull of ~0.1 mm
 JPEG_QUALITY = 90  # the recorder's: inference sees the views as training did
-
-
-# -- labels ------------------------------------------------------------------------------------
-def camera_rotations(R_W: np.ndarray, X_WC: np.ndarray) -> np.ndarray:
-    """Rotations (M, 3, 3) in the world -> their first two columns in each camera's frame (V, M, 6),
-    in the order of models/privileged.py's slot features (column 0, then column 1)."""
-    R_C = np.einsum("vji,mjk->vmik", X_WC[:, :3, :3], R_W)  # R_WC^T R_WO
-    return np.swapaxes(R_C[..., :2], -1, -2).reshape(*R_C.shape[:2], 6)
-
-
-def camera_yaws(X_WC: np.ndarray) -> np.ndarray:
-    """Per view (V,): the heading in the table plane of the camera's x axis (image right), which
-    no camera here points up or down."""
-    return np.arctan2(X_WC[:, 1, 0], X_WC[:, 0, 0])
-
-
-def yaw_features(R_W: np.ndarray, X_WC: np.ndarray) -> np.ndarray:
-    """Upright objects' rotations (M, 3, 3) -> per view (V, M, 4): cos, sin of the yaw relative to
-    the camera's heading, and of twice it. A shape that looks the same turned half a turn has no
-    learnable yaw, only a learnable double yaw (the 6-D target averaged to zero on them), and a
-    parallel grasp is the same both ways."""
-    d = np.arctan2(R_W[:, 1, 0], R_W[:, 0, 0])[None] - camera_yaws(X_WC)[:, None]
-    return np.stack([np.cos(d), np.sin(d), np.cos(2 * d), np.sin(2 * d)], -1)
-
-
-ROTATIONS = {"yaw": 4, "6d": 6}  # label kind -> features per view and identity
-
-
-def rotation_features(kind: str, R_W: np.ndarray, X_WC: np.ndarray) -> np.ndarray:
-    if kind not in ROTATIONS:
-        raise ValueError(f"unknown rotation labels {kind!r}; choose one of {sorted(ROTATIONS)}")
-    return yaw_features(R_W, X_WC) if kind == "yaw" else camera_rotations(R_W, X_WC)
-
-
-def decode_rotation(kind: str, rot: np.ndarray, w: np.ndarray, X_WC: np.ndarray) -> np.ndarray:
-    """One identity's per-view features (V, F) and view weights (V,) -> a world rotation (3, 3)."""
-    if kind == "6d":
-        R_W = [np.concatenate([X_WC[v, :3, :3] @ rot[v, :3], X_WC[v, :3, :3] @ rot[v, 3:6]]) for v in range(len(w))]
-        return gram_schmidt(np.average(R_W, axis=0, weights=w))
-    psi = camera_yaws(X_WC)
-    # Each view's votes turned into the world frame, weighted by its confidence and their length.
-    one = np.sum(w[:, None] * _rotate2(rot[:, :2], psi), 0)
-    two = np.sum(w[:, None] * _rotate2(rot[:, 2:4], 2 * psi), 0)
-    half = np.arctan2(two[1], two[0]) / 2
-    # The double angle fixes the yaw up to a half turn; the single one picks the half.
-    heading = np.arctan2(one[1], one[0])
-    yaw = half if np.cos(half - heading) >= 0 else half + np.pi
-    c, s_ = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _rotate2(xy: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.stack([c * xy[:, 0] - s * xy[:, 1], s * xy[:, 0] + c * xy[:, 1]], -1)
 
 
 def episode_labels(path: Path, t_img: np.ndarray, q: np.ndarray, cameras, identities, kin, mounts,
@@ -144,60 +85,6 @@ def episode_labels(path: Path, t_img: np.ndarray, q: np.ndarray, cameras, identi
         p_W[k, dst] = np.where(inside[:, None], p, np.nan)
         R_W[k, dst] = np.where(inside[:, None, None], R, np.nan)
     return uv, rot, p_W, R_W
-
-
-# -- stage two: views -> world ------------------------------------------------------------------
-def pixel_rays(cameras, X_WC: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Unit world directions (V, M, 3) of image points uv (V, M, 2) in [0, 1] of the full view
-    (the inverse of ``project(..., crop_area=1.0)``)."""
-    d = np.empty((*uv.shape[:2], 3))
-    for i, spec in enumerate(cameras):
-        f = focal_px(spec)
-        d_C = np.stack([(uv[i, :, 0] * spec.width - spec.width / 2) / f,
-                        (uv[i, :, 1] * spec.height - spec.height / 2) / f, np.ones(uv.shape[1])], -1)
-        d[i] = d_C @ X_WC[i, :3, :3].T
-    return d / np.linalg.norm(d, axis=-1, keepdims=True)
-
-
-def triangulate(origins: np.ndarray, dirs: np.ndarray, weights: np.ndarray, z_prior: float,
-                prior_weight: float = PRIOR_WEIGHT) -> np.ndarray:
-    """The point (3,) nearest (weighted least squares) to rays origins[i] + s dirs[i] (V, 3), with a
-    weak pull of its height to ``z_prior``: with one ray it is where that ray meets the height."""
-    A = prior_weight * np.diag([0.0, 0.0, 1.0])
-    b = np.array([0.0, 0.0, prior_weight * z_prior])
-    for o, d, w in zip(origins, dirs, weights):
-        P = w * (np.eye(3) - np.outer(d, d))
-        A, b = A + P, b + P @ o
-    return np.linalg.solve(A, b)
-
-
-def robust_triangulate(origins: np.ndarray, dirs: np.ndarray, weights: np.ndarray, z_prior: float,
-                       tolerance: float = RAY_TOLERANCE):
-    """:func:`triangulate`, dropping the view whose ray passes farthest from the point while one
-    passes farther than ``tolerance`` (a held object is often found in the wrong place by one
-    view). Returns the point and the weights used, or None for the point where the last two views
-    still disagree."""
-    w = np.asarray(weights, float).copy()
-    while True:
-        p = triangulate(origins, dirs, w, z_prior)
-        used = np.flatnonzero(w > 0)
-        if len(used) < 2:
-            return p, w
-        off = p - origins[used]
-        r = np.linalg.norm(off - (off * dirs[used]).sum(-1, keepdims=True) * dirs[used], axis=-1)
-        if r.max() <= tolerance:
-            return p, w
-        if len(used) == 2:
-            return None, w
-        w[used[np.argmax(r)]] = 0.0
-
-
-def gram_schmidt(six: np.ndarray) -> np.ndarray:
-    """A 6-D rotation (column 0, column 1) -> a rotation matrix (3, 3)."""
-    x = six[:3] / max(np.linalg.norm(six[:3]), 1e-9)
-    y = six[3:] - (x @ six[3:]) * x
-    y = y / max(np.linalg.norm(y), 1e-9)
-    return np.stack([x, y, np.cross(x, y)], 1)
 
 
 class Localizer:

@@ -38,42 +38,16 @@ import numpy as np
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from divla_drake.cli import UsageError, check_out_dir
-from divla_drake.perception.labels import identity
+from divla_drake.data.poses import read_object_poses
 
 # The workspace positions are normalized over (outside it an object counts as absent) and the
 # scale of positions in the TCP frame, shared with the privileged policy.
 from divla_drake.models.privileged import REL_SCALE, WORKSPACE_HI, WORKSPACE_LO
+from divla_drake.perception.camera import camera_mounts, camera_poses, project
+from divla_drake.perception.labels import identity
 
 VISION_FILE = "vision.pt"
 LOG_FIELDS = ["step", "loss", "presence", "position", "patch_ce", "patch_offset", "lr", "wall_s"]
-
-
-def read_object_poses(path: Path, *, rotations: bool = False):
-    """The recorded object positions of one episode: times (K,), body names [m], xyz (K, m, 3),
-    and with ``rotations`` also the quaternions (K, m, 4), w x y z."""
-    from mcap.reader import make_reader
-    from mcap_protobuf.decoder import DecoderFactory
-
-    from divla_drake.systems.mcap_recorder import OBJECT_POSES_TOPIC
-
-    t, names, xyz, quat = [], None, [], []
-    try:
-        with open(path, "rb") as f:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            for _, _, message, decoded in reader.iter_decoded_messages(topics=[OBJECT_POSES_TOPIC]):
-                names = names or [tf.child_frame_id for tf in decoded.transforms]
-                t.append(message.log_time * 1e-9)
-                xyz.append([[tf.translation.x, tf.translation.y, tf.translation.z]
-                            for tf in decoded.transforms])
-                quat.append([[tf.rotation.w, tf.rotation.x, tf.rotation.y, tf.rotation.z]
-                             for tf in decoded.transforms])
-    except Exception as e:  # noqa: BLE001 - any damage reads as "unusable episode"
-        raise UsageError(f"{path} is not a readable MCAP episode ({type(e).__name__}: {e}); "
-                         "re-collect it") from None
-    if not t:
-        raise UsageError(f"{path} has no {OBJECT_POSES_TOPIC} messages; re-collect it")
-    out = np.array(t), names, np.array(xyz, float).reshape(len(t), len(names), 3)
-    return out + (np.array(quat, float).reshape(len(t), len(names), 4),) if rotations else out
 
 
 def object_labels(dataset, identities: list[str] | None = None, cameras=None):
@@ -146,47 +120,6 @@ def dense_targets(uv: np.ndarray, grid: int) -> tuple[np.ndarray, np.ndarray]:
     classes[bi, vi, cell] = mi  # two objects in one patch: the later identity wins (rare)
     offsets[bi, vi, cell] = uv[bi, vi, mi] * grid - cell_xy
     return classes, offsets
-
-
-def camera_mounts(cameras) -> list[np.ndarray]:
-    """Per view, X_WC (4, 4) of a world camera, or X_TC (in the TCP frame) of a wrist camera."""
-    from divla_drake.kinematics import TCP_OFFSET
-    from divla_drake.station import camera_pose
-
-    X_TH = np.eye(4)
-    X_TH[2, 3] = -TCP_OFFSET  # the hand frame sits TCP_OFFSET behind the TCP along its z
-    return [camera_pose(spec).GetAsMatrix4() if spec.parent == "world"
-            else X_TH @ camera_pose(spec).GetAsMatrix4() for spec in cameras]
-
-
-def camera_poses(cameras, mounts: list[np.ndarray], X_WT: np.ndarray) -> np.ndarray:
-    """World poses X_WC (V, 4, 4) of the views at one TCP pose X_WT (4, 4)."""
-    return np.stack([X if spec.parent == "world" else X_WT @ X for spec, X in zip(cameras, mounts)])
-
-
-def focal_px(spec) -> float:
-    """A camera's focal length in pixels, as Drake's CameraInfo derives it from the vertical FOV."""
-    return spec.height / 2 / np.tan(np.deg2rad(spec.fov_y_deg) / 2)
-
-
-def project(cameras, X_WC: np.ndarray, p_W: np.ndarray, *, crop_area: float) -> np.ndarray:
-    """Pixel (u, v) / size in [0, 1] of world points (M, 3) in each view (V, M, 2), as the views
-    appear after inference's centre crop; NaN behind a camera or outside the image."""
-    from divla_drake.models.vision import crop_size
-
-    out = np.full((len(cameras), len(p_W), 2), np.nan)
-    for i, spec in enumerate(cameras):
-        p_C = (p_W - X_WC[i, :3, 3]) @ X_WC[i, :3, :3]  # R^T (p - p_C)
-        f = focal_px(spec)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = f * p_C[:, 0] / p_C[:, 2] + spec.width / 2 - 0.5
-            v = f * p_C[:, 1] / p_C[:, 2] + spec.height / 2 - 0.5
-        ch, cw = crop_size(spec.height, spec.width, crop_area)
-        u = (u - (spec.width - cw) // 2 + 0.5) / cw
-        v = (v - (spec.height - ch) // 2 + 0.5) / ch
-        ok = (p_C[:, 2] > 0.02) & (u >= 0) & (u < 1) & (v >= 0) & (v < 1)
-        out[i, ok] = np.stack([u, v], -1)[ok]
-    return out
 
 
 def to_metres(xyz_norm):

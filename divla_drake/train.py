@@ -44,6 +44,7 @@ import numpy as np
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from divla_drake.cli import UsageError, check_out_dir
+from divla_drake.data.dataset import CACHE_FORMATS, DatasetError, load_index, recorded_cameras
 from divla_drake.training.common import (
     LOG_FIELDS,
     LOG_FILE,
@@ -55,7 +56,6 @@ from divla_drake.training.common import (
     plot_losses,
     read_log,
 )
-from divla_drake.data.dataset import CACHE_FORMATS, DatasetError, load_index, recorded_cameras
 
 STATE_FILE = "train_state.pt"
 BASELINES = ("divla", "dp")

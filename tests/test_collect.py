@@ -5,6 +5,7 @@ import json
 import pytest
 
 from divla_drake import collect
+from divla_drake.data.index import read_index
 from divla_drake.scenario import SortingScenario
 from divla_drake.sorting_scene import sample_layout
 
@@ -61,7 +62,7 @@ def test_read_index_last_line_wins_and_ignores_a_torn_line(tmp_path):
     lines = [{"file": "a.mcap", "seed": 1, "setting": "seen", "ok": False},
              {"file": "a.mcap", "seed": 1, "setting": "seen", "ok": True}]
     (tmp_path / "index.jsonl").write_text("\n".join(json.dumps(x) for x in lines) + '\n{"file": "b')
-    entries = collect.read_index(tmp_path)
+    entries = read_index(tmp_path)
     assert list(entries) == [("seen", 1)] and entries[("seen", 1)]["ok"] is True
 
 

@@ -11,7 +11,9 @@ from divla_drake import localizer, privileged
 from divla_drake.episode import PolicyLoadError, resolve_policy
 from divla_drake.kinematics import PandaKinematics
 from divla_drake.models.localizer import HeatmapLocalizer
-from divla_drake.pretrain_vision import camera_mounts, camera_poses, project
+from divla_drake.perception import rotation as rotations
+from divla_drake.perception import triangulation
+from divla_drake.perception.camera import camera_mounts, camera_poses, project
 from divla_drake.scenario import load_scenario
 
 Q = np.array([0.1, -0.4, 0.0, -2.3, 0.0, 2.0, 0.8, 0.04])
@@ -34,13 +36,13 @@ def test_the_rays_of_projected_points_meet_at_them_and_one_ray_meets_the_prior_h
     uv = project(cameras, X_WC, p, crop_area=1.0)
     seen = ~np.isnan(uv[..., 0])
     assert seen[:2].all()  # the fixed cameras see the whole table
-    dirs = localizer.pixel_rays(cameras, X_WC, np.nan_to_num(uv))
+    dirs = triangulation.pixel_rays(cameras, X_WC, np.nan_to_num(uv))
     for m in range(len(p)):
         w = seen[:, m].astype(float)
-        est = localizer.triangulate(X_WC[:, :3, 3], dirs[:, m], w, z_prior=0.5, prior_weight=0.0)
+        est = triangulation.triangulate(X_WC[:, :3, 3], dirs[:, m], w, z_prior=0.5, prior_weight=0.0)
         np.testing.assert_allclose(est, p[m], atol=1e-6)
         # One view: depth from the height prior.
-        one = localizer.triangulate(X_WC[:1, :3, 3], dirs[:1, m], np.ones(1), z_prior=p[m, 2])
+        one = triangulation.triangulate(X_WC[:1, :3, 3], dirs[:1, m], np.ones(1), z_prior=p[m, 2])
         np.testing.assert_allclose(one, p[m], atol=1e-6)
 
 
@@ -51,11 +53,11 @@ def test_an_outlying_view_is_dropped_and_two_that_disagree_give_nothing():
     uv = project(cameras, X_WC, np.stack([p, wrong]), crop_area=1.0)
     assert not np.isnan(uv[:2]).any()
     uv[2, 0] = [0.1, 0.1]  # the wrist view finds it elsewhere
-    dirs = localizer.pixel_rays(cameras, X_WC, np.nan_to_num(uv[:, :1]))[:, 0]
-    est, w = localizer.robust_triangulate(X_WC[:, :3, 3], dirs, np.ones(3), z_prior=0.0)
+    dirs = triangulation.pixel_rays(cameras, X_WC, np.nan_to_num(uv[:, :1]))[:, 0]
+    est, w = triangulation.robust_triangulate(X_WC[:, :3, 3], dirs, np.ones(3), z_prior=0.0)
     np.testing.assert_allclose(est, p, atol=1e-4)
     assert list(w) == [1.0, 1.0, 0.0]
-    est, _ = localizer.robust_triangulate(X_WC[1:, :3, 3], dirs[1:], np.ones(2), z_prior=0.0)
+    est, _ = triangulation.robust_triangulate(X_WC[1:, :3, 3], dirs[1:], np.ones(2), z_prior=0.0)
     assert est is None
 
 
@@ -102,7 +104,7 @@ def test_a_station_with_moved_cameras_hands_the_localizer_their_calibration():
         loc.use_cameras(small)
 
 
-@pytest.mark.parametrize("rotation", sorted(localizer.ROTATIONS))
+@pytest.mark.parametrize("rotation", sorted(rotations.ROTATIONS))
 def test_true_labels_give_back_the_recorded_poses(expert_dir, rotation):
     """Labels -> world poses is the identity: image points, camera-frame rotation features and
     the wrist camera's pose through FK are one consistent geometry (the objects stand upright,
@@ -111,8 +113,8 @@ def test_true_labels_give_back_the_recorded_poses(expert_dir, rotation):
     ds, ids, samples, labels = localizer.load_labels(expert_dir, cameras=cameras, stride=3, rotation=rotation,
                                                      progress=False)
     assert len(ids) == 1 and labels["uv"].shape == (len(samples), 3, 1, 2)
-    assert labels["rot"].shape == (len(samples), 3, 1, localizer.ROTATIONS[rotation])
-    net = HeatmapLocalizer(1, 3, width=8, rot_dim=localizer.ROTATIONS[rotation])
+    assert labels["rot"].shape == (len(samples), 3, 1, rotations.ROTATIONS[rotation])
+    net = HeatmapLocalizer(1, 3, width=8, rot_dim=rotations.ROTATIONS[rotation])
     loc = localizer.Localizer(net, identities=ids, cameras=cameras, rotation=rotation,
                               z_rest=[float(np.nanmedian(labels["p_W"][:, 0, 2]))])
     checked = 0
@@ -143,14 +145,14 @@ def test_yaw_votes_resolve_the_half_turn_from_the_single_angle_and_name_a_bad_ki
     _, X_WC = _views_at(Q)
     for yaw in (0.3, 2.0, -2.8):
         R = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
-        f = localizer.yaw_features(R[None], X_WC)[:, 0]  # (V, 4)
-        np.testing.assert_allclose(localizer.decode_rotation("yaw", f, np.ones(3), X_WC), R, atol=1e-9)
+        f = rotations.yaw_features(R[None], X_WC)[:, 0]  # (V, 4)
+        np.testing.assert_allclose(rotations.decode_rotation("yaw", f, np.ones(3), X_WC), R, atol=1e-9)
         # A symmetric-looking object: no single-angle vote, faint evidence for one half.
         weak = f.copy()
         weak[:, :2] *= 0.05
-        np.testing.assert_allclose(localizer.decode_rotation("yaw", weak, np.ones(3), X_WC), R, atol=1e-9)
+        np.testing.assert_allclose(rotations.decode_rotation("yaw", weak, np.ones(3), X_WC), R, atol=1e-9)
     with pytest.raises(ValueError, match="unknown rotation labels 'euler'"):
-        localizer.rotation_features("euler", R[None], X_WC)
+        rotations.rotation_features("euler", R[None], X_WC)
 
 
 def test_a_trained_localizer_drives_the_privileged_policy_from_the_views(expert_dir, tmp_path):

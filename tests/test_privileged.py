@@ -7,12 +7,12 @@ import torch
 from safetensors.torch import load_file
 
 from divla_drake import privileged
+from divla_drake.data.poses import read_object_poses
 from divla_drake.models.privileged import (
     OBJECT_FEATURES,
     WORKSPACE_HI,
     WORKSPACE_LO,
 )
-from divla_drake.pretrain_vision import read_object_poses
 
 
 @pytest.fixture(autouse=True)

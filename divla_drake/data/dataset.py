@@ -52,7 +52,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset
 
-from divla_drake.collect import read_index
+from divla_drake.data.index import read_index
 from divla_drake.models.config import TRAIN_CROP_AREA
 from divla_drake.models.vision import crop_size
 
