@@ -85,6 +85,22 @@ def build_station(task: str = "sorting", policy: str | None = None, *, setting: 
     return make_station(scenario, layout, policy_obj)
 
 
+def sorted_edges(graphviz: str) -> str:
+    """`graphviz` with each run of consecutive edge lines sorted.
+
+    Drake lists a diagram's connections in the order of a hash map, which changes from run to run;
+    sorted, the same diagram gives the same .dot and the same picture.
+    """
+    lines, out, run = graphviz.split("\n"), [], []
+    for line in lines:
+        if " -> " in line:
+            run.append(line)
+            continue
+        out += sorted(run) + [line]
+        run = []
+    return "\n".join(out + sorted(run))
+
+
 def write_diagram(out: Path, *, task: str = "sorting", policy: str | None = None,
                   setting: str | None = None, seed: int = 0, max_depth: int = 1) -> list[Path]:
     """Writes the station's `GetGraphvizString(max_depth)` to `out` with suffix .dot, and renders
@@ -96,7 +112,7 @@ def write_diagram(out: Path, *, task: str = "sorting", policy: str | None = None
     station = build_station(task, policy, setting=setting, seed=seed)
     dot_path = out.with_suffix(".dot")
     dot_path.parent.mkdir(parents=True, exist_ok=True)
-    dot_path.write_text(station.diagram.GetGraphvizString(max_depth=max_depth))
+    dot_path.write_text(sorted_edges(station.diagram.GetGraphvizString(max_depth=max_depth)))
     written = [dot_path]
     if out.suffix != ".dot" and shutil.which("dot") is not None:
         subprocess.run(["dot", f"-T{out.suffix.lstrip('.')}", str(dot_path), "-o", str(out)], check=True)

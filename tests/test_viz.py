@@ -30,3 +30,8 @@ def test_diagram_renders_svg_with_dot(tmp_path):
     assert written == [out.with_suffix(".dot"), out]
     svg = out.read_text()
     assert "<svg" in svg and "interpolator" in svg
+
+
+def test_sorted_edges_orders_each_run_of_connections_only():
+    text = "digraph {\nb\ns2 -> s1\ns1 -> s3\na\ns9 -> s0\n}"
+    assert viz.sorted_edges(text) == "digraph {\nb\ns1 -> s3\ns2 -> s1\na\ns9 -> s0\n}"
