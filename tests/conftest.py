@@ -5,6 +5,17 @@ import pytest
 from divla_drake import collect
 
 ONE_OBJECT_SEED = 100_001  # a one-object `seen` layout, see tests/test_collect.py
+# Fixtures that record a real episode: a test that uses one is slow, marked or not.
+EPISODE_FIXTURES = frozenset({"expert_dir"})
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    """Marks `slow` every test that uses an episode-recording fixture (directly or through
+    another fixture), so `pytest -m "not slow"` never records an episode."""
+    for item in items:
+        if EPISODE_FIXTURES & set(getattr(item, "fixturenames", ())) and item.get_closest_marker("slow") is None:
+            item.add_marker(pytest.mark.slow)
 
 
 @pytest.fixture(scope="session")

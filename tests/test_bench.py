@@ -13,6 +13,7 @@ def _run(argv, tmp_path, capsys):
     return json.loads(path.read_text()), capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_sim_reports_rtf_and_overhead_against_bare_drake(tmp_path, capsys):
     data, out = _run(["sim"], tmp_path, capsys)
     rows = data["rows"]
@@ -33,12 +34,14 @@ def test_render_reports_each_camera_and_the_tick(tmp_path, capsys):
     assert data["first_frame_ms"] > 0 and "one tick" in out
 
 
+@pytest.mark.slow
 def test_policy_quick(tmp_path, capsys):
     data, out = _run(["policy", "--queries", "1", "--warmup", "0"], tmp_path, capsys)
     assert {r["mode"] for r in data["rows"]} >= {"no reasoning", "cached reasoning"}
     assert all(r["median_ms"] > 0 and r["n"] == 1 for r in data["rows"])
 
 
+@pytest.mark.slow
 def test_decoder_times_both_denoisers_in_one_run(tmp_path, capsys):
     data, out = _run(["decoder", "--batch-size", "8"], tmp_path, capsys)
     rows = {r["denoiser"]: r for r in data["rows"]}
@@ -49,6 +52,7 @@ def test_decoder_times_both_denoisers_in_one_run(tmp_path, capsys):
     assert rows["unet"]["train_speedup"] == pytest.approx(1.0) and "train speed-up" in out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["eval", "collect"])
 def test_throughput_serial_and_two_workers(name, tmp_path, capsys):
     data, out = _run([name, "--episodes", "1"], tmp_path, capsys)

@@ -82,6 +82,7 @@ def test_station_exports_the_panda_stations_ports_at_14_d():
     assert image.width() == image.height() == 224
 
 
+@pytest.mark.slow
 def test_a_constant_14_d_action_drives_each_arm_to_it():
     target = home_action()
     target[[0, 1, 2]] += [0.3, 0.1, -0.1]  # left arm: turn and lift, clear of the objects
@@ -104,6 +105,7 @@ def test_a_constant_14_d_action_drives_each_arm_to_it():
     np.testing.assert_allclose(right[6:], [0.03, -0.03], atol=1e-3)  # one opening -> two fingers
 
 
+@pytest.mark.slow
 def test_recorder_writes_the_14_d_action_and_joint_state(tmp_path):
     from divla_drake.data.dataset import episode_arrays
     from divla_drake.systems.mcap_recorder import read_episode

@@ -46,6 +46,7 @@ def _square_or_die(job):
     return job * job
 
 
+@pytest.mark.slow
 @needs_ray
 def test_lost_worker_loses_only_its_own_task(local_ray):
     results = list(ray_imap_unordered(_square_or_die, [1, 2, 3], on_error=lambda job, msg: (job, msg)))
@@ -55,6 +56,7 @@ def test_lost_worker_loses_only_its_own_task(local_ray):
     assert local_ray.is_initialized()  # an instance the caller started is left running
 
 
+@pytest.mark.slow
 @needs_ray
 def test_ray_eval_matches_serial(local_ray, tmp_path, short_scenario):
     kw = dict(policy="expert", setting="seen", episodes=2, seed=1, scenario_file=short_scenario, progress=False, quiet=True)
@@ -73,6 +75,7 @@ def _record(seed, *, error=None, wall=123.0):
             "wall_time_s": wall, "policy_queries": 0, "nan_actions": 0, "clipped_actions": 0, "error": error}
 
 
+@pytest.mark.slow
 def test_resume_runs_only_missing_and_failed_episodes(tmp_path, short_scenario):
     out = tmp_path / "eval"
     out.mkdir()

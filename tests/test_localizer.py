@@ -104,6 +104,7 @@ def test_a_station_with_moved_cameras_hands_the_localizer_their_calibration():
         loc.use_cameras(small)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rotation", sorted(rotations.ROTATIONS))
 def test_true_labels_give_back_the_recorded_poses(expert_dir, rotation):
     """Labels -> world poses is the identity: image points, camera-frame rotation features and
@@ -155,6 +156,7 @@ def test_yaw_votes_resolve_the_half_turn_from_the_single_angle_and_name_a_bad_ki
         rotations.rotation_features("euler", R[None], X_WC)
 
 
+@pytest.mark.slow
 def test_a_trained_localizer_drives_the_privileged_policy_from_the_views(expert_dir, tmp_path):
     metrics = localizer.run(expert_dir, steps=2, out=tmp_path / "loc", batch_size=2, width=8, stride=10,
                             val_episodes=0, threads=1, progress=False)
@@ -194,6 +196,7 @@ def test_a_trained_localizer_drives_the_privileged_policy_from_the_views(expert_
     assert set(policy.last_poses) <= set(policy.policy.model.config.identities)
 
 
+@pytest.mark.slow
 def test_bad_localizer_options_name_the_problem(expert_dir, tmp_path):
     privileged.run(expert_dir, out=tmp_path / "p", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
     with pytest.raises(PolicyLoadError, match="does not exist"):
@@ -209,6 +212,7 @@ def test_bad_localizer_options_name_the_problem(expert_dir, tmp_path):
         resolve_policy(f"{tmp_path / 'p'}?localizer={tmp_path / 'bad'}&position_noise=0.01")
 
 
+@pytest.mark.slow
 def test_a_pipeline_directory_pairs_a_policy_with_its_localizer(expert_dir, tmp_path):
     import json
 
@@ -233,6 +237,7 @@ def test_a_pipeline_directory_pairs_a_policy_with_its_localizer(expert_dir, tmp_
         resolve_policy(str(pipe))
 
 
+@pytest.mark.slow
 def test_tracking_keeps_hidden_objects_and_drops_one_off_detections(expert_dir, tmp_path):
     privileged.run(expert_dir, out=tmp_path / "p", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
     priv = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "p")

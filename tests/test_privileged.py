@@ -25,6 +25,7 @@ def _run(data, out, **kw):
     return privileged.run(data, out=out, **{**args, **kw})
 
 
+@pytest.mark.slow
 def test_observations_hold_the_recorded_object_poses(expert_dir):
     arrays = privileged.build_arrays(expert_dir, 16, progress=False)
     n = len(arrays["obs"])
@@ -44,6 +45,7 @@ def test_observations_hold_the_recorded_object_poses(expert_dir):
     assert rel.min() < 0.03 < rel[0]
 
 
+@pytest.mark.slow
 def test_training_resumes_exactly_and_its_checkpoint_is_a_seeded_policy(expert_dir, tmp_path):
     _run(expert_dir, tmp_path / "whole")
     _run(expert_dir, tmp_path / "split", stop_at=2)
@@ -117,6 +119,7 @@ def test_the_station_hands_it_the_plants_object_poses_and_renders_no_camera():
         np.testing.assert_allclose(X_seen[:3, :3], X_now[:3, :3], atol=2e-2)
 
 
+@pytest.mark.slow
 def test_velocity_option_adds_the_scaled_joint_velocities_to_the_observation(expert_dir, tmp_path):
     arrays = privileged.build_arrays(expert_dir, 16, progress=False, velocity_scale="data")
     scale = np.array(arrays["velocity_scale"])
@@ -138,6 +141,7 @@ def test_velocity_option_adds_the_scaled_joint_velocities_to_the_observation(exp
     assert still.shape == moving.shape == (16, 8) and not np.allclose(still, moving)
 
 
+@pytest.mark.slow
 def test_hide_sorted_drops_the_object_once_it_lies_in_the_box(expert_dir, tmp_path):
     region = privileged.sorted_region()
     seen = privileged.build_arrays(expert_dir, 16, progress=False)["obs"]
@@ -164,6 +168,7 @@ def test_hide_sorted_drops_the_object_once_it_lies_in_the_box(expert_dir, tmp_pa
     np.testing.assert_array_equal(*chunks)
 
 
+@pytest.mark.slow
 def test_a_privileged_lead_gets_the_object_poses_in_a_recovery_episode():
     """collect --recovery-from with a privileged checkpoint: the expert's system plays the lead."""
     from divla_drake.episode import run_episode
@@ -176,6 +181,7 @@ def test_a_privileged_lead_gets_the_object_poses_in_a_recovery_episode():
     assert record["objects"][0]["outcome"] == "correct"  # the expert sorted it after the handover
 
 
+@pytest.mark.slow
 def test_tool_pose_chunks_are_learned_from_joint_recordings_and_played_as_joint_targets(expert_dir, tmp_path):
     from divla_drake.kinematics import PandaKinematics
 
@@ -201,6 +207,7 @@ def test_tool_pose_chunks_are_learned_from_joint_recordings_and_played_as_joint_
     assert a.shape == (16, 8) and np.isfinite(a).all()
 
 
+@pytest.mark.slow
 def test_a_recovery_episode_that_ended_before_its_handover_adds_no_samples(expert_dir, tmp_path):
     """The lead can finish an episode before the handover time; it then has no expert labels."""
     import json
@@ -221,6 +228,7 @@ def test_a_recovery_episode_that_ended_before_its_handover_adds_no_samples(exper
         np.testing.assert_array_equal(both["actions"], alone["actions"])
 
 
+@pytest.mark.slow
 def test_pose_noise_moves_each_object_by_a_fixed_error_per_episode(expert_dir, tmp_path):
     from divla_drake.episode import PolicyLoadError, resolve_policy
     from divla_drake.eval import SHIPPED_CHECKPOINT
@@ -269,6 +277,7 @@ def test_pose_noise_moves_each_object_by_a_fixed_error_per_episode(expert_dir, t
         resolve_policy(f"{SHIPPED_CHECKPOINT}?position_noise=0.02")
 
 
+@pytest.mark.slow
 def test_divla_over_object_tokens_trains_on_the_subtask_phrases_resumes_exactly_and_reasons(expert_dir, tmp_path):
     kw = dict(encoder="lm", action_space="tcp", denoiser="mlp", hide_sorted=True)
     _run(expert_dir, tmp_path / "whole", **kw)

@@ -83,6 +83,7 @@ def test_bad_url_is_a_clear_error(spec, message):
         parse_url(spec)
 
 
+@pytest.mark.slow
 def test_replies_match_in_process_inference(checkpoint):
     local = DiVLAPolicy.from_checkpoint(checkpoint)
     obs = fake_obs(local.config, seed=3)
@@ -114,6 +115,7 @@ def test_replies_match_in_process_inference(checkpoint):
                 np.testing.assert_array_equal(other.infer(obs)["actions"], expected[k])
 
 
+@pytest.mark.slow
 def test_killed_server_is_a_clear_bounded_error(checkpoint, tmp_path):
     obs = fake_obs(DiVLAPolicy.from_checkpoint(checkpoint).config)
     with served(checkpoint, tmp_path) as (proc, url):
@@ -150,6 +152,7 @@ def test_a_connection_dropped_during_the_handshake_is_retried_then_a_clear_error
     assert len(calls) >= 2 and set(calls) == {url}  # retried until the deadline, not given up at once
 
 
+@pytest.mark.slow
 def test_eval_through_server_matches_in_process_and_survives_its_death(checkpoint, tmp_path):
     short = tmp_path / "short.yaml"
     short.write_text(SHORT)

@@ -262,6 +262,7 @@ def test_denoiser_flag_trains_and_infers_with_the_mlp_denoiser(expert_dir, tmp_p
     assert _train(expert_dir, out, steps=3, resume=True, denoiser="mlp")["step"] == 3
 
 
+@pytest.mark.slow
 def test_eval_crop_follows_the_augmentation_and_old_runs_still_resume(expert_dir, tmp_path):
     from divla_drake.models.config import TRAIN_CROP_AREA
 
@@ -278,6 +279,7 @@ def test_eval_crop_follows_the_augmentation_and_old_runs_still_resume(expert_dir
     assert load_checkpoint(tmp_path / "plain").config.eval_crop_area == 1.0
 
 
+@pytest.mark.slow
 def test_subgoal_weight_flag_trains_the_head_and_is_checked(expert_dir, tmp_path):
     out = tmp_path / "sg"
     summary = _train(expert_dir, out, steps=2, subgoal_weight=1.0)
@@ -312,6 +314,7 @@ def test_prediction_type_flag_errors(tmp_path):
         train.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, denoiser="mlp")
 
 
+@pytest.mark.slow
 def test_state_dropout_flag_sets_the_decoder_and_is_checked(expert_dir, tmp_path):
     _train(expert_dir, tmp_path / "sd", steps=1, state_dropout=1.0)
     assert load_checkpoint(tmp_path / "sd").config.decoder.state_dropout == 1.0
@@ -339,6 +342,7 @@ def test_action_norm_flags_set_per_step_statistics_and_are_checked(expert_dir, t
                   subgoal_weight=1.0, progress=False, quiet=True)
 
 
+@pytest.mark.slow
 def test_openloop_scores_a_checkpoint_against_the_recorded_expert(expert_dir, tmp_path, monkeypatch,
                                                                   capsys):
     from divla_drake import openloop

@@ -1,11 +1,13 @@
 """The diffusion decoder learns a two-mode action distribution and samples both modes."""
 
+import pytest
 import torch
 
 from divla_drake.models.action_decoder import ActionDecoder
 from divla_drake.models.config import DecoderConfig, EmbodimentConfig
 
 
+@pytest.mark.slow
 def test_decoder_samples_both_modes_of_a_bimodal_distribution():
     torch.manual_seed(0)
     # A very small U-Net (one level) on 4-step chunks: ~300 steps train it in a few seconds.

@@ -40,6 +40,7 @@ def test_outputs_and_bad_input():
         net(torch.zeros(1, 2, 3, 60, 64, dtype=torch.uint8))
 
 
+@pytest.mark.slow
 def test_it_learns_where_each_square_is_below_its_grid_and_when_one_is_missing():
     torch.manual_seed(0)
     rng = np.random.default_rng(0)

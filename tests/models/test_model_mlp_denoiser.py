@@ -34,6 +34,7 @@ def test_shapes_and_film_identity_at_zero():
         net(torch.randn(4, 7, 6), t, cond)
 
 
+@pytest.mark.slow
 def test_mlp_decoder_learns_a_conditional_mapping():
     """The condition must move the sampled chunk: a regression a denoiser that ignores it fails."""
     torch.manual_seed(0)

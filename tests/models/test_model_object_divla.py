@@ -59,6 +59,7 @@ def _model(seed=0, **kw):
     return model
 
 
+@pytest.mark.slow
 def test_it_learns_to_name_the_object_and_to_reach_where_it_lies():
     model = _model()
     gen = torch.Generator().manual_seed(0)
@@ -165,6 +166,7 @@ def _reach_error(model, steps, seed=0):
     return float((pred["actions"][:, :, :2] - actions[:, :, :2]).abs().mean())
 
 
+@pytest.mark.slow
 def test_the_slot_skip_lets_the_decoder_read_where_the_object_lies_before_the_lm_does():
     skip = _model(lm=dataclasses.replace(LM, slot_skip=True))
     plain = _model()

@@ -115,6 +115,7 @@ def _toy_model(**kw):
     return model
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("slot_order", ["identity", "nearest"])
 def test_it_learns_to_reach_the_object_it_is_shown(slot_order):
     model = _toy_model(slot_order=slot_order)
