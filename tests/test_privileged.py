@@ -13,6 +13,7 @@ from divla_drake.models.privileged import (
     WORKSPACE_HI,
     WORKSPACE_LO,
 )
+from divla_drake.training import slot_policy
 
 
 @pytest.fixture(autouse=True)
@@ -22,11 +23,11 @@ def _one_thread():
 
 def _run(data, out, **kw):
     args = dict(steps=4, batch_size=8, log_every=1, ckpt_every=2, threads=1, hidden_dim=32, progress=False)
-    return privileged.run(data, out=out, **{**args, **kw})
+    return slot_policy.run(data, out=out, **{**args, **kw})
 
 
 def test_observations_hold_the_recorded_object_poses(expert_dir):
-    arrays = privileged.build_arrays(expert_dir, 16, progress=False)
+    arrays = slot_policy.build_arrays(expert_dir, 16, progress=False)
     n = len(arrays["obs"])
     assert arrays["obs"].shape == (n, len(arrays["identities"]) * OBJECT_FEATURES)
     assert arrays["actions"].shape == (n, 16, 8) and arrays["state"].shape == (n, 8)
@@ -118,7 +119,7 @@ def test_the_station_hands_it_the_plants_object_poses_and_renders_no_camera():
 
 
 def test_velocity_option_adds_the_scaled_joint_velocities_to_the_observation(expert_dir, tmp_path):
-    arrays = privileged.build_arrays(expert_dir, 16, progress=False, velocity_scale="data")
+    arrays = slot_policy.build_arrays(expert_dir, 16, progress=False, velocity_scale="data")
     scale = np.array(arrays["velocity_scale"])
     assert scale.shape == (8,) and (scale > 0).all()
     np.testing.assert_allclose(arrays["obs"][:, -8:], np.clip(arrays["velocity"] / scale, -5, 5), rtol=1e-6)
@@ -140,8 +141,8 @@ def test_velocity_option_adds_the_scaled_joint_velocities_to_the_observation(exp
 
 def test_hide_sorted_drops_the_object_once_it_lies_in_the_box(expert_dir, tmp_path):
     region = privileged.sorted_region()
-    seen = privileged.build_arrays(expert_dir, 16, progress=False)["obs"]
-    hidden = privileged.build_arrays(expert_dir, 16, progress=False, absent_region=region)["obs"]
+    seen = slot_policy.build_arrays(expert_dir, 16, progress=False)["obs"]
+    hidden = slot_policy.build_arrays(expert_dir, 16, progress=False, absent_region=region)["obs"]
     present = hidden[:, 0] == 1.0
     # The expert sorts the one object: present until it lies in its sector, then absent to the end.
     assert present[0] and not present[-1] and seen[-1, 0] == 1.0
@@ -180,8 +181,8 @@ def test_tool_pose_chunks_are_learned_from_joint_recordings_and_played_as_joint_
     from divla_drake.kinematics import PandaKinematics
 
     kin = PandaKinematics()
-    arrays = privileged.build_arrays(expert_dir, 16, progress=False, action_space="tcp")
-    joint = privileged.build_arrays(expert_dir, 16, progress=False)
+    arrays = slot_policy.build_arrays(expert_dir, 16, progress=False, action_space="tcp")
+    joint = slot_policy.build_arrays(expert_dir, 16, progress=False)
     assert arrays["state"].shape[1] == 10 and arrays["actions"].shape[2] == 10
     np.testing.assert_array_equal(arrays["obs"], joint["obs"])
     np.testing.assert_allclose(arrays["actions"][..., 9], joint["actions"][..., 7], atol=1e-7)  # widths
@@ -215,8 +216,8 @@ def test_a_recovery_episode_that_ended_before_its_handover_adds_no_samples(exper
     shutil.copy(expert_dir / entry["file"], data / late["file"])
     (data / "index.jsonl").write_text(json.dumps(entry) + "\n" + json.dumps(late) + "\n")
     for space in ("joint", "tcp"):
-        alone = privileged.build_arrays(expert_dir, 16, progress=False, action_space=space)
-        both = privileged.build_arrays(data, 16, progress=False, action_space=space)
+        alone = slot_policy.build_arrays(expert_dir, 16, progress=False, action_space=space)
+        both = slot_policy.build_arrays(data, 16, progress=False, action_space=space)
         assert len(both["obs"]) == len(alone["obs"]) == len(both["state"]) == len(both["actions"])
         np.testing.assert_array_equal(both["actions"], alone["actions"])
 
@@ -281,7 +282,7 @@ def test_divla_over_object_tokens_trains_on_the_subtask_phrases_resumes_exactly_
     header, *rows = (tmp_path / "whole" / "train_log.csv").read_text().splitlines()
     loss, diff, ntp = (float(v) for v in rows[-1].split(",")[1:4])
     assert ntp > 0 and loss == pytest.approx(diff + 10 * ntp, rel=1e-3)  # L = L_diff + 10 L_ntp
-    arrays = privileged.build_arrays(expert_dir, 16, progress=False)
+    arrays = slot_policy.build_arrays(expert_dir, 16, progress=False)
     assert len(arrays["reasoning"]) == len(arrays["obs"]) and "" not in set(arrays["reasoning"])
     policy = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "whole")
     X = np.eye(4)

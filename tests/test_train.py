@@ -13,6 +13,7 @@ from divla_drake.data.dataset import EpisodeDataset
 from divla_drake.models.checkpoint import load_checkpoint, read_metadata
 from divla_drake.models.policy import DiVLAPolicy
 from divla_drake.models.testing import micro_config
+from divla_drake.training import common, divla, divla_config
 
 ONE_OBJECT_SEED = 100_001  # see tests/test_collect.py
 
@@ -25,7 +26,7 @@ def _one_thread():
 
 def _train(data, out, **kw):
     args = dict(config=micro_config(), steps=4, batch_size=4, log_every=1, progress=False, quiet=True)
-    return train.run(data, out=out, **{**args, **kw})
+    return divla.run(data, out=out, **{**args, **kw})
 
 
 @pytest.mark.slow
@@ -44,7 +45,7 @@ def test_train_logs_and_exports_a_loadable_ema_checkpoint(expert_dir, tmp_path):
     assert read_metadata(out)["weights"] == "ema" and read_metadata(out)["step"] == 4
 
     model = load_checkpoint(out)
-    state = torch.load(out / train.STATE_FILE, weights_only=False)
+    state = torch.load(out / divla.STATE_FILE, weights_only=False)
     exported = load_file(str(out / "model.safetensors"))
     assert all(torch.equal(exported[k], v) for k, v in state["ema"].items())
     assert any(not torch.equal(exported[k], v) for k, v in state["model"].items())
@@ -62,9 +63,9 @@ def test_train_logs_and_exports_a_loadable_ema_checkpoint(expert_dir, tmp_path):
 def test_resume_is_exact(expert_dir, tmp_path):
     _train(expert_dir, tmp_path / "straight", steps=6)
     _train(expert_dir, tmp_path / "resumed", steps=6, stop_at=3)
-    assert torch.load(tmp_path / "resumed" / train.STATE_FILE, weights_only=False)["step"] == 3
+    assert torch.load(tmp_path / "resumed" / divla.STATE_FILE, weights_only=False)["step"] == 3
     _train(expert_dir, tmp_path / "resumed", steps=6, resume=True)
-    a, b = (torch.load(tmp_path / d / train.STATE_FILE, weights_only=False) for d in ("straight", "resumed"))
+    a, b = (torch.load(tmp_path / d / divla.STATE_FILE, weights_only=False) for d in ("straight", "resumed"))
     assert b["step"] == 6
     for key in ("model", "ema"):
         assert all(torch.equal(a[key][k], b[key][k]) for k in a[key])
@@ -87,24 +88,24 @@ def test_dp_baseline_trains_without_ntp(expert_dir, tmp_path):
 
 
 def test_flags_build_the_right_configs():
-    cfg = train.resolve_config("tiny")
+    cfg = divla_config.resolve_config("tiny")
     assert cfg.name == "tiny" and cfg.reasoning_injection and cfg.has_lm
-    cfg = train.resolve_config("tiny", no_injection=True)
+    cfg = divla_config.resolve_config("tiny", no_injection=True)
     assert cfg.name == "tiny-no-injection" and not cfg.reasoning_injection and cfg.has_lm
-    cfg = train.resolve_config("tiny", baseline="dp")
+    cfg = divla_config.resolve_config("tiny", baseline="dp")
     assert cfg.name == "tiny-dp" and cfg.backbone.kind == "vision_only" and cfg.ntp_weight == 0
     with pytest.raises(train.UsageError, match="no reasoning to inject"):
-        train.resolve_config("tiny", no_injection=True, baseline="dp")
+        divla_config.resolve_config("tiny", no_injection=True, baseline="dp")
     assert train.build_parser().parse_args(["--data", "d", "--steps", "1", "--out", "o"]).threads == 1
 
 
 def test_schedules():
-    assert train.lr_factor(0, 10, 100) == pytest.approx(0.1)
-    assert train.lr_factor(9, 10, 100) == pytest.approx(1.0)
-    assert train.lr_factor(55, 10, 100) == pytest.approx(0.5)
-    assert train.lr_factor(100, 10, 100) == pytest.approx(0.0)
-    assert train.ema_decay(0, 0.75) == 0.0
-    assert 0.9 < train.ema_decay(1000, 0.75) < train.ema_decay(10_000, 0.75) <= 0.9999
+    assert common.lr_factor(0, 10, 100) == pytest.approx(0.1)
+    assert common.lr_factor(9, 10, 100) == pytest.approx(1.0)
+    assert common.lr_factor(55, 10, 100) == pytest.approx(0.5)
+    assert common.lr_factor(100, 10, 100) == pytest.approx(0.0)
+    assert common.ema_decay(0, 0.75) == 0.0
+    assert 0.9 < common.ema_decay(1000, 0.75) < common.ema_decay(10_000, 0.75) <= 0.9999
 
 
 def _cli_error(argv, capsys):
@@ -135,7 +136,7 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert "cannot be written" in _cli_error(data + ["--out", "/proc/nope/ckpt", "--steps", "2"], capsys)
     assert "--resume" in _cli_error(data + ["--resume"] + out, capsys)
     (tmp_path / "ckpt").mkdir()
-    (tmp_path / "ckpt" / train.STATE_FILE).write_bytes(b"")
+    (tmp_path / "ckpt" / divla.STATE_FILE).write_bytes(b"")
     assert "pass --resume" in _cli_error(data + out, capsys)
 
 
@@ -216,11 +217,11 @@ def test_keep_head_continues_a_finished_run_with_its_head_and_statistics(expert_
 
 def test_init_refuses_model_flags_and_missing_checkpoints(tmp_path):
     with pytest.raises(train.UsageError, match="drop --no-reasoning-injection"):
-        train.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, baseline="dp")
+        divla.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, baseline="dp")
     with pytest.raises(train.UsageError, match="--init: checkpoint directory"):
-        train.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path / "missing")
+        divla.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path / "missing")
     with pytest.raises(train.UsageError, match="not in config"):
-        train.run(tmp_path, steps=1, out=tmp_path / "o", embodiment="walker")
+        divla.run(tmp_path, steps=1, out=tmp_path / "o", embodiment="walker")
 
 
 @pytest.mark.slow
@@ -269,9 +270,9 @@ def test_eval_crop_follows_the_augmentation_and_old_runs_still_resume(expert_dir
     _train(expert_dir, out, steps=3, stop_at=2)
     assert load_checkpoint(out).config.eval_crop_area == TRAIN_CROP_AREA < 1
     # A run saved before the field existed (its options lack it) resumes, and exports the crop.
-    state = torch.load(out / train.STATE_FILE, weights_only=False)
+    state = torch.load(out / divla.STATE_FILE, weights_only=False)
     del state["options"]["config"]["eval_crop_area"]
-    torch.save(state, out / train.STATE_FILE)
+    torch.save(state, out / divla.STATE_FILE)
     _train(expert_dir, out, steps=3, resume=True)
     assert load_checkpoint(out).config.eval_crop_area == TRAIN_CROP_AREA
     _train(expert_dir, tmp_path / "plain", steps=1, augment=False)
@@ -299,17 +300,17 @@ def test_subgoal_weight_flag_trains_the_head_and_is_checked(expert_dir, tmp_path
 def test_prediction_type_flag_errors(tmp_path):
     from divla_drake.models import config
 
-    # train.py mirrors these to stay importable without torch; they must not drift apart.
-    assert ((train.PREDICTION_TYPES, train.ACTION_FRAMES, train.DENOISERS)
+    # divla_config mirrors these to stay importable without torch; they must not drift apart.
+    assert ((divla_config.PREDICTION_TYPES, divla_config.ACTION_FRAMES, divla_config.DENOISERS)
             == (config.PREDICTION_TYPES, config.ACTION_FRAMES, config.DENOISERS))
     with pytest.raises(train.UsageError, match="--prediction-type must be one of"):
-        train.run(tmp_path, steps=1, out=tmp_path / "o", prediction_type="v")
+        divla.run(tmp_path, steps=1, out=tmp_path / "o", prediction_type="v")
     with pytest.raises(train.UsageError, match="an --init checkpoint keeps its own"):
-        train.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, prediction_type="sample")
+        divla.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, prediction_type="sample")
     with pytest.raises(train.UsageError, match="--denoiser must be one of"):
-        train.run(tmp_path, steps=1, out=tmp_path / "o", denoiser="transformer")
+        divla.run(tmp_path, steps=1, out=tmp_path / "o", denoiser="transformer")
     with pytest.raises(train.UsageError, match="an --init checkpoint keeps its own"):
-        train.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, denoiser="mlp")
+        divla.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, denoiser="mlp")
 
 
 def test_state_dropout_flag_sets_the_decoder_and_is_checked(expert_dir, tmp_path):
@@ -317,9 +318,9 @@ def test_state_dropout_flag_sets_the_decoder_and_is_checked(expert_dir, tmp_path
     assert load_checkpoint(tmp_path / "sd").config.decoder.state_dropout == 1.0
     for bad in (-0.5, 2.0):
         with pytest.raises(train.UsageError, match="--state-dropout must be in"):
-            train.run(tmp_path, steps=1, out=tmp_path / "o", state_dropout=bad)
+            divla.run(tmp_path, steps=1, out=tmp_path / "o", state_dropout=bad)
     with pytest.raises(train.UsageError, match="an --init checkpoint keeps its own"):
-        train.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, state_dropout=0.5)
+        divla.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, state_dropout=0.5)
 
 
 @pytest.mark.slow
@@ -331,11 +332,11 @@ def test_action_norm_flags_set_per_step_statistics_and_are_checked(expert_dir, t
     assert cfg.action_norm == "mean_std" and cfg.action_norm_per_step and cfg.decoder.clip_sample_range == 5.0
     assert model.normalizer.stats["franka"]["action"]["std"].shape == (cfg.decoder.horizon * 8,)
     with pytest.raises(train.UsageError, match="--action-norm must be"):
-        train.run(tmp_path, steps=1, out=tmp_path / "o", action_norm="quantile")
+        divla.run(tmp_path, steps=1, out=tmp_path / "o", action_norm="quantile")
     with pytest.raises(train.UsageError, match="an --init checkpoint keeps its own"):
-        train.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, per_step_norm=True)
+        divla.run(tmp_path, steps=1, out=tmp_path / "o", init=tmp_path, per_step_norm=True)
     with pytest.raises(train.UsageError, match="subgoal"):
-        train.run(expert_dir, steps=1, out=tmp_path / "o", config=micro_config(), per_step_norm=True,
+        divla.run(expert_dir, steps=1, out=tmp_path / "o", config=micro_config(), per_step_norm=True,
                   subgoal_weight=1.0, progress=False, quiet=True)
 
 
@@ -431,3 +432,56 @@ def test_openloop_errors_name_the_problem(tmp_path, capsys):
         openloop.run(tmp_path, tmp_path, samples=0)
     with pytest.raises(openloop.UsageError, match="--at-tick must be >= 0"):
         openloop.run(tmp_path, tmp_path, at_tick=-1)
+
+
+@pytest.mark.parametrize("field, value, words", [
+    ("steps", 0, "--steps must be >= 1, got steps=0"),
+    ("batch_size", -2, "--batch-size must be >= 1, got batch_size=-2"),
+    ("lr", 0.0, "--lr must be > 0, got 0.0"),
+    ("stop_at", 9, "--stop-at must be in [1, --steps=4], got 9"),
+    ("cache", "png", "--cache must be one of"),
+    ("action_frame", "delta", "--action-frame must be one of"),
+    ("freeze_vision", True, "--freeze-vision keeps a pretrained encoder"),
+])
+def test_train_config_names_the_bad_field_in_one_line(tmp_path, capsys, field, value, words):
+    with pytest.raises(train.UsageError) as e:
+        divla_config.TrainConfig(**{"data": tmp_path, "steps": 4, "out": tmp_path / "o", field: value})
+    assert words in str(e.value) and "\n" not in str(e.value)
+    # The CLI prints the same message as one line and exits 2.
+    flag = "--" + field.replace("_", "-")
+    argv = ["--data", str(tmp_path), "--out", str(tmp_path / "o")]
+    argv += [flag] if value is True else [flag, str(value)]
+    argv += [] if field == "steps" else ["--steps", "4"]
+    if field in ("cache", "action_frame"):  # argparse's choices refuse these first
+        return
+    assert words in _cli_error(argv, capsys)
+    assert not (tmp_path / "o").exists()
+
+
+def test_resume_refuses_a_changed_field_and_reads_runs_saved_before_newer_fields(tmp_path):
+    cfg = micro_config()
+    c = divla_config.TrainConfig(data=tmp_path, steps=4, out=tmp_path / "o")
+    from divla_drake.models.config_io import config_to_dict
+
+    options = c.saved_options(config_to_dict(cfg), "franka")
+    divla.check_resume({"options": dict(options)}, options, cfg, tmp_path)  # the same run
+    changed = divla_config.TrainConfig(data=tmp_path, steps=4, out=tmp_path / "o", lr=3e-4)
+    with pytest.raises(train.UsageError, match=r"--resume: lr differ .* \(it used lr=0.0001\)"):
+        divla.check_resume({"options": options}, changed.saved_options(options["config"], "franka"),
+                           cfg, tmp_path)
+    # The cache format may change; an old run's options lack the fields added later (and its
+    # embodiment), which then take the values it was trained with.
+    old = {k: v for k, v in options.items() if k not in divla_config.ADDED_LATER and k != "embodiment"}
+    divla.check_resume({"options": {**old, "cache": "jpeg"}}, options, cfg, tmp_path)
+    with pytest.raises(train.UsageError, match="diffusion_repeats differ .*diffusion_repeats=1"):
+        divla.check_resume({"options": old}, {**options, "diffusion_repeats": 2}, cfg, tmp_path)
+    with pytest.raises(train.UsageError, match="embodiment differ"):
+        divla.check_resume({"options": old}, {**options, "embodiment": "bimanual"}, cfg, tmp_path)
+
+
+def test_run_takes_a_train_config_or_keywords(tmp_path):
+    c = divla_config.TrainConfig(data=tmp_path / "none", steps=1, out=tmp_path / "o")
+    with pytest.raises(train.UsageError, match="--data"):
+        divla.run(c)
+    with pytest.raises(TypeError, match="no other options"):
+        divla.run(c, steps=2)

@@ -1,5 +1,5 @@
-"""What every trainer here shares: the learning-rate and EMA schedules, the loss log and its plot,
-and a graceful Ctrl-C."""
+"""What every trainer here shares: the learning-rate and EMA schedules, the optimizer step, the
+loss log and its plot, the training-state file, the resume check and a graceful Ctrl-C."""
 
 from __future__ import annotations
 
@@ -7,9 +7,12 @@ import csv
 import math
 import signal
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
+
+from divla_drake.cli import UsageError
 
 LOG_FILE = "train_log.csv"
 PLOT_FILE = "loss.png"
@@ -92,3 +95,130 @@ class StopOnInterrupt:
     def restore(self) -> None:
         if self._previous is not None:
             signal.signal(signal.SIGINT, self._previous)
+
+
+# Why the two schedules above are hand-written and not diffusers' (issue 35 asked for
+# `get_cosine_schedule_with_warmup` and `EMAModel` unless a measured reason says otherwise).
+# Measured with diffusers 0.43.0, torch 2.13 CPU, warmup 200 of 20000 steps, power 0.75:
+# * `get_cosine_schedule_with_warmup` warms up as step / warmup, lr_factor as (step + 1) / warmup:
+#   all 200 warmup factors differ by 0.005 (step 0: 0.0 against 0.005, so diffusers' first
+#   optimizer step has lr 0; step 199: 0.995 against 1.0). From the warmup's end on, the 19801
+#   factors are equal. No option of diffusers shifts its warmup by one step.
+# * `EMAModel(use_ema_warmup=True, power=0.75, inv_gamma=1.0, min_decay=0.0, decay=0.9999)` is one
+#   step late (its k-th update uses 1 - k^-power, 0 at the first); `update_after_step=-1` makes
+#   its decays equal to ema_decay's at all 20000 steps. Its update is s - (1 - d) (s - p), ours
+#   d s + (1 - d) p: after 1000 random-walk steps of a 33088-weight MLP, 30302 EMA weights
+#   (92%) were not bit-equal (max |difference| 1.07e-6; the same with foreach=True). It also keeps
+#   no buffers and saves its own state format, unlike the EMA model train_state.pt holds.
+# Switching would change every trained weight and what the saved runs resume to, so we keep
+# these two functions (the same numbers as before) and diffusers for the noise schedulers only.
+
+
+def check_at_least_one(config, names) -> None:
+    """Raises UsageError naming the first of the fields ``names`` of ``config`` that is not >= 1."""
+    for name in names:
+        value = getattr(config, name)
+        if not value >= 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {name}={value!r}")
+
+
+def adamw(params, *, lr: float, weight_decay: float):
+    """AdamW as Diffusion Policy trains its U-Net (betas 0.95, 0.999; eps 1e-8). ``params``: the
+    parameters, or parameter groups that carry their own weight decay."""
+    import torch
+
+    return torch.optim.AdamW(params, lr=lr, betas=(0.95, 0.999), eps=1e-8, weight_decay=weight_decay)
+
+
+def cosine_schedule(optimizer, warmup: int, total: int):
+    """The scheduler of lr_factor, stepped once per optimizer step."""
+    import torch
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, warmup, total))
+
+
+def optimizer_step(model, optimizer, scheduler, loss, grad_clip: float) -> None:
+    """Backpropagates ``loss``, clips the gradient norm at ``grad_clip`` (0: no clip) and steps the
+    optimizer and the schedule."""
+    import torch
+
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    optimizer.step()
+    scheduler.step()
+
+
+def ema_update(ema_model, model, step: int, power: float) -> None:
+    """Moves ``ema_model`` towards ``model`` by ema_decay(step, power); buffers are copied."""
+    import torch
+
+    d = ema_decay(step, power)
+    with torch.no_grad():
+        for p_ema, p in zip(ema_model.parameters(), model.parameters()):
+            if p.requires_grad:  # a frozen tensor's EMA is itself (no float drift)
+                p_ema.mul_(d).add_(p.detach(), alpha=1.0 - d)
+        for b_ema, b in zip(ema_model.buffers(), model.buffers()):
+            b_ema.copy_(b)
+
+
+def save_state(path: Path, state: dict) -> None:
+    """Writes a training state atomically: a run killed while writing keeps its previous one."""
+    import torch
+
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)
+
+
+def changed_options(saved: dict, given: dict, added_later: dict, ignore=()) -> list[str]:
+    """The options of ``given`` that differ from those a resumed run ``saved``, in order. An option
+    the saved run lacks (it predates the option) had the value ``added_later`` gives it; one in
+    ``ignore`` may change between calls."""
+    missing = object()
+    return [k for k, v in given.items()
+            if k not in ignore and saved.get(k, added_later.get(k, missing)) != v]
+
+
+class TrainLog:
+    """A run's ``train_log.csv`` and progress bar. Each step adds [loss, diffusion_loss, ntp_loss,
+    lr] to a window; every ``log_every`` steps and at ``end`` the window's means become a row.
+    ``wall`` counts training seconds (pause() leaves checkpoint writes out)."""
+
+    def __init__(self, out: Path, step: int, end: int, log_every: int, *, total: int, desc: str,
+                 progress: bool, wall: float = 0.0):
+        from tqdm import tqdm
+
+        self.path, self.end, self.log_every, self.wall = out / LOG_FILE, end, log_every, wall
+        kept = read_log(self.path, step)  # drop rows logged after the checkpoint we resume from
+        with self.path.open("w", newline="") as f:
+            csv.DictWriter(f, LOG_FIELDS).writeheader()
+            csv.DictWriter(f, LOG_FIELDS).writerows(kept)
+        self.window: list[list[float]] = []
+        self.bar = tqdm(total=total, initial=step, desc=desc, unit="step", disable=not progress,
+                        file=sys.stderr)
+        self.pause()
+
+    def pause(self) -> None:
+        """Time from now to the next add() does not count."""
+        self._t = time.perf_counter()
+
+    def add(self, step: int, values: list[float]) -> list[list[float]] | None:
+        """Records step ``step``; returns the window when it was written as a row."""
+        now = time.perf_counter()
+        self.wall, self._t = self.wall + now - self._t, now
+        self.window.append(values)
+        self.bar.update(1)
+        if step % self.log_every and step != self.end:
+            return None
+        window, self.window = self.window, []
+        log_window(self.path, step, window, self.wall)
+        return window
+
+    def close(self, step: int) -> None:
+        """Writes the steps since the last row (an interrupted run) and closes the bar."""
+        self.bar.close()
+        if self.window:
+            log_window(self.path, step, self.window, self.wall)
+            self.window = []

@@ -1,0 +1,431 @@
+"""The slot-policy ("privileged") trainer: ``run(SlotPolicyTrainConfig(...))``, or
+``run(data, steps=N, out=CKPT, ...)``; its command line is ``python -m divla_drake.privileged``.
+
+It learns from the same `collect` episodes as DiVLA, but instead of the views it sees the recorded
+object poses (``/objects/poses``), one slot per object identity of the data, and the arm's tool
+pose from the joint state's forward kinematics (models/privileged.py).
+
+Training is AdamW with warmup and cosine decay and an EMA of the weights (DiVLA's,
+training/divla.py), on the whole dataset held in memory (no images are read). Each step's batch
+and noise come from a generator seeded by (seed, step), so ``--resume`` continues exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+# Before torch loads OpenMP (why, measured: divla_drake/privileged.py).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+from divla_drake.cli import UsageError, check_out_dir
+from divla_drake.perception.geometry import quat_to_matrix
+from divla_drake.perception.labels import identity
+from divla_drake.training.common import (
+    LOG_FILE,
+    PLOT_FILE,
+    TrainLog,
+    adamw,
+    changed_options,
+    check_at_least_one,
+    cosine_schedule,
+    ema_update,
+    optimizer_step,
+    plot_losses,
+    save_state,
+)
+
+STATE_FILE = "train_state.pt"
+ENCODERS = ("mlp", "lm")
+
+
+@dataclasses.dataclass
+class SlotPolicyTrainConfig:
+    """Every option of a slot-policy training run (``python -m divla_drake.privileged``; its
+    flags' help says more). The checks that need no data run here and raise UsageError."""
+
+    data: str | Path  # a divla_drake.collect directory
+    steps: int  # total optimizer steps (sets the LR schedule)
+    out: str | Path  # checkpoint directory
+    resume: bool = False  # continue the run in ``out`` exactly
+    batch_size: int = 256
+    lr: float = 1e-4
+    warmup_steps: int = 200
+    weight_decay: float = 1e-6
+    ema_power: float = 0.75  # the EMA warmup's power (training/common.py ema_decay)
+    seed: int = 0  # weights, batches and noise
+    ckpt_every: int = 1000
+    log_every: int = 50
+    threads: int = 2
+    hidden_dim: int = 256
+    action_norm: str = "min_max"  # how the action chunks are normalized (min_max: DiVLA's)
+    per_step_norm: bool = False  # statistics per chunk step, not pooled over the chunk
+    velocity: bool = False  # joint velocities in the observation (scaled by their std in the data)
+    slot_order: str = "nearest"  # "nearest" the tool first, or "identity" (PrivilegedConfig)
+    action_space: str = "joint"  # chunk rows: "joint" targets, or "tcp" tool poses (IK at run time)
+    denoiser: str = "unet"  # Diffusion Policy's 1D U-Net, or "mlp" (models/mlp_denoiser.py)
+    hide_sorted: bool = False  # objects in the sorting box read as absent
+    encoder: str = "mlp"  # "mlp": the privileged policy; "lm": DiVLA over object tokens
+    reasoning_injection: bool = True  # with encoder "lm": False is the ablation
+    slot_skip: bool = False  # with encoder "lm": the decoder also reads the slots
+    init: str | Path | None = None  # start from this checkpoint's weights (fresh optimizer)
+    stop_at: int | None = None  # end this call at that step of the schedule (resume later)
+    progress: bool = True  # show the progress bar
+
+    def __post_init__(self):
+        for flag, name, allowed in (("encoder", "encoder", ENCODERS),
+                                    ("action-norm", "action_norm", ("min_max", "mean_std")),
+                                    ("slot-order", "slot_order", ("nearest", "identity")),
+                                    ("action-space", "action_space", ("joint", "tcp")),
+                                    ("denoiser", "denoiser", ("unet", "mlp"))):
+            if getattr(self, name) not in allowed:
+                raise UsageError(f"--{flag} must be one of {allowed}, got {name}={getattr(self, name)!r}")
+        if self.encoder == "mlp" and not self.reasoning_injection:
+            raise UsageError("--no-reasoning-injection needs --encoder lm (the MLP encoder has no reasoning)")
+        if self.encoder == "mlp" and self.slot_skip:
+            raise UsageError("--slot-skip needs --encoder lm (the MLP encoder already reads the slots)")
+        if self.encoder == "lm" and self.slot_order != "nearest":
+            raise UsageError("--encoder lm reads one token per slot: it needs --slot-order nearest")
+        check_at_least_one(self, ("steps", "batch_size", "ckpt_every", "log_every", "threads"))
+        if not self.lr > 0:
+            raise UsageError(f"--lr must be > 0, got lr={self.lr!r}")
+
+    def saved_options(self) -> dict:
+        """The options train_state.pt and meta.json keep; a resumed run must give the same."""
+        return {"data": str(Path(self.data).resolve()), "steps": self.steps,
+                "batch_size": self.batch_size, "lr": self.lr, "warmup_steps": self.warmup_steps,
+                "weight_decay": self.weight_decay, "ema_power": self.ema_power, "seed": self.seed,
+                "hidden_dim": self.hidden_dim, "action_norm": self.action_norm,
+                "per_step_norm": self.per_step_norm, "velocity": self.velocity,
+                "slot_order": self.slot_order, "action_space": self.action_space,
+                "denoiser": self.denoiser, "hide_sorted": self.hide_sorted, "encoder": self.encoder,
+                "reasoning_injection": self.reasoning_injection, "slot_skip": self.slot_skip,
+                "init": None if self.init is None else str(Path(self.init).resolve())}
+
+
+def added_later() -> dict:
+    """The one table of options added after runs were saved, with the value such a run was
+    trained with. Runs from before --slot-order / --action-space / --denoiser had what their
+    checkpoints load with (models' table of config fields added later)."""
+    from divla_drake.models.config import DecoderConfig
+    from divla_drake.models.config_io import _ADDED_LATER
+    from divla_drake.models.privileged import PrivilegedConfig
+
+    legacy = {k: _ADDED_LATER[(PrivilegedConfig, k)] for k in ("slot_order", "action_space")}
+    legacy["denoiser"] = _ADDED_LATER[(DecoderConfig, "denoiser")]
+    legacy.update(hide_sorted=False, encoder="mlp", reasoning_injection=True, slot_skip=False, init=None)
+    return legacy
+
+
+@dataclasses.dataclass
+class SlotRun:
+    """The model being trained and what moves with it from step to step."""
+
+    model: object
+    ema: object
+    optimizer: object
+    scheduler: object
+    text: dict | None  # encoder "lm": each distinct (instruction, reasoning) pair tokenized once
+    step: int = 0
+    wall: float = 0.0
+
+
+def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool = True,
+                 velocity_scale=None, action_space: str = "joint", absent_region=None) -> dict:
+    """Every training sample of ``data`` in memory: obs (N, F), state (N, S), actions (N, H, D),
+    action_is_pad (N, H), velocity (N, S), instruction and reasoning (N strings each), the
+    identities (their slot order), and the EpisodeDataset they come from (its normalization
+    statistics) with its fingerprint. ``velocity_scale``: "data" (each joint's velocity std), given
+    scales, or None (no velocity in obs); the scales used are returned as ``velocity_scale``."""
+
+    from divla_drake.data.dataset import NO_IMAGES, EpisodeDataset, chunk_ticks, recorded_cameras
+    from divla_drake.kinematics import PandaKinematics
+    from divla_drake.privileged import observation_vector, tcp_rows
+
+    # The ticks, states and actions only: no frame is decoded (image_size is only fingerprinted).
+    ds = EpisodeDataset(data, image_size=96, camera_names=recorded_cameras(data), horizon=horizon,
+                        cache=NO_IMAGES, progress=progress)
+    poses = []
+    for ep in ds.episodes:
+        # The dataset decoded the poses and velocities with the rest of each file.
+        op, jv = ep["object_poses"], ep["joint_velocity"]
+        if not len(op["t"]):
+            raise UsageError(f"{ds.data_dir / ep['file']} has no object poses; re-collect it")
+        t, names, xyz, quat = op["t"], list(op["names"]), op["poses"][..., :3], op["poses"][..., 3:]
+        i = np.clip(np.searchsorted(t, ep["t"] + 1e-6, side="right") - 1, 0, len(t) - 1)
+        j = np.clip(np.searchsorted(jv["t"], ep["t"] + 1e-6, side="right") - 1, 0, None)
+        poses.append((names, xyz[i], quat_to_matrix(quat[i]), np.asarray(jv["velocity"], np.float32)[j]))
+    if identities is None:
+        identities = sorted({identity(n) for names, _, _, _ in poses for n in names})
+    if isinstance(velocity_scale, str) and velocity_scale == "data":
+        v = np.concatenate([vel[ep["start"]:] for ep, (_, _, _, vel) in zip(ds.episodes, poses)])
+        velocity_scale = tuple(float(s) for s in np.maximum(v.std(0), 1e-3))
+    kin = PandaKinematics()  # the arm's base is the world origin in every station
+    obs, state, actions, pad, velocity, instruction, reasoning = [], [], [], [], [], [], []
+    from divla_drake.models.privileged import tcp_vector
+
+    tcp = action_space == "tcp"
+    for ep, (names, xyz, R, vel) in zip(ds.episodes, poses):
+        n = len(ep["t"])
+        ks = np.arange(ep["start"], n)
+        if not len(ks):  # a recovery episode that ended before its handover: no expert labels
+            continue
+        X_tool = [kin.fk(ep["state"][k][:7]) for k in ks]
+        obs += [observation_vector(identities, names, xyz[k], R[k], X, vel[k], velocity_scale, absent_region)
+                for k, X in zip(ks, X_tool)]
+        # Tool rows once per tick, before chunking (each tick's action is in up to H chunks).
+        state.append(tcp_vector(np.array(X_tool), ep["state"][ks, 7]) if tcp else ep["state"][ks])
+        velocity.append(vel[ks])
+        instruction += [ep["instruction"]] * len(ks)
+        reasoning += [str(r) for r in ep["reasoning"][ks]]
+        ep_actions = tcp_rows(kin, ep["actions"]) if tcp else ep["actions"]
+        actions.append(ep_actions[chunk_ticks(ks, n, horizon)])
+        pad.append(ks[:, None] + np.arange(horizon) >= n)
+    state, actions = np.concatenate(state).astype(np.float32), np.concatenate(actions).astype(np.float32)
+    return {"obs": np.stack(obs), "state": state, "actions": actions, "action_is_pad": np.concatenate(pad),
+            "velocity": np.concatenate(velocity), "velocity_scale": velocity_scale,
+            "instruction": instruction, "reasoning": reasoning,
+            "identities": list(identities), "fingerprint": ds.fingerprint(), "dataset": ds}
+
+
+def prepare(c: SlotPolicyTrainConfig):
+    """The data step: --out checked, the saved state of a --resume (its options checked), the
+    arrays and the model config (the saved one on --resume, else model_config's)."""
+    import torch
+
+    out = Path(c.out)
+    check_out_dir(out)
+    state_path = out / STATE_FILE
+    if state_path.is_file() and not c.resume:
+        raise UsageError(f"{out} already holds a training run ({STATE_FILE}); pass --resume to continue "
+                         f"it or choose another --out")
+    if c.resume and not state_path.is_file():
+        raise UsageError(f"--resume: {out} has no {STATE_FILE} to resume from; drop --resume to start")
+    torch.set_num_threads(c.threads)
+    saved = torch.load(state_path, weights_only=False) if c.resume else None
+    options = c.saved_options()
+    config = None
+    if saved is not None:
+        legacy = added_later()
+        changed = changed_options(saved["options"], options, legacy)
+        if changed:
+            diff = {k: (saved["options"].get(k, legacy.get(k)), options[k]) for k in changed}
+            raise UsageError(f"--resume with different options than the run in {out}: {diff} (saved, given)")
+        from divla_drake.models.config_io import _from_dict
+        from divla_drake.models.privileged import PrivilegedConfig
+
+        config = _from_dict(PrivilegedConfig, saved["config"], "")
+    absent_region = None
+    if config is None:
+        from divla_drake.privileged import sorted_region
+
+        absent_region = sorted_region() if c.hide_sorted else None
+        arrays = build_arrays(c.data, 16, progress=c.progress, velocity_scale="data" if c.velocity else None,
+                              action_space=c.action_space, absent_region=absent_region)
+    else:
+        arrays = build_arrays(c.data, config.decoder.horizon, config.identities, progress=c.progress,
+                              velocity_scale=config.velocity_scale, action_space=config.action_space,
+                              absent_region=config.absent_region)
+    if saved is not None and saved["fingerprint"] != arrays["fingerprint"]:
+        raise UsageError(f"--resume: the data in {c.data} changed since the run in {out} started")
+    if config is None:
+        config = model_config(c, arrays, absent_region)
+    return saved, options, config, arrays
+
+
+def model_config(c: SlotPolicyTrainConfig, arrays: dict, absent_region):
+    """The PrivilegedConfig of a new run."""
+    from divla_drake.models.config import DecoderConfig, EmbodimentConfig
+    from divla_drake.models.privileged import TCP_DIM, ObjectLMConfig, PrivilegedConfig
+
+    # Standardized chunks spread past +-1: clip DDIM's clean-chunk estimate at 5 std instead.
+    decoder = DecoderConfig(prediction_type="sample", denoiser=c.denoiser,
+                            clip_sample_range=1.0 if c.action_norm == "min_max" else 5.0)
+    return PrivilegedConfig(identities=tuple(arrays["identities"]), hidden_dim=c.hidden_dim,
+                            decoder=decoder, action_norm=c.action_norm,
+                            action_norm_per_step=c.per_step_norm,
+                            velocity_scale=arrays["velocity_scale"], slot_order=c.slot_order,
+                            action_space=c.action_space,
+                            absent_region=absent_region,
+                            lm=ObjectLMConfig(reasoning_injection=c.reasoning_injection, slot_skip=c.slot_skip)
+                            if c.encoder == "lm" else None,
+                            **({"embodiment": EmbodimentConfig("franka", TCP_DIM, TCP_DIM, action_frame="relative")}
+                               if c.action_space == "tcp" else {}))
+
+
+def build_model(config, arrays: dict):
+    """The model (torch's RNG seeded before) with its statistics, and its EMA copy; for the
+    object-token DiVLA also the tokenized texts."""
+    import torch
+
+    from divla_drake.models.privileged import PrivilegedPolicyNet
+
+    text = None
+    if config.lm is not None:
+        from divla_drake.models.object_divla import ObjectDiVLA, clone_for_ema
+        from divla_drake.models.tokenizer import WordTokenizer, collate_text
+
+        # The same data builds the same vocabulary (WordTokenizer.build is deterministic), so a
+        # resumed run needs no saved tokenizer; each distinct text is tokenized once.
+        tokenizer = WordTokenizer.build(arrays["instruction"] + arrays["reasoning"])
+        pairs = sorted(set(zip(arrays["instruction"], arrays["reasoning"])))
+        row = {pair: i for i, pair in enumerate(pairs)}
+        text = collate_text(tokenizer, [a for a, _ in pairs], [b for _, b in pairs],
+                            max_len=config.lm.max_text_len, add_eos=True)
+        text["row"] = torch.tensor([row[pair] for pair in zip(arrays["instruction"], arrays["reasoning"])])
+        model = ObjectDiVLA(config, tokenizer)
+    else:
+        model = PrivilegedPolicyNet(config)
+    if config.action_space == "joint":
+        model.set_normalization(**arrays["dataset"].normalization_stats(
+            config.action_norm, config.state_norm, config.embodiment.action_frame,
+            per_step=config.action_norm_per_step))
+    else:  # tool-pose rows: the statistics of the arrays themselves (no padded rows)
+        from divla_drake.models.normalization import compute_stats
+        from divla_drake.models.privileged import relative_mask
+
+        rel = arrays["actions"] - arrays["state"][:, None, :] * relative_mask(config)
+        keep = ~arrays["action_is_pad"]
+        rel = rel.reshape(len(rel), -1) if config.action_norm_per_step else rel[keep]
+        model.set_normalization(action=compute_stats(rel, config.action_norm),
+                                state=compute_stats(arrays["state"], config.state_norm))
+    if text is not None:
+        ema = clone_for_ema(model)
+    else:
+        ema = PrivilegedPolicyNet(config).eval().requires_grad_(False)
+        ema.load_state_dict(model.state_dict())
+        ema.normalizer = model.normalizer
+    return model, ema, text
+
+
+def build(c: SlotPolicyTrainConfig, config, arrays: dict, saved: dict | None) -> SlotRun:
+    """The model step: the seeded model, optimizer and schedule, from --init or the saved state."""
+    import torch
+
+    torch.manual_seed(c.seed)
+    model, ema, text = build_model(config, arrays)
+    optimizer = adamw(model.parameters(), lr=c.lr, weight_decay=c.weight_decay)
+    run = SlotRun(model, ema, optimizer, cosine_schedule(optimizer, c.warmup_steps, c.steps), text)
+    if saved is None and c.init is not None:
+        _load_init(model, ema, c.init)
+    if saved is not None:
+        model.load_state_dict(saved["model"])
+        ema.load_state_dict(saved["ema"])
+        optimizer.load_state_dict(saved["optimizer"])
+        run.scheduler.load_state_dict(saved["scheduler"])
+        run.step, run.wall = saved["step"], saved["wall_time"]
+    return run
+
+
+def save(out: Path, run: SlotRun, config, arrays: dict, options: dict) -> None:
+    """The save step: the EMA checkpoint, then the training state (atomically, last)."""
+    from divla_drake.models.config_io import config_to_dict
+    from divla_drake.models.privileged import save_privileged
+
+    meta = {"data": options["data"], "samples": len(arrays["obs"]), "identities": arrays["identities"]}
+    save_privileged(run.ema, out, metadata={"step": run.step, "weights": "ema",
+                                            "wall_time_s": round(run.wall, 1), **meta, "options": options})
+    save_state(out / STATE_FILE, {
+        "step": run.step, "wall_time": run.wall, "options": options, "config": config_to_dict(config),
+        "fingerprint": arrays["fingerprint"], "model": run.model.state_dict(), "ema": run.ema.state_dict(),
+        "optimizer": run.optimizer.state_dict(), "scheduler": run.scheduler.state_dict()})
+
+
+def train_loop(c: SlotPolicyTrainConfig, run: SlotRun, arrays: dict, checkpoint) -> None:
+    """The loop step: trains ``run`` to --stop-at (or --steps), logging each window and calling
+    ``checkpoint()`` every --ckpt-every steps and at the end."""
+    import torch
+
+    from divla_drake.privileged import _trim_left_pad
+
+    tensors = {k: torch.from_numpy(np.ascontiguousarray(arrays[k]))
+               for k in ("obs", "state", "actions", "action_is_pad")}
+    n, text, model = len(tensors["obs"]), run.text, run.model
+    model.train()
+    end = c.steps if c.stop_at is None else min(c.stop_at, c.steps)
+    log = TrainLog(Path(c.out), run.step, end, c.log_every, total=c.steps, desc="privileged",
+                   progress=c.progress, wall=run.wall)
+    while run.step < end:
+        gen = torch.Generator().manual_seed(c.seed * 1_000_003 + run.step)
+        idx = torch.randint(0, n, (c.batch_size,), generator=gen)
+        batch = {k: v[idx] for k, v in tensors.items()}
+        if text is not None:
+            r = text["row"][idx]
+            batch.update(_trim_left_pad({k: text[k][r] for k in ("input_ids", "attention_mask", "labels")}))
+        out_loss = model.compute_loss(batch, generator=gen)
+        if isinstance(out_loss, dict):
+            loss, diff, ntp = out_loss["loss"], out_loss["diffusion_loss"].item(), out_loss["ntp_loss"].item()
+        else:
+            loss = out_loss
+            diff, ntp = loss.item(), 0.0
+        value = loss.item()
+        if not math.isfinite(value):
+            raise RuntimeError(f"the loss is {value} at step {run.step}; lower --lr")
+        optimizer_step(model, run.optimizer, run.scheduler, loss, grad_clip=1.0)
+        run.step += 1
+        ema_update(run.ema, model, run.step, c.ema_power)  # slot policies have no buffers
+        window = log.add(run.step, [value, diff, ntp, run.scheduler.get_last_lr()[0]])
+        run.wall = log.wall
+        if window is not None:
+            log.bar.set_postfix(L_diff=f"{np.mean([w[1] for w in window]):.4f}",
+                                **({"L_ntp": f"{np.mean([w[2] for w in window]):.4f}"} if text is not None else {}))
+        if run.step % c.ckpt_every == 0 or run.step == end:
+            checkpoint()
+            log.pause()  # wall_time counts the steps, not the checkpoint writes
+    log.close(run.step)
+
+
+def run(spec: SlotPolicyTrainConfig | str | Path, /, **options) -> Path:
+    """Trains a privileged policy into the checkpoint directory ``out``.
+
+    ``encoder="lm"`` trains DiVLA over object tokens instead (models/object_divla.py: reasoning
+    generation, action tokens, reasoning injection unless ``reasoning_injection=False``; the loss
+    L_diff + 10 L_ntp), on the expert's subtask phrases; ``slot_skip`` lets its decoder also read
+    the slots through the MLP encoder (ObjectLMConfig.slot_skip).
+
+    ``init``: start from the weights of that checkpoint (same options; parameters it lacks, such
+    as a newer model's, keep their fresh initialisation), with a fresh optimizer and schedule.
+    ``stop_at`` ends this call at that step of the ``steps``-long schedule (resume later).
+
+    Args:
+        spec: a SlotPolicyTrainConfig, or the data directory with its other fields as keyword
+            ``options`` (``run(data, steps=..., out=...)``).
+    """
+    c = spec if isinstance(spec, SlotPolicyTrainConfig) else SlotPolicyTrainConfig(data=spec, **options)
+    if isinstance(spec, SlotPolicyTrainConfig) and options:
+        raise TypeError(f"run(SlotPolicyTrainConfig) takes no other options, got {sorted(options)}")
+    saved, saved_options, config, arrays = prepare(c)
+    state = build(c, config, arrays, saved)
+    out = Path(c.out)
+    train_loop(c, state, arrays, lambda: save(out, state, config, arrays, saved_options))
+    plot_losses(out / LOG_FILE, out / PLOT_FILE)
+    print(f"privileged policy: {state.step} steps, {len(arrays['obs'])} samples, "
+          f"{len(arrays['identities'])} identities; checkpoint {out}; log {out / LOG_FILE}")
+    return out
+
+
+def _load_init(model, ema, path) -> None:
+    """Copies a checkpoint's weights into model and ema; only parameters the checkpoint lacks may
+    stay as initialised, and every tensor it has must fit."""
+    from safetensors.torch import load_file
+
+    from divla_drake.models.privileged import FILE_WEIGHTS
+
+    file = Path(path) / FILE_WEIGHTS
+    if not file.is_file():
+        raise UsageError(f"--init {path}: no {FILE_WEIGHTS}; pass a python -m divla_drake.privileged checkpoint")
+    weights = load_file(str(file))
+    own = model.state_dict()
+    bad = [k for k, v in weights.items() if k not in own or own[k].shape != v.shape]
+    if bad:
+        raise UsageError(f"--init {path}: tensors that do not fit this model (other options?): {bad[:5]}")
+    missing = sorted(set(own) - set(weights))
+    for m in (model, ema):
+        m.load_state_dict(weights, strict=False)
+    if missing:
+        print(f"--init {path}: freshly initialised: {missing}", file=sys.stderr)
