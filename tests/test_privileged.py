@@ -13,7 +13,7 @@ from divla_drake.models.privileged import (
     WORKSPACE_HI,
     WORKSPACE_LO,
 )
-from divla_drake.training import slot_policy
+from divla_drake.training import common, slot_policy
 
 
 @pytest.fixture(autouse=True)
@@ -322,3 +322,44 @@ def test_divla_over_object_tokens_trains_on_the_subtask_phrases_resumes_exactly_
     assert privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "skip").model.config.lm.slot_skip
     with pytest.raises(privileged.UsageError, match="--slot-skip needs --encoder lm"):
         _run(expert_dir, tmp_path / "x", slot_skip=True)
+
+
+@pytest.mark.parametrize("field, value, words", [
+    ("steps", 0, "--steps must be >= 1, got steps=0"),
+    ("threads", 0, "--threads must be >= 1, got threads=0"),
+    ("lr", -1.0, "--lr must be > 0, got lr=-1.0"),
+    ("encoder", "cnn", "--encoder must be one of"),
+    ("slot_skip", True, "--slot-skip needs --encoder lm"),
+])
+def test_slot_policy_config_names_the_bad_field_in_one_line(tmp_path, capsys, field, value, words):
+    with pytest.raises(privileged.UsageError) as e:
+        slot_policy.SlotPolicyTrainConfig(**{"data": tmp_path, "steps": 4, "out": tmp_path / "o", field: value})
+    assert words in str(e.value) and "\n" not in str(e.value)
+    if field in ("steps", "threads", "lr", "slot_skip"):  # argparse's choices refuse the encoder first
+        flag = "--" + field.replace("_", "-")
+        argv = ["--data", str(tmp_path), "--out", str(tmp_path / "o")]
+        argv += [flag] if value is True else [flag, str(value)]
+        argv += [] if field == "steps" else ["--steps", "4"]
+        assert privileged.main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and words in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_resume_refuses_a_changed_option_and_reads_runs_saved_before_newer_options(tmp_path):
+    c = slot_policy.SlotPolicyTrainConfig(data=tmp_path, steps=4, out=tmp_path / "o")
+    saved = c.saved_options()
+    legacy = slot_policy.added_later()
+    assert common.changed_options(saved, c.saved_options(), legacy) == []
+    lr = slot_policy.SlotPolicyTrainConfig(data=tmp_path, steps=4, out=tmp_path / "o", lr=3e-4)
+    assert common.changed_options(saved, lr.saved_options(), legacy) == ["lr"]
+    # A run saved before --slot-order existed used identity order, which the default is not.
+    old = {k: v for k, v in saved.items() if k not in legacy}
+    assert common.changed_options(old, c.saved_options(), legacy) == ["slot_order"]
+    ident = slot_policy.SlotPolicyTrainConfig(data=tmp_path, steps=4, out=tmp_path / "o", slot_order="identity")
+    assert common.changed_options(old, ident.saved_options(), legacy) == []
+    # Through run(): the error names the option, with the saved and the given value.
+    (tmp_path / "o").mkdir()
+    torch.save({"options": old}, tmp_path / "o" / slot_policy.STATE_FILE)
+    with pytest.raises(privileged.UsageError, match=r"different options .*'slot_order': \('identity', 'nearest'\)"):
+        slot_policy.run(c.data, steps=4, out=c.out, resume=True)
