@@ -13,6 +13,7 @@ from divla_drake.models.privileged import (
     WORKSPACE_HI,
     WORKSPACE_LO,
 )
+from divla_drake.training import common, slot_policy
 
 
 @pytest.fixture(autouse=True)
@@ -22,12 +23,12 @@ def _one_thread():
 
 def _run(data, out, **kw):
     args = dict(steps=4, batch_size=8, log_every=1, ckpt_every=2, threads=1, hidden_dim=32, progress=False)
-    return privileged.run(data, out=out, **{**args, **kw})
+    return slot_policy.run(data, out=out, **{**args, **kw})
 
 
 @pytest.mark.slow
 def test_observations_hold_the_recorded_object_poses(expert_dir):
-    arrays = privileged.build_arrays(expert_dir, 16, progress=False)
+    arrays = slot_policy.build_arrays(expert_dir, 16, progress=False)
     n = len(arrays["obs"])
     assert arrays["obs"].shape == (n, len(arrays["identities"]) * OBJECT_FEATURES)
     assert arrays["actions"].shape == (n, 16, 8) and arrays["state"].shape == (n, 8)
@@ -121,7 +122,7 @@ def test_the_station_hands_it_the_plants_object_poses_and_renders_no_camera():
 
 @pytest.mark.slow
 def test_velocity_option_adds_the_scaled_joint_velocities_to_the_observation(expert_dir, tmp_path):
-    arrays = privileged.build_arrays(expert_dir, 16, progress=False, velocity_scale="data")
+    arrays = slot_policy.build_arrays(expert_dir, 16, progress=False, velocity_scale="data")
     scale = np.array(arrays["velocity_scale"])
     assert scale.shape == (8,) and (scale > 0).all()
     np.testing.assert_allclose(arrays["obs"][:, -8:], np.clip(arrays["velocity"] / scale, -5, 5), rtol=1e-6)
@@ -144,8 +145,8 @@ def test_velocity_option_adds_the_scaled_joint_velocities_to_the_observation(exp
 @pytest.mark.slow
 def test_hide_sorted_drops_the_object_once_it_lies_in_the_box(expert_dir, tmp_path):
     region = privileged.sorted_region()
-    seen = privileged.build_arrays(expert_dir, 16, progress=False)["obs"]
-    hidden = privileged.build_arrays(expert_dir, 16, progress=False, absent_region=region)["obs"]
+    seen = slot_policy.build_arrays(expert_dir, 16, progress=False)["obs"]
+    hidden = slot_policy.build_arrays(expert_dir, 16, progress=False, absent_region=region)["obs"]
     present = hidden[:, 0] == 1.0
     # The expert sorts the one object: present until it lies in its sector, then absent to the end.
     assert present[0] and not present[-1] and seen[-1, 0] == 1.0
@@ -186,8 +187,8 @@ def test_tool_pose_chunks_are_learned_from_joint_recordings_and_played_as_joint_
     from divla_drake.kinematics import PandaKinematics
 
     kin = PandaKinematics()
-    arrays = privileged.build_arrays(expert_dir, 16, progress=False, action_space="tcp")
-    joint = privileged.build_arrays(expert_dir, 16, progress=False)
+    arrays = slot_policy.build_arrays(expert_dir, 16, progress=False, action_space="tcp")
+    joint = slot_policy.build_arrays(expert_dir, 16, progress=False)
     assert arrays["state"].shape[1] == 10 and arrays["actions"].shape[2] == 10
     np.testing.assert_array_equal(arrays["obs"], joint["obs"])
     np.testing.assert_allclose(arrays["actions"][..., 9], joint["actions"][..., 7], atol=1e-7)  # widths
@@ -222,8 +223,8 @@ def test_a_recovery_episode_that_ended_before_its_handover_adds_no_samples(exper
     shutil.copy(expert_dir / entry["file"], data / late["file"])
     (data / "index.jsonl").write_text(json.dumps(entry) + "\n" + json.dumps(late) + "\n")
     for space in ("joint", "tcp"):
-        alone = privileged.build_arrays(expert_dir, 16, progress=False, action_space=space)
-        both = privileged.build_arrays(data, 16, progress=False, action_space=space)
+        alone = slot_policy.build_arrays(expert_dir, 16, progress=False, action_space=space)
+        both = slot_policy.build_arrays(data, 16, progress=False, action_space=space)
         assert len(both["obs"]) == len(alone["obs"]) == len(both["state"]) == len(both["actions"])
         np.testing.assert_array_equal(both["actions"], alone["actions"])
 
@@ -290,7 +291,7 @@ def test_divla_over_object_tokens_trains_on_the_subtask_phrases_resumes_exactly_
     header, *rows = (tmp_path / "whole" / "train_log.csv").read_text().splitlines()
     loss, diff, ntp = (float(v) for v in rows[-1].split(",")[1:4])
     assert ntp > 0 and loss == pytest.approx(diff + 10 * ntp, rel=1e-3)  # L = L_diff + 10 L_ntp
-    arrays = privileged.build_arrays(expert_dir, 16, progress=False)
+    arrays = slot_policy.build_arrays(expert_dir, 16, progress=False)
     assert len(arrays["reasoning"]) == len(arrays["obs"]) and "" not in set(arrays["reasoning"])
     policy = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "whole")
     X = np.eye(4)
@@ -330,3 +331,44 @@ def test_divla_over_object_tokens_trains_on_the_subtask_phrases_resumes_exactly_
     assert privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "skip").model.config.lm.slot_skip
     with pytest.raises(privileged.UsageError, match="--slot-skip needs --encoder lm"):
         _run(expert_dir, tmp_path / "x", slot_skip=True)
+
+
+@pytest.mark.parametrize("field, value, words", [
+    ("steps", 0, "--steps must be >= 1, got steps=0"),
+    ("threads", 0, "--threads must be >= 1, got threads=0"),
+    ("lr", -1.0, "--lr must be > 0, got lr=-1.0"),
+    ("encoder", "cnn", "--encoder must be one of"),
+    ("slot_skip", True, "--slot-skip needs --encoder lm"),
+])
+def test_slot_policy_config_names_the_bad_field_in_one_line(tmp_path, capsys, field, value, words):
+    with pytest.raises(privileged.UsageError) as e:
+        slot_policy.SlotPolicyTrainConfig(**{"data": tmp_path, "steps": 4, "out": tmp_path / "o", field: value})
+    assert words in str(e.value) and "\n" not in str(e.value)
+    if field in ("steps", "threads", "lr", "slot_skip"):  # argparse's choices refuse the encoder first
+        flag = "--" + field.replace("_", "-")
+        argv = ["--data", str(tmp_path), "--out", str(tmp_path / "o")]
+        argv += [flag] if value is True else [flag, str(value)]
+        argv += [] if field == "steps" else ["--steps", "4"]
+        assert privileged.main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and words in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_resume_refuses_a_changed_option_and_reads_runs_saved_before_newer_options(tmp_path):
+    c = slot_policy.SlotPolicyTrainConfig(data=tmp_path, steps=4, out=tmp_path / "o")
+    saved = c.saved_options()
+    legacy = slot_policy.added_later()
+    assert common.changed_options(saved, c.saved_options(), legacy) == []
+    lr = slot_policy.SlotPolicyTrainConfig(data=tmp_path, steps=4, out=tmp_path / "o", lr=3e-4)
+    assert common.changed_options(saved, lr.saved_options(), legacy) == ["lr"]
+    # A run saved before --slot-order existed used identity order, which the default is not.
+    old = {k: v for k, v in saved.items() if k not in legacy}
+    assert common.changed_options(old, c.saved_options(), legacy) == ["slot_order"]
+    ident = slot_policy.SlotPolicyTrainConfig(data=tmp_path, steps=4, out=tmp_path / "o", slot_order="identity")
+    assert common.changed_options(old, ident.saved_options(), legacy) == []
+    # Through run(): the error names the option, with the saved and the given value.
+    (tmp_path / "o").mkdir()
+    torch.save({"options": old}, tmp_path / "o" / slot_policy.STATE_FILE)
+    with pytest.raises(privileged.UsageError, match=r"different options .*'slot_order': \('identity', 'nearest'\)"):
+        slot_policy.run(c.data, steps=4, out=c.out, resume=True)
