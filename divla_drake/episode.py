@@ -2,146 +2,15 @@
 
 from __future__ import annotations
 
-import json
 import time
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
 from divla_drake.objects import library
+from divla_drake.policies.resolve import resolve_policy
 from divla_drake.results import reasoning_grounding
 from divla_drake.scenario import StationScenario
-
-
-class PolicyLoadError(ValueError):
-    """A policy argument that is neither 'expert' nor a loadable checkpoint."""
-
-
-@lru_cache(maxsize=4)
-def _load_checkpoint_policy(path: str):
-    # One load per process: workers reuse the network across their episodes.
-    from divla_drake.models.policy import DiVLAPolicy
-
-    return DiVLAPolicy.from_checkpoint(path)
-
-
-@lru_cache(maxsize=4)
-def _load_privileged_policy(path: str, position_noise: float = 0.0, yaw_noise: float = 0.0,
-                            localizer: str | None = None, track: float = 1.0, hold: float = 1.0):
-    from divla_drake.privileged import PrivilegedPolicy
-
-    policy = PrivilegedPolicy.from_checkpoint(path, position_noise=position_noise, yaw_noise=yaw_noise,
-                                              hold=hold)
-    if localizer is None:
-        if track != 1.0:
-            raise ValueError("track applies to a localizer's estimates: pass localizer=LOC with it")
-        return policy
-    from divla_drake.localizer import LocalizedPolicy, Localizer
-
-    if position_noise or yaw_noise:
-        raise ValueError("position_noise and yaw_noise simulate perception; with a localizer the "
-                         "perception is real: pass one or the other")
-    if not Path(localizer).exists():
-        raise ValueError(f"localizer {localizer!r} does not exist; train one with python -m divla_drake.localizer")
-    return LocalizedPolicy(policy, Localizer.load(localizer), track=bool(track))
-
-
-# Options a checkpoint path takes as a query string ("ckpt/x?position_noise=0.02"), per kind;
-# all are numbers but the localizer, a path.
-PRIVILEGED_OPTIONS = ("position_noise", "yaw_noise", "localizer", "track", "hold")
-PATH_OPTIONS = ("localizer",)
-
-
-# A directory that pairs a privileged-format policy with the localizer it was evaluated behind, so
-# one path names a camera-only policy (the shipped sorting default): {"policy": DIR, "localizer": DIR},
-# both relative to the file. Options given with the path override the pairing's.
-PIPELINE_FILE = "pipeline.json"
-
-
-def _read_pipeline(path: Path, options: dict) -> tuple[Path, dict]:
-    file = path / PIPELINE_FILE
-    try:
-        spec = json.loads(file.read_text())
-        policy, localizer = path / spec["policy"], path / spec["localizer"]
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
-        raise PolicyLoadError(f"{file} is not a policy pipeline ({e}); it holds "
-                              '{"policy": "DIR", "localizer": "DIR"}, relative to it') from None
-    for part in (policy, localizer):
-        if not part.exists():
-            raise PolicyLoadError(f"{file} names {part}, which does not exist")
-    simulated = sorted({"position_noise", "yaw_noise"} & set(options))
-    if simulated:
-        raise PolicyLoadError(f"{path} sees through its localizer; {', '.join(simulated)} simulate perception "
-                              f"on the true poses: pass them to its policy alone, {policy}?{simulated[0]}=...")
-    return policy, {"localizer": str(localizer.resolve()), **options}
-
-
-def _split_options(spec: str) -> tuple[str, dict[str, float]]:
-    """'PATH?key=value&...' -> (PATH, {key: float}); a path that exists as given has no options."""
-    from urllib.parse import parse_qsl
-
-    if "?" not in spec or Path(spec).exists():
-        return spec, {}
-    path, query = spec.rsplit("?", 1)
-    options = {}
-    for key, value in parse_qsl(query, keep_blank_values=True, strict_parsing=False):
-        if key not in PRIVILEGED_OPTIONS:
-            raise PolicyLoadError(f"unknown policy option {key!r} in {spec!r}; a privileged checkpoint "
-                                  f"takes {', '.join(PRIVILEGED_OPTIONS)} (e.g. {path}?position_noise=0.02)")
-        if key in PATH_OPTIONS:
-            options[key] = str(Path(value).resolve())  # resolved: one cache entry per checkpoint
-            continue
-        try:
-            options[key] = float(value)
-        except ValueError:
-            raise PolicyLoadError(f"policy option {key}={value!r} in {spec!r} is not a number") from None
-    return path, options
-
-
-def resolve_policy(spec: str):
-    """Turns a --policy value into what `make_sorting_diagram` takes.
-
-    'expert' stays a string (the diagram builds the expert); 'ws://HOST:PORT[?timeout_s=N]'
-    becomes a `RemotePolicy` client of `python -m divla_drake.serve` (it connects on first
-    use); a path loads a DiVLA checkpoint (or a privileged-policy one, divla_drake/privileged.py,
-    which takes ``PATH?position_noise=SIGMA&yaw_noise=SIGMA``: a perception error of SIGMA m per
-    axis, and of SIGMA rad about the vertical, fixed per object and episode, on the object poses it
-    sees; or ``PATH?localizer=LOC``: the poses estimated from the camera views by the localizer
-    LOC, divla_drake/localizer.py, instead of the true ones, kept across queries unless
-    ``&track=0``). Anything else (an object with ``infer(obs)``, built in
-    a notebook or a test) is passed on as it is.
-    """
-    if not isinstance(spec, (str, Path)):
-        return spec
-    spec = str(spec)
-    if spec == "expert":
-        return "expert"
-    if spec.startswith(("ws://", "wss://")):
-        try:
-            from divla_drake.systems.remote_policy import shared_client
-
-            return shared_client(spec)
-        except (ValueError, ImportError) as e:
-            raise PolicyLoadError(str(e)) from None
-    spec, options = _split_options(spec)
-    path = Path(spec)
-    if not path.exists():
-        raise PolicyLoadError(f"policy checkpoint {spec!r} does not exist; pass --policy expert or "
-                              f"the directory of a trained checkpoint")
-    if (path / PIPELINE_FILE).is_file():
-        path, options = _read_pipeline(path, options)
-    from divla_drake.models.privileged import is_privileged_checkpoint
-
-    if is_privileged_checkpoint(path):
-        try:
-            return _load_privileged_policy(str(path.resolve()), **options)
-        except ValueError as e:
-            raise PolicyLoadError(f"{spec}: {e}") from None
-    if options:
-        raise PolicyLoadError(f"{spec} is a DiVLA checkpoint; the options {sorted(options)} apply to "
-                              f"privileged checkpoints (python -m divla_drake.privileged) only")
-    return _load_checkpoint_policy(str(path.resolve()))
 
 
 def episode_objects(placed, goals, outcomes) -> list[dict]:

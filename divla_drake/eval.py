@@ -204,7 +204,7 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
             import_ray()
         except RayUnavailableError as e:
             raise UsageError(str(e)) from None
-    from divla_drake.episode import resolve_policy
+    from divla_drake.policies.resolve import resolve_policy
 
     policy_obj = resolve_policy(policy)  # fail fast on a missing checkpoint, before any worker starts
     base = load_scenario(task, name=scenario_name, filename=scenario_file)
@@ -371,7 +371,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except ValueError as e:
-        from divla_drake.episode import PolicyLoadError
+        from divla_drake.policies.resolve import PolicyLoadError
 
         if isinstance(e, PolicyLoadError):
             print(f"error: {e}", file=sys.stderr)

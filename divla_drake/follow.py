@@ -87,7 +87,7 @@ def run(policy: str, *, setting: str = "seen", episodes: int = 5, seed: int = 10
     (also written to ``out``/follow.json when given)."""
     from tqdm import tqdm
 
-    from divla_drake.episode import resolve_policy
+    from divla_drake.policies.resolve import resolve_policy
     from divla_drake.scenario import SortingScenario
     from divla_drake.sorting_scene import sample_layout
 
@@ -150,7 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from divla_drake.episode import PolicyLoadError
+    from divla_drake.policies.resolve import PolicyLoadError
     from divla_drake.errors import ScenarioError
 
     args = build_parser().parse_args(argv)

@@ -5,8 +5,9 @@
 divla_drake/robots/rig.py), the task's scene of `layout` (divla_drake/tasks), RenderEngineVtk
 cameras, the robot's Ruckig interpolators (one per arm), the policy system, the task monitor and
 (optionally) the MCAP recorder; the visual variant and camera poses come from the scenario. The
-policy is an argument: "expert" builds the task's privileged expert; anything with `infer(obs)`
-is wrapped in `PolicySystem`; a ready `PolicyAdapterBase` system is used as is.
+policy is an argument: "expert" builds the task's privileged expert; any other policy gets the
+adapter that divla_drake/policies/adapters.py names for it (a ready `PolicyAdapterBase` system is
+used as is).
 
 Exported diagram ports: "{camera}_image", "joint_state", "reasoning", "action", "outcomes",
 "done", "body_poses". The action is the rig's (8-D Panda, 14-D ALOHA); "joint_state" is its
@@ -35,10 +36,11 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantValueSource, MatrixGain, Multiplexer
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
+from divla_drake.policies.adapters import make_policy_system
 from divla_drake.robots.rig import PandaRig, make_rig
 from divla_drake.scenario import CameraSpec, StationScenario
 from divla_drake.sorting_scene import initial_pose
-from divla_drake.systems.policy_system import PolicyAdapterBase, PolicySystem
+from divla_drake.systems.policy_system import PolicyAdapterBase
 from divla_drake.systems.ruckig_interpolator import RuckigInterpolator
 from divla_drake.systems.task_monitor import TaskMonitor
 from divla_drake.tasks.base import TaskScene, footprint_keepout
@@ -75,7 +77,8 @@ def camera_pose(spec: CameraSpec) -> RigidTransform:
     return RigidTransform(RotationMatrix(np.column_stack([x, y, z])), p)
 
 
-def _add_camera(builder, plant, scene_graph, spec: CameraSpec) -> RgbdSensor:
+def add_camera(builder, plant, scene_graph, spec: CameraSpec) -> RgbdSensor:
+    """Adds the RGB-D camera `spec` (on the world or a robot body) and connects its query port."""
     if spec.parent == "world":
         parent = scene_graph.world_frame_id()
     elif "/" in spec.parent:  # "model_instance/body", for robots with several arms (ALOHA)
@@ -168,10 +171,50 @@ def make_station(scenario: StationScenario, layout, policy="expert", *, record: 
         n_action_steps: rows of each chunk executed per query (default: the checkpoint's, else 8).
         intervene: "swap" adds the reserve objects of the swap intervention (sorting only).
     """
+    builder = DiagramBuilder()
+    plant, scene_graph, rig, scene, variant, reserve = _add_plant(builder, scenario, layout, intervene)
+    goals = list(scene.goals) + [placed.spec.category for _, placed in reserve]
+    active = [True] * len(scene.goals) + [False] * len(reserve)
+    bodies = list(scene.bodies) + [body for body, _ in reserve]
+    cameras = {spec.name: add_camera(builder, plant, scene_graph, spec) for spec in scenario.cameras}
+    ports = rig.connect(builder, plant, scenario)
+    lower, upper = rig.action_limits()
+    start_time = scenario.settle_time
+    common = dict(camera_names=list(cameras), state_dim=2 * rig.action_dim, action_lower=lower,
+                  action_upper=upper, initial_action=rig.home_action(),
+                  period=1.0 / scenario.policy_rate_hz, start_time=start_time)
+    if isinstance(policy, str) and policy == "expert":
+        policy_system = scene.make_expert(rig.make_kinematics(), **common)
+    else:
+        policy_system = make_policy_system(policy, bodies=bodies, n_action_steps=n_action_steps, **common)
+    instruction = _connect_policy(builder, plant, cameras, ports, policy_system,
+                                  layout_instruction(scenario, layout))
+
+    n_goal = sum(g is not None for g in scene.goals)
+    monitor = builder.AddNamedSystem("monitor", TaskMonitor(
+        body_indices=[int(b.index()) for b in bodies], goals=goals, region_at=scene.region_at,
+        start_time=start_time, time_limit=scenario.time_limit(n_goal), period=scenario.monitor_period,
+        active=active))
+    builder.Connect(plant.get_body_poses_output_port(), monitor.GetInputPort("body_poses"))
+
+    recorder = None
+    if record:
+        recorder = _add_recorder(builder, plant, bodies, list(layout.objects) + [p for _, p in reserve],
+                                 cameras, rig, ports, policy_system, instruction, scenario)
+    _export_ports(builder, plant, cameras, ports, policy_system, monitor)
+    diagram = builder.Build()
+    diagram.set_name(f"{scenario.task}_station")
+    return Station(diagram, plant, scene_graph, rig.instances[0], ports.interpolators[0], policy_system,
+                   monitor, recorder, layout, scenario, bodies, scene, variant, reserve, rig,
+                   list(ports.interpolators))
+
+
+def _add_plant(builder, scenario: StationScenario, layout, intervene: str | None):
+    """The plant with the robot, the visual variant's distractors, the task's scene and the swap
+    reserve, finalized, and the scene graph with its renderer."""
     from divla_drake.tasks import get_task
 
     task = get_task(scenario.task)
-    builder = DiagramBuilder()
     physics = scenario.physics
     plant, scene_graph = AddMultibodyPlant(
         MultibodyPlantConfig(time_step=physics.time_step, discrete_contact_approximation="sap",
@@ -187,16 +230,12 @@ def make_station(scenario: StationScenario, layout, policy="expert", *, record: 
         add_distractors(plant, variant)
     scene = task.build_scene(plant, scenario, layout, variant)
     reserve = []
-    goals, active = list(scene.goals), [True] * len(scene.goals)
     if intervene == "swap":
         from divla_drake.intervention import add_swap_reserve
 
         reserve = add_swap_reserve(plant, scenario)
-        goals += [placed.spec.category for _, placed in reserve]
-        active += [False] * len(reserve)
     elif intervene is not None:
         raise ValueError(f"unknown intervention {intervene!r}; the one there is: swap")
-    bodies = list(scene.bodies) + [body for body, _ in reserve]
     plant.Finalize()
     if variant is not None:
         from divla_drake.visual import render_engine_params
@@ -205,60 +244,27 @@ def make_station(scenario: StationScenario, layout, policy="expert", *, record: 
     else:
         params = RenderEngineVtkParams()
     scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(params))
+    return plant, scene_graph, rig, scene, variant, reserve
 
-    cameras = {spec.name: _add_camera(builder, plant, scene_graph, spec) for spec in scenario.cameras}
-    camera_names = list(cameras)
 
-    ports = rig.connect(builder, plant, scenario)
-    lower, upper = rig.action_limits()
-
-    start_time = scenario.settle_time
-    common = dict(camera_names=camera_names, state_dim=2 * rig.action_dim, action_lower=lower,
-                  action_upper=upper, initial_action=rig.home_action(),
-                  period=1.0 / scenario.policy_rate_hz, start_time=start_time)
-    if isinstance(policy, str) and policy == "expert":
-        policy_system = scene.make_expert(rig.make_kinematics(), **common)
-    elif isinstance(policy, PolicyAdapterBase):
-        policy_system = policy
-    elif type(policy).__name__ == "DiVLAPolicy":  # by name: keeps torch out of expert-only runs
-        from divla_drake.systems.divla_policy_system import DiVLAPolicySystem
-
-        policy_system = DiVLAPolicySystem(policy, n_action_steps=n_action_steps, **common)
-    elif getattr(policy, "observes_object_poses", False):
-        from divla_drake.systems.privileged_policy_system import PrivilegedPolicySystem
-
-        policy_system = PrivilegedPolicySystem(
-            policy, bodies=[(int(b.index()), b.name()) for b in bodies],
-            n_action_steps=n_action_steps or getattr(policy, "n_action_steps", 8), **common)
-    elif hasattr(policy, "infer"):
-        policy_system = PolicySystem(policy, n_action_steps=n_action_steps or getattr(policy, "n_action_steps", 8),
-                                     **common)
-    else:
-        raise TypeError(f"policy must be 'expert', an object with infer(obs), or a PolicyAdapterBase; "
-                        f"got {type(policy).__name__}")
+def _connect_policy(builder, plant, cameras, ports, policy_system, instruction_text: str):
+    """Adds the policy system and its instruction source and wires their ports; returns the
+    instruction source."""
     builder.AddNamedSystem("policy", policy_system)
     for name, sensor in cameras.items():
         builder.Connect(sensor.color_image_output_port(), policy_system.GetInputPort(f"{name}_image"))
     builder.Connect(ports.joint_state, policy_system.GetInputPort("joint_state"))
     instruction = builder.AddNamedSystem(
-        "instruction", ConstantValueSource(AbstractValue.Make(layout_instruction(scenario, layout))))
+        "instruction", ConstantValueSource(AbstractValue.Make(instruction_text)))
     builder.Connect(instruction.get_output_port(), policy_system.GetInputPort("instruction"))
     builder.Connect(policy_system.GetOutputPort("action"), ports.action_input)
     if policy_system.HasInputPort("body_poses"):
         builder.Connect(plant.get_body_poses_output_port(), policy_system.GetInputPort("body_poses"))
+    return instruction
 
-    n_goal = sum(g is not None for g in scene.goals)
-    monitor = builder.AddNamedSystem("monitor", TaskMonitor(
-        body_indices=[int(b.index()) for b in bodies], goals=goals, region_at=scene.region_at,
-        start_time=start_time, time_limit=scenario.time_limit(n_goal), period=scenario.monitor_period,
-        active=active))
-    builder.Connect(plant.get_body_poses_output_port(), monitor.GetInputPort("body_poses"))
 
-    recorder = None
-    if record:
-        recorder = _add_recorder(builder, plant, bodies, list(layout.objects) + [p for _, p in reserve],
-                                 cameras, rig, ports, policy_system, instruction, scenario)
-
+def _export_ports(builder, plant, cameras, ports, policy_system, monitor) -> None:
+    """The diagram's stable port names (module docstring)."""
     for name, sensor in cameras.items():
         builder.ExportOutput(sensor.color_image_output_port(), f"{name}_image")
     builder.ExportOutput(ports.joint_state, "joint_state")
@@ -267,11 +273,6 @@ def make_station(scenario: StationScenario, layout, policy="expert", *, record: 
     builder.ExportOutput(monitor.GetOutputPort("outcomes"), "outcomes")
     builder.ExportOutput(monitor.GetOutputPort("done"), "done")
     builder.ExportOutput(plant.get_body_poses_output_port(), "body_poses")
-    diagram = builder.Build()
-    diagram.set_name(f"{scenario.task}_station")
-    return Station(diagram, plant, scene_graph, rig.instances[0], ports.interpolators[0], policy_system,
-                   monitor, recorder, layout, scenario, bodies, scene, variant, reserve, rig,
-                   list(ports.interpolators))
 
 
 def make_sorting_diagram(scenario, layout, policy="expert", **kwargs) -> Station:

@@ -263,7 +263,7 @@ def run(policy_spec: str, *, episodes: int = 20, seed: int = 0, out: str | Path 
     from tqdm import tqdm
 
     from divla_drake.cli import UsageError, check_out_dir
-    from divla_drake.episode import resolve_policy
+    from divla_drake.policies.resolve import resolve_policy
     from divla_drake.scenario import load_scenario
     from divla_drake.station import home_action
 

@@ -133,8 +133,8 @@ def test_bad_scenario_field_exit_2(tmp_path, capsys):
 
 
 def test_sorting_defaults_to_the_shipped_object_token_divla_behind_its_localizer():
-    from divla_drake.episode import resolve_policy
-    from divla_drake.localizer import LocalizedPolicy
+    from divla_drake.policies.localized import LocalizedPolicy
+    from divla_drake.policies.resolve import resolve_policy
 
     assert divla_eval.default_policy("sorting") == str(divla_eval.SORTING_CHECKPOINT)
     assert divla_eval.default_policy("bin_picking") == "expert"
@@ -155,15 +155,15 @@ def test_sorting_defaults_to_the_shipped_object_token_divla_behind_its_localizer
 def test_the_shipped_comparison_models_are_what_their_names_say(name, injection):
     """The ablation and the Diffusion Policy baseline of the README's comparison, behind the
     default's own localizer: the ablation is the default's LM without the FiLM path, DP has no LM."""
-    from divla_drake.episode import _read_pipeline, resolve_policy
-    from divla_drake.localizer import LocalizedPolicy
     from divla_drake.models.checkpoint import read_metadata
+    from divla_drake.policies.localized import LocalizedPolicy
+    from divla_drake.policies.resolve import read_pipeline, resolve_policy
 
     path = divla_eval.CHECKPOINTS / name
     assert (path / "MODEL_CARD.md").is_file()
     policy = resolve_policy(str(path))
     assert isinstance(policy, LocalizedPolicy) and not policy.observes_object_poses
-    policy_dir, options = _read_pipeline(path, {})
+    policy_dir, options = read_pipeline(path, {})
     assert options["localizer"] == str((divla_eval.SORTING_CHECKPOINT / "localizer").resolve())
     lm = policy.policy.model.config.lm
     if injection is None:

@@ -8,7 +8,10 @@ import pytest
 import torch
 
 from divla_drake import localizer, privileged
-from divla_drake.episode import PolicyLoadError, resolve_policy
+from divla_drake.perception.localizer import Localizer
+from divla_drake.policies.localized import LocalizedPolicy
+from divla_drake.policies.resolve import PolicyLoadError, resolve_policy
+from divla_drake.policies.slot_policy import PrivilegedPolicy
 from divla_drake.kinematics import PandaKinematics
 from divla_drake.models.localizer import HeatmapLocalizer
 from divla_drake.perception import rotation as rotations
@@ -69,7 +72,7 @@ def test_a_held_object_seen_by_one_view_is_put_at_the_tcp_not_on_the_table():
     assert not np.isnan(uv[0, 0, 0])
     out = {"visible": np.array([[[1.0], [0.0], [0.0]]]), "uv": np.nan_to_num(uv)[None],
            "rot": np.tile([1.0, 0.0, 1.0, 0.0], (1, 3, 1, 1))}
-    loc = localizer.Localizer(HeatmapLocalizer(1, 3, width=8, rot_dim=4), identities=["x"], cameras=cameras,
+    loc = Localizer(HeatmapLocalizer(1, 3, width=8, rot_dim=4), identities=["x"], cameras=cameras,
                               z_rest=[0.0])
     closed, opened = grasp.copy(), grasp.copy()
     closed[7], opened[7] = 0.02, 0.08
@@ -88,12 +91,12 @@ def test_a_station_with_moved_cameras_hands_the_localizer_their_calibration():
     assert seen[:2].all()
     out = {"visible": seen[None, :, None].astype(float), "uv": np.nan_to_num(uv)[None],
            "rot": np.tile([1.0, 0.0, 1.0, 0.0], (1, 3, 1, 1))}
-    loc = localizer.Localizer(HeatmapLocalizer(1, 3, width=8, rot_dim=4), identities=["x"], cameras=trained,
+    loc = Localizer(HeatmapLocalizer(1, 3, width=8, rot_dim=4), identities=["x"], cameras=trained,
                               z_rest=[0.0])
     assert loc.world_poses(out, Q) == {} or np.linalg.norm(loc.world_poses(out, Q)["x"][:3, 3] - p) > 0.02
     stub = types.SimpleNamespace(model=types.SimpleNamespace(config=types.SimpleNamespace(identities=["x"])),
                                  reset=lambda seed: None)
-    policy = localizer.LocalizedPolicy(stub, loc)
+    policy = LocalizedPolicy(stub, loc)
     policy.use_cameras(list(reversed(shifted)))  # matched by name, not order
     assert [c.name for c in loc.cameras] == [c.name for c in trained]
     np.testing.assert_allclose(loc.world_poses(out, Q)["x"][:3, 3], p, atol=1e-4)
@@ -115,7 +118,7 @@ def test_true_labels_give_back_the_recorded_poses(expert_dir, rotation):
     assert len(ids) == 1 and labels["uv"].shape == (len(samples), 3, 1, 2)
     assert labels["rot"].shape == (len(samples), 3, 1, rotations.ROTATIONS[rotation])
     net = HeatmapLocalizer(1, 3, width=8, rot_dim=rotations.ROTATIONS[rotation])
-    loc = localizer.Localizer(net, identities=ids, cameras=cameras, rotation=rotation,
+    loc = Localizer(net, identities=ids, cameras=cameras, rotation=rotation,
                               z_rest=[float(np.nanmedian(labels["p_W"][:, 0, 2]))])
     checked = 0
     for i, (e, k) in enumerate(samples):
@@ -170,7 +173,7 @@ def test_a_trained_localizer_drives_the_privileged_policy_from_the_views(expert_
     assert localizer.main(["--data", str(expert_dir), "--evaluate", str(tmp_path / "nowhere")]) == 2
     privileged.run(expert_dir, out=tmp_path / "p", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
     policy = resolve_policy(f"{tmp_path / 'p'}?localizer={tmp_path / 'loc'}")
-    assert isinstance(policy, localizer.LocalizedPolicy) and not policy.observes_object_poses
+    assert isinstance(policy, LocalizedPolicy) and not policy.observes_object_poses
 
     from pydrake.systems.analysis import Simulator
 
@@ -212,7 +215,7 @@ def test_bad_localizer_options_name_the_problem(expert_dir, tmp_path):
 def test_a_pipeline_directory_pairs_a_policy_with_its_localizer(expert_dir, tmp_path):
     import json
 
-    from divla_drake.episode import PIPELINE_FILE
+    from divla_drake.policies.resolve import PIPELINE_FILE
 
     pipe = tmp_path / "pipe"
     privileged.run(expert_dir, out=pipe / "policy", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
@@ -220,7 +223,7 @@ def test_a_pipeline_directory_pairs_a_policy_with_its_localizer(expert_dir, tmp_
                   threads=1, progress=False)
     (pipe / PIPELINE_FILE).write_text(json.dumps({"policy": "policy", "localizer": "localizer"}))
     policy = resolve_policy(str(pipe))
-    assert isinstance(policy, localizer.LocalizedPolicy) and policy.track
+    assert isinstance(policy, LocalizedPolicy) and policy.track
     assert list(policy.policy.model.config.identities) == list(policy.localizer.identities)
     assert not resolve_policy(f"{pipe}?track=0").track  # options still apply to the pairing
     with pytest.raises(PolicyLoadError, match=r"pass them to its policy alone, .*policy\?position_noise"):
@@ -235,7 +238,7 @@ def test_a_pipeline_directory_pairs_a_policy_with_its_localizer(expert_dir, tmp_
 
 def test_tracking_keeps_hidden_objects_and_drops_one_off_detections(expert_dir, tmp_path):
     privileged.run(expert_dir, out=tmp_path / "p", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
-    priv = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "p")
+    priv = PrivilegedPolicy.from_checkpoint(tmp_path / "p")
     (name,) = priv.model.config.identities
     X, ghost = np.eye(4), np.eye(4)
     X[:3, 3], ghost[:3, 3] = [0.5, 0.1, 0.02], [0.4, -0.2, 0.02]
@@ -256,7 +259,7 @@ def test_tracking_keeps_hidden_objects_and_drops_one_off_detections(expert_dir, 
     obs = {"images": {}, "state": Q, "joint_state": np.concatenate([Q, np.zeros(8)])}
     seen = []
     for track in (True, False):
-        policy = localizer.LocalizedPolicy(priv, Scripted(), track=track)
+        policy = LocalizedPolicy(priv, Scripted(), track=track)
         policy.reset(1)
         seen.append([])
         for _ in frames:

@@ -7,6 +7,7 @@ import torch
 from safetensors.torch import load_file
 
 from divla_drake import privileged
+from divla_drake.policies import slot_policy
 from divla_drake.data.poses import read_object_poses
 from divla_drake.models.privileged import (
     OBJECT_FEATURES,
@@ -57,7 +58,7 @@ def test_training_resumes_exactly_and_its_checkpoint_is_a_seeded_policy(expert_d
         _run(expert_dir, tmp_path / "whole")
     with pytest.raises(privileged.UsageError, match="different options"):
         _run(expert_dir, tmp_path / "whole", resume=True, lr=1e-3)
-    policy = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "whole")
+    policy = slot_policy.PrivilegedPolicy.from_checkpoint(tmp_path / "whole")
     X = np.eye(4)
     X[:3, 3] = [0.5, 0.1, 0.02]
     obs = {"state": np.array([0, -0.3, 0, -2.2, 0, 2.0, 0.8, 0.04]), "object_poses": {"x_0": X}}
@@ -68,7 +69,7 @@ def test_training_resumes_exactly_and_its_checkpoint_is_a_seeded_policy(expert_d
     with pytest.raises(ValueError, match="object_poses"):
         policy.infer({"state": obs["state"]})
     with pytest.raises(ValueError, match="policy that reasons"):
-        privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "whole", hold=3)
+        slot_policy.PrivilegedPolicy.from_checkpoint(tmp_path / "whole", hold=3)
 
 
 class _Recorder:
@@ -127,7 +128,7 @@ def test_velocity_option_adds_the_scaled_joint_velocities_to_the_observation(exp
     fd = (s[2:] - s[:-2]) / 0.2
     assert np.median(np.abs(fd - v[1:-1])) < 0.3 * np.median(np.abs(v))
     _run(expert_dir, tmp_path / "v", velocity=True)
-    policy = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "v")
+    policy = slot_policy.PrivilegedPolicy.from_checkpoint(tmp_path / "v")
     assert policy.model.config.velocity_scale == tuple(arrays["velocity_scale"])
     q = np.array([0, -0.3, 0, -2.2, 0, 2.0, 0.8, 0.04])
     obs = {"state": q, "object_poses": {}, "joint_state": np.concatenate([q, np.zeros(8)])}
@@ -139,7 +140,7 @@ def test_velocity_option_adds_the_scaled_joint_velocities_to_the_observation(exp
 
 
 def test_hide_sorted_drops_the_object_once_it_lies_in_the_box(expert_dir, tmp_path):
-    region = privileged.sorted_region()
+    region = slot_policy.sorted_region()
     seen = privileged.build_arrays(expert_dir, 16, progress=False)["obs"]
     hidden = privileged.build_arrays(expert_dir, 16, progress=False, absent_region=region)["obs"]
     present = hidden[:, 0] == 1.0
@@ -148,7 +149,7 @@ def test_hide_sorted_drops_the_object_once_it_lies_in_the_box(expert_dir, tmp_pa
     assert not present[np.argmin(present):].any()
     np.testing.assert_array_equal(hidden[present], seen[present])
     _run(expert_dir, tmp_path / "h", hide_sorted=True)
-    policy = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "h")
+    policy = slot_policy.PrivilegedPolicy.from_checkpoint(tmp_path / "h")
     assert policy.model.config.absent_region == region
     with pytest.raises(privileged.UsageError, match="different options"):
         _run(expert_dir, tmp_path / "h", resume=True)
@@ -186,13 +187,13 @@ def test_tool_pose_chunks_are_learned_from_joint_recordings_and_played_as_joint_
     np.testing.assert_array_equal(arrays["obs"], joint["obs"])
     np.testing.assert_allclose(arrays["actions"][..., 9], joint["actions"][..., 7], atol=1e-7)  # widths
     # IK of the tool rows gives joint targets that put the tool where the expert's did.
-    q = privileged.joint_rows(kin, arrays["actions"][40], joint["state"][40, :7])
+    q = slot_policy.joint_rows(kin, arrays["actions"][40], joint["state"][40, :7])
     tool = np.array([kin.fk(row[:7])[:3, 3] for row in q])
     assert np.abs(tool - arrays["actions"][40, :, :3]).max() < 1e-3
 
     # With the MLP denoiser, which long CPU runs use.
     _run(expert_dir, tmp_path / "tcp", action_space="tcp", denoiser="mlp")
-    policy = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "tcp")
+    policy = slot_policy.PrivilegedPolicy.from_checkpoint(tmp_path / "tcp")
     assert policy.model.config.action_space == "tcp" and policy.model.config.decoder.denoiser == "mlp"
     X = np.eye(4)
     X[:3, 3] = [0.5, 0.1, 0.02]
@@ -222,12 +223,12 @@ def test_a_recovery_episode_that_ended_before_its_handover_adds_no_samples(exper
 
 
 def test_pose_noise_moves_each_object_by_a_fixed_error_per_episode(expert_dir, tmp_path):
-    from divla_drake.episode import PolicyLoadError, resolve_policy
+    from divla_drake.policies.resolve import PolicyLoadError, resolve_policy
     from divla_drake.eval import SHIPPED_CHECKPOINT
 
     _run(expert_dir, tmp_path / "p")
     noisy = resolve_policy(f"{tmp_path / 'p'}?position_noise=0.02&yaw_noise=0.3")
-    clean = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "p")
+    clean = slot_policy.PrivilegedPolicy.from_checkpoint(tmp_path / "p")
     assert (noisy.position_noise, noisy.yaw_noise) == (0.02, 0.3) and clean.position_noise == clean.yaw_noise == 0
     (name,) = noisy.model.config.identities
     q = np.array([0, -0.3, 0, -2.2, 0, 2.0, 0.8, 0.04])
@@ -283,7 +284,7 @@ def test_divla_over_object_tokens_trains_on_the_subtask_phrases_resumes_exactly_
     assert ntp > 0 and loss == pytest.approx(diff + 10 * ntp, rel=1e-3)  # L = L_diff + 10 L_ntp
     arrays = privileged.build_arrays(expert_dir, 16, progress=False)
     assert len(arrays["reasoning"]) == len(arrays["obs"]) and "" not in set(arrays["reasoning"])
-    policy = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "whole")
+    policy = slot_policy.PrivilegedPolicy.from_checkpoint(tmp_path / "whole")
     X = np.eye(4)
     X[:3, 3] = [0.5, 0.1, 0.02]
     out = policy.infer({"state": arrays["state"][0].astype(float), "joint_state": np.zeros(16),
@@ -295,7 +296,7 @@ def test_divla_over_object_tokens_trains_on_the_subtask_phrases_resumes_exactly_
     with pytest.raises(privileged.UsageError, match="needs --encoder lm"):
         _run(expert_dir, tmp_path / "x", reasoning_injection=False)
     # hold=K: a new phrase takes over only after K queries in a row produced it.
-    held = privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "whole", hold=3)
+    held = slot_policy.PrivilegedPolicy.from_checkpoint(tmp_path / "whole", hold=3)
     phrases = iter([[5], [6], [6], [6], [5]])
     held.model.generate_reasoning = lambda *a, **k: [next(phrases)]
     given = []
@@ -307,7 +308,7 @@ def test_divla_over_object_tokens_trains_on_the_subtask_phrases_resumes_exactly_
         held.infer(obs)
     assert given == [[5], [5], [5], [6], [6]]
     with pytest.raises(ValueError, match="hold"):
-        privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "whole", hold=1.5)
+        slot_policy.PrivilegedPolicy.from_checkpoint(tmp_path / "whole", hold=1.5)
     # --init: a fresh schedule from those weights (the first loss is that of the trained model).
     _run(expert_dir, tmp_path / "ft", init=tmp_path / "whole", **kw)
     ft = load_file(str(tmp_path / "ft" / "model.safetensors"))
@@ -318,6 +319,6 @@ def test_divla_over_object_tokens_trains_on_the_subtask_phrases_resumes_exactly_
     _run(expert_dir, tmp_path / "skip", init=tmp_path / "whole", slot_skip=True, **kw)
     skip = load_file(str(tmp_path / "skip" / "model.safetensors"))
     assert {k for k in skip if not k.startswith("slot_mlp.")} == set(whole) and len(skip) > len(whole)
-    assert privileged.PrivilegedPolicy.from_checkpoint(tmp_path / "skip").model.config.lm.slot_skip
+    assert slot_policy.PrivilegedPolicy.from_checkpoint(tmp_path / "skip").model.config.lm.slot_skip
     with pytest.raises(privileged.UsageError, match="--slot-skip needs --encoder lm"):
         _run(expert_dir, tmp_path / "x", slot_skip=True)
