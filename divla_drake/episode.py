@@ -73,6 +73,45 @@ def score(objects: list[dict], *, ordered: bool = False, arrivals=None) -> dict:
             "in_order": order_ok, "success": success}
 
 
+def _lead_expert(station, lead, seed: int, handover_s: float | None, n_action_steps: int | None) -> float:
+    """Lets the policy ``lead`` drive the expert's station until the handover; returns its sim time."""
+    if handover_s is None or not handover_s >= 0:
+        raise ValueError(f"a lead policy needs handover_s >= 0 (seconds after the settle period), "
+                         f"got {handover_s!r}")
+    lead_obj = resolve_policy(lead)
+    if hasattr(lead_obj, "reset"):
+        lead_obj.reset(seed)
+    expert_from = station.scenario.settle_time + float(handover_s)
+    station.policy.lead_with(lead_obj, expert_from,
+                             n_action_steps or getattr(lead_obj, "n_action_steps", 8),
+                             bodies=[(int(b.index()), b.name()) for b in station.object_bodies])
+    return expert_from
+
+
+def _simulate(simulator, station, monitor_ctx, approach: _ClosestApproach, swap) -> tuple[list, str | None]:
+    """Advances at the policy rate until the monitor is done; returns the reasoning trace
+    ([sim time, text] at each change) and the error that ended the episode early, if any."""
+    context = simulator.get_mutable_context()
+    reasoning_port = station.diagram.GetOutputPort("reasoning")
+    trace: list[list] = []
+    error = None
+    dt = 1.0 / station.scenario.policy_rate_hz
+    t = 0.0
+    try:
+        while not station.monitor.is_done(monitor_ctx):
+            t = min(t + dt, station.monitor.time_limit)
+            simulator.AdvanceTo(t)
+            approach.update()
+            if swap is not None:
+                swap.step(context)
+            text = reasoning_port.Eval(context)
+            if text and (not trace or trace[-1][1] != text):
+                trace.append([round(context.get_time(), 3), text])
+    except Exception as e:  # noqa: BLE001 - a failing policy fails its episode, not the evaluation
+        error = f"{type(e).__name__}: {e}"
+    return trace, error
+
+
 def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
                 record_path: Path | None = None, n_action_steps: int | None = None,
                 intervene: str | None = None, lead=None, handover_s: float | None = None) -> dict:
@@ -104,16 +143,7 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
         if not (policy_obj == "expert" and hasattr(station.policy, "lead_with")):
             raise ValueError(f"a lead policy needs policy='expert' and a task whose expert is a ScriptedExpert "
                              f"(sorting, multitask); got policy={policy!r}, task {scenario.task!r}")
-        if handover_s is None or not handover_s >= 0:
-            raise ValueError(f"a lead policy needs handover_s >= 0 (seconds after the settle period), "
-                             f"got {handover_s!r}")
-        lead_obj = resolve_policy(lead)
-        if hasattr(lead_obj, "reset"):
-            lead_obj.reset(seed)
-        expert_from = scenario.settle_time + float(handover_s)
-        station.policy.lead_with(lead_obj, expert_from,
-                                 n_action_steps or getattr(lead_obj, "n_action_steps", 8),
-                                 bodies=[(int(b.index()), b.name()) for b in station.object_bodies])
+        expert_from = _lead_expert(station, lead, seed, handover_s, n_action_steps)
     swap = None
     if intervene == "swap":
         from divla_drake.intervention import SwapIntervention
@@ -125,25 +155,9 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
     if station.recorder is not None:
         station.recorder.open(record_path)
     simulator.Initialize()
-    reasoning_port = station.diagram.GetOutputPort("reasoning")
     monitor_ctx = station.monitor.GetMyContextFromRoot(context)
-    trace: list[list] = []
-    error = None
-    dt = 1.0 / scenario.policy_rate_hz
-    t = 0.0
     approach = _ClosestApproach(station, context)
-    try:
-        while not station.monitor.is_done(monitor_ctx):
-            t = min(t + dt, station.monitor.time_limit)
-            simulator.AdvanceTo(t)
-            approach.update()
-            if swap is not None:
-                swap.step(context)
-            text = reasoning_port.Eval(context)
-            if text and (not trace or trace[-1][1] != text):
-                trace.append([round(context.get_time(), 3), text])
-    except Exception as e:  # noqa: BLE001 - a failing policy fails its episode, not the evaluation
-        error = f"{type(e).__name__}: {e}"
+    trace, error = _simulate(simulator, station, monitor_ctx, approach, swap)
     outcomes = station.monitor.outcomes(monitor_ctx)
     state = station.policy.adapter_state(station.policy.GetMyContextFromRoot(context))
     objects = episode_objects(station.placed_objects, station.monitor.goals, outcomes)

@@ -34,7 +34,7 @@ CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
 # The end-to-end DiVLA-tiny (pixels in; see its MODEL_CARD.md): the VQA probe's default.
 SHIPPED_CHECKPOINT = CHECKPOINTS / "divla_tiny"
 # The sorting default: DiVLA-tiny over object tokens behind the camera localizer, a pipeline
-# directory (episode.PIPELINE_FILE) that sees only the views and the joint state; the other tasks
+# directory (policies.resolve.PIPELINE_FILE) that sees only the views and the joint state; the other tasks
 # default to their scripted expert.
 SORTING_CHECKPOINT = CHECKPOINTS / "divla_tiny_objects"
 TASK_DEFAULT_POLICIES = {"sorting": str(SORTING_CHECKPOINT)}
@@ -43,9 +43,13 @@ TASK_DEFAULT_POLICIES = {"sorting": str(SORTING_CHECKPOINT)}
 def default_policy(task: str) -> str:
     """The policy `eval TASK` runs without --policy."""
     return TASK_DEFAULT_POLICIES.get(task, DEFAULT_POLICY)
+
+
 VISUAL_CHOICES = ("none", "distractors", "background", "lighting")
-
-
+# Where the full evaluation of a task is described, and its episodes per setting: a run of fewer
+# settings or episodes (the quick start) ends by pointing there.
+FULL_RUNS = {"sorting": ("python -m divla_drake.eval sorting --episodes 50 --seed 1000 "
+                         "(docs/experiments/sorting.md)", 50)}
 
 
 def _episode_job(job: tuple) -> dict:
@@ -142,6 +146,8 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
     """Evaluates `policy` on `episodes` seeded episodes of each selected setting.
 
     Episode i of a setting uses seed `seed + i`; its result does not depend on `workers` or `ray`.
+    `setting` is one of the task's settings, a comma-separated list of them ("seen,mixed"), or
+    "all".
 
     Args:
         policy: "expert", a checkpoint directory, or "ws://HOST:PORT[?timeout_s=N]" (a policy
@@ -163,24 +169,67 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
         The summary dict (also written to out/summary.json), with "rows" per setting and
         "episodes", the per-episode records in (setting, seed) order.
     """
+    task_def, settings = _check_arguments(task, setting, task_id, intervene, visual, episodes, workers, ray)
+    if policy is None:
+        policy = default_policy(task)
+    from divla_drake.policies.resolve import resolve_policy
+
+    policy_obj = resolve_policy(policy)  # fail fast on a missing checkpoint, before any worker starts
+    base = load_scenario(task, name=scenario_name, filename=scenario_file)
+    if camera_shift:
+        base = base.with_camera_shift()
+    if visual != "none":
+        base = base.with_visual(visual)
+    if str(policy).startswith(("ws://", "wss://")):
+        n_action_steps = _check_policy_server(policy_obj, base, n_action_steps)
+    out = Path(out)
+    check_out_dir(out)
+    mcap_dir = out / "mcap"
+    if record:
+        mcap_dir.mkdir(exist_ok=True)
+    jobs = []
+    for s in settings:
+        scenario = base.replace(setting=s)
+        for i in range(episodes):
+            rec = mcap_dir / f"{s}_seed{seed + i}.mcap" if record else None
+            jobs.append((scenario, seed + i, policy, rec, n_action_steps, intervene))
+
+    t0 = time.perf_counter()
+    jsonl = out / "episodes.jsonl"
+    records, jobs = _resume(jsonl, policy, jobs) if resume else ([], jobs)
+    resumed = len(records)
+    _run_jobs(jobs, records, jsonl, task=task, workers=workers, ray=ray, resume=resume, progress=progress)
+    order = {s: k for k, s in enumerate(settings)}
+    records.sort(key=lambda r: (order[r["setting"]], r["seed"]))
+    from divla_drake.results import per_object_report, summarize
+
+    summary = summarize(records, settings)
+    summary["per_object"] = per_object_report(records)
+    variant = "".join([f", visual={visual}" if visual != "none" else "", ", camera shift" if camera_shift else "",
+                       f", intervene={intervene}" if intervene else ""])
+    title = f"{task}: policy={policy}, seeds {seed}..{seed + episodes - 1}{variant}"
+    meta = {"task": task, "policy": str(policy), "seed": seed, "episodes_per_setting": episodes,
+            "visual": visual, "camera_shift": camera_shift, "intervene": intervene, "metric": task_def.metric,
+            "workers": workers, "ray": ray, "resumed_episodes": resumed,
+            "wall_time_s": round(time.perf_counter() - t0, 2)}
+    if intervene == "swap":
+        from divla_drake.intervention import summarize_swaps
+
+        summary["intervention"] = summarize_swaps(records)
+    _report(out, summary, meta, records, title=title, record=record, quiet=quiet)
+    if not quiet and task in FULL_RUNS and (settings != task_def.settings or episodes < FULL_RUNS[task][1]):
+        print(f"the full {len(task_def.settings)}-setting evaluation: {FULL_RUNS[task][0]}")
+    return {**meta, **summary, "episodes": records}
+
+
+def _check_arguments(task, setting, task_id, intervene, visual, episodes, workers, ray):
+    """Validates run()'s choices (UsageError names the bad one); returns the task and its settings
+    to run."""
     if task not in TASKS:
         names = (*TASKS, "vqa")
         raise UsageError(f"unknown task {task!r}{nearest(task, names)}; tasks: {', '.join(names)}")
-    if policy is None:
-        policy = default_policy(task)
     task_def = get_task(task)
-    all_settings = task_def.settings
-    if task_id is not None:
-        if setting != "all":
-            raise UsageError("--task-id and --setting both pick settings; pass one of them")
-        if not 1 <= task_id <= len(all_settings):
-            raise UsageError(f"--task-id must be 1..{len(all_settings)} for {task} "
-                             f"({', '.join(f'{k + 1}={s}' for k, s in enumerate(all_settings))}), got {task_id}")
-        setting = all_settings[task_id - 1]
-    settings = all_settings if setting == "all" else (setting,)
-    if setting != "all" and setting not in all_settings:
-        raise UsageError(f"unknown setting {setting!r}{nearest(setting, all_settings)}; choose one of "
-                         f"{', '.join(all_settings)} or all")
+    settings = _settings(task, task_def.settings, setting, task_id)
     if intervene is not None:
         from divla_drake.intervention import INTERVENTIONS
 
@@ -204,49 +253,49 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
             import_ray()
         except RayUnavailableError as e:
             raise UsageError(str(e)) from None
-    from divla_drake.policies.resolve import resolve_policy
+    return task_def, settings
 
-    policy_obj = resolve_policy(policy)  # fail fast on a missing checkpoint, before any worker starts
-    base = load_scenario(task, name=scenario_name, filename=scenario_file)
-    if camera_shift:
-        base = base.with_camera_shift()
-    if visual != "none":
-        base = base.with_visual(visual)
-    if str(policy).startswith(("ws://", "wss://")):
-        n_action_steps = _check_policy_server(policy_obj, base, n_action_steps)
-    out = Path(out)
-    check_out_dir(out)
-    mcap_dir = out / "mcap"
-    if record:
-        mcap_dir.mkdir(exist_ok=True)
-    jobs = []
+
+def _settings(task: str, all_settings: tuple, setting: str, task_id: int | None) -> tuple:
+    """The settings that --setting ('all', one, or a comma-separated list) or --task-id picks."""
+    if task_id is not None:
+        if setting != "all":
+            raise UsageError("--task-id and --setting both pick settings; pass one of them")
+        if not 1 <= task_id <= len(all_settings):
+            raise UsageError(f"--task-id must be 1..{len(all_settings)} for {task} "
+                             f"({', '.join(f'{k + 1}={s}' for k, s in enumerate(all_settings))}), got {task_id}")
+        return (all_settings[task_id - 1],)
+    if setting == "all":
+        return all_settings
+    settings = tuple(setting.split(","))
     for s in settings:
-        scenario = base.replace(setting=s)
-        for i in range(episodes):
-            rec = mcap_dir / f"{s}_seed{seed + i}.mcap" if record else None
-            jobs.append((scenario, seed + i, policy, rec, n_action_steps, intervene))
+        if s not in all_settings:
+            raise UsageError(f"unknown setting {s!r}{nearest(s, all_settings)}; choose one of "
+                             f"{', '.join(all_settings)} or all (or several, comma-separated)")
+    if len(set(settings)) < len(settings):
+        raise UsageError(f"--setting {setting!r} names a setting twice")
+    return settings
 
+
+def _resume(jsonl: Path, policy, jobs: list) -> tuple[list, list]:
+    """--resume: the records to keep from episodes.jsonl (those without an error), and the jobs
+    still to run."""
+    found = _previous_records(jsonl, policy, {(j[0].setting, j[1]) for j in jobs})
+    previous = {k: r for k, r in found.items() if r.get("error") is None}
+    jobs = [j for j in jobs if (j[0].setting, j[1]) not in previous]
+    if jsonl.exists() and jsonl.stat().st_size and not jsonl.read_bytes().endswith(b"\n"):
+        with jsonl.open("a") as f:
+            f.write("\n")  # end a half-written line, so the next record starts on its own
+    return list(previous.values()), jobs
+
+
+def _run_jobs(jobs: list, records: list, jsonl: Path, *, task: str, workers: int, ray, resume: bool,
+              progress: bool) -> None:
+    """Runs the episodes of ``jobs`` serially, in a process pool or as Ray tasks, appending each
+    record to ``records`` and to ``jsonl`` as it finishes."""
     from tqdm import tqdm
 
-    from divla_drake.results import (
-        format_table,
-        per_object_report,
-        plot_success,
-        summarize,
-        write_summary,
-    )
-
-    t0 = time.perf_counter()
-    jsonl = out / "episodes.jsonl"
-    previous = {}
-    if resume:
-        found = _previous_records(jsonl, policy, {(j[0].setting, j[1]) for j in jobs})
-        previous = {k: r for k, r in found.items() if r.get("error") is None}
-        jobs = [j for j in jobs if (j[0].setting, j[1]) not in previous]
-        if jsonl.exists() and jsonl.stat().st_size and not jsonl.read_bytes().endswith(b"\n"):
-            with jsonl.open("a") as f:
-                f.write("\n")  # end a half-written line, so the next record starts on its own
-    records = list(previous.values())
+    previous = len(records)
     results = None
     if ray is not False and jobs:
         from divla_drake.distributed import RayStartError, ray_imap_unordered
@@ -258,7 +307,7 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
         except RayStartError as e:
             raise UsageError(f"--ray: {e}") from None
     with jsonl.open("a" if resume else "w") as f, tqdm(
-            total=len(jobs) + len(previous), initial=len(previous), desc=f"eval {task}", unit="ep",
+            total=len(jobs) + previous, initial=previous, desc=f"eval {task}", unit="ep",
             disable=not progress, file=sys.stderr) as bar:
         def finish(rec):
             records.append(rec)
@@ -279,23 +328,16 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
             with mp.get_context("spawn").Pool(workers, initializer=worker_init) as pool:
                 for rec in pool.imap_unordered(_episode_job, jobs):
                     finish(rec)
-    order = {s: k for k, s in enumerate(settings)}
-    records.sort(key=lambda r: (order[r["setting"]], r["seed"]))
-    summary = summarize(records, settings)
-    summary["per_object"] = per_object_report(records)
-    variant = "".join([f", visual={visual}" if visual != "none" else "", ", camera shift" if camera_shift else "",
-                       f", intervene={intervene}" if intervene else ""])
-    title = f"{task}: policy={policy}, seeds {seed}..{seed + episodes - 1}{variant}"
-    meta = {"task": task, "policy": str(policy), "seed": seed, "episodes_per_setting": episodes,
-            "visual": visual, "camera_shift": camera_shift, "intervene": intervene, "metric": task_def.metric,
-            "workers": workers, "ray": ray, "resumed_episodes": len(previous),
-            "wall_time_s": round(time.perf_counter() - t0, 2)}
-    if intervene == "swap":
-        from divla_drake.intervention import summarize_swaps
 
-        summary["intervention"] = summarize_swaps(records)
+
+def _report(out: Path, summary: dict, meta: dict, records: list, *, title: str, record: bool,
+            quiet: bool) -> None:
+    """Writes summary.json and success.png; unless quiet, prints the table and what was written."""
+    from divla_drake.results import format_table, plot_success, write_summary
+
+    jsonl = out / "episodes.jsonl"
     write_summary(out / "summary.json", summary, meta)
-    plot_success(out / "success.png", summary, title=title, metric=task_def.metric)
+    plot_success(out / "success.png", summary, title=title, metric=meta["metric"])
     failed = [r for r in records if r.get("error")]
     if failed and not quiet:
         # The table counts their objects as not sorted; say why, so a broken setup is not
@@ -309,8 +351,7 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
 
             print(format_swaps(summary["intervention"]))
         print(f"wrote {jsonl}, {out / 'summary.json'}, {out / 'success.png'}"
-              + (f", {mcap_dir}/*.mcap" if record else ""))
-    return {**meta, **summary, "episodes": records}
+              + (f", {out / 'mcap'}/*.mcap" if record else ""))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -331,7 +372,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "the end-to-end DiVLA-tiny for vqa, the expert otherwise; "
                         "'expert', a DiVLA checkpoint directory, or ws://HOST:PORT[?timeout_s=N], a "
                         "`python -m divla_drake.serve` policy server (timeout_s: per reply, default 30)")
-    p.add_argument("--setting", default="all", help="a setting of the task, or 'all'")
+    p.add_argument("--setting", default="all",
+                   help="a setting of the task, several comma-separated (seen,mixed), or 'all'")
     p.add_argument("--episodes", type=int, default=10, help="episodes per setting")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
     p.add_argument("--workers", type=int, default=1,
