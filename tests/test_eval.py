@@ -188,3 +188,20 @@ def test_vqa_defaults_to_the_end_to_end_checkpoint():
     out = policy.infer({"images": {c: np.zeros((s, s, 3), np.uint8) for c in policy.camera_names},
                         "state": np.append(np.zeros(7), 0.08), "instruction": "Sort all items into corresponding areas"})
     assert out["actions"].shape == (16, 8) and np.isfinite(out["actions"]).all() and out["reasoning"]
+
+
+def test_a_bad_setting_in_a_comma_list_is_named(tmp_path, capsys):
+    assert divla_eval.main(["sorting", "--setting", "seen,mised", "--out", str(tmp_path), "--no-progress"]) == 2
+    assert "did you mean 'mixed'" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_setting_takes_a_comma_list_in_order_and_points_to_the_full_run(tmp_path, capsys):
+    argv = ["sorting", "--policy", "expert", "--setting", "mixed,seen", "--episodes", "1", "--seed", "1",
+            "--out", str(tmp_path), "--no-progress"]
+    assert divla_eval.main(argv) == 0
+    records = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
+    assert [r["setting"] for r in records] == ["mixed", "seen"]
+    assert capsys.readouterr().out.strip().splitlines()[-1] == (
+        "the full 4-setting evaluation: python -m divla_drake.eval sorting --episodes 50 --seed 1000 "
+        "(docs/experiments/sorting.md)")
