@@ -8,15 +8,15 @@ import pytest
 import torch
 
 from divla_drake import localizer, privileged
-from divla_drake.perception.localizer import Localizer
-from divla_drake.policies.localized import LocalizedPolicy
-from divla_drake.policies.resolve import PolicyLoadError, resolve_policy
-from divla_drake.policies.slot_policy import PrivilegedPolicy
 from divla_drake.kinematics import PandaKinematics
 from divla_drake.models.localizer import HeatmapLocalizer
 from divla_drake.perception import rotation as rotations
 from divla_drake.perception import triangulation
 from divla_drake.perception.camera import camera_mounts, camera_poses, project
+from divla_drake.perception.localizer import Localizer
+from divla_drake.policies.localized import LocalizedPolicy
+from divla_drake.policies.resolve import PolicyLoadError, resolve_policy
+from divla_drake.policies.slot_policy import PrivilegedPolicy
 from divla_drake.scenario import load_scenario
 
 Q = np.array([0.1, -0.4, 0.0, -2.3, 0.0, 2.0, 0.8, 0.04])

@@ -7,13 +7,13 @@ import torch
 from safetensors.torch import load_file
 
 from divla_drake import privileged
-from divla_drake.policies import slot_policy
 from divla_drake.data.poses import read_object_poses
 from divla_drake.models.privileged import (
     OBJECT_FEATURES,
     WORKSPACE_HI,
     WORKSPACE_LO,
 )
+from divla_drake.policies import slot_policy
 
 
 @pytest.fixture(autouse=True)
@@ -223,8 +223,8 @@ def test_a_recovery_episode_that_ended_before_its_handover_adds_no_samples(exper
 
 
 def test_pose_noise_moves_each_object_by_a_fixed_error_per_episode(expert_dir, tmp_path):
-    from divla_drake.policies.resolve import PolicyLoadError, resolve_policy
     from divla_drake.eval import SHIPPED_CHECKPOINT
+    from divla_drake.policies.resolve import PolicyLoadError, resolve_policy
 
     _run(expert_dir, tmp_path / "p")
     noisy = resolve_policy(f"{tmp_path / 'p'}?position_noise=0.02&yaw_noise=0.3")
