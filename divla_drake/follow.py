@@ -150,8 +150,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from divla_drake.policies.resolve import PolicyLoadError
     from divla_drake.errors import ScenarioError
+    from divla_drake.policies.resolve import PolicyLoadError
 
     args = build_parser().parse_args(argv)
     try:
