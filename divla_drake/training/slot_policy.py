@@ -145,7 +145,7 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
 
     from divla_drake.data.dataset import NO_IMAGES, EpisodeDataset, chunk_ticks, recorded_cameras
     from divla_drake.kinematics import PandaKinematics
-    from divla_drake.privileged import observation_vector, tcp_rows
+    from divla_drake.policies.slot_policy import observation_vector, tcp_rows
 
     # The ticks, states and actions only: no frame is decoded (image_size is only fingerprinted).
     ds = EpisodeDataset(data, image_size=96, camera_names=recorded_cameras(data), horizon=horizon,
@@ -222,7 +222,7 @@ def prepare(c: SlotPolicyTrainConfig):
         config = _from_dict(PrivilegedConfig, saved["config"], "")
     absent_region = None
     if config is None:
-        from divla_drake.privileged import sorted_region
+        from divla_drake.policies.slot_policy import sorted_region
 
         absent_region = sorted_region() if c.hide_sorted else None
         arrays = build_arrays(c.data, 16, progress=c.progress, velocity_scale="data" if c.velocity else None,
@@ -341,7 +341,7 @@ def train_loop(c: SlotPolicyTrainConfig, run: SlotRun, arrays: dict, checkpoint)
     ``checkpoint()`` every --ckpt-every steps and at the end."""
     import torch
 
-    from divla_drake.privileged import _trim_left_pad
+    from divla_drake.policies.slot_policy import trim_left_pad
 
     tensors = {k: torch.from_numpy(np.ascontiguousarray(arrays[k]))
                for k in ("obs", "state", "actions", "action_is_pad")}
@@ -356,7 +356,7 @@ def train_loop(c: SlotPolicyTrainConfig, run: SlotRun, arrays: dict, checkpoint)
         batch = {k: v[idx] for k, v in tensors.items()}
         if text is not None:
             r = text["row"][idx]
-            batch.update(_trim_left_pad({k: text[k][r] for k in ("input_ids", "attention_mask", "labels")}))
+            batch.update(trim_left_pad({k: text[k][r] for k in ("input_ids", "attention_mask", "labels")}))
         out_loss = model.compute_loss(batch, generator=gen)
         if isinstance(out_loss, dict):
             loss, diff, ntp = out_loss["loss"], out_loss["diffusion_loss"].item(), out_loss["ntp_loss"].item()
