@@ -117,8 +117,8 @@ POLICY_COLUMNS = [("config", "config", "{}"), ("device", "device", "{}"), ("dtyp
 # --------------------------------------------------------------------------- policy
 def _build_model(config: str, device: str, dtype: str | None):
     """An untrained model (random weights, dummy stats) built directly on ``device``."""
-    from divla_drake.models.config import get_config
-    from divla_drake.models.testing import DEFAULT_TEXTS, make_untrained_model
+    from divla_drake.models.divla.presets import get_config
+    from divla_drake.models.divla.testing import DEFAULT_TEXTS, make_untrained_model
 
     cfg = get_config(config)
     if dtype is not None and cfg.backbone.kind == "qwen2vl":
@@ -165,8 +165,8 @@ def bench_policy(config: str = "tiny", *, device: str = "cpu", dtype: str | None
     Returns:
         One row per mode: config, device, dtype, mode and the timing fields of the table.
     """
-    from divla_drake.models.policy import DiVLAPolicy
-    from divla_drake.models.testing import fake_obs
+    from divla_drake.models.divla.policy import DiVLAPolicy
+    from divla_drake.models.divla.testing import fake_obs
 
     model = _build_model(config, device, dtype)
     obs = fake_obs(model.config)
@@ -213,7 +213,7 @@ def run_policy(args: argparse.Namespace) -> dict[str, Any]:
     else:
         dtype = "bfloat16" if qdev == "cuda" else None
         rows += bench_policy(args.qwen_config, device=qdev, dtype=dtype, **common)
-    from divla_drake.models.config import get_config
+    from divla_drake.models.divla.presets import get_config
 
     cfg = get_config(args.config)
     header = (
@@ -234,7 +234,7 @@ DECODER_COLUMNS = [("denoiser", "denoiser", "{}"), ("params", "params", "{:,}"),
 
 
 def _time_decoder(cfg, emb, cond_dim: int, batch_size: int, steps: int, repeats: int, bar) -> dict[str, Any]:
-    from divla_drake.models.action_decoder import ActionDecoder
+    from divla_drake.models.divla.action_decoder import ActionDecoder
 
     torch.manual_seed(0)
     dec = ActionDecoder(cfg, cond_dim, None, (emb,))
@@ -271,7 +271,8 @@ def bench_decoder(config: str = "tiny", *, batch_size: int = 256, steps: int = 5
     """Median training-step and batch-1 sampling times of the config's decoder, per denoiser."""
     import dataclasses
 
-    from divla_drake.models.config import DENOISERS, EmbodimentConfig, get_config
+    from divla_drake.models.divla.configuration import DENOISERS, EmbodimentConfig
+    from divla_drake.models.divla.presets import get_config
 
     base = dataclasses.replace(get_config(config).decoder, prediction_type="sample")
     emb, cond_dim = EmbodimentConfig("franka", 10, 10, action_frame="relative"), 128

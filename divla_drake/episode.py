@@ -21,7 +21,7 @@ class PolicyLoadError(ValueError):
 @lru_cache(maxsize=4)
 def _load_checkpoint_policy(path: str):
     # One load per process: workers reuse the network across their episodes.
-    from divla_drake.models.policy import DiVLAPolicy
+    from divla_drake.models.divla.policy import DiVLAPolicy
 
     return DiVLAPolicy.from_checkpoint(path)
 
@@ -131,7 +131,7 @@ def resolve_policy(spec: str):
                               f"the directory of a trained checkpoint")
     if (path / PIPELINE_FILE).is_file():
         path, options = _read_pipeline(path, options)
-    from divla_drake.models.privileged import is_privileged_checkpoint
+    from divla_drake.models.baselines.checkpoint import is_privileged_checkpoint
 
     if is_privileged_checkpoint(path):
         try:

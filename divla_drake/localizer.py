@@ -5,7 +5,7 @@ this replaces those poses by estimates from the camera views, so the pair is a p
 what DiVLA sees (the views and the joint state) and tells how far a perception stage good to a
 few millimetres gets, where DiVLA-tiny's own encoders localize to ~10 cm (README).
 
-Stage one, models/localizer.py, finds each object identity in each view (a point and a
+Stage one, models/perception/localizer.py, finds each object identity in each view (a point and a
 camera-frame rotation, and whether it is in view). Stage two here turns those into world poses:
 the rays of the views it is seen in (the fixed cameras' poses from the scenario, the wrist
 camera's through the arm's forward kinematics) meet in a least-squares point, with a weak prior
@@ -39,7 +39,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from divla_drake.cli import UsageError, check_out_dir
 from divla_drake.data.poses import read_object_poses
-from divla_drake.models.privileged import WORKSPACE_HI, WORKSPACE_LO
+from divla_drake.models.baselines.slots import WORKSPACE_HI, WORKSPACE_LO
 from divla_drake.perception.camera import camera_mounts, camera_poses, project
 from divla_drake.perception.labels import identity
 from divla_drake.perception.rotation import ROTATIONS, decode_rotation, rotation_features
@@ -108,7 +108,7 @@ class Localizer:
     def load(cls, path: str | Path) -> Localizer:
         import torch
 
-        from divla_drake.models.localizer import HeatmapLocalizer
+        from divla_drake.models.perception.localizer import HeatmapLocalizer
         from divla_drake.scenario import CameraSpec
 
         path = Path(path)
@@ -367,7 +367,7 @@ def run(data_dir, *, steps: int, out, batch_size: int = 8, lr: float = 1e-3, wid
     from tqdm import tqdm
 
     from divla_drake.data.dataset import augment_views, recorded_cameras
-    from divla_drake.models.localizer import HeatmapLocalizer, localizer_loss
+    from divla_drake.models.perception.localizer import HeatmapLocalizer, localizer_loss
     from divla_drake.scenario import load_scenario
     from divla_drake.train import lr_factor
 

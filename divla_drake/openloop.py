@@ -65,8 +65,8 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
     that tick or later), with ``swap_views`` also under another episode's views (module
     docstring); returns (and with ``out`` writes) the summary."""
     from divla_drake.data.dataset import DatasetError, EpisodeDataset
-    from divla_drake.models.checkpoint import CheckpointError
-    from divla_drake.models.policy import DiVLAPolicy
+    from divla_drake.models.divla.checkpoint import CheckpointError
+    from divla_drake.models.divla.policy import DiVLAPolicy
 
     if samples < 1:
         raise UsageError(f"--samples must be >= 1, got {samples}")

@@ -42,7 +42,7 @@ from divla_drake.data.poses import read_object_poses
 
 # The workspace positions are normalized over (outside it an object counts as absent) and the
 # scale of positions in the TCP frame, shared with the privileged policy.
-from divla_drake.models.privileged import REL_SCALE, WORKSPACE_HI, WORKSPACE_LO
+from divla_drake.models.baselines.slots import REL_SCALE, WORKSPACE_HI, WORKSPACE_LO
 from divla_drake.perception.camera import camera_mounts, camera_poses, project
 from divla_drake.perception.labels import identity
 
@@ -59,7 +59,7 @@ def object_labels(dataset, identities: list[str] | None = None, cameras=None):
     ``identities`` (default: every identity in the data, sorted) fixes the M query slots.
     """
     from divla_drake.kinematics import PandaKinematics
-    from divla_drake.models.config import TRAIN_CROP_AREA
+    from divla_drake.models.divla.configuration import TRAIN_CROP_AREA
 
     kin = PandaKinematics()  # the arm's base is the world origin in every station
     per_episode = []
@@ -132,7 +132,7 @@ def vision_encoder(model):
     backbone = getattr(model, "backbone", None)
     enc = getattr(backbone, "vision", None) if backbone is not None else None
     enc = enc if enc is not None else getattr(model, "vision", None)
-    from divla_drake.models.vision import VisionEncoder
+    from divla_drake.models.divla.vision import VisionEncoder
 
     if not isinstance(enc, VisionEncoder):
         raise UsageError(f"config {model.config.name!r} has no built-in vision encoder to pretrain "
@@ -226,8 +226,8 @@ def _evaluate(enc, head, dataset, present, pos, rows, batch_size: int, patch_hea
 
 def _centre(images):
     # Inference's view of a frame (centre crop of training's crop area), for held-out scoring.
-    from divla_drake.models.config import TRAIN_CROP_AREA
-    from divla_drake.models.vision import center_crop_views
+    from divla_drake.models.divla.configuration import TRAIN_CROP_AREA
+    from divla_drake.models.divla.vision import center_crop_views
 
     return center_crop_views(images, TRAIN_CROP_AREA)
 
@@ -246,8 +246,13 @@ def run(data: str | Path, *, config: str = "tiny", steps: int, out: str | Path,
     from tqdm import tqdm
 
     from divla_drake.data.dataset import DatasetError, EpisodeDataset, augment_views
-    from divla_drake.models.divla import build_model
-    from divla_drake.models.object_head import ObjectQueryHead, PatchHead, object_loss, patch_loss
+    from divla_drake.models.divla.modeling import build_model
+    from divla_drake.models.divla.object_head import (
+        ObjectQueryHead,
+        PatchHead,
+        object_loss,
+        patch_loss,
+    )
     from divla_drake.scenario import load_scenario
     from divla_drake.train import lr_factor, resolve_config
 

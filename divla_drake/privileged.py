@@ -1,4 +1,4 @@
-"""The privileged-state policy (models/privileged.py): training and the policy it evaluates as.
+"""The privileged-state policy (models/baselines/privileged.py): training and the policy it evaluates as.
 
     python -m divla_drake.privileged --data data/sorting --steps 6000 --out ckpt/privileged
     python -m divla_drake.eval sorting --policy ckpt/privileged --setting seen --episodes 50 --seed 1000
@@ -45,11 +45,11 @@ VELOCITY_CLIP = 5.0
 
 def observation_vector(identities, names, p_W, R_W, X_WT, velocity=None, velocity_scale=None,
                        absent_region=None) -> np.ndarray:
-    """The flat observation (models/privileged.py) for bodies ``names`` at positions (m, 3) and
+    """The flat observation (models/baselines/privileged.py) for bodies ``names`` at positions (m, 3) and
     rotations (m, 3, 3), with the tool at X_WT; identities not in ``identities`` are ignored, and
     objects in ``absent_region`` read as absent. With ``velocity_scale``, the joint ``velocity``
     divided by it follows."""
-    from divla_drake.models.privileged import OBJECT_FEATURES, slot_features
+    from divla_drake.models.baselines.slots import OBJECT_FEATURES, slot_features
 
     slot = {n: j for j, n in enumerate(identities)}
     out = np.zeros((len(identities), OBJECT_FEATURES), np.float32)
@@ -65,7 +65,7 @@ def observation_vector(identities, names, p_W, R_W, X_WT, velocity=None, velocit
 
 def tcp_rows(kin, q: np.ndarray) -> np.ndarray:
     """(..., 8) Panda joint rows [arm (7), gripper width] -> (..., TCP_DIM) tool-pose rows."""
-    from divla_drake.models.privileged import tcp_vector
+    from divla_drake.models.baselines.tcp import tcp_vector
 
     q = np.asarray(q, float)
     X = np.array([kin.fk(row[:7]) for row in q.reshape(-1, q.shape[-1])]).reshape(*q.shape[:-1], 4, 4)
@@ -75,7 +75,7 @@ def tcp_rows(kin, q: np.ndarray) -> np.ndarray:
 def joint_rows(kin, rows: np.ndarray, q_start: np.ndarray) -> np.ndarray:
     """(H, TCP_DIM) tool-pose rows -> (H, 8) joint targets, by IK from ``q_start`` (7,) and then
     from each row's solution (a continuous path; a row IK cannot reach gets its best iterate)."""
-    from divla_drake.models.privileged import pose_from_tcp_vector
+    from divla_drake.models.baselines.tcp import pose_from_tcp_vector
 
     X, width = pose_from_tcp_vector(rows)
     out, q = [], np.asarray(q_start, float)
@@ -125,7 +125,7 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
         velocity_scale = tuple(float(s) for s in np.maximum(v.std(0), 1e-3))
     kin = PandaKinematics()  # the arm's base is the world origin in every station
     obs, state, actions, pad, velocity, instruction, reasoning = [], [], [], [], [], [], []
-    from divla_drake.models.privileged import tcp_vector
+    from divla_drake.models.baselines.tcp import tcp_vector
 
     tcp = action_space == "tcp"
     for ep, (names, xyz, R, vel) in zip(ds.episodes, poses):
@@ -160,7 +160,7 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
         slot_skip: bool = False, init: str | Path | None = None, stop_at: int | None = None, progress: bool = True) -> Path:
     """Trains a privileged policy on ``data`` into the checkpoint directory ``out``.
 
-    ``encoder="lm"`` trains DiVLA over object tokens instead (models/object_divla.py: reasoning
+    ``encoder="lm"`` trains DiVLA over object tokens instead (models/baselines/object_divla.py: reasoning
     generation, action tokens, reasoning injection unless ``reasoning_injection=False``; the loss
     L_diff + 10 L_ntp), on the expert's subtask phrases; ``slot_skip`` lets its decoder also read
     the slots through the MLP encoder (ObjectLMConfig.slot_skip).
@@ -172,8 +172,10 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
     import torch
     from tqdm import tqdm
 
-    from divla_drake.models.config_io import config_to_dict
-    from divla_drake.models.privileged import PrivilegedConfig, PrivilegedPolicyNet, save_privileged
+    from divla_drake.models.baselines.checkpoint import save_privileged
+    from divla_drake.models.baselines.privileged import PrivilegedPolicyNet
+    from divla_drake.models.baselines.slot_config import PrivilegedConfig
+    from divla_drake.models.common.config_io import config_to_dict
     from divla_drake.training.common import (
         LOG_FIELDS,
         LOG_FILE,
@@ -213,11 +215,11 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
                "encoder": encoder, "reasoning_injection": reasoning_injection, "slot_skip": slot_skip,
                "init": None if init is None else str(Path(init).resolve())}
     # Runs from before --slot-order / --action-space / --denoiser had what their checkpoints load with.
-    from divla_drake.models.config import DecoderConfig
-    from divla_drake.models.config_io import _ADDED_LATER
+    from divla_drake.models.common.config_io import ADDED_LATER
+    from divla_drake.models.divla.configuration import DecoderConfig
 
-    legacy = {k: _ADDED_LATER[(PrivilegedConfig, k)] for k in ("slot_order", "action_space")}
-    legacy["denoiser"] = _ADDED_LATER[(DecoderConfig, "denoiser")]
+    legacy = {k: ADDED_LATER[(PrivilegedConfig, k)] for k in ("slot_order", "action_space")}
+    legacy["denoiser"] = ADDED_LATER[(DecoderConfig, "denoiser")]
     legacy.update(hide_sorted=False, encoder="mlp", reasoning_injection=True, slot_skip=False, init=None)
     saved_options = None if saved is None else {**legacy, **saved["options"]}
     if saved is not None and saved_options != options:
@@ -225,9 +227,9 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
         raise UsageError(f"--resume with different options than the run in {out}: {diff} (saved, given)")
     config = None
     if saved is not None:
-        from divla_drake.models.config_io import _from_dict
+        from divla_drake.models.common.config_io import from_dict
 
-        config = _from_dict(PrivilegedConfig, saved["config"], "")
+        config = from_dict(PrivilegedConfig, saved["config"], "")
     if config is None:
         absent_region = sorted_region() if hide_sorted else None
         arrays = build_arrays(data, 16, progress=progress, velocity_scale="data" if velocity else None,
@@ -239,8 +241,9 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
     if saved is not None and saved["fingerprint"] != arrays["fingerprint"]:
         raise UsageError(f"--resume: the data in {data} changed since the run in {out} started")
     if config is None:
-        from divla_drake.models.config import EmbodimentConfig
-        from divla_drake.models.privileged import TCP_DIM, ObjectLMConfig
+        from divla_drake.models.baselines.slot_config import ObjectLMConfig
+        from divla_drake.models.baselines.tcp import TCP_DIM
+        from divla_drake.models.divla.configuration import EmbodimentConfig
 
         # Standardized chunks spread past +-1: clip DDIM's clean-chunk estimate at 5 std instead.
         decoder = DecoderConfig(prediction_type="sample", denoiser=denoiser,
@@ -258,8 +261,8 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
     torch.manual_seed(seed)
     text = None
     if config.lm is not None:
-        from divla_drake.models.object_divla import ObjectDiVLA, clone_for_ema
-        from divla_drake.models.tokenizer import WordTokenizer, collate_text
+        from divla_drake.models.baselines.object_divla import ObjectDiVLA, clone_for_ema
+        from divla_drake.models.common.tokenizer import WordTokenizer, collate_text
 
         # The same data builds the same vocabulary (WordTokenizer.build is deterministic), so a
         # resumed run needs no saved tokenizer; each distinct text is tokenized once.
@@ -277,8 +280,8 @@ def run(data: str | Path, *, steps: int, out: str | Path, resume: bool = False, 
             config.action_norm, config.state_norm, config.embodiment.action_frame,
             per_step=config.action_norm_per_step))
     else:  # tool-pose rows: the statistics of the arrays themselves (no padded rows)
-        from divla_drake.models.normalization import compute_stats
-        from divla_drake.models.privileged import relative_mask
+        from divla_drake.models.baselines.slot_policy import relative_mask
+        from divla_drake.models.common.normalization import compute_stats
 
         rel = arrays["actions"] - arrays["state"][:, None, :] * relative_mask(config)
         keep = ~arrays["action_is_pad"]
@@ -371,7 +374,7 @@ def _load_init(model, ema, path) -> None:
     stay as initialised, and every tensor it has must fit."""
     from safetensors.torch import load_file
 
-    from divla_drake.models.privileged import FILE_WEIGHTS
+    from divla_drake.models.baselines.checkpoint import FILE_WEIGHTS
 
     file = Path(path) / FILE_WEIGHTS
     if not file.is_file():
@@ -428,7 +431,7 @@ class PrivilegedPolicy:
     @classmethod
     def from_checkpoint(cls, path: str | Path, **noise) -> PrivilegedPolicy:
         """noise: ``position_noise`` and ``yaw_noise`` (see the constructor)."""
-        from divla_drake.models.privileged import load_privileged
+        from divla_drake.models.baselines.checkpoint import load_privileged
 
         return cls(load_privileged(path), **noise)
 
@@ -454,7 +457,7 @@ class PrivilegedPolicy:
     def infer(self, obs: dict) -> dict:
         import torch
 
-        from divla_drake.models.privileged import tcp_vector
+        from divla_drake.models.baselines.tcp import tcp_vector
 
         if "object_poses" not in obs:
             raise ValueError("the privileged policy needs obs['object_poses'] ({body: X_WO}); run it in a "
@@ -511,22 +514,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--velocity", action="store_true",
                    help="joint velocities in the observation (scaled by their std in the data)")
     p.add_argument("--per-step-norm", action="store_true",
-                   help="statistics per chunk step, not pooled over the chunk (models/privileged.py)")
+                   help="statistics per chunk step, not pooled over the chunk (models/baselines/privileged.py)")
     p.add_argument("--slot-order", default="nearest", choices=("nearest", "identity"),
                    help="how the encoder sees the objects: nearest the tool first (default), or one "
-                        "block per identity (models/privileged.py, PrivilegedConfig.slot_order)")
+                        "block per identity (models/baselines/privileged.py, PrivilegedConfig.slot_order)")
     p.add_argument("--action-space", default="joint", choices=("joint", "tcp"),
                    help="chunk rows: joint targets, or tool poses turned into joint targets by IK "
-                        "(models/privileged.py, PrivilegedConfig.action_space)")
+                        "(models/baselines/privileged.py, PrivilegedConfig.action_space)")
     p.add_argument("--denoiser", default="unet", choices=("unet", "mlp"),
                    help="Diffusion Policy's 1D U-Net, or a residual MLP over the chunk, ~4x cheaper per "
-                        "CPU step (models/mlp_denoiser.py; bench decoder)")
+                        "CPU step (models/divla/mlp_denoiser.py; bench decoder)")
     p.add_argument("--hide-sorted", action="store_true",
                    help="objects lying in the sorting box read as absent, so the slots hold only what "
                         "is left to sort (PrivilegedConfig.absent_region)")
     p.add_argument("--encoder", default="mlp", choices=ENCODERS,
                    help="mlp: the privileged policy; lm: DiVLA over object tokens (reasoning, action "
-                        "tokens, reasoning injection; models/object_divla.py)")
+                        "tokens, reasoning injection; models/baselines/object_divla.py)")
     p.add_argument("--no-reasoning-injection", action="store_true",
                    help="with --encoder lm: the ablation (no FiLM from the reasoning embedding)")
     p.add_argument("--slot-skip", action="store_true",

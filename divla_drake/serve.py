@@ -66,8 +66,8 @@ class PolicyServer:
     def from_checkpoint(cls, path: str | Path, *, device: str = "cpu", host: str = "127.0.0.1",
                         port: int = 8000) -> PolicyServer:
         """Loads a checkpoint directory once; connections share its model."""
-        from divla_drake.models.checkpoint import load_checkpoint
-        from divla_drake.models.policy import DiVLAPolicy
+        from divla_drake.models.divla.checkpoint import load_checkpoint
+        from divla_drake.models.divla.policy import DiVLAPolicy
 
         model = load_checkpoint(path, device=device)
         probe = DiVLAPolicy(model)  # validates the normalisation statistics now, not per client

@@ -1,13 +1,13 @@
 """Training: `python -m divla_drake.train --data DIR --config tiny --steps N --out CKPT`, or `run(...)`.
 
 Trains DiVLA (or a baseline) on episodes collected by divla_drake.collect with
-``L = L_diff + alpha * L_ntp`` (paper §3.2; models/divla.py). AdamW with a warmup + cosine
+``L = L_diff + alpha * L_ntp`` (paper §3.2; models/divla/modeling.py). AdamW with a warmup + cosine
 learning-rate schedule and an exponential moving average (EMA) of the weights, as Diffusion
 Policy trains its U-Net. The model is chosen by ``--config`` plus ``--no-reasoning-injection``
 (the Table 8 ablation, ``{config}-no-injection``) or ``--baseline dp`` (Diffusion Policy,
 ``{config}-dp``).
 
---out is a checkpoint directory (models/checkpoint.py) that holds the EMA weights: that is what
+--out is a checkpoint directory (models/divla/checkpoint.py) that holds the EMA weights: that is what
 ``DiVLAPolicy.from_checkpoint`` and ``python -m divla_drake.eval --policy CKPT`` load. Beside the
 checkpoint files it holds:
 
@@ -22,7 +22,7 @@ Checkpoints are written every ``--ckpt-every`` steps, at the end, at ``--stop-at
 
 Fast adaptation (paper §3.1, §4.7): ``--init CKPT --embodiment bimanual`` starts from a trained
 checkpoint instead of fresh weights, gives the named embodiment a freshly initialised head and
-keeps every other weight (models/adaptation.py: new words join the vocabulary, the camera slots
+keeps every other weight (models/divla/adaptation.py: new words join the vocabulary, the camera slots
 take the recorded cameras' names). The checkpoint's config is used; ``--config`` is ignored.
 """
 
@@ -59,7 +59,7 @@ from divla_drake.training.common import (
 
 STATE_FILE = "train_state.pt"
 BASELINES = ("divla", "dp")
-# models.config.ACTION_FRAMES, PREDICTION_TYPES and DENOISERS, without importing torch.
+# models.divla.configuration.ACTION_FRAMES, PREDICTION_TYPES and DENOISERS, without importing torch.
 ACTION_FRAMES = ("absolute", "relative")
 PREDICTION_TYPES = ("epsilon", "sample")
 DENOISERS = ("unet", "mlp")
@@ -78,7 +78,8 @@ def _comparable(config: dict) -> dict:
     """A saved config as a resumed run must match it: fields added since it was saved take the
     values old checkpoints load with, and the inference-only eval crop (which follows --augment,
     itself compared) is left out."""
-    from divla_drake.models.config_io import config_from_dict, config_to_dict
+    from divla_drake.models.common.config_io import config_to_dict
+    from divla_drake.models.divla.configuration import config_from_dict
 
     d = config_to_dict(config_from_dict(config))
     d.pop("eval_crop_area")
@@ -87,8 +88,8 @@ def _comparable(config: dict) -> dict:
 
 def _load_init(path):
     """The --init checkpoint's model (CPU), or a UsageError naming what is wrong with it."""
-    from divla_drake.models.checkpoint import CheckpointError, load_checkpoint
-    from divla_drake.models.config import ConfigError
+    from divla_drake.models.common.config_io import ConfigError
+    from divla_drake.models.divla.checkpoint import CheckpointError, load_checkpoint
 
     try:
         return load_checkpoint(path)
@@ -102,7 +103,8 @@ def resolve_config(name, *, no_injection: bool = False, baseline: str = "divla")
     Raises:
         UsageError: unknown name (with the nearest known names), or contradictory flags.
     """
-    from divla_drake.models.config import DiVLAConfig, get_config
+    from divla_drake.models.divla.configuration import DiVLAConfig
+    from divla_drake.models.divla.presets import get_config
 
     if baseline not in BASELINES:
         raise UsageError(f"--baseline must be one of {', '.join(BASELINES)}, got {baseline!r}")
@@ -125,7 +127,7 @@ def _save(out: Path, model, ema_model, optimizer, scheduler, noise_gen, step: in
     """Writes the EMA checkpoint, then the training state (atomically, last: it is what resumes)."""
     import torch
 
-    from divla_drake.models.checkpoint import save_checkpoint
+    from divla_drake.models.divla.checkpoint import save_checkpoint
 
     save_checkpoint(ema_model, out, metadata={"step": step, "weights": "ema", **extra_meta})
     state = {
@@ -222,7 +224,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
     if state_dropout is not None:
         cfg.decoder = dataclasses.replace(cfg.decoder, state_dropout=float(state_dropout))
     if action_norm is not None or per_step_norm:
-        from divla_drake.models.config import ConfigError
+        from divla_drake.models.common.config_io import ConfigError
 
         decoder = cfg.decoder
         if action_norm == "mean_std" and decoder.clip_sample:
@@ -261,9 +263,9 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
     from tqdm import tqdm
 
     from divla_drake.data.dataset import Collate, EpisodeDataset, StreamSampler
-    from divla_drake.models.config_io import config_to_dict
-    from divla_drake.models.divla import build_model
-    from divla_drake.models.normalization import Normalizer
+    from divla_drake.models.common.config_io import config_to_dict
+    from divla_drake.models.common.normalization import Normalizer
+    from divla_drake.models.divla.modeling import build_model
 
     # One thread by default: on a shared 2-core machine, 2 spin-waiting OpenMP threads made a
     # step ~16x slower (tests/models/conftest.py).
@@ -278,7 +280,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         raise UsageError(f"--data: {e}") from None
     sample = dataset[(0, 0)]  # a seeded key: the global RNG stays untouched
     if init_model is not None and not keep_head:
-        from divla_drake.models.adaptation import adapt_to_embodiment
+        from divla_drake.models.divla.adaptation import adapt_to_embodiment
 
         try:
             adapt_to_embodiment(init_model, emb_name, int(sample["actions"].shape[1]),
@@ -295,7 +297,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
         raise UsageError(f"data has state {sample['state'].shape[0]}-D and actions "
                          f"{sample['actions'].shape[1]}-D, but embodiment {emb.name!r} of config "
                          f"{cfg.name!r} wants {emb.state_dim} and {emb.action_dim}")
-    from divla_drake.models.config import TRAIN_CROP_AREA
+    from divla_drake.models.divla.configuration import TRAIN_CROP_AREA
 
     # Inference centre-crops each view to the scale of training's random crop.
     cfg.eval_crop_area = TRAIN_CROP_AREA if augment else 1.0
@@ -453,7 +455,7 @@ def run(data: str | Path, *, config="tiny", steps: int, out: str | Path, resume:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m divla_drake.train", description=__doc__.splitlines()[0])
     p.add_argument("--data", required=True, help="directory written by divla_drake.collect")
-    p.add_argument("--config", default="tiny", help="model config name (models/config.py CONFIGS)")
+    p.add_argument("--config", default="tiny", help="model config name (models/divla/configuration.py CONFIGS)")
     p.add_argument("--steps", type=int, required=True, help="total optimizer steps (sets the LR schedule)")
     p.add_argument("--out", required=True, help="checkpoint directory (EMA weights + training state)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out exactly")
@@ -499,7 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--denoiser", default=None, choices=DENOISERS,
                    help="the action decoder's denoiser (default: the config's 'unet', Diffusion "
                         "Policy's 1D U-Net); 'mlp' is a residual MLP over the chunk, ~4x cheaper per "
-                        "training step (models/mlp_denoiser.py; bench decoder), as the privileged "
+                        "training step (models/divla/mlp_denoiser.py; bench decoder), as the privileged "
                         "policy's best runs used")
     p.add_argument("--subgoal-weight", type=float, default=None, metavar="W",
                    help="add W * L_subgoal to the loss (not in the paper; default 0): an MLP on the "

@@ -44,6 +44,6 @@ class DiVLAPolicySystem(PolicySystem):
     @classmethod
     def from_checkpoint(cls, path: str | Path, *, policy_kwargs: dict | None = None, **kwargs):
         """Loads a checkpoint directory and builds the system; kwargs go to __init__."""
-        from divla_drake.models.policy import DiVLAPolicy
+        from divla_drake.models.divla.policy import DiVLAPolicy
 
         return cls(DiVLAPolicy.from_checkpoint(path, **(policy_kwargs or {})), **kwargs)

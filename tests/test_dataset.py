@@ -17,7 +17,7 @@ from divla_drake.data.dataset import (
     cache_paths,
     load_index,
 )
-from divla_drake.models.tokenizer import IGNORE_INDEX, WordTokenizer
+from divla_drake.models.common.tokenizer import IGNORE_INDEX, WordTokenizer
 from divla_drake.systems.mcap_recorder import read_episode
 
 ONE_OBJECT_SEED = 100_001  # see tests/test_collect.py

@@ -157,7 +157,7 @@ def test_the_shipped_comparison_models_are_what_their_names_say(name, injection)
     default's own localizer: the ablation is the default's LM without the FiLM path, DP has no LM."""
     from divla_drake.episode import _read_pipeline, resolve_policy
     from divla_drake.localizer import LocalizedPolicy
-    from divla_drake.models.checkpoint import read_metadata
+    from divla_drake.models.divla.checkpoint import read_metadata
 
     path = divla_eval.CHECKPOINTS / name
     assert (path / "MODEL_CARD.md").is_file()
@@ -176,8 +176,8 @@ def test_the_shipped_comparison_models_are_what_their_names_say(name, injection)
 
 
 def test_vqa_defaults_to_the_end_to_end_checkpoint():
-    from divla_drake.models.checkpoint import read_metadata
-    from divla_drake.models.policy import DiVLAPolicy
+    from divla_drake.models.divla.checkpoint import read_metadata
+    from divla_drake.models.divla.policy import DiVLAPolicy
 
     meta = read_metadata(divla_eval.SHIPPED_CHECKPOINT)
     assert meta["weights"] == "ema" and meta["step"] > 0

@@ -10,7 +10,7 @@ import torch
 from divla_drake import localizer, privileged
 from divla_drake.episode import PolicyLoadError, resolve_policy
 from divla_drake.kinematics import PandaKinematics
-from divla_drake.models.localizer import HeatmapLocalizer
+from divla_drake.models.perception.localizer import HeatmapLocalizer
 from divla_drake.perception import rotation as rotations
 from divla_drake.perception import triangulation
 from divla_drake.perception.camera import camera_mounts, camera_poses, project

@@ -9,9 +9,9 @@ import torch
 
 from divla_drake import collect, pretrain_vision, train
 from divla_drake.data.dataset import EpisodeDataset
-from divla_drake.models.checkpoint import load_checkpoint
-from divla_drake.models.object_head import ObjectQueryHead, object_loss
-from divla_drake.models.testing import micro_config
+from divla_drake.models.divla.checkpoint import load_checkpoint
+from divla_drake.models.divla.object_head import ObjectQueryHead, object_loss
+from divla_drake.models.divla.testing import micro_config
 from divla_drake.scenario import load_scenario
 from divla_drake.sorting_scene import sample_layout
 
@@ -140,7 +140,7 @@ def test_vision_flags_are_checked(tmp_path, capsys):
 
 
 def test_a_vit_pretrained_under_tiny_starts_tiny_pt_with_a_fresh_trainable_projection(tmp_path):
-    from divla_drake.models.testing import make_untrained_model
+    from divla_drake.models.divla.testing import make_untrained_model
 
     source = pretrain_vision.vision_encoder(make_untrained_model(micro_config(), seed=1))
     torch.save({"config_name": "tiny-micro", "vision": source.state_dict()},

@@ -16,8 +16,8 @@ import torch
 
 from divla_drake import eval as divla_eval
 from divla_drake.episode import run_episode
-from divla_drake.models.policy import DiVLAPolicy
-from divla_drake.models.testing import fake_obs, make_untrained_checkpoint
+from divla_drake.models.divla.policy import DiVLAPolicy
+from divla_drake.models.divla.testing import fake_obs, make_untrained_checkpoint
 from divla_drake.scenario import load_scenario
 
 # Raises ImportError (so: skip) without msgpack and websockets, which the test extra installs.

@@ -10,9 +10,9 @@ from safetensors.torch import load_file
 
 from divla_drake import train
 from divla_drake.data.dataset import EpisodeDataset
-from divla_drake.models.checkpoint import load_checkpoint, read_metadata
-from divla_drake.models.policy import DiVLAPolicy
-from divla_drake.models.testing import micro_config
+from divla_drake.models.divla.checkpoint import load_checkpoint, read_metadata
+from divla_drake.models.divla.policy import DiVLAPolicy
+from divla_drake.models.divla.testing import micro_config
 
 ONE_OBJECT_SEED = 100_001  # see tests/test_collect.py
 
@@ -244,7 +244,7 @@ def test_prediction_type_flag_sets_what_the_unet_regresses(expert_dir, tmp_path)
 
 @pytest.mark.slow
 def test_denoiser_flag_trains_and_infers_with_the_mlp_denoiser(expert_dir, tmp_path):
-    from divla_drake.models.mlp_denoiser import ConditionalMLPDenoiser
+    from divla_drake.models.divla.mlp_denoiser import ConditionalMLPDenoiser
 
     out = tmp_path / "mlp"
     summary = _train(expert_dir, out, steps=3, stop_at=2, denoiser="mlp")
@@ -263,7 +263,7 @@ def test_denoiser_flag_trains_and_infers_with_the_mlp_denoiser(expert_dir, tmp_p
 
 
 def test_eval_crop_follows_the_augmentation_and_old_runs_still_resume(expert_dir, tmp_path):
-    from divla_drake.models.config import TRAIN_CROP_AREA
+    from divla_drake.models.divla.configuration import TRAIN_CROP_AREA
 
     out = tmp_path / "crop"
     _train(expert_dir, out, steps=3, stop_at=2)
@@ -297,7 +297,7 @@ def test_subgoal_weight_flag_trains_the_head_and_is_checked(expert_dir, tmp_path
 
 
 def test_prediction_type_flag_errors(tmp_path):
-    from divla_drake.models import config
+    from divla_drake.models.divla import configuration as config
 
     # train.py mirrors these to stay importable without torch; they must not drift apart.
     assert ((train.PREDICTION_TYPES, train.ACTION_FRAMES, train.DENOISERS)
@@ -342,7 +342,7 @@ def test_action_norm_flags_set_per_step_statistics_and_are_checked(expert_dir, t
 def test_openloop_scores_a_checkpoint_against_the_recorded_expert(expert_dir, tmp_path, monkeypatch,
                                                                   capsys):
     from divla_drake import openloop
-    from divla_drake.models.divla import DiVLA
+    from divla_drake.models.divla.modeling import DiVLA
 
     ckpt = tmp_path / "ckpt"
     _train(expert_dir, ckpt, steps=2)
@@ -384,7 +384,7 @@ def test_openloop_swap_views_predicts_again_under_another_episodes_views(expert_
     import shutil
 
     from divla_drake import openloop
-    from divla_drake.models.divla import DiVLA
+    from divla_drake.models.divla.modeling import DiVLA
 
     ckpt = tmp_path / "ckpt"
     _train(expert_dir, ckpt, steps=1)

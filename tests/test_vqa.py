@@ -73,7 +73,7 @@ def test_scenes_are_deterministic_and_their_relations_match_the_camera():
 
 @pytest.mark.slow
 def test_the_probe_runs_on_a_checkpoint_and_writes_its_tables(tmp_path, capsys):
-    from divla_drake.models.testing import make_untrained_checkpoint, micro_config
+    from divla_drake.models.divla.testing import make_untrained_checkpoint, micro_config
 
     ckpt = make_untrained_checkpoint(tmp_path / "ckpt", config=micro_config())
     out = tmp_path / "vqa"

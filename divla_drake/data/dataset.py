@@ -9,7 +9,7 @@ One sample is one camera tick t of one episode (a ``dict``):
 * ``actions``: (H, D) float32, the policy's commanded targets at t, t + 0.1, ..., t + 0.1 (H-1)
   (H = 16, the decoder's horizon), taken from the 100 Hz action stream at the 10 Hz policy ticks;
 * ``action_is_pad``: (H,) bool, True for steps past the episode's last tick; those steps repeat the
-  last action (the Diffusion Policy / LeRobot convention, see models/divla.py);
+  last action (the Diffusion Policy / LeRobot convention, see models/divla/modeling.py);
 * ``instruction``, ``reasoning``: str, the task instruction and the expert's subtask phrase at t;
 * ``subgoal``: (D,) float32, the commanded targets at the last tick of that phrase (the end of the
   subtask: above the object once it is grasped, above its sector once released), for the
@@ -53,8 +53,8 @@ import torch.nn.functional as F
 from torch.utils.data import Dataset
 
 from divla_drake.data.index import read_index
-from divla_drake.models.config import TRAIN_CROP_AREA
-from divla_drake.models.vision import crop_size
+from divla_drake.models.divla.configuration import TRAIN_CROP_AREA
+from divla_drake.models.divla.vision import crop_size
 
 DEFAULT_CAMERAS = ("front", "side", "wrist")
 HORIZON = 16
@@ -242,7 +242,7 @@ def augment_views(views: torch.Tensor, generator: torch.Generator | None = None,
     """Random crop of ``crop_area`` of each view, resized back, then colour jitter (train only).
 
     A trained model's ``eval_crop_area`` is this crop's area: inference takes the centre crop
-    (``models.vision.center_crop_views``).
+    (``models.divla.vision.center_crop_views``).
 
     Each view gets its own crop and jitter. The factors b, c, s are uniform in [1 - x, 1 + x] and
     act as torchvision's ColorJitter does (brightness scales; contrast blends with the mean grey;
@@ -409,11 +409,11 @@ class EpisodeDataset(Dataset):
         """{"action": stats, "state": stats} over all sampled ticks, for model.set_normalization.
 
         ``action_frame="relative"`` takes the action statistics over every chunk step minus the
-        state at the chunk's tick (what a relative-frame model predicts, models/config.py).
+        state at the chunk's tick (what a relative-frame model predicts, models/divla/configuration.py).
         ``per_step`` gives H x D action statistics, one per chunk step and joint, over the
         samples' whole chunks (``action_norm_per_step``).
         """
-        from divla_drake.models.normalization import compute_stats
+        from divla_drake.models.common.normalization import compute_stats
 
         states = np.concatenate([ep["state"][ep["start"]:] for ep in self.episodes])
         if action_frame not in ("relative", "absolute"):
@@ -438,7 +438,7 @@ class Collate:
         self.tokenizer, self.max_text_len, self.embodiment = tokenizer, max_text_len, embodiment
 
     def __call__(self, samples: list[dict]) -> dict:
-        from divla_drake.models.tokenizer import collate_text
+        from divla_drake.models.common.tokenizer import collate_text
 
         text = collate_text(self.tokenizer, [s["instruction"] for s in samples],
                             [s["reasoning"] for s in samples], max_len=self.max_text_len, add_eos=True)

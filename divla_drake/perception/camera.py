@@ -29,7 +29,7 @@ def focal_px(spec) -> float:
 def project(cameras, X_WC: np.ndarray, p_W: np.ndarray, *, crop_area: float) -> np.ndarray:
     """Pixel (u, v) / size in [0, 1] of world points (M, 3) in each view (V, M, 2), as the views
     appear after inference's centre crop; NaN behind a camera or outside the image."""
-    from divla_drake.models.vision import crop_size
+    from divla_drake.models.divla.vision import crop_size
 
     out = np.full((len(cameras), len(p_W), 2), np.nan)
     for i, spec in enumerate(cameras):

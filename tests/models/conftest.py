@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from divla_drake.models.testing import make_untrained_model, micro_config
+from divla_drake.models.divla.testing import make_untrained_model, micro_config
 
 
 @pytest.fixture(autouse=True)

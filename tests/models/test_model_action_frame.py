@@ -6,10 +6,15 @@ import numpy as np
 import pytest
 import torch
 
-from divla_drake.models.config import ConfigError, EmbodimentConfig
-from divla_drake.models.config_io import config_from_dict, config_to_dict
-from divla_drake.models.policy import DiVLAPolicy
-from divla_drake.models.testing import fake_batch, fake_obs, make_untrained_model, micro_config
+from divla_drake.models.common.config_io import ConfigError, config_to_dict
+from divla_drake.models.divla.configuration import EmbodimentConfig, config_from_dict
+from divla_drake.models.divla.policy import DiVLAPolicy
+from divla_drake.models.divla.testing import (
+    fake_batch,
+    fake_obs,
+    make_untrained_model,
+    micro_config,
+)
 
 
 def _relative_model(seed=0):

@@ -6,9 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from divla_drake.models.adaptation import adapt_to_embodiment, carried_over
-from divla_drake.models.checkpoint import load_checkpoint, save_checkpoint
-from divla_drake.models.testing import dummy_stats, fake_batch, make_untrained_model, micro_config
+from divla_drake.models.divla.adaptation import adapt_to_embodiment, carried_over
+from divla_drake.models.divla.checkpoint import load_checkpoint, save_checkpoint
+from divla_drake.models.divla.testing import (
+    dummy_stats,
+    fake_batch,
+    make_untrained_model,
+    micro_config,
+)
 
 BUSSING_TEXTS = ("Clear the table", "putting the cup on the panel", "throwing the green can into the bin")
 

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from divla_drake.models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from divla_drake.models.config import ConfigError
-from divla_drake.models.normalization import MissingStatisticsError
-from divla_drake.models.policy import DiVLAPolicy
-from divla_drake.models.testing import (
+from divla_drake.models.common.config_io import ConfigError
+from divla_drake.models.common.normalization import MissingStatisticsError
+from divla_drake.models.divla.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from divla_drake.models.divla.policy import DiVLAPolicy
+from divla_drake.models.divla.testing import (
     fake_batch,
     fake_obs,
     make_untrained_checkpoint,

@@ -4,14 +4,9 @@ import json
 
 import pytest
 
-from divla_drake.models.config import (
-    CONFIGS,
-    ConfigError,
-    DecoderConfig,
-    DiVLAConfig,
-    get_config,
-)
-from divla_drake.models.config_io import config_from_dict, config_to_dict
+from divla_drake.models.common.config_io import ConfigError, config_to_dict
+from divla_drake.models.divla.configuration import DecoderConfig, DiVLAConfig, config_from_dict
+from divla_drake.models.divla.presets import CONFIGS, get_config
 
 
 def test_named_configs_build_and_round_trip():

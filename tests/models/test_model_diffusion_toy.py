@@ -2,8 +2,8 @@
 
 import torch
 
-from divla_drake.models.action_decoder import ActionDecoder
-from divla_drake.models.config import DecoderConfig, EmbodimentConfig
+from divla_drake.models.divla.action_decoder import ActionDecoder
+from divla_drake.models.divla.configuration import DecoderConfig, EmbodimentConfig
 
 
 def test_decoder_samples_both_modes_of_a_bimodal_distribution():

@@ -2,8 +2,8 @@
 
 import torch
 
-from divla_drake.models.checkpoint import load_checkpoint, save_checkpoint
-from divla_drake.models.testing import dummy_stats, fake_batch
+from divla_drake.models.divla.checkpoint import load_checkpoint, save_checkpoint
+from divla_drake.models.divla.testing import dummy_stats, fake_batch
 
 
 def test_add_embodiment_keeps_other_weights(tmp_path, micro_model):

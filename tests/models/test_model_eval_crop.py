@@ -6,10 +6,11 @@ import pytest
 import torch
 
 from divla_drake.data.dataset import augment_views
-from divla_drake.models.config import ConfigError, get_config
-from divla_drake.models.config_io import config_from_dict, config_to_dict
-from divla_drake.models.testing import fake_batch, make_untrained_model, micro_config
-from divla_drake.models.vision import center_crop_views
+from divla_drake.models.common.config_io import ConfigError, config_to_dict
+from divla_drake.models.divla.configuration import config_from_dict
+from divla_drake.models.divla.presets import get_config
+from divla_drake.models.divla.testing import fake_batch, make_untrained_model, micro_config
+from divla_drake.models.divla.vision import center_crop_views
 
 
 def test_center_crop_zooms_on_the_centre():

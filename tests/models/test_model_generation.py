@@ -4,8 +4,8 @@ import copy
 
 import torch
 
-from divla_drake.models.testing import fake_batch
-from divla_drake.models.tokenizer import collate_text
+from divla_drake.models.common.tokenizer import collate_text
+from divla_drake.models.divla.testing import fake_batch
 
 
 def _prompt(model, instructions):

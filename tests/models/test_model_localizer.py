@@ -1,11 +1,11 @@
-"""The heatmap localizer (models/localizer.py) on a synthetic task: it must learn where two
+"""The heatmap localizer (models/perception/localizer.py) on a synthetic task: it must learn where two
 coloured squares are, to a fraction of its 4-px grid, and when one is missing."""
 
 import numpy as np
 import pytest
 import torch
 
-from divla_drake.models.localizer import HeatmapLocalizer, localizer_loss
+from divla_drake.models.perception.localizer import HeatmapLocalizer, localizer_loss
 
 SIZE, SQUARE = 64, 6
 COLOURS = np.array([[230, 40, 40], [40, 60, 230]], np.uint8)

@@ -6,8 +6,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from divla_drake.models.testing import fake_batch, make_untrained_model, micro_config
-from divla_drake.models.tokenizer import IGNORE_INDEX
+from divla_drake.models.common.tokenizer import IGNORE_INDEX
+from divla_drake.models.divla.testing import fake_batch, make_untrained_model, micro_config
 
 
 def _loss(model, batch, seed=0):

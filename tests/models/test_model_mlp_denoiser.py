@@ -6,13 +6,19 @@ import numpy as np
 import pytest
 import torch
 
-from divla_drake.models.action_decoder import ActionDecoder
-from divla_drake.models.checkpoint import load_checkpoint, save_checkpoint
-from divla_drake.models.config import ConfigError, DecoderConfig, EmbodimentConfig, get_config
-from divla_drake.models.config_io import config_from_dict, config_to_dict
-from divla_drake.models.mlp_denoiser import ConditionalMLPDenoiser
-from divla_drake.models.policy import DiVLAPolicy
-from divla_drake.models.testing import fake_batch, fake_obs, make_untrained_model, micro_config
+from divla_drake.models.common.config_io import ConfigError, config_to_dict
+from divla_drake.models.divla.action_decoder import ActionDecoder
+from divla_drake.models.divla.checkpoint import load_checkpoint, save_checkpoint
+from divla_drake.models.divla.configuration import DecoderConfig, EmbodimentConfig, config_from_dict
+from divla_drake.models.divla.mlp_denoiser import ConditionalMLPDenoiser
+from divla_drake.models.divla.policy import DiVLAPolicy
+from divla_drake.models.divla.presets import get_config
+from divla_drake.models.divla.testing import (
+    fake_batch,
+    fake_obs,
+    make_untrained_model,
+    micro_config,
+)
 
 
 def test_shapes_and_film_identity_at_zero():

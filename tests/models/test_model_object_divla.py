@@ -7,17 +7,14 @@ import numpy as np
 import pytest
 import torch
 
-from divla_drake.models.config import ConfigError, DecoderConfig
-from divla_drake.models.normalization import compute_stats
-from divla_drake.models.object_divla import ObjectDiVLA
-from divla_drake.models.privileged import (
-    OBJECT_FEATURES,
-    ObjectLMConfig,
-    PrivilegedConfig,
-    load_privileged,
-    save_privileged,
-)
-from divla_drake.models.tokenizer import WordTokenizer, collate_text
+from divla_drake.models.baselines.checkpoint import load_privileged, save_privileged
+from divla_drake.models.baselines.object_divla import ObjectDiVLA
+from divla_drake.models.baselines.slot_config import ObjectLMConfig, PrivilegedConfig
+from divla_drake.models.baselines.slots import OBJECT_FEATURES
+from divla_drake.models.common.config_io import ConfigError
+from divla_drake.models.common.normalization import compute_stats
+from divla_drake.models.common.tokenizer import WordTokenizer, collate_text
+from divla_drake.models.divla.configuration import DecoderConfig
 
 SMALL = DecoderConfig(horizon=4, latent_action_dim=16, down_dims=(32,), diffusion_step_embed_dim=16,
                       state_embed_dim=8, head_hidden_dim=32, prediction_type="sample", denoiser="mlp",

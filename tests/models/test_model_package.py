@@ -9,14 +9,14 @@ from divla_drake.bench import BENCHMARKS, bench_policy
 
 def test_models_never_import_pydrake():
     root = Path(models.__file__).parent
-    for path in sorted(root.glob("*.py")):
+    for path in sorted(root.rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text())):
             names = []
             if isinstance(node, ast.Import):
                 names = [a.name for a in node.names]
             elif isinstance(node, ast.ImportFrom):
                 names = [node.module or ""]
-            assert not any(n.split(".")[0] == "pydrake" for n in names), f"{path.name}: {names}"
+            assert not any(n.split(".")[0] == "pydrake" for n in names), f"{path.relative_to(root)}: {names}"
 
 
 def test_policy_bench_smoke():

@@ -5,10 +5,11 @@ import dataclasses
 import pytest
 import torch
 
-from divla_drake.models.config import BackboneConfig, ConfigError, get_config
-from divla_drake.models.config_io import config_from_dict, config_to_dict
-from divla_drake.models.testing import fake_batch, make_untrained_model, micro_config
-from divla_drake.models.vision import VisionEncoder
+from divla_drake.models.common.config_io import ConfigError, config_to_dict
+from divla_drake.models.divla.configuration import BackboneConfig, config_from_dict
+from divla_drake.models.divla.presets import get_config
+from divla_drake.models.divla.testing import fake_batch, make_untrained_model, micro_config
+from divla_drake.models.divla.vision import VisionEncoder
 
 
 def test_tiny_pt_is_tiny_with_36_patch_tokens_per_view():

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from divla_drake.models.policy import DiVLAPolicy
-from divla_drake.models.testing import fake_obs
+from divla_drake.models.divla.policy import DiVLAPolicy
+from divla_drake.models.divla.testing import fake_obs
 
 
 @pytest.fixture()

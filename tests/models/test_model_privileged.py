@@ -4,20 +4,15 @@ import numpy as np
 import pytest
 import torch
 
-from divla_drake.models.config import ConfigError, DecoderConfig
-from divla_drake.models.normalization import compute_stats
-from divla_drake.models.privileged import (
-    OBJECT_FEATURES,
-    PrivilegedConfig,
-    PrivilegedPolicyNet,
-    load_privileged,
-    order_slots,
-    pose_from_tcp_vector,
-    relative_mask,
-    save_privileged,
-    slot_features,
-    tcp_vector,
-)
+from divla_drake.models.baselines.checkpoint import load_privileged, save_privileged
+from divla_drake.models.baselines.privileged import PrivilegedPolicyNet
+from divla_drake.models.baselines.slot_config import PrivilegedConfig
+from divla_drake.models.baselines.slot_policy import relative_mask
+from divla_drake.models.baselines.slots import OBJECT_FEATURES, order_slots, slot_features
+from divla_drake.models.baselines.tcp import pose_from_tcp_vector, tcp_vector
+from divla_drake.models.common.config_io import ConfigError
+from divla_drake.models.common.normalization import compute_stats
+from divla_drake.models.divla.configuration import DecoderConfig
 
 SMALL = DecoderConfig(horizon=4, latent_action_dim=16, down_dims=(32,), diffusion_step_embed_dim=16,
                       state_embed_dim=8, head_hidden_dim=32, prediction_type="sample")
@@ -105,7 +100,7 @@ def _toy_batch(g, b=64):
 
 
 def _toy_model(**kw):
-    from divla_drake.models.config import EmbodimentConfig
+    from divla_drake.models.divla.configuration import EmbodimentConfig
 
     torch.manual_seed(0)
     model = PrivilegedPolicyNet(_config(embodiment=EmbodimentConfig("toy", 2, 2, action_frame="relative"), **kw))
@@ -186,7 +181,7 @@ def test_tool_pose_rows_round_trip_and_keep_the_gripper_absolute():
     np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.tile(np.eye(3), (5, 1, 1)), atol=1e-9)
     assert np.allclose(np.linalg.det(R), 1.0)
 
-    from divla_drake.models.config import EmbodimentConfig
+    from divla_drake.models.divla.configuration import EmbodimentConfig
 
     tcp = _config(action_space="tcp", embodiment=EmbodimentConfig("franka", 10, 10, action_frame="relative"))
     assert relative_mask(tcp).tolist() == [1.0] * 9 + [0.0]

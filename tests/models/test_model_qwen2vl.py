@@ -4,19 +4,19 @@ import numpy as np
 import pytest
 import torch
 
-from divla_drake.models.checkpoint import load_checkpoint, save_checkpoint
-from divla_drake.models.config import get_config
-from divla_drake.models.divla import build_model
-from divla_drake.models.policy import DiVLAPolicy
-from divla_drake.models.qwen2vl_backbone import (
+from divla_drake.models.common.tokenizer import HFTokenizer, WordTokenizer, collate_text
+from divla_drake.models.divla.checkpoint import load_checkpoint, save_checkpoint
+from divla_drake.models.divla.modeling import build_model
+from divla_drake.models.divla.policy import DiVLAPolicy
+from divla_drake.models.divla.presets import get_config
+from divla_drake.models.divla.qwen2vl import (
     CLIP_MEAN,
     CLIP_STD,
     Qwen2VLBackbone,
     arch_to_hf_config,
     patchify,
 )
-from divla_drake.models.testing import dummy_stats, fake_batch, fake_obs, make_untrained_model
-from divla_drake.models.tokenizer import HFTokenizer, WordTokenizer, collate_text
+from divla_drake.models.divla.testing import dummy_stats, fake_batch, fake_obs, make_untrained_model
 
 
 @pytest.fixture(scope="module")

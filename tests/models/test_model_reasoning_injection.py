@@ -4,8 +4,8 @@ import copy
 
 import torch
 
-from divla_drake.models.reasoning_injection import ReasoningInjection
-from divla_drake.models.testing import fake_batch
+from divla_drake.models.divla.reasoning_injection import ReasoningInjection
+from divla_drake.models.divla.testing import fake_batch
 
 
 def _sample(decoder, reasoning, cond, state, seed=0):

@@ -2,8 +2,8 @@
 
 import torch
 
-from divla_drake.models.action_decoder import make_schedulers
-from divla_drake.models.config import DecoderConfig
+from divla_drake.models.divla.action_decoder import make_schedulers
+from divla_drake.models.divla.configuration import DecoderConfig
 
 
 def test_schedules_match_the_spec():

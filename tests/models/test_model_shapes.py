@@ -2,12 +2,12 @@
 
 import torch
 
-from divla_drake.models.action_decoder import ActionDecoder
-from divla_drake.models.divla import ActionTokenProjection
-from divla_drake.models.reasoning_injection import ReasoningInjection
-from divla_drake.models.testing import fake_batch
-from divla_drake.models.unet1d import ConditionalUnet1D
-from divla_drake.models.vision import VisionEncoder
+from divla_drake.models.divla.action_decoder import ActionDecoder
+from divla_drake.models.divla.modeling import ActionTokenProjection
+from divla_drake.models.divla.reasoning_injection import ReasoningInjection
+from divla_drake.models.divla.testing import fake_batch
+from divla_drake.models.divla.unet1d import ConditionalUnet1D
+from divla_drake.models.divla.vision import VisionEncoder
 
 
 def test_vision_encoder_tokens_per_view(tiny_model):

@@ -6,9 +6,10 @@ import json
 import pytest
 import torch
 
-from divla_drake.models.checkpoint import load_checkpoint, save_checkpoint
-from divla_drake.models.config import ConfigError, DecoderConfig
-from divla_drake.models.testing import fake_batch, make_untrained_model, micro_config
+from divla_drake.models.common.config_io import ConfigError
+from divla_drake.models.divla.checkpoint import load_checkpoint, save_checkpoint
+from divla_drake.models.divla.configuration import DecoderConfig
+from divla_drake.models.divla.testing import fake_batch, make_untrained_model, micro_config
 
 
 def _model(p: float):

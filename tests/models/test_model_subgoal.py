@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from divla_drake.models.checkpoint import load_checkpoint, save_checkpoint
-from divla_drake.models.testing import fake_batch, make_untrained_model, micro_config
+from divla_drake.models.divla.checkpoint import load_checkpoint, save_checkpoint
+from divla_drake.models.divla.testing import fake_batch, make_untrained_model, micro_config
 
 
 def test_off_by_default_and_the_paper_loss_is_unchanged():

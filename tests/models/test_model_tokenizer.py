@@ -1,6 +1,6 @@
 """Word tokenizer and the left-padded text batch."""
 
-from divla_drake.models.tokenizer import (
+from divla_drake.models.common.tokenizer import (
     IGNORE_INDEX,
     WordTokenizer,
     collate_text,

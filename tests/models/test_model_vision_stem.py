@@ -5,11 +5,12 @@ import dataclasses
 import pytest
 import torch
 
-from divla_drake.models.config import BackboneConfig, ConfigError, get_config
-from divla_drake.models.config_io import config_from_dict, config_to_dict
-from divla_drake.models.divla import DiVLA
-from divla_drake.models.testing import fake_batch, make_untrained_model, micro_config
-from divla_drake.models.vision import ConvStem, SpatialSoftmax, VisionEncoder
+from divla_drake.models.common.config_io import ConfigError, config_to_dict
+from divla_drake.models.divla.configuration import BackboneConfig, config_from_dict
+from divla_drake.models.divla.modeling import DiVLA
+from divla_drake.models.divla.presets import get_config
+from divla_drake.models.divla.testing import fake_batch, make_untrained_model, micro_config
+from divla_drake.models.divla.vision import ConvStem, SpatialSoftmax, VisionEncoder
 
 
 def test_spatial_softmax_finds_a_peak():

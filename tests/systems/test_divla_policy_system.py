@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
-from divla_drake.models.policy import DiVLAPolicy
-from divla_drake.models.testing import make_untrained_checkpoint
+from divla_drake.models.divla.policy import DiVLAPolicy
+from divla_drake.models.divla.testing import make_untrained_checkpoint
 from divla_drake.scenario import SortingScenario
 from divla_drake.sorting_scene import sample_layout
 from divla_drake.station import action_limits, home_action, make_sorting_diagram

@@ -25,10 +25,10 @@ from collections.abc import Iterable, Sequence
 import torch
 from torch import nn
 
+from ..common.tokenizer import WordTokenizer
 from .action_decoder import EmbodimentIO
-from .config import EmbodimentConfig
-from .divla import DiVLA
-from .tokenizer import WordTokenizer
+from .configuration import EmbodimentConfig
+from .modeling import DiVLA
 
 
 def adapt_to_embodiment(model: DiVLA, embodiment: str, action_dim: int, state_dim: int | None = None,

@@ -14,10 +14,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..common.tokenizer import collate_text
 from .checkpoint import save_checkpoint
-from .config import DecoderConfig, DiVLAConfig, get_config
-from .divla import DiVLA, build_model
-from .tokenizer import collate_text
+from .configuration import DecoderConfig, DiVLAConfig
+from .modeling import DiVLA, build_model
+from .presets import get_config
 
 DEFAULT_TEXTS = (
     "pick up the red cube and place it in the blue bin",
@@ -120,7 +121,7 @@ def make_untrained_checkpoint(
     Args:
         path: checkpoint directory to create.
         vocab_texts: instruction/reasoning texts the tokenizer vocabulary is built from.
-        config: a config or a name from ``models.config.CONFIGS``.
+        config: a config or a name from ``models.divla.presets.CONFIGS``.
         seed: weight-initialisation seed.
 
     Returns:

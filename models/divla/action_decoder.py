@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .config import DecoderConfig, EmbodimentConfig
+from .configuration import DecoderConfig, EmbodimentConfig
 from .mlp_denoiser import ConditionalMLPDenoiser
 from .reasoning_injection import ReasoningInjection
 from .unet1d import ConditionalUnet1D

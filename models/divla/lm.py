@@ -10,9 +10,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..common.tokenizer import TextTokenizer
 from .backbone import BackboneOutput, GenerationState, VLMBackbone
-from .config import BackboneConfig
-from .tokenizer import TextTokenizer
+from .configuration import BackboneConfig
 from .vision import VisionEncoder
 
 KVCache = list[tuple[torch.Tensor, torch.Tensor] | None]  # one (k, v) per layer: (B, h, S, hd).
@@ -85,7 +85,7 @@ class BuiltinBackbone(VLMBackbone):
         )
         self.ln_f = nn.LayerNorm(cfg.lm_width)
         self.lm_head = nn.Linear(cfg.lm_width, tokenizer.vocab_size, bias=False)
-        self.apply(_init_weights)
+        self.apply(init_weights)
 
     def embed_tokens(self, ids: torch.Tensor) -> torch.Tensor:
         return self.tok_embed(ids)
@@ -169,7 +169,7 @@ class BuiltinBackbone(VLMBackbone):
         return hidden, self.lm_head(hidden)
 
 
-def _init_weights(module: nn.Module) -> None:
+def init_weights(module: nn.Module) -> None:
     # GPT-2 initialisation: small normal weights, zero biases.
     if isinstance(module, (nn.Linear, nn.Embedding)):
         nn.init.normal_(module.weight, std=0.02)

@@ -2,7 +2,7 @@
 
 Layout of a checkpoint directory::
 
-    config.json           DiVLAConfig (strict: a missing key raises, see config.py)
+    config.json           DiVLAConfig (strict: a missing key raises, see common/config_io.py)
     model.safetensors     all weights (float tensors kept in their dtype, so reload is bit-exact)
     tokenizer/            the text tokenizer (word vocabulary, or Qwen's files)
     normalization.json    action/state statistics per embodiment
@@ -19,11 +19,11 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
-from .config import ConfigError
-from .config_io import config_from_dict, config_to_dict
-from .divla import DiVLA
-from .normalization import Normalizer
-from .tokenizer import load_tokenizer
+from ..common.config_io import ConfigError, config_to_dict
+from ..common.normalization import Normalizer
+from ..common.tokenizer import load_tokenizer
+from .configuration import config_from_dict
+from .modeling import DiVLA
 
 FORMAT_VERSION = 1
 _FILES = ("config.json", "model.safetensors", "normalization.json", "meta.json")
@@ -65,13 +65,13 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> DiV
     if not path.is_dir():
         raise CheckpointError(
             f"checkpoint directory {str(path)!r} does not exist. Fix: pass a directory written by "
-            "models.checkpoint.save_checkpoint (or models.testing.make_untrained_checkpoint)."
+            "models.divla.checkpoint.save_checkpoint (or models.divla.testing.make_untrained_checkpoint)."
         )
     missing = [f for f in _FILES if not (path / f).is_file()]
     if missing:
         raise CheckpointError(
             f"checkpoint {str(path)!r} is incomplete: missing {missing}. Fix: re-save it with "
-            "models.checkpoint.save_checkpoint."
+            "models.divla.checkpoint.save_checkpoint."
         )
     meta = json.loads((path / "meta.json").read_text())
     if meta.get("format_version") != FORMAT_VERSION:

@@ -13,7 +13,7 @@ eos and action tokens:
    ``mm_token_type_ids``), then the language model with an HF ``DynamicCache``.
 
 Weights come from a LOCAL directory (``qwen_path``; Hub ids are rejected, nothing is downloaded)
-or are random from a :class:`~models.config.Qwen2VLArch` (tests, benchmarks).
+or are random from a :class:`~models.divla.configuration.Qwen2VLArch` (tests, benchmarks).
 """
 
 from __future__ import annotations
@@ -25,9 +25,9 @@ from pathlib import Path
 
 import torch
 
+from ..common.tokenizer import TextTokenizer, WordTokenizer
 from .backbone import BackboneOutput, GenerationState, VLMBackbone
-from .config import BackboneConfig, Qwen2VLArch
-from .tokenizer import TextTokenizer, WordTokenizer
+from .configuration import BackboneConfig, Qwen2VLArch
 from .vision import images_to_float, resize_views
 
 # Qwen2-VL's image processor normalizes with OpenAI CLIP statistics.

@@ -17,8 +17,8 @@ import numpy as np
 import torch
 
 from .checkpoint import load_checkpoint, read_metadata
-from .config import DiVLAConfig
-from .divla import DiVLA
+from .configuration import DiVLAConfig
+from .modeling import DiVLA
 
 
 class DiVLAPolicy:

@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .config import BackboneConfig
+from .configuration import BackboneConfig
 
 
 def images_to_float(images: torch.Tensor) -> torch.Tensor:

@@ -1,9 +1,9 @@
 """DiVLA over object tokens: the paper's reasoning-and-action pipeline on a perception front end.
 
-The image DiVLA-tiny (models/divla.py) must learn to see from ~100 demonstrations on a CPU, and
+The image DiVLA-tiny (models/divla/modeling.py) must learn to see from ~100 demonstrations on a CPU, and
 does not (README, "Trained policies"). This variant keeps everything of DiVLA after the vision
 encoder and replaces the encoder by object tokens, one per object slot of the privileged
-observation (models/privileged.py: position, tool-frame offset, rotation, identity), which a
+observation (models/baselines/slots.py: position, tool-frame offset, rotation, identity), which a
 frozen perception module fills from the cameras at run time (divla_drake/localizer.py) or the
 simulator gives as ground truth in training:
 
@@ -29,12 +29,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .action_decoder import ActionDecoder
-from .config import ConfigError
-from .divla import ActionTokenProjection
-from .lm import Block, _init_weights
-from .privileged import OBJECT_FEATURES, PrivilegedConfig, SlotPolicy, order_slots, slot_encoder
-from .tokenizer import IGNORE_INDEX, TextTokenizer, collate_text
+from ..common.config_io import ConfigError
+from ..common.tokenizer import IGNORE_INDEX, TextTokenizer, collate_text
+from ..divla.action_decoder import ActionDecoder
+from ..divla.lm import Block, init_weights
+from ..divla.modeling import ActionTokenProjection
+from .slot_config import PrivilegedConfig
+from .slot_policy import SlotPolicy, slot_encoder
+from .slots import OBJECT_FEATURES, order_slots
 
 
 class ObjectDiVLA(SlotPolicy):
@@ -58,7 +60,7 @@ class ObjectDiVLA(SlotPolicy):
         self.blocks = nn.ModuleList(Block(lm.width, lm.heads, lm.mlp_ratio, 0.0) for _ in range(lm.layers))
         self.ln_f = nn.LayerNorm(lm.width)
         self.lm_head = nn.Linear(lm.width, tokenizer.vocab_size, bias=False)
-        self.apply(_init_weights)
+        self.apply(init_weights)
         if self.state_in is not None:  # zero: a model fine-tuned from one without it starts the same
             nn.init.zeros_(self.state_in.weight)
         self.action_tokens = nn.Parameter(torch.randn(lm.num_action_tokens, lm.width) * 0.02)
@@ -126,7 +128,7 @@ class ObjectDiVLA(SlotPolicy):
     def compute_loss(self, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         """L = L_diff + ntp_weight * L_ntp on ``obs``, ``state``, ``actions``, ``action_is_pad`` as the
         privileged policy's, plus ``input_ids``, ``attention_mask``, ``labels`` from
-        :func:`models.tokenizer.collate_text` (left padded, ending with eos)."""
+        :func:`models.common.tokenizer.collate_text` (left padded, ending with eos)."""
         obs, state = batch["obs"].float(), batch["state"].float()
         self._check(obs, state)
         ids, mask, labels = batch["input_ids"], batch["attention_mask"], batch["labels"]

@@ -1,18 +1,17 @@
 """Typed configs for DiVLA: the vision-language backbone, the action decoder and the whole model.
 
 Configs are flat-ish dataclasses (lerobot style) validated in ``__post_init__``. Named sizes live in
-``CONFIGS`` and are looked up with :func:`get_config`, which suggests the nearest name on a typo.
+``presets.py``.
 
-JSON round trip: see ``config_io.py``.
+JSON round trip: :func:`config_from_dict` at the end of this file, on ``common/config_io.py``.
 """
 
 from __future__ import annotations
 
-import copy
-import dataclasses
-import difflib
 from dataclasses import dataclass, field
 from typing import Any
+
+from ..common.config_io import ADDED_LATER, ConfigError, from_dict
 
 BACKBONE_KINDS = ("builtin", "qwen2vl", "vision_only")
 NORM_MODES = ("min_max", "mean_std")
@@ -24,10 +23,6 @@ DENOISERS = ("unet", "mlp")
 # takes the centre crop of the same size (Diffusion Policy's CropRandomizer), so objects keep the
 # scale the network was trained on.
 TRAIN_CROP_AREA = 0.95
-
-
-class ConfigError(ValueError):
-    """A config is invalid, or a serialized config does not match the dataclass."""
 
 
 def _check(cond: bool, msg: str) -> None:
@@ -229,7 +224,7 @@ class DecoderConfig:
     kernel_size: int = 5
     n_groups: int = 8  # GroupNorm groups.
     # "unet": Diffusion Policy's ConditionalUnet1D (down_dims, kernel_size, n_groups). "mlp": a
-    # residual MLP over the flattened chunk (mlp_width, mlp_depth; models/mlp_denoiser.py), ~4x
+    # residual MLP over the flattened chunk (mlp_width, mlp_depth; models/divla/mlp_denoiser.py), ~4x
     # cheaper per CPU training step (`bench decoder`), for runs that need hundreds of epochs on a CPU.
     denoiser: str = "unet"
     mlp_width: int = 512
@@ -421,144 +416,24 @@ class DiVLAConfig:
         raise KeyError(f"unknown embodiment {name!r}; known: {[e.name for e in self.embodiments]}")
 
 
-# --------------------------------------------------------------------------- named sizes
-# Real Qwen2-VL numbers (Qwen/Qwen2-VL-{2B,7B,72B}-Instruct config.json). Positional order:
-# hidden, intermediate, layers, heads, kv heads, vocab.
-QWEN2VL_ARCHS: dict[str, Qwen2VLArch] = {
-    "2b": Qwen2VLArch(1536, 8960, 28, 12, 2, 151936, tie_word_embeddings=True),
-    "7b": Qwen2VLArch(3584, 18944, 28, 28, 4, 152064, tie_word_embeddings=False),
-    "72b": Qwen2VLArch(8192, 29568, 80, 64, 8, 152064, tie_word_embeddings=False),
-    # A random-weights toy with the same structure, for tests; special ids moved into its vocab.
-    "tiny": Qwen2VLArch(
-        hidden_size=64,
-        intermediate_size=128,
-        num_hidden_layers=2,
-        num_attention_heads=4,
-        num_key_value_heads=2,
-        vocab_size=512,
-        tie_word_embeddings=True,
-        vision_depth=2,
-        vision_embed_dim=32,
-        vision_num_heads=2,
-        mrope_section=(2, 3, 3),
-        max_position_embeddings=1024,
-        image_token_id=508,
-        video_token_id=509,
-        vision_start_token_id=510,
-        vision_end_token_id=511,
-    ),
-}
+# Keys added after checkpoints were shipped, with the value those checkpoints were trained with:
+# a missing one means "the old behaviour", not whatever the dataclass default is today.
+ADDED_LATER.update({
+    (EmbodimentConfig, "action_frame"): "absolute",
+    (BackboneConfig, "vit_stem"): "patch",
+    (BackboneConfig, "num_keypoints"): 0,
+    (BackboneConfig, "visual_tokens"): "resampler",
+    # Checkpoints from before the eval crop keep their uncropped inference (and reported numbers).
+    (DiVLAConfig, "eval_crop_area"): 1.0,
+    (DiVLAConfig, "subgoal_weight"): 0.0,
+    (DecoderConfig, "state_dropout"): 0.0,
+    (DecoderConfig, "denoiser"): "unet",
+    (DecoderConfig, "mlp_width"): 512,
+    (DecoderConfig, "mlp_depth"): 4,
+    (DiVLAConfig, "action_norm_per_step"): False,
+})
 
 
-def _gpu_decoder() -> DecoderConfig:
-    # Diffusion Policy's own U-Net widths, for the GPU-sized models.
-    return DecoderConfig(
-        latent_action_dim=64, down_dims=(256, 512, 1024), diffusion_step_embed_dim=128,
-        state_embed_dim=64, head_hidden_dim=256, injection_hidden_dim=256,
-    )  # fmt: skip
-
-
-def _tiny() -> DiVLAConfig:
-    # ~9M parameters, sized for 2 CPU cores (see bench.py for the measured query latency).
-    return DiVLAConfig(name="tiny")
-
-
-def _tiny_kp() -> DiVLAConfig:
-    # tiny with a conv stem and 32 spatial-softmax keypoints per view: the shipped tiny learned
-    # the task's phases and sectors but missed objects by ~6 cm, so this targets localization.
-    return DiVLAConfig(
-        name="tiny-kp", backbone=BackboneConfig(vit_stem="conv", num_keypoints=32)
-    )
-
-
-def _tiny_pt() -> DiVLAConfig:
-    # tiny with the 36 patch tokens of each view passed straight to the LM (no resampler): 108
-    # visual tokens instead of 48. Meant to start from a pretrained ViT (pretrain_vision).
-    return DiVLAConfig(
-        name="tiny-pt", backbone=BackboneConfig(visual_tokens="patches", num_visual_tokens=36)
-    )
-
-
-def _tiny_hr() -> DiVLAConfig:
-    # tiny with the views at 224 px inside the ViT instead of 96 (196 patches per view, still 16
-    # tokens after the resampler): at 96 px one 16 px patch spans ~13 cm of the front view, more
-    # than an object, and from the home pose the 96 px model cannot tell which objects are on the
-    # table. A step costs ~1.9x tiny's on 2 CPU threads.
-    return DiVLAConfig(name="tiny-hr", backbone=BackboneConfig(internal_image_size=224))
-
-
-def _small() -> DiVLAConfig:
-    # A larger built-in model for a GPU: 160 px internal, 8-layer 512-wide LM, DP-sized U-Net.
-    backbone = BackboneConfig(
-        internal_image_size=160, vit_patch_size=16, vit_width=384, vit_depth=6, vit_heads=6,
-        num_visual_tokens=32, resampler_depth=2, lm_width=512, lm_depth=8, lm_heads=8,
-        lm_max_seq_len=384,
-    )  # fmt: skip
-    return DiVLAConfig(
-        name="small", backbone=backbone, decoder=_gpu_decoder(), num_action_tokens=16,
-        projection_dim=128, max_text_len=128, max_reasoning_tokens=64,
-    )  # fmt: skip
-
-
-def _qwen(size: str) -> DiVLAConfig:
-    # Qwen2-VL at 224 px gives (224/28)^2 = 64 visual tokens per view, so N is fixed by the size.
-    # The toy runs at 56 px (4 tokens per view) with the tiny decoder, to keep tests fast.
-    toy = size == "tiny"
-    backbone = BackboneConfig(
-        kind="qwen2vl", internal_image_size=56 if toy else 224,
-        qwen=copy.deepcopy(QWEN2VL_ARCHS[size]), dtype="float32" if toy else "bfloat16",
-    )  # fmt: skip
-    return DiVLAConfig(
-        name=f"qwen2vl-{size}", backbone=backbone,
-        decoder=DecoderConfig() if toy else _gpu_decoder(), projection_dim=64 if toy else 128,
-        max_text_len=128, max_reasoning_tokens=16 if toy else 64,
-    )  # fmt: skip
-
-
-def _no_injection(cfg: DiVLAConfig) -> DiVLAConfig:
-    # Paper Table 8: same model and training, reasoning still generated, but not injected.
-    return dataclasses.replace(cfg, name=cfg.name + "-no-injection", reasoning_injection=False)
-
-
-def _diffusion_policy(cfg: DiVLAConfig) -> DiVLAConfig:
-    # The paper's DP column: image encoder + U-Net, no LM (so L_ntp = 0), no reasoning.
-    backbone = dataclasses.replace(cfg.backbone, kind="vision_only")
-    return dataclasses.replace(
-        cfg, name=cfg.name + "-dp", backbone=backbone, reasoning_injection=False, ntp_weight=0.0
-    )
-
-
-_BASES = {
-    "tiny": _tiny,
-    "tiny-kp": _tiny_kp,
-    "tiny-pt": _tiny_pt,
-    "tiny-hr": _tiny_hr,
-    "small": _small,
-    "qwen2vl-tiny": lambda: _qwen("tiny"),
-    "qwen2vl-2b": lambda: _qwen("2b"),
-    "qwen2vl-7b": lambda: _qwen("7b"),
-    "qwen2vl-72b": lambda: _qwen("72b"),
-}
-
-CONFIGS: dict[str, Any] = {}
-for _name, _factory in _BASES.items():
-    CONFIGS[_name] = _factory
-    CONFIGS[_name + "-no-injection"] = lambda f=_factory: _no_injection(f())
-    if not _name.startswith("qwen"):
-        CONFIGS[_name + "-dp"] = lambda f=_factory: _diffusion_policy(f())
-
-
-def get_config(name: str) -> DiVLAConfig:
-    """Returns a fresh copy of the named config.
-
-    Args:
-        name: one of ``CONFIGS`` (e.g. "tiny", "tiny-dp", "tiny-no-injection", "qwen2vl-2b").
-
-    Raises:
-        KeyError: unknown name; the message suggests the closest known names.
-    """
-    if name not in CONFIGS:
-        close = difflib.get_close_matches(name, list(CONFIGS), n=3, cutoff=0.4)
-        hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
-        raise KeyError(f"unknown config {name!r}.{hint} Known: {sorted(CONFIGS)}")
-    return CONFIGS[name]()
+def config_from_dict(data: dict[str, Any]) -> DiVLAConfig:
+    """Builds a :class:`DiVLAConfig` from :func:`config_to_dict` output; strict about keys."""
+    return from_dict(DiVLAConfig, data, "")

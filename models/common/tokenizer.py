@@ -190,7 +190,7 @@ def load_tokenizer(directory: str | Path) -> TextTokenizer:
     if not path.is_file():
         raise FileNotFoundError(
             f"no tokenizer at {path}. Fix: save one with tokenizer.save(dir) (checkpoints do this "
-            "in models.checkpoint.save_checkpoint)."
+            "in models.divla.checkpoint.save_checkpoint)."
         )
     payload = json.loads(path.read_text())
     if payload["type"] == "word":

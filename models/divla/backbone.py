@@ -19,7 +19,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from .tokenizer import TextTokenizer
+from ..common.tokenizer import TextTokenizer
 
 
 @dataclass

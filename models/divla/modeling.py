@@ -21,7 +21,7 @@ Training batch format (:meth:`DiVLA.compute_loss`), all tensors on the model's d
   terms are dropped from L_diff; fill those steps by repeating the episode's last action (the
   Diffusion Policy / LeRobot convention), since the U-Net's convolutions still see their values;
 * ``input_ids``, ``attention_mask``, ``labels``: (B, L) from
-  :func:`models.tokenizer.collate_text` (left padded, ending with the eos token);
+  :func:`models.common.tokenizer.collate_text` (left padded, ending with the eos token);
 * ``embodiment``: str, one embodiment per batch (default: the first in the config);
 * ``subgoal``: (B, D) raw targets at the end of each sample's subtask (only read, and then
   required, when ``config.subgoal_weight > 0``).
@@ -38,12 +38,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..common.normalization import Normalizer
+from ..common.tokenizer import IGNORE_INDEX, HFTokenizer, TextTokenizer, WordTokenizer, collate_text
 from .action_decoder import ActionDecoder
 from .backbone import VLMBackbone
-from .config import DiVLAConfig, EmbodimentConfig
+from .configuration import DiVLAConfig, EmbodimentConfig
 from .lm import BuiltinBackbone
-from .normalization import Normalizer
-from .tokenizer import IGNORE_INDEX, HFTokenizer, TextTokenizer, WordTokenizer, collate_text
 from .vision import VisionEncoder, center_crop_views
 
 
@@ -82,7 +82,7 @@ def build_backbone(cfg: DiVLAConfig, tokenizer: TextTokenizer, hf_config=None) -
     """The configured backbone (built-in LM or Qwen2-VL)."""
     if cfg.backbone.kind == "builtin":
         return BuiltinBackbone(cfg.backbone, len(cfg.camera_names), tokenizer)
-    from .qwen2vl_backbone import Qwen2VLBackbone  # transformers is only needed here.
+    from .qwen2vl import Qwen2VLBackbone  # transformers is only needed here.
 
     return Qwen2VLBackbone(cfg.backbone, len(cfg.camera_names), tokenizer, hf_config=hf_config)
 
@@ -126,7 +126,7 @@ class DiVLA(nn.Module):
 
         Args:
             config: model config (copied; :meth:`add_embodiment` extends the copy).
-            tokenizer: built from the dataset text (models.tokenizer.WordTokenizer.build) or Qwen's.
+            tokenizer: built from the dataset text (models.common.tokenizer.WordTokenizer.build) or Qwen's.
             hf_config: saved Qwen2VLConfig when reloading a Qwen checkpoint (see checkpoint.py).
         """
         super().__init__()

@@ -1,0 +1,57 @@
+"""Save and load of the slot policies (:class:`PrivilegedPolicyNet`, :class:`ObjectDiVLA`): one
+directory with the config, the weights, the normalization statistics, metadata and, for the LM
+policy, its word tokenizer. Which class to build is read from the config (``lm`` set or not)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from safetensors.torch import load_file, save_file
+
+from ..common.config_io import config_to_dict, from_dict
+from ..common.normalization import Normalizer
+from ..common.tokenizer import load_tokenizer
+from .object_divla import ObjectDiVLA
+from .privileged import PrivilegedPolicyNet
+from .slot_config import PrivilegedConfig
+from .slot_policy import SlotPolicy
+
+FILE_CONFIG, FILE_WEIGHTS, FILE_NORM, FILE_META = ("privileged.json", "model.safetensors",
+                                                    "normalization.json", "meta.json")
+
+
+def save_privileged(model: SlotPolicy, path: str | Path, metadata: dict | None = None) -> Path:
+    """Writes the config, weights, statistics and metadata into the directory ``path``."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    (path / FILE_CONFIG).write_text(json.dumps(config_to_dict(model.config), indent=1))
+    save_file({k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()},
+              str(path / FILE_WEIGHTS))
+    (path / FILE_NORM).write_text(json.dumps(model.normalizer.to_dict()))
+    (path / FILE_META).write_text(json.dumps({"kind": "privileged", **(metadata or {})}, indent=1))
+    if model.config.lm is not None:  # models/baselines/object_divla.py: its word tokenizer
+        model.tokenizer.save(path)
+    return path
+
+
+def is_privileged_checkpoint(path: str | Path) -> bool:
+    """Whether ``path`` is a directory written by :func:`save_privileged`."""
+    return (Path(path) / FILE_CONFIG).is_file()
+
+
+def load_privileged(path: str | Path) -> SlotPolicy:
+    """Rebuilds a model written by :func:`save_privileged`, in eval mode."""
+    path = Path(path)
+    missing = [f for f in (FILE_CONFIG, FILE_WEIGHTS, FILE_NORM) if not (path / f).is_file()]
+    if missing:
+        raise FileNotFoundError(f"{path} is not a privileged-policy checkpoint: {missing} missing; "
+                                "train one with python -m divla_drake.privileged --out DIR")
+    config = from_dict(PrivilegedConfig, json.loads((path / FILE_CONFIG).read_text()), "")
+    if config.lm is not None:
+        model = ObjectDiVLA(config, load_tokenizer(path))
+    else:
+        model = PrivilegedPolicyNet(config)
+    model.load_state_dict(load_file(str(path / FILE_WEIGHTS)))
+    model.normalizer = Normalizer.from_dict(json.loads((path / FILE_NORM).read_text()))
+    return model.eval()

@@ -1,0 +1,61 @@
+"""A privileged-state diffusion policy: the DiVLA decoder conditioned on true object poses.
+
+Not a model of the paper: a diagnostic, robomimic's "low-dim" policy. It sees what no camera
+policy can, the simulator's object poses, through a small MLP instead of a VLM, and otherwise
+decodes exactly as DiVLA does (the same ActionDecoder: U-Net, schedules, prediction type, action
+frame, per-embodiment head; no reasoning injection). Trained on the same demonstrations, it
+separates the two ways a camera policy can fail: if it sorts, the imitation recipe works and what
+is missing is perception; if it does not, vision is not the first thing to fix.
+
+The observation (built outside this package, e.g. by divla_drake.privileged, which has the robot's
+kinematics) is a flat float vector: ``len(identities) * OBJECT_FEATURES`` entries, one slot per
+object identity the policy was trained on, in ``config.identities`` order, holding
+:data:`OBJECT_FEATURES` numbers (see :func:`slot_features`), zeros for an identity not in the
+scene; then, with ``config.velocity_scale``, the joint velocities divided by it.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..divla.action_decoder import ActionDecoder
+from .slot_config import PrivilegedConfig
+from .slot_policy import SlotPolicy, slot_encoder
+from .slots import order_slots
+
+
+class PrivilegedPolicyNet(SlotPolicy):
+    """MLP over (object slots, normalized state) -> condition -> DiVLA's ActionDecoder."""
+
+    def __init__(self, config: PrivilegedConfig):
+        super().__init__(config)
+        cfg = self.config
+        self.encoder = slot_encoder(cfg)
+        self.decoder = ActionDecoder(cfg.decoder, cfg.cond_dim, None, (cfg.embodiment,))
+
+    def encode(self, obs: torch.Tensor) -> torch.Tensor:
+        """(B, obs_dim) observations -> (B, cond_dim) decoder condition."""
+        if self.config.slot_order == "nearest":
+            obs = order_slots(obs, len(self.config.identities), self.config.max_objects)
+        return self.encoder(obs)
+
+    def compute_loss(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
+        """L_diff on a batch of ``obs`` (B, F), raw ``state`` (B, S), raw ``actions`` (B, H, D)
+        and ``action_is_pad`` (B, H)."""
+        obs, state = batch["obs"].float(), batch["state"].float()
+        self._check(obs, state)
+        actions = self._norm_actions(self._to_frame(batch["actions"], state))
+        cond = self.encode(obs)
+        return self.decoder.loss(actions, batch.get("action_is_pad"), cond,
+                                 self.normalizer.normalize(state, self._emb, "state"), None, self._emb,
+                                 generator)
+
+    @torch.no_grad()
+    def predict_action_chunk(self, obs: torch.Tensor, state: torch.Tensor,
+                             generator: torch.Generator | None = None) -> torch.Tensor:
+        """Raw (B, H, D) action chunks for (B, F) observations and raw (B, S) states."""
+        obs, state = obs.float(), state.float()
+        self._check(obs, state)
+        x = self.decoder.sample(self.encode(obs), self.normalizer.normalize(state, self._emb, "state"),
+                                None, self._emb, generator)
+        return self._raw_actions(x, state)

@@ -1,0 +1,148 @@
+"""Typed configs of the slot policies: :class:`PrivilegedConfig` (the MLP over object slots) and
+its :class:`ObjectLMConfig` (DiVLA's LM over object tokens, ``baselines/object_divla.py``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from ..common.config_io import ADDED_LATER, ConfigError
+from ..divla.configuration import DecoderConfig, EmbodimentConfig
+from .slots import OBJECT_FEATURES
+from .tcp import TCP_DIM
+
+SLOT_ORDERS = ("identity", "nearest")
+ACTION_SPACES = ("joint", "tcp")
+
+
+@dataclass
+class ObjectLMConfig:
+    """The LM of models.baselines.object_divla.ObjectDiVLA (PrivilegedConfig.lm; None: the MLP encoder)."""
+
+    # Sized for a CPU step of ~0.15 s at batch 256 (a 128-wide, 4-layer LM with 4x MLPs: 0.4 s).
+    width: int = 96
+    layers: int = 3
+    heads: int = 4
+    mlp_ratio: int = 2
+    num_action_tokens: int = 4
+    reasoning_injection: bool = True
+    ntp_weight: float = 10.0  # alpha of the paper
+    max_text_len: int = 32
+    max_reasoning_tokens: int = 16
+    max_positions: int = 96
+    # The normalized robot state (tool pose, gripper width) in the prefix. The image
+    # DiVLA sees the gripper; object tokens do not, and without it the LM cannot tell "grabbing"
+    # from "placing" (it said "placing" beside an open, empty gripper in closed loop).
+    state_token: bool = True
+    # The decoder also reads the slots, through the privileged policy's MLP encoder, its output
+    # added to the action tokens' condition. A departure from the paper (its decoder sees the
+    # objects only through the action tokens): without it the LM-conditioned decoder reached
+    # 6-8 cm from the goal object in closed loop where the MLP over the same slots reached 2 cm.
+    slot_skip: bool = False
+
+    def __post_init__(self):
+        if self.width % self.heads:
+            raise ConfigError(f"lm.width ({self.width}) must be a multiple of lm.heads ({self.heads})")
+        if min(self.layers, self.num_action_tokens, self.max_text_len, self.max_reasoning_tokens) < 1:
+            raise ConfigError(f"lm.layers, num_action_tokens, max_text_len and max_reasoning_tokens must be "
+                              f">= 1, got {self}")
+        if self.ntp_weight < 0:
+            raise ConfigError(f"lm.ntp_weight must be >= 0, got {self.ntp_weight}")
+
+
+@dataclass
+class PrivilegedConfig:
+    """The privileged policy: which identities it observes, its encoder and its decoder."""
+
+    identities: tuple[str, ...]
+    embodiment: EmbodimentConfig = field(
+        default_factory=lambda: EmbodimentConfig("franka", 8, 8, action_frame="relative"))
+    decoder: DecoderConfig = field(default_factory=lambda: DecoderConfig(prediction_type="sample"))
+    hidden_dim: int = 256
+    cond_dim: int = 128
+    n_action_steps: int = 8
+    action_norm: str = "min_max"
+    state_norm: str = "min_max"
+    # Statistics per chunk step (H x D of them) instead of per joint (D). A relative chunk's first
+    # step moves millimetres and its last tens of centimetres; one scale for all makes the first
+    # steps as coarse as the last (a normalized error of 0.05 is then ~4 cm at the tool).
+    action_norm_per_step: bool = False
+    # Joint velocities in the observation, divided by these (per joint, e.g. their std in the
+    # data), or None for none. The commanded targets lead the measured joints by an amount that
+    # depends on how fast they move, which the positions alone do not say (Diffusion Policy sees
+    # two observation steps for the same reason).
+    velocity_scale: tuple[float, ...] | None = None
+    # How the encoder sees the slots. "identity": one input block per identity, in `identities`
+    # order. "nearest": the `max_objects` present objects nearest the tool, nearest first, each
+    # with its identity as a one-hot. With ~100 demonstrations the identity layout lets the
+    # network key each episode by which objects it holds and barely follow where they are (a
+    # 5 cm shift of the object moves the approach ~1 cm); nearest-first puts the object being
+    # reached (the expert's "nearest" order) in the same block in every episode, so one set of
+    # weights learns the geometry from every grasp (the shift then moves it ~4 cm).
+    slot_order: str = "identity"
+    max_objects: int = 4
+    # What the chunk's rows are. "joint": joint targets (DiVLA's). "tcp": tool poses
+    # (:func:`tcp_vector`: xyz, 6D rotation, gripper width), the state being the current one, which
+    # the caller turns into joint targets by IK. A grasp needs the fingers within millimetres of
+    # the table; in joint space that is ~0.01 rad on the shoulder, a fraction of a percent of the
+    # normalized range, while in tool space it is one coordinate.
+    action_space: str = "joint"
+    # A world box (x_lo, y_lo, z_lo, x_hi, y_hi, z_hi) in which objects read as absent, or None.
+    # Sorting's box: an object lying in it is done, but nearest-first it is the slot nearest the
+    # tool right after its release, so the policy would have to learn to skip its first slot
+    # exactly when it must choose the next object (privileged --hide-sorted).
+    absent_region: tuple[float, ...] | None = None
+    # DiVLA's LM over object tokens instead of the MLP encoder (models/baselines/object_divla.py), or None.
+    lm: ObjectLMConfig | None = None
+
+    def __post_init__(self):
+        self.identities = tuple(self.identities)
+        if self.slot_order not in SLOT_ORDERS:
+            raise ConfigError(f"slot_order must be one of {SLOT_ORDERS}, got {self.slot_order!r}")
+        if self.action_space not in ACTION_SPACES:
+            raise ConfigError(f"action_space must be one of {ACTION_SPACES}, got {self.action_space!r}")
+        if self.action_space == "tcp" and not (self.embodiment.action_dim == self.embodiment.state_dim == TCP_DIM):
+            raise ConfigError(f"action_space 'tcp' needs an embodiment with action_dim = state_dim = {TCP_DIM}, "
+                              f"got {self.embodiment}")
+        if self.absent_region is not None:
+            self.absent_region = tuple(float(v) for v in self.absent_region)
+            r = self.absent_region
+            if len(r) != 6 or not all(lo < hi for lo, hi in zip(r[:3], r[3:])):
+                raise ConfigError(f"absent_region must be (x_lo, y_lo, z_lo, x_hi, y_hi, z_hi) with "
+                                  f"lo < hi, got {r}")
+        if self.max_objects < 1:
+            raise ConfigError(f"max_objects must be >= 1, got {self.max_objects}")
+        if self.velocity_scale is not None:
+            self.velocity_scale = tuple(float(v) for v in self.velocity_scale)
+            # Joint velocities: as many as the state has joints (with tool-pose states, the robot's).
+            n_joints = self.embodiment.state_dim if self.action_space == "joint" else len(self.velocity_scale)
+            if len(self.velocity_scale) != n_joints or min(self.velocity_scale) <= 0:
+                raise ConfigError(f"velocity_scale needs {n_joints} positive entries, "
+                                  f"got {self.velocity_scale}")
+        if not self.identities or len(set(self.identities)) != len(self.identities):
+            raise ConfigError(f"identities must be non-empty and distinct, got {self.identities}")
+        if not 1 <= self.n_action_steps <= self.decoder.horizon:
+            raise ConfigError(f"{self.n_action_steps=} must be in [1, horizon={self.decoder.horizon}]")
+
+    @property
+    def obs_dim(self) -> int:
+        """Width of the observation vector the policy is given (identity slots, velocities)."""
+        return len(self.identities) * OBJECT_FEATURES + self._extra
+
+    @property
+    def encoder_dim(self) -> int:
+        """Width of what the encoder reads, after :func:`order_slots`."""
+        if self.slot_order == "identity":
+            return self.obs_dim
+        n = len(self.identities)
+        return min(self.max_objects, n) * (OBJECT_FEATURES + n) + self._extra
+
+    @property
+    def _extra(self) -> int:
+        return 0 if self.velocity_scale is None else len(self.velocity_scale)
+
+
+# Checkpoints from before the nearest-first slots had the identity layout.
+ADDED_LATER.update({(PrivilegedConfig, "slot_order"): "identity", (PrivilegedConfig, "max_objects"): 4,
+                     (PrivilegedConfig, "action_space"): "joint", (PrivilegedConfig, "absent_region"): None,
+                     (PrivilegedConfig, "lm"): None,
+                     (ObjectLMConfig, "state_token"): False, (ObjectLMConfig, "slot_skip"): False})
