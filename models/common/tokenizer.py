@@ -3,7 +3,8 @@
 Two implementations of one interface:
 
 * :class:`WordTokenizer`: a word-level vocabulary built from the dataset's instruction and
-  reasoning text, for the built-in backbone. It is tiny, deterministic and saved as JSON.
+  reasoning text, for the built-in backbone. It is tiny, deterministic and runs as a standard
+  ``tokenizers`` pipeline (lower-casing, regex split, WordLevel), saved as ``tokenizer.json``.
 * :class:`HFTokenizer`: a transformers tokenizer loaded from a local directory (Qwen2-VL), using
   Qwen's chat markers as prompt delimiters and ``<|im_end|>`` as the end-of-reasoning token.
 
@@ -18,18 +19,49 @@ from __future__ import annotations
 import abc
 import collections
 import json
-import re
 import warnings
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import torch
+from tokenizers import Regex, Tokenizer, decoders, normalizers, pre_tokenizers
+from tokenizers.models import WordLevel
 
 IGNORE_INDEX = -100  # label value for tokens that are not predicted (instruction, padding).
-_DESCRIPTOR = "divla_tokenizer.json"
-# Numbers (with decimals), words (with apostrophes), or single punctuation marks.
-_WORD_RE = re.compile(r"\d+(?:\.\d+)?|[a-z0-9_']+|[^\s\w]")
-_NO_SPACE_BEFORE = re.compile(r" ([.,;:!?)\]])")
+_DESCRIPTOR = "divla_tokenizer.json"  # HFTokenizer's, and WordTokenizer's before tokenizer.json
+WORD_TOKENIZER_FILE = "tokenizer.json"  # WordTokenizer's: a standard `tokenizers` file
+# Numbers (with decimals), words (with apostrophes), or single punctuation marks; what matches
+# none of them (spaces, letters outside a-z after lower-casing) is dropped. Written for
+# Oniguruma (the `tokenizers` regex engine) so that it splits as Python's re did with
+# r"\d+(?:\.\d+)?|[a-z0-9_']+|[^\s\w]": Python's \w is [\p{L}\p{N}_] (Oniguruma's also holds the
+# marks), and Python's \s also holds \x1c-\x1f (str.isspace), which Unicode's White_Space does not.
+_SPACE = r"[\s\x1c-\x1f]"
+_WORD_CHAR = r"[\p{L}\p{N}_]"
+_WORD_RE = rf"\d+(?:\.\d+)?|[a-z0-9_']+|(?:(?!{_SPACE})(?!{_WORD_CHAR}).)"
+_NORMALIZER = normalizers.Lowercase()
+_PRE_TOKENIZER = pre_tokenizers.Sequence([
+    pre_tokenizers.Split(Regex(f"{_SPACE}+"), behavior="removed"),
+    pre_tokenizers.Split(Regex(rf"(?:(?![a-z0-9_'])(?!\d){_WORD_CHAR})+"), behavior="removed"),
+    pre_tokenizers.Split(Regex(_WORD_RE), behavior="isolated"),
+])
+# Words joined by spaces, none before closing punctuation (". , ; : ! ? ) ]"). WordPiece's
+# decoder with a prefix no token holds (a space) puts a space before every token but the first.
+_DECODER = decoders.Sequence(
+    [decoders.WordPiece(prefix=" ", cleanup=False)] + [decoders.Replace(" " + c, c) for c in ".,;:!?)]"]
+)
+
+
+def word_level_tokenizer(itos: Sequence[str], unk: str) -> Tokenizer:
+    """The ``tokenizers`` pipeline of :class:`WordTokenizer` over the vocabulary ``itos`` (id order).
+
+    The special tokens are plain vocabulary entries, not added tokens: text never encodes to them
+    (``"<eos>"`` in an instruction is three tokens), as before the switch to ``tokenizers``.
+    """
+    tok = Tokenizer(WordLevel({w: i for i, w in enumerate(itos)}, unk_token=unk))
+    tok.normalizer = _NORMALIZER
+    tok.pre_tokenizer = _PRE_TOKENIZER
+    tok.decoder = _DECODER
+    return tok
 
 
 class TextTokenizer(abc.ABC):
@@ -64,7 +96,10 @@ class WordTokenizer(TextTokenizer):
     """Lower-cased word-level tokenizer with a fixed vocabulary.
 
     Ids 0..5 are the special tokens; the rest are words sorted by descending frequency, then
-    alphabetically, so building from the same texts always gives the same ids.
+    alphabetically, so building from the same texts always gives the same ids. Encoding and
+    decoding run the ``tokenizers`` pipeline in :attr:`hf` (:func:`word_level_tokenizer`), which
+    is what :meth:`save` writes; :meth:`decode` drops the special tokens, which a bare
+    ``tokenizers`` decode of the file spells out.
     """
 
     SPECIALS = ("<pad>", "<bos>", "<eos>", "<unk>", "<sep>", "<act>")
@@ -83,11 +118,31 @@ class WordTokenizer(TextTokenizer):
         if len(self.stoi) != len(self.itos):
             raise ValueError("vocabulary has duplicate words")
         self.pad_id, self.bos_id, self.eos_id, self.unk_id, self.sep_id, self.action_id = range(6)
+        self.hf = word_level_tokenizer(self.itos, self.SPECIALS[self.unk_id])
 
     @staticmethod
     def split(text: str) -> list[str]:
         """Splits lower-cased text into words and punctuation marks."""
-        return _WORD_RE.findall(text.lower())
+        return [w for w, _ in _PRE_TOKENIZER.pre_tokenize_str(_NORMALIZER.normalize_str(text))]
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> WordTokenizer:
+        """Loads a ``tokenizer.json`` written by :meth:`save`.
+
+        Raises:
+            ValueError: the file is not this tokenizer's pipeline (another model, normalizer,
+                pre-tokenizer or decoder), or its first ids are not ``SPECIALS``.
+        """
+        hf = Tokenizer.from_file(str(path))
+        vocab = hf.get_vocab(with_added_tokens=False)
+        itos = sorted(vocab, key=vocab.get)
+        if [vocab[w] for w in itos] != list(range(len(itos))) or tuple(itos[: len(cls.SPECIALS)]) != cls.SPECIALS:
+            raise ValueError(f"{path}: ids must run 0..{len(itos) - 1} and start with {cls.SPECIALS}")
+        tok = cls(itos[len(cls.SPECIALS) :])
+        if json.loads(hf.to_str()) != json.loads(tok.hf.to_str()):
+            raise ValueError(f"{path} is not a WordTokenizer's tokenizer.json (its pipeline differs); "
+                             "save one with WordTokenizer.save")
+        return tok
 
     @classmethod
     def build(
@@ -111,7 +166,7 @@ class WordTokenizer(TextTokenizer):
         return len(self.itos)
 
     def _ids(self, text: str) -> list[int]:
-        return [self.stoi.get(w, self.unk_id) for w in self.split(text)]
+        return self.hf.encode(text, add_special_tokens=False).ids
 
     def encode_prompt(self, instruction: str) -> list[int]:
         # <sep> marks where the instruction ends and reasoning begins, so the LM knows when to
@@ -122,14 +177,13 @@ class WordTokenizer(TextTokenizer):
         return self._ids(reasoning)
 
     def decode(self, ids: Sequence[int]) -> str:
-        words = [self.itos[i] for i in ids if 0 <= i < len(self.itos) and i >= len(self.SPECIALS)]
-        return _NO_SPACE_BEFORE.sub(r"\1", " ".join(words))
+        words = [int(i) for i in ids if len(self.SPECIALS) <= i < len(self.itos)]
+        return self.hf.decode(words, skip_special_tokens=False)
 
     def save(self, directory: str | Path) -> None:
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
-        payload = {"type": "word", "words": self.itos[len(self.SPECIALS) :]}
-        (directory / _DESCRIPTOR).write_text(json.dumps(payload, indent=1))
+        self.hf.save(str(directory / WORD_TOKENIZER_FILE))
 
 
 class HFTokenizer(TextTokenizer):
@@ -181,12 +235,16 @@ class HFTokenizer(TextTokenizer):
 
 
 def load_tokenizer(directory: str | Path) -> TextTokenizer:
-    """Loads a tokenizer saved by ``TextTokenizer.save``.
+    """Loads a tokenizer saved by ``TextTokenizer.save``: a word tokenizer's ``tokenizer.json``,
+    or the ``divla_tokenizer.json`` descriptor (Qwen's tokenizer, and word tokenizers saved
+    before ``tokenizer.json``, such as the shipped checkpoints').
 
     Raises:
-        FileNotFoundError: the directory has no tokenizer descriptor.
+        FileNotFoundError: the directory has no tokenizer.
     """
     path = Path(directory) / _DESCRIPTOR
+    if not path.is_file() and (Path(directory) / WORD_TOKENIZER_FILE).is_file():
+        return WordTokenizer.from_file(Path(directory) / WORD_TOKENIZER_FILE)
     if not path.is_file():
         raise FileNotFoundError(
             f"no tokenizer at {path}. Fix: save one with tokenizer.save(dir) (checkpoints do this "
