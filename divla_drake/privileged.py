@@ -46,22 +46,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--velocity", action="store_true",
                    help="joint velocities in the observation (scaled by their std in the data)")
     p.add_argument("--per-step-norm", action="store_true",
-                   help="statistics per chunk step, not pooled over the chunk (models/privileged.py)")
+                   help="statistics per chunk step, not pooled over the chunk (models/baselines/privileged.py)")
     p.add_argument("--slot-order", default="nearest", choices=("nearest", "identity"),
                    help="how the encoder sees the objects: nearest the tool first (default), or one "
-                        "block per identity (models/privileged.py, PrivilegedConfig.slot_order)")
+                        "block per identity (models/baselines/privileged.py, PrivilegedConfig.slot_order)")
     p.add_argument("--action-space", default="joint", choices=("joint", "tcp"),
                    help="chunk rows: joint targets, or tool poses turned into joint targets by IK "
-                        "(models/privileged.py, PrivilegedConfig.action_space)")
+                        "(models/baselines/privileged.py, PrivilegedConfig.action_space)")
     p.add_argument("--denoiser", default="unet", choices=("unet", "mlp"),
                    help="Diffusion Policy's 1D U-Net, or a residual MLP over the chunk, ~4x cheaper per "
-                        "CPU step (models/mlp_denoiser.py; bench decoder)")
+                        "CPU step (models/divla/mlp_denoiser.py; bench decoder)")
     p.add_argument("--hide-sorted", action="store_true",
                    help="objects lying in the sorting box read as absent, so the slots hold only what "
                         "is left to sort (PrivilegedConfig.absent_region)")
     p.add_argument("--encoder", default="mlp", choices=ENCODERS,
                    help="mlp: the privileged policy; lm: DiVLA over object tokens (reasoning, action "
-                        "tokens, reasoning injection; models/object_divla.py)")
+                        "tokens, reasoning injection; models/baselines/object_divla.py)")
     p.add_argument("--no-reasoning-injection", action="store_true",
                    help="with --encoder lm: the ablation (no FiLM from the reasoning embedding)")
     p.add_argument("--slot-skip", action="store_true",

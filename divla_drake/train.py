@@ -29,7 +29,7 @@ from divla_drake.training.divla_config import (
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m divla_drake.train", description=__doc__.splitlines()[0])
     p.add_argument("--data", required=True, help="directory written by divla_drake.collect")
-    p.add_argument("--config", default="tiny", help="model config name (models/config.py CONFIGS)")
+    p.add_argument("--config", default="tiny", help="model config name (models/divla/configuration.py CONFIGS)")
     p.add_argument("--steps", type=int, required=True, help="total optimizer steps (sets the LR schedule)")
     p.add_argument("--out", required=True, help="checkpoint directory (EMA weights + training state)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out exactly")
@@ -75,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--denoiser", default=None, choices=DENOISERS,
                    help="the action decoder's denoiser (default: the config's 'unet', Diffusion "
                         "Policy's 1D U-Net); 'mlp' is a residual MLP over the chunk, ~4x cheaper per "
-                        "training step (models/mlp_denoiser.py; bench decoder), as the privileged "
+                        "training step (models/divla/mlp_denoiser.py; bench decoder), as the privileged "
                         "policy's best runs used")
     p.add_argument("--subgoal-weight", type=float, default=None, metavar="W",
                    help="add W * L_subgoal to the loss (not in the paper; default 0): an MLP on the "

@@ -245,7 +245,7 @@ def test_prediction_type_flag_sets_what_the_unet_regresses(expert_dir, tmp_path)
 
 @pytest.mark.slow
 def test_denoiser_flag_trains_and_infers_with_the_mlp_denoiser(expert_dir, tmp_path):
-    from divla_drake.models.mlp_denoiser import ConditionalMLPDenoiser
+    from divla_drake.models.divla.mlp_denoiser import ConditionalMLPDenoiser
 
     out = tmp_path / "mlp"
     summary = _train(expert_dir, out, steps=3, stop_at=2, denoiser="mlp")
@@ -265,7 +265,7 @@ def test_denoiser_flag_trains_and_infers_with_the_mlp_denoiser(expert_dir, tmp_p
 
 @pytest.mark.slow
 def test_eval_crop_follows_the_augmentation_and_old_runs_still_resume(expert_dir, tmp_path):
-    from divla_drake.models.config import TRAIN_CROP_AREA
+    from divla_drake.models.divla.configuration import TRAIN_CROP_AREA
 
     out = tmp_path / "crop"
     _train(expert_dir, out, steps=3, stop_at=2)
@@ -300,7 +300,7 @@ def test_subgoal_weight_flag_trains_the_head_and_is_checked(expert_dir, tmp_path
 
 
 def test_prediction_type_flag_errors(tmp_path):
-    from divla_drake.models import config
+    from divla_drake.models.divla import configuration as config
 
     # divla_config mirrors these to stay importable without torch; they must not drift apart.
     assert ((divla_config.PREDICTION_TYPES, divla_config.ACTION_FRAMES, divla_config.DENOISERS)
@@ -347,7 +347,7 @@ def test_action_norm_flags_set_per_step_statistics_and_are_checked(expert_dir, t
 def test_openloop_scores_a_checkpoint_against_the_recorded_expert(expert_dir, tmp_path, monkeypatch,
                                                                   capsys):
     from divla_drake import openloop
-    from divla_drake.models.divla import DiVLA
+    from divla_drake.models.divla.modeling import DiVLA
 
     ckpt = tmp_path / "ckpt"
     _train(expert_dir, ckpt, steps=2)
@@ -389,7 +389,7 @@ def test_openloop_swap_views_predicts_again_under_another_episodes_views(expert_
     import shutil
 
     from divla_drake import openloop
-    from divla_drake.models.divla import DiVLA
+    from divla_drake.models.divla.modeling import DiVLA
 
     ckpt = tmp_path / "ckpt"
     _train(expert_dir, ckpt, steps=1)

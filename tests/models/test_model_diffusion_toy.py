@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from divla_drake.models.action_decoder import ActionDecoder
-from divla_drake.models.config import DecoderConfig, EmbodimentConfig
+from divla_drake.models.divla.action_decoder import ActionDecoder
+from divla_drake.models.divla.configuration import DecoderConfig, EmbodimentConfig
 
 
 @pytest.mark.slow
