@@ -155,7 +155,7 @@ def test_sorting_defaults_to_the_shipped_object_token_divla_behind_its_localizer
 def test_the_shipped_comparison_models_are_what_their_names_say(name, injection):
     """The ablation and the Diffusion Policy baseline of the README's comparison, behind the
     default's own localizer: the ablation is the default's LM without the FiLM path, DP has no LM."""
-    from divla_drake.models.checkpoint import read_metadata
+    from divla_drake.models.divla.checkpoint import read_metadata
     from divla_drake.policies.localized import LocalizedPolicy
     from divla_drake.policies.resolve import read_pipeline, resolve_policy
 

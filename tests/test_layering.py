@@ -118,7 +118,7 @@ def check(rule: str, lines: list[str]) -> None:
 
 def test_the_project_is_found():
     files = project_modules()
-    for module in ("divla_drake.episode", "divla_drake.systems.scripted_expert", "divla_drake.models.policy",
+    for module in ("divla_drake.episode", "divla_drake.systems.scripted_expert", "divla_drake.models.divla.policy",
                    "divla_drake.training", "divla_drake.data", "divla_drake.perception"):
         assert module in files, f"{module} not found among {len(files)} modules"
     assert any(within(m, SYSTEMS) and t == "divla_drake.systems.policy_system"

@@ -35,8 +35,8 @@ class _Poses(_Infer):
 
 
 def test_each_kind_of_policy_gets_its_adapter(tmp_path):
-    from divla_drake.models.policy import DiVLAPolicy
-    from divla_drake.models.testing import make_untrained_checkpoint
+    from divla_drake.models.divla.policy import DiVLAPolicy
+    from divla_drake.models.divla.testing import make_untrained_checkpoint
 
     plain = make_policy_system(_Infer(), bodies=[], n_action_steps=None, **_common())
     assert type(plain) is PolicySystem and plain.policy.n_action_steps == 3

@@ -8,11 +8,7 @@ from safetensors.torch import load_file
 
 from divla_drake import privileged
 from divla_drake.data.poses import read_object_poses
-from divla_drake.models.privileged import (
-    OBJECT_FEATURES,
-    WORKSPACE_HI,
-    WORKSPACE_LO,
-)
+from divla_drake.models.baselines.slots import OBJECT_FEATURES, WORKSPACE_HI, WORKSPACE_LO
 from divla_drake.policies import slot_policy as slot_runtime
 from divla_drake.training import common, slot_policy
 

@@ -10,9 +10,9 @@ from safetensors.torch import load_file
 
 from divla_drake import train
 from divla_drake.data.dataset import EpisodeDataset
-from divla_drake.models.checkpoint import load_checkpoint, read_metadata
-from divla_drake.models.policy import DiVLAPolicy
-from divla_drake.models.testing import micro_config
+from divla_drake.models.divla.checkpoint import load_checkpoint, read_metadata
+from divla_drake.models.divla.policy import DiVLAPolicy
+from divla_drake.models.divla.testing import micro_config
 from divla_drake.training import common, divla, divla_config
 
 ONE_OBJECT_SEED = 100_001  # see tests/test_collect.py
@@ -465,7 +465,7 @@ def test_train_config_names_the_bad_field_in_one_line(tmp_path, capsys, field, v
 def test_resume_refuses_a_changed_field_and_reads_runs_saved_before_newer_fields(tmp_path):
     cfg = micro_config()
     c = divla_config.TrainConfig(data=tmp_path, steps=4, out=tmp_path / "o")
-    from divla_drake.models.config_io import config_to_dict
+    from divla_drake.models.common.config_io import config_to_dict
 
     options = c.saved_options(config_to_dict(cfg), "franka")
     divla.check_resume({"options": dict(options)}, options, cfg, tmp_path)  # the same run

@@ -1,6 +1,6 @@
 """The run-time localizer: camera views (and the arm's joint positions) -> world poses of objects.
 
-Stage one, models/localizer.py, finds each object identity in each view (a point and a
+Stage one, models/perception/localizer.py, finds each object identity in each view (a point and a
 camera-frame rotation, and whether it is in view). Stage two here turns those into world poses:
 the rays of the views it is seen in (the fixed cameras' poses from the scenario, the wrist
 camera's through the arm's forward kinematics) meet in a least-squares point, with a weak prior
@@ -48,7 +48,7 @@ class Localizer:
     def load(cls, path: str | Path) -> Localizer:
         import torch
 
-        from divla_drake.models.localizer import HeatmapLocalizer
+        from divla_drake.models.perception.localizer import HeatmapLocalizer
         from divla_drake.scenario import CameraSpec
 
         path = Path(path)

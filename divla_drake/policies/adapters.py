@@ -5,7 +5,7 @@ notebook or a test) and asks `make_policy_system` for the policy adapter (system
 its observations. The table names each kind of policy once:
 
 - a ready `PolicyAdapterBase` system is used as it is;
-- a DiVLA network policy (models/policy.py) gets `DiVLAPolicySystem` (its cameras, action size
+- a DiVLA network policy (models/divla/policy.py) gets `DiVLAPolicySystem` (its cameras, action size
   and chunk length come from its checkpoint);
 - a policy that sets ``observes_object_poses`` (the slot policy, policies/slot_policy.py) gets
   `PrivilegedPolicySystem`, which adds the plant's object poses to its observation;
@@ -36,7 +36,7 @@ def is_divla_policy(policy: Any) -> bool:
     policy (a remote client, a test's stub) while torch is not loaded imports no torch."""
     if "torch" not in sys.modules:
         return False
-    from divla_drake.models.policy import DiVLAPolicy
+    from divla_drake.models.divla.policy import DiVLAPolicy
 
     return isinstance(policy, DiVLAPolicy)
 

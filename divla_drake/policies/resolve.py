@@ -1,6 +1,6 @@
 """Resolving a --policy spec into a run-time policy: "expert", a policy server, or a checkpoint.
 
-A checkpoint is a DiVLA one (models/policy.py), a privileged-format slot policy
+A checkpoint is a DiVLA one (models/divla/policy.py), a privileged-format slot policy
 (divla_drake/policies/slot_policy.py; options as a query string), or a pipeline directory that
 pairs a slot policy with the camera localizer it sees through (divla_drake/policies/localized.py).
 Each is loaded once per process (the loaders are cached): workers reuse the network across their
@@ -25,7 +25,7 @@ class PolicyLoadError(ValueError):
 @lru_cache(maxsize=4)
 def _load_checkpoint_policy(path: str):
     # One load per process: workers reuse the network across their episodes.
-    from divla_drake.models.policy import DiVLAPolicy
+    from divla_drake.models.divla.policy import DiVLAPolicy
 
     return DiVLAPolicy.from_checkpoint(path)
 
@@ -132,7 +132,7 @@ def resolve_policy(spec: str):
                               f"the directory of a trained checkpoint")
     if (path / PIPELINE_FILE).is_file():
         path, options = read_pipeline(path, options)
-    from divla_drake.models.privileged import is_privileged_checkpoint
+    from divla_drake.models.baselines.checkpoint import is_privileged_checkpoint
 
     if is_privileged_checkpoint(path):
         try:

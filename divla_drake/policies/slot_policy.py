@@ -1,4 +1,4 @@
-"""The slot policy at run time: a trained privileged-format checkpoint (models/privileged.py) as an
+"""The slot policy at run time: a trained privileged-format checkpoint (models/baselines/privileged.py) as an
 ``infer(obs)`` policy on the object poses, and the observation helpers it shares with its trainer.
 
 It sees the object poses (``obs["object_poses"]``), one slot per object identity of its data,
@@ -23,11 +23,11 @@ VELOCITY_CLIP = 5.0
 
 def observation_vector(identities, names, p_W, R_W, X_WT, velocity=None, velocity_scale=None,
                        absent_region=None) -> np.ndarray:
-    """The flat observation (models/privileged.py) for bodies ``names`` at positions (m, 3) and
+    """The flat observation (models/baselines/privileged.py) for bodies ``names`` at positions (m, 3) and
     rotations (m, 3, 3), with the tool at X_WT; identities not in ``identities`` are ignored, and
     objects in ``absent_region`` read as absent. With ``velocity_scale``, the joint ``velocity``
     divided by it follows."""
-    from divla_drake.models.privileged import OBJECT_FEATURES, slot_features
+    from divla_drake.models.baselines.slots import OBJECT_FEATURES, slot_features
 
     slot = {n: j for j, n in enumerate(identities)}
     out = np.zeros((len(identities), OBJECT_FEATURES), np.float32)
@@ -43,7 +43,7 @@ def observation_vector(identities, names, p_W, R_W, X_WT, velocity=None, velocit
 
 def tcp_rows(kin, q: np.ndarray) -> np.ndarray:
     """(..., 8) Panda joint rows [arm (7), gripper width] -> (..., TCP_DIM) tool-pose rows."""
-    from divla_drake.models.privileged import tcp_vector
+    from divla_drake.models.baselines.tcp import tcp_vector
 
     q = np.asarray(q, float)
     X = np.array([kin.fk(row[:7]) for row in q.reshape(-1, q.shape[-1])]).reshape(*q.shape[:-1], 4, 4)
@@ -53,7 +53,7 @@ def tcp_rows(kin, q: np.ndarray) -> np.ndarray:
 def joint_rows(kin, rows: np.ndarray, q_start: np.ndarray) -> np.ndarray:
     """(H, TCP_DIM) tool-pose rows -> (H, 8) joint targets, by IK from ``q_start`` (7,) and then
     from each row's solution (a continuous path; a row IK cannot reach gets its best iterate)."""
-    from divla_drake.models.privileged import pose_from_tcp_vector
+    from divla_drake.models.baselines.tcp import pose_from_tcp_vector
 
     X, width = pose_from_tcp_vector(rows)
     out, q = [], np.asarray(q_start, float)
@@ -114,7 +114,7 @@ class PrivilegedPolicy:
     @classmethod
     def from_checkpoint(cls, path: str | Path, **noise) -> PrivilegedPolicy:
         """noise: ``position_noise`` and ``yaw_noise`` (see the constructor)."""
-        from divla_drake.models.privileged import load_privileged
+        from divla_drake.models.baselines.checkpoint import load_privileged
 
         return cls(load_privileged(path), **noise)
 
@@ -140,7 +140,7 @@ class PrivilegedPolicy:
     def infer(self, obs: dict) -> dict:
         import torch
 
-        from divla_drake.models.privileged import tcp_vector
+        from divla_drake.models.baselines.tcp import tcp_vector
 
         if "object_poses" not in obs:
             raise ValueError("the privileged policy needs obs['object_poses'] ({body: X_WO}); run it in a "

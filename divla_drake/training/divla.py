@@ -1,13 +1,13 @@
 """The DiVLA trainer: ``run(TrainConfig(...))``, or ``run(data, steps=N, out=CKPT, ...)``.
 
 Trains DiVLA (or a baseline) on episodes collected by divla_drake.collect with
-``L = L_diff + alpha * L_ntp`` (paper §3.2; models/divla.py). AdamW with a warmup + cosine
+``L = L_diff + alpha * L_ntp`` (paper §3.2; models/divla/modeling.py). AdamW with a warmup + cosine
 learning-rate schedule and an exponential moving average (EMA) of the weights, as Diffusion
 Policy trains its U-Net. The model is chosen by ``--config`` plus ``--no-reasoning-injection``
 (the Table 8 ablation, ``{config}-no-injection``) or ``--baseline dp`` (Diffusion Policy,
 ``{config}-dp``).
 
---out is a checkpoint directory (models/checkpoint.py) that holds the EMA weights: that is what
+--out is a checkpoint directory (models/divla/checkpoint.py) that holds the EMA weights: that is what
 ``DiVLAPolicy.from_checkpoint`` and ``python -m divla_drake.eval --policy CKPT`` load. Beside the
 checkpoint files it holds:
 
@@ -22,7 +22,7 @@ Checkpoints are written every ``--ckpt-every`` steps, at the end, at ``--stop-at
 
 Fast adaptation (paper §3.1, §4.7): ``--init CKPT --embodiment bimanual`` starts from a trained
 checkpoint instead of fresh weights, gives the named embodiment a freshly initialised head and
-keeps every other weight (models/adaptation.py: new words join the vocabulary, the camera slots
+keeps every other weight (models/divla/adaptation.py: new words join the vocabulary, the camera slots
 take the recorded cameras' names). The checkpoint's config is used; ``--config`` is ignored.
 
 The run is four steps: the model config and data (``prepare``), the model and its optimizer
@@ -93,7 +93,8 @@ def _comparable(config: dict) -> dict:
     """A saved config as a resumed run must match it: fields added since it was saved take the
     values old checkpoints load with, and the inference-only eval crop (which follows --augment,
     itself compared) is left out."""
-    from divla_drake.models.config_io import config_from_dict, config_to_dict
+    from divla_drake.models.common.config_io import config_to_dict
+    from divla_drake.models.divla.configuration import config_from_dict
 
     d = config_to_dict(config_from_dict(config))
     d.pop("eval_crop_area")
@@ -102,8 +103,8 @@ def _comparable(config: dict) -> dict:
 
 def _load_init(path):
     """The --init checkpoint's model (CPU), or a UsageError naming what is wrong with it."""
-    from divla_drake.models.checkpoint import CheckpointError, load_checkpoint
-    from divla_drake.models.config import ConfigError
+    from divla_drake.models.common.config_io import ConfigError
+    from divla_drake.models.divla.checkpoint import CheckpointError, load_checkpoint
 
     try:
         return load_checkpoint(path)
@@ -125,7 +126,7 @@ def model_config(c: TrainConfig):
     if c.state_dropout is not None:
         cfg.decoder = dataclasses.replace(cfg.decoder, state_dropout=float(c.state_dropout))
     if c.action_norm is not None or c.per_step_norm:
-        from divla_drake.models.config import ConfigError
+        from divla_drake.models.common.config_io import ConfigError
 
         decoder = cfg.decoder
         if c.action_norm == "mean_std" and decoder.clip_sample:
@@ -174,8 +175,8 @@ def prepare(c: TrainConfig) -> Prepared:
     import torch
 
     from divla_drake.data.dataset import EpisodeDataset
-    from divla_drake.models.config import TRAIN_CROP_AREA
-    from divla_drake.models.config_io import config_to_dict
+    from divla_drake.models.common.config_io import config_to_dict
+    from divla_drake.models.divla.configuration import TRAIN_CROP_AREA
 
     # One thread by default: on a shared 2-core machine, 2 spin-waiting OpenMP threads made a
     # step ~16x slower (tests/models/conftest.py).
@@ -189,7 +190,7 @@ def prepare(c: TrainConfig) -> Prepared:
         raise UsageError(f"--data: {e}") from None
     sample = dataset[(0, 0)]  # a seeded key: the global RNG stays untouched
     if init_model is not None and not c.keep_head:
-        from divla_drake.models.adaptation import adapt_to_embodiment
+        from divla_drake.models.divla.adaptation import adapt_to_embodiment
 
         try:
             adapt_to_embodiment(init_model, emb_name, int(sample["actions"].shape[1]),
@@ -236,8 +237,8 @@ def build(c: TrainConfig, p: Prepared):
     the state a --resume continues. Returns the RunState and the --vision-init record (or None)."""
     import torch
 
-    from divla_drake.models.divla import build_model
-    from divla_drake.models.normalization import Normalizer
+    from divla_drake.models.common.normalization import Normalizer
+    from divla_drake.models.divla.modeling import build_model
 
     device = torch.device(c.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     torch.manual_seed(c.seed)
@@ -288,7 +289,7 @@ def save(out: Path, run: RunState, options: dict, fingerprint: dict, meta: dict)
     resumes)."""
     import torch
 
-    from divla_drake.models.checkpoint import save_checkpoint
+    from divla_drake.models.divla.checkpoint import save_checkpoint
 
     save_checkpoint(run.ema_model, out, metadata={"step": run.step, "weights": "ema", **meta})
     save_state(out / STATE_FILE, {

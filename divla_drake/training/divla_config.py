@@ -13,10 +13,10 @@ from divla_drake.data.dataset import CACHE_FORMATS
 from divla_drake.training.common import check_at_least_one
 
 if TYPE_CHECKING:
-    from divla_drake.models.config import DiVLAConfig
+    from divla_drake.models.divla.configuration import DiVLAConfig
 
 BASELINES = ("divla", "dp")
-# models.config.ACTION_FRAMES, PREDICTION_TYPES and DENOISERS, without importing torch.
+# models.divla.configuration.ACTION_FRAMES, PREDICTION_TYPES and DENOISERS, without importing torch.
 ACTION_FRAMES = ("absolute", "relative")
 PREDICTION_TYPES = ("epsilon", "sample")
 DENOISERS = ("unet", "mlp")
@@ -39,7 +39,7 @@ class TrainConfig:
     data: str | Path  # directory written by divla_drake.collect
     steps: int  # total optimizer steps (sets the LR schedule)
     out: str | Path  # checkpoint directory (EMA weights + training state)
-    config: str | DiVLAConfig = "tiny"  # model config name (models/config.py CONFIGS), or a DiVLAConfig
+    config: str | DiVLAConfig = "tiny"  # model config name (models/divla/configuration.py CONFIGS), or a DiVLAConfig
     resume: bool = False  # continue the run in ``out`` exactly
     batch_size: int = 16
     lr: float = 1e-4  # peak learning rate (Diffusion Policy's 1e-4)
@@ -155,7 +155,8 @@ def resolve_config(name, *, no_injection: bool = False, baseline: str = "divla")
     Raises:
         UsageError: unknown name (with the nearest known names), or contradictory flags.
     """
-    from divla_drake.models.config import DiVLAConfig, get_config
+    from divla_drake.models.divla.configuration import DiVLAConfig
+    from divla_drake.models.divla.presets import get_config
 
     if baseline not in BASELINES:
         raise UsageError(f"--baseline must be one of {', '.join(BASELINES)}, got {baseline!r}")

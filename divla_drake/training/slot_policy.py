@@ -3,7 +3,7 @@
 
 It learns from the same `collect` episodes as DiVLA, but instead of the views it sees the recorded
 object poses (``/objects/poses``), one slot per object identity of the data, and the arm's tool
-pose from the joint state's forward kinematics (models/privileged.py).
+pose from the joint state's forward kinematics (models/baselines/privileged.py).
 
 Training is AdamW with warmup and cosine decay and an EMA of the weights (DiVLA's,
 training/divla.py), on the whole dataset held in memory (no images are read). Each step's batch
@@ -68,7 +68,7 @@ class SlotPolicyTrainConfig:
     velocity: bool = False  # joint velocities in the observation (scaled by their std in the data)
     slot_order: str = "nearest"  # "nearest" the tool first, or "identity" (PrivilegedConfig)
     action_space: str = "joint"  # chunk rows: "joint" targets, or "tcp" tool poses (IK at run time)
-    denoiser: str = "unet"  # Diffusion Policy's 1D U-Net, or "mlp" (models/mlp_denoiser.py)
+    denoiser: str = "unet"  # Diffusion Policy's 1D U-Net, or "mlp" (models/divla/mlp_denoiser.py)
     hide_sorted: bool = False  # objects in the sorting box read as absent
     encoder: str = "mlp"  # "mlp": the privileged policy; "lm": DiVLA over object tokens
     reasoning_injection: bool = True  # with encoder "lm": False is the ablation
@@ -112,12 +112,12 @@ def added_later() -> dict:
     """The one table of options added after runs were saved, with the value such a run was
     trained with. Runs from before --slot-order / --action-space / --denoiser had what their
     checkpoints load with (models' table of config fields added later)."""
-    from divla_drake.models.config import DecoderConfig
-    from divla_drake.models.config_io import _ADDED_LATER
-    from divla_drake.models.privileged import PrivilegedConfig
+    from divla_drake.models.baselines.slot_config import PrivilegedConfig
+    from divla_drake.models.common.config_io import ADDED_LATER
+    from divla_drake.models.divla.configuration import DecoderConfig
 
-    legacy = {k: _ADDED_LATER[(PrivilegedConfig, k)] for k in ("slot_order", "action_space")}
-    legacy["denoiser"] = _ADDED_LATER[(DecoderConfig, "denoiser")]
+    legacy = {k: ADDED_LATER[(PrivilegedConfig, k)] for k in ("slot_order", "action_space")}
+    legacy["denoiser"] = ADDED_LATER[(DecoderConfig, "denoiser")]
     legacy.update(hide_sorted=False, encoder="mlp", reasoning_injection=True, slot_skip=False, init=None)
     return legacy
 
@@ -167,7 +167,7 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
         velocity_scale = tuple(float(s) for s in np.maximum(v.std(0), 1e-3))
     kin = PandaKinematics()  # the arm's base is the world origin in every station
     obs, state, actions, pad, velocity, instruction, reasoning = [], [], [], [], [], [], []
-    from divla_drake.models.privileged import tcp_vector
+    from divla_drake.models.baselines.tcp import tcp_vector
 
     tcp = action_space == "tcp"
     for ep, (names, xyz, R, vel) in zip(ds.episodes, poses):
@@ -216,10 +216,10 @@ def prepare(c: SlotPolicyTrainConfig):
         if changed:
             diff = {k: (saved["options"].get(k, legacy.get(k)), options[k]) for k in changed}
             raise UsageError(f"--resume with different options than the run in {out}: {diff} (saved, given)")
-        from divla_drake.models.config_io import _from_dict
-        from divla_drake.models.privileged import PrivilegedConfig
+        from divla_drake.models.baselines.slot_config import PrivilegedConfig
+        from divla_drake.models.common.config_io import from_dict
 
-        config = _from_dict(PrivilegedConfig, saved["config"], "")
+        config = from_dict(PrivilegedConfig, saved["config"], "")
     absent_region = None
     if config is None:
         from divla_drake.policies.slot_policy import sorted_region
@@ -240,8 +240,9 @@ def prepare(c: SlotPolicyTrainConfig):
 
 def model_config(c: SlotPolicyTrainConfig, arrays: dict, absent_region):
     """The PrivilegedConfig of a new run."""
-    from divla_drake.models.config import DecoderConfig, EmbodimentConfig
-    from divla_drake.models.privileged import TCP_DIM, ObjectLMConfig, PrivilegedConfig
+    from divla_drake.models.baselines.slot_config import ObjectLMConfig, PrivilegedConfig
+    from divla_drake.models.baselines.tcp import TCP_DIM
+    from divla_drake.models.divla.configuration import DecoderConfig, EmbodimentConfig
 
     # Standardized chunks spread past +-1: clip DDIM's clean-chunk estimate at 5 std instead.
     decoder = DecoderConfig(prediction_type="sample", denoiser=c.denoiser,
@@ -263,12 +264,12 @@ def build_model(config, arrays: dict):
     object-token DiVLA also the tokenized texts."""
     import torch
 
-    from divla_drake.models.privileged import PrivilegedPolicyNet
+    from divla_drake.models.baselines.privileged import PrivilegedPolicyNet
 
     text = None
     if config.lm is not None:
-        from divla_drake.models.object_divla import ObjectDiVLA, clone_for_ema
-        from divla_drake.models.tokenizer import WordTokenizer, collate_text
+        from divla_drake.models.baselines.object_divla import ObjectDiVLA, clone_for_ema
+        from divla_drake.models.common.tokenizer import WordTokenizer, collate_text
 
         # The same data builds the same vocabulary (WordTokenizer.build is deterministic), so a
         # resumed run needs no saved tokenizer; each distinct text is tokenized once.
@@ -286,8 +287,8 @@ def build_model(config, arrays: dict):
             config.action_norm, config.state_norm, config.embodiment.action_frame,
             per_step=config.action_norm_per_step))
     else:  # tool-pose rows: the statistics of the arrays themselves (no padded rows)
-        from divla_drake.models.normalization import compute_stats
-        from divla_drake.models.privileged import relative_mask
+        from divla_drake.models.baselines.slot_policy import relative_mask
+        from divla_drake.models.common.normalization import compute_stats
 
         rel = arrays["actions"] - arrays["state"][:, None, :] * relative_mask(config)
         keep = ~arrays["action_is_pad"]
@@ -324,8 +325,8 @@ def build(c: SlotPolicyTrainConfig, config, arrays: dict, saved: dict | None) ->
 
 def save(out: Path, run: SlotRun, config, arrays: dict, options: dict) -> None:
     """The save step: the EMA checkpoint, then the training state (atomically, last)."""
-    from divla_drake.models.config_io import config_to_dict
-    from divla_drake.models.privileged import save_privileged
+    from divla_drake.models.baselines.checkpoint import save_privileged
+    from divla_drake.models.common.config_io import config_to_dict
 
     meta = {"data": options["data"], "samples": len(arrays["obs"]), "identities": arrays["identities"]}
     save_privileged(run.ema, out, metadata={"step": run.step, "weights": "ema",
@@ -383,7 +384,7 @@ def train_loop(c: SlotPolicyTrainConfig, run: SlotRun, arrays: dict, checkpoint)
 def run(spec: SlotPolicyTrainConfig | str | Path, /, **options) -> Path:
     """Trains a privileged policy into the checkpoint directory ``out``.
 
-    ``encoder="lm"`` trains DiVLA over object tokens instead (models/object_divla.py: reasoning
+    ``encoder="lm"`` trains DiVLA over object tokens instead (models/baselines/object_divla.py: reasoning
     generation, action tokens, reasoning injection unless ``reasoning_injection=False``; the loss
     L_diff + 10 L_ntp), on the expert's subtask phrases; ``slot_skip`` lets its decoder also read
     the slots through the MLP encoder (ObjectLMConfig.slot_skip).
@@ -414,7 +415,7 @@ def _load_init(model, ema, path) -> None:
     stay as initialised, and every tensor it has must fit."""
     from safetensors.torch import load_file
 
-    from divla_drake.models.privileged import FILE_WEIGHTS
+    from divla_drake.models.baselines.checkpoint import FILE_WEIGHTS
 
     file = Path(path) / FILE_WEIGHTS
     if not file.is_file():
