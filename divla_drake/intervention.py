@@ -18,7 +18,8 @@ import numpy as np
 
 from divla_drake.objects import BY_NAME, CATEGORY_NAMES
 from divla_drake.robots.panda import TCP_FRAME
-from divla_drake.sorting_scene import PlacedObject, add_fixed_box, add_object
+from divla_drake.scene.table import add_fixed_box
+from divla_drake.sorting_scene import PlacedObject, add_object
 
 INTERVENTIONS = ("swap",)
 # Narrow members of two categories: one of them fits the finger gap of every other category
@@ -33,7 +34,7 @@ HOLD_DISTANCE = 0.06  # object origin to TCP, m
 
 def add_swap_reserve(plant, scenario) -> list[tuple[object, PlacedObject]]:
     """Adds the reserve objects on their shelf (before Finalize); returns (body, placement)."""
-    from divla_drake.sorting_scene import contact_properties
+    from divla_drake.scene.table import contact_properties
 
     props = contact_properties(scenario, stiffness=1e5)
     add_fixed_box(plant, "reserve_shelf", (0.5, 0.2, 0.04), (0.45, SHELF_Y, -0.02), (0.4, 0.4, 0.4, 1.0), props)

@@ -2,9 +2,10 @@
 
 Named scenarios live in `divla_drake/scenarios/*.yaml`; each top-level key is one scenario and
 they share parts through YAML anchors. Every field has a comment saying what it is.
+
+No `from __future__ import annotations` here: `yaml_load_typed` reads the field types (of
+`VisualSpec` among them) as real type objects.
 """
-
-
 
 import dataclasses
 from dataclasses import dataclass, field
@@ -12,11 +13,63 @@ from importlib import resources
 from pathlib import Path
 
 from divla_drake.errors import ScenarioError, nearest  # noqa: F401 - re-exported
-from divla_drake.visual import VisualSpec
 
 SORTING_SETTINGS: tuple[str, ...] = ("seen", "mixed", "cluttered_seen", "cluttered_mixed")
 # The robots a station can hold (divla_drake/robots/rig.py: RIGS).
 ROBOTS: tuple[str, ...] = ("panda", "aloha")
+# The visual-generalization variants (paper §4.2; divla_drake/visual.py samples and applies them).
+VISUAL_MODES: tuple[str, ...] = ("none", "distractors", "background", "lighting")
+# VisualSpec's [min, max] fields and scalars, with the bounds validate() allows.
+_VISUAL_RANGES = {"n_distractors": (0, 20), "n_lights": (1, 6), "distractor_size": (0.005, 0.3),
+           "distractor_area_x": (-3.0, 3.0), "distractor_area_y": (-3.0, 3.0),
+           "light_intensity": (0.05, 10.0), "light_saturation": (0.3, 1.0)}
+_VISUAL_SCALARS = {"distractor_gap": (0.0, 0.5), "texture_probability": (0.0, 1.0),
+            "texture_size": (16, 2048), "n_textures": (1, 100_000)}
+
+
+@dataclass
+class VisualSpec:
+    """Scenario field choosing and bounding an episode's visual variant (paper §4.2)."""
+
+    # One of VISUAL_MODES. "none" renders the task's own scene unchanged.
+    mode: str = "none"
+    # "distractors": number of extra objects per episode [min, max], inclusive.
+    n_distractors: list[int] = field(default_factory=lambda: [3, 6])
+    # Range of a distractor primitive's extents (box sides, cylinder/sphere diameter), metres.
+    distractor_size: list[float] = field(default_factory=lambda: [0.02, 0.08])
+    # World x and y ranges where distractors may stand (on the table), metres.
+    distractor_area_x: list[float] = field(default_factory=lambda: [0.25, 0.80])
+    distractor_area_y: list[float] = field(default_factory=lambda: [-0.60, 0.55])
+    # Clearance between a distractor's footprint and keepouts or other distractors, metres.
+    distractor_gap: float = 0.02
+    # "background": probability that the table (and, independently, the floor) is textured.
+    texture_probability: float = 0.5
+    # Side of a generated texture image, pixels.
+    texture_size: int = 256
+    # Size of the pool textures are drawn from; bounds the cache at about 0.1 MB per texture.
+    n_textures: int = 500
+    # "lighting": number of lights [min, max]; the first is always directional.
+    n_lights: list[int] = field(default_factory=lambda: [1, 3])
+    # Total intensity of all lights [min, max]; Drake's default headlight has 1.
+    light_intensity: list[float] = field(default_factory=lambda: [0.7, 1.5])
+    # HSV saturation of light colours [min, max]; >= 0.3 keeps them clearly non-white.
+    light_saturation: list[float] = field(default_factory=lambda: [0.4, 0.9])
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self):
+        if self.mode not in VISUAL_MODES:
+            raise ScenarioError(f"visual.mode: unknown mode {self.mode!r}{nearest(self.mode, VISUAL_MODES)}; "
+                                f"choose one of {', '.join(VISUAL_MODES)}")
+        for name, (lo_ok, hi_ok) in _VISUAL_RANGES.items():
+            v = getattr(self, name)
+            if len(v) != 2 or not lo_ok <= v[0] <= v[1] <= hi_ok:
+                raise ScenarioError(f"visual.{name}={v} must be [min, max] with "
+                                    f"{lo_ok} <= min <= max <= {hi_ok}")
+        for name, (lo_ok, hi_ok) in _VISUAL_SCALARS.items():
+            if not lo_ok <= getattr(self, name) <= hi_ok:
+                raise ScenarioError(f"visual.{name}={getattr(self, name)} must be in [{lo_ok}, {hi_ok}]")
 
 
 @dataclass

@@ -11,10 +11,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from divla_drake.objects import CATEGORIES, CATEGORY_NAMES, ObjectSpec, Part, library
+from divla_drake.objects import CATEGORIES, CATEGORY_NAMES, ObjectSpec, library
 from divla_drake.scenario import SORTING_SETTINGS, SortingScenario
+from divla_drake.scene.fixtures import place_apart
+from divla_drake.scene.shapes import part_shape
+from divla_drake.scene.table import (
+    TABLE_TOP_Z,
+    add_fixed_box,
+    add_table_and_floor,
+    contact_properties,
+)
 
-TABLE_TOP_Z = 0.0
 # Sector layout of the box, (sign of x offset, sign of y offset) from the box centre.
 SECTOR_SIGNS: dict[str, tuple[int, int]] = {
     "toy_car": (1, 1),
@@ -121,8 +128,6 @@ def sample_layout(scenario: SortingScenario, seed: int) -> Layout:
 
 def _place_apart(rng, picks, scenario):
     """Non-touching footprints (the paper's easy setting), centres anywhere in the area."""
-    from divla_drake.tasks.fixtures import place_apart
-
     return place_apart(rng, picks, scenario.area_x, scenario.area_y, TABLE_TOP_Z, gap=0.015, tries=2000,
                        inset=False)
 
@@ -147,74 +152,6 @@ def _place_cluttered(rng, picks, scenario):
 # ---------------------------------------------------------------------------------------------
 # Plant construction.
 # ---------------------------------------------------------------------------------------------
-
-
-def _shape(part: Part):
-    from pydrake.geometry import Box, Cylinder, Ellipsoid, Sphere
-
-    if part.shape == "box":
-        return Box(*part.size)
-    if part.shape == "cylinder":
-        return Cylinder(*part.size)
-    if part.shape == "sphere":
-        return Sphere(part.size[0])
-    if part.shape == "ellipsoid":
-        return Ellipsoid(*part.size)
-    raise ValueError(f"unknown part shape {part.shape!r}")
-
-
-def contact_properties(scenario: SortingScenario, *, stiffness: float | None = None):
-    from pydrake.geometry import AddContactMaterial, ProximityProperties
-    from pydrake.multibody.plant import CoulombFriction
-
-    props = ProximityProperties()
-    mu = scenario.physics.friction
-    AddContactMaterial(scenario.physics.dissipation,
-                       stiffness if stiffness is not None else scenario.physics.point_stiffness,
-                       CoulombFriction(mu, mu), props)
-    return props
-
-
-def add_fixed_box(plant, name, size, xyz, rgba, props, *, collide=True):
-    """A box welded to the world: visual in colour rgba, and (with collide) collision geometry."""
-    _add_fixed_box(plant, name, size, xyz, rgba, None, props, collide=collide)
-
-
-def _add_fixed_box(plant, name, size, xyz, rgba, texture, props, *, collide=True):
-    from pydrake.geometry import Box
-    from pydrake.math import RigidTransform
-
-    X = RigidTransform(np.asarray(xyz, float))
-    body = plant.world_body()
-    if texture is None:
-        plant.RegisterVisualGeometry(body, X, Box(*size), f"{name}_visual", np.asarray(rgba))
-    else:  # a textured background variant: the texture needs the perception role's properties
-        from divla_drake.visual import register_visual
-
-        register_visual(plant, body, X, Box(*size), f"{name}_visual", rgba, texture)
-    if collide:
-        plant.RegisterCollisionGeometry(body, X, Box(*size), f"{name}_collision", props)
-
-
-def add_table_and_floor(plant, scenario, variant=None, *, table_size=(1.3, 1.5), table_xy=(0.4, 0.0)):
-    """Adds the table (top at TABLE_TOP_Z) and the floor, with the visual variant's looks."""
-    props = contact_properties(scenario, stiffness=1e5)
-    looks = background_looks(variant)
-    _add_fixed_box(plant, "table", (*table_size, 0.05), (*table_xy, TABLE_TOP_Z - 0.025), *looks["table"], props)
-    # The floor is a thick box, not a HalfSpace: Drake warns that half spaces do not support
-    # deformable contact.
-    _add_fixed_box(plant, "floor", (4.0, 4.0, 0.1), (0.4, 0.0, -0.80), *looks["floor"], props)
-    return props
-
-
-def background_looks(variant) -> dict:
-    """(rgba, texture PNG or None) of the table and the floor, for a visual variant or None."""
-    looks = {"table": ((0.55, 0.45, 0.35, 1.0), None), "floor": ((0.3, 0.3, 0.32, 1.0), None)}
-    if variant is None:
-        return looks
-    for key, (rgba, _) in list(looks.items()):
-        looks[key] = (getattr(variant, f"{key}_rgba") or rgba, getattr(variant, f"{key}_texture"))
-    return looks
 
 
 def add_table_and_box(plant, scenario: SortingScenario, variant=None) -> SortingBox:
@@ -259,7 +196,7 @@ def add_object(plant, placed: PlacedObject, scenario: SortingScenario):
     props = contact_properties(scenario)
     for k, part in enumerate(spec.parts):
         X_BP = RigidTransform(RollPitchYaw(part.rpy), np.asarray(part.xyz, float))
-        shape = _shape(part)
+        shape = part_shape(part)
         plant.RegisterVisualGeometry(body, X_BP, shape, f"{placed.body_name}_v{k}", np.asarray(part.rgba))
         if part.collide:
             plant.RegisterCollisionGeometry(body, X_BP, shape, f"{placed.body_name}_c{k}", props)

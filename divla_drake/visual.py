@@ -5,8 +5,8 @@
 whatever the mode. The Drake helpers below apply a variant to a scene: `render_engine_params`
 (lights), `register_visual` (a table or floor colour and texture) and `add_distractors`.
 
-No `from __future__ import annotations` here: `yaml_load_typed` reads `VisualSpec`'s field types
-as real type objects.
+The scenario field that chooses a variant, `VisualSpec`, lives with the other scenario
+dataclasses in divla_drake/scenario.py.
 """
 
 import colorsys
@@ -14,73 +14,22 @@ import hashlib
 import os
 import tempfile
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from divla_drake.cache import cache_dir
-from divla_drake.errors import ScenarioError, nearest  # not scenario.py, which imports us
 from divla_drake.objects import Part
+from divla_drake.scenario import VISUAL_MODES, VisualSpec
+from divla_drake.scene.shapes import part_shape
 
 if TYPE_CHECKING:
     from pydrake.geometry import PerceptionProperties, RenderEngineVtkParams
 
-VISUAL_MODES: tuple[str, ...] = ("none", "distractors", "background", "lighting")
 DISTRACTOR_SHAPES: tuple[str, ...] = ("box", "cylinder", "sphere")
 TEXTURE_KINDS: tuple[str, ...] = ("checker", "stripes", "wood")
 _TEXTURE_VERSION = 1  # Bump when the generator changes, so stale cached PNGs are not reused.
-# VisualSpec's [min, max] fields and scalars, with the bounds validate() allows.
-_RANGES = {"n_distractors": (0, 20), "n_lights": (1, 6), "distractor_size": (0.005, 0.3),
-           "distractor_area_x": (-3.0, 3.0), "distractor_area_y": (-3.0, 3.0),
-           "light_intensity": (0.05, 10.0), "light_saturation": (0.3, 1.0)}
-_SCALARS = {"distractor_gap": (0.0, 0.5), "texture_probability": (0.0, 1.0),
-            "texture_size": (16, 2048), "n_textures": (1, 100_000)}
-
-
-@dataclass
-class VisualSpec:
-    """Scenario field choosing and bounding an episode's visual variant (paper §4.2)."""
-
-    # One of VISUAL_MODES. "none" renders the task's own scene unchanged.
-    mode: str = "none"
-    # "distractors": number of extra objects per episode [min, max], inclusive.
-    n_distractors: list[int] = field(default_factory=lambda: [3, 6])
-    # Range of a distractor primitive's extents (box sides, cylinder/sphere diameter), metres.
-    distractor_size: list[float] = field(default_factory=lambda: [0.02, 0.08])
-    # World x and y ranges where distractors may stand (on the table), metres.
-    distractor_area_x: list[float] = field(default_factory=lambda: [0.25, 0.80])
-    distractor_area_y: list[float] = field(default_factory=lambda: [-0.60, 0.55])
-    # Clearance between a distractor's footprint and keepouts or other distractors, metres.
-    distractor_gap: float = 0.02
-    # "background": probability that the table (and, independently, the floor) is textured.
-    texture_probability: float = 0.5
-    # Side of a generated texture image, pixels.
-    texture_size: int = 256
-    # Size of the pool textures are drawn from; bounds the cache at about 0.1 MB per texture.
-    n_textures: int = 500
-    # "lighting": number of lights [min, max]; the first is always directional.
-    n_lights: list[int] = field(default_factory=lambda: [1, 3])
-    # Total intensity of all lights [min, max]; Drake's default headlight has 1.
-    light_intensity: list[float] = field(default_factory=lambda: [0.7, 1.5])
-    # HSV saturation of light colours [min, max]; >= 0.3 keeps them clearly non-white.
-    light_saturation: list[float] = field(default_factory=lambda: [0.4, 0.9])
-
-    def __post_init__(self):
-        self.validate()
-
-    def validate(self):
-        if self.mode not in VISUAL_MODES:
-            raise ScenarioError(f"visual.mode: unknown mode {self.mode!r}{nearest(self.mode, VISUAL_MODES)}; "
-                                f"choose one of {', '.join(VISUAL_MODES)}")
-        for name, (lo_ok, hi_ok) in _RANGES.items():
-            v = getattr(self, name)
-            if len(v) != 2 or not lo_ok <= v[0] <= v[1] <= hi_ok:
-                raise ScenarioError(f"visual.{name}={v} must be [min, max] with "
-                                    f"{lo_ok} <= min <= max <= {hi_ok}")
-        for name, (lo_ok, hi_ok) in _SCALARS.items():
-            if not lo_ok <= getattr(self, name) <= hi_ok:
-                raise ScenarioError(f"visual.{name}={getattr(self, name)} must be in [{lo_ok}, {hi_ok}]")
 
 
 @dataclass(frozen=True)
@@ -364,13 +313,11 @@ def add_distractors(plant, variant: VisualVariant) -> list:
     """
     from pydrake.math import RigidTransform, RollPitchYaw
 
-    from divla_drake.sorting_scene import _shape
-
     ids = []
     for d in variant.distractors:
         X_WD = RigidTransform(RollPitchYaw(0.0, 0.0, d.yaw), np.asarray(d.xyz, float))
         for k, part in enumerate(d.parts):
             X_DP = RigidTransform(RollPitchYaw(part.rpy), np.asarray(part.xyz, float))
-            ids.append(plant.RegisterVisualGeometry(plant.world_body(), X_WD @ X_DP, _shape(part),
+            ids.append(plant.RegisterVisualGeometry(plant.world_body(), X_WD @ X_DP, part_shape(part),
                                                     f"{d.name}_v{k}", np.asarray(part.rgba)))
     return ids

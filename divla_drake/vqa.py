@@ -167,9 +167,10 @@ def _camera_frame(scenario, name: str = "front"):
 
 def make_scene(scenario, seed: int, kind: str) -> VQAScene:
     """A deterministic scene of ``kind`` from ``seed`` (objects from the whole sorting library)."""
-    from divla_drake.sorting_scene import TABLE_TOP_Z, Layout, PlacedObject
+    from divla_drake.scene.fixtures import place_apart
+    from divla_drake.scene.table import TABLE_TOP_Z
+    from divla_drake.sorting_scene import Layout, PlacedObject
     from divla_drake.tasks.base import rng_for
-    from divla_drake.tasks.fixtures import place_apart
 
     kinds = ("single", "pair", "stack")
     if kind not in kinds:

@@ -9,7 +9,7 @@ from divla_drake.episode import run_episode
 from divla_drake.robots.aloha import ALOHA_LIMITS, PAD_INSET, home_action
 from divla_drake.robots.rig import AlohaRig, PandaRig, make_rig
 from divla_drake.scenario import ScenarioError, load_scenario
-from divla_drake.sorting_scene import TABLE_TOP_Z
+from divla_drake.scene.table import TABLE_TOP_Z
 from divla_drake.station import make_station
 from divla_drake.systems.policy_system import PolicyAdapterBase
 from divla_drake.systems.task_monitor import classify

@@ -145,7 +145,8 @@ def test_objects_come_to_rest_upright_under_sap():
     from pydrake.systems.framework import DiagramBuilder
 
     from divla_drake.scenario import SortingScenario
-    from divla_drake.sorting_scene import add_object, contact_properties, initial_pose
+    from divla_drake.scene.table import contact_properties
+    from divla_drake.sorting_scene import add_object, initial_pose
 
     scenario = SortingScenario()
     by_size = sorted(BP, key=size_m)

@@ -23,10 +23,8 @@ from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
-from divla_drake.scenario import ScenarioError
+from divla_drake.scenario import VISUAL_MODES, ScenarioError, VisualSpec
 from divla_drake.visual import (
-    VISUAL_MODES,
-    VisualSpec,
     VisualVariant,
     add_distractors,
     register_visual,

@@ -53,6 +53,7 @@ from pydrake.multibody.plant import DiscreteContactApproximation, MultibodyPlant
 from pydrake.multibody.tree import FixedOffsetFrame, ModelInstanceIndex, PdControllerGains
 
 from divla_drake.cache import build_once, cache_dir
+from divla_drake.scene.meshes import crease_shaded
 
 ARM_JOINTS: tuple[str, ...] = (
     "waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
@@ -194,11 +195,9 @@ def _convert_mesh(stl: Path, obj: Path, scale: np.ndarray) -> int:
     """STL -> OBJ with normals, scaled. Returns the triangle count."""
     import trimesh
 
-    from divla_drake.robots.panda import _crease_shaded
-
     mesh = trimesh.load(stl, process=True)
     mesh.apply_scale(scale)
-    mesh = _crease_shaded(mesh)
+    mesh = crease_shaded(mesh)
     obj.write_text(trimesh.exchange.obj.export_obj(
         mesh, include_normals=True, include_color=False, include_texture=False))
     return len(mesh.faces)

@@ -18,7 +18,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from divla_drake.scenario import CameraSpec, ScenarioError, StationScenario
-from divla_drake.sorting_scene import TABLE_TOP_Z, Layout, PlacedObject, add_table_and_floor
+from divla_drake.scene.fixtures import add_container, add_panel, place_apart
+from divla_drake.scene.table import TABLE_TOP_Z, add_table_and_floor
+from divla_drake.sorting_scene import Layout, PlacedObject
 from divla_drake.tasks.base import Task, TaskScene, layout_goals, rng_for
 from divla_drake.tasks.bussing_objects import (
     SEEN,
@@ -28,7 +30,6 @@ from divla_drake.tasks.bussing_objects import (
     UNSEEN_NAMES,
     grasp_width,
 )
-from divla_drake.tasks.fixtures import add_container, add_panel, place_apart
 from divla_drake.tasks.multitask_scene import add_multitask_object, tilt
 
 SETTINGS = ("seen", "mixed")

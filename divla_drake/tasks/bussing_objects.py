@@ -2,7 +2,7 @@
 crumpled paper, wrappers), each in a seen and an unseen set.
 
 They follow divla_drake.tasks.multitask_scene: collision geometry is one box on four small feet
-(`_solid`, so it rests still under point contact), round parts are visual only, the frame origin is on the table under the object's
+(`divla_drake.scene.shapes.solid_parts`, so it rests still under point contact), round parts are visual only, the frame origin is on the table under the object's
 centre, and the ViperX grasps top-down, closing along the object's y axis. Sizes fit that gripper:
 its pad gap opens to 6.9 cm and the PD fingers squeeze with FINGER_KP times their remaining
 travel, so every object is 4-5 cm across y (room to approach, and a firm grip). Masses are
@@ -15,14 +15,15 @@ they stayed within about 1 cm).
 from __future__ import annotations
 
 from divla_drake.objects import ObjectSpec, Part
-from divla_drake.tasks.multitask_scene import DARK, SILVER, WHITE, _solid
+from divla_drake.scene.shapes import solid_parts
+from divla_drake.tasks.multitask_scene import DARK, SILVER, WHITE
 
 TABLEWARE, TRASH = "tableware", "trash"
 
 
 def _cup(name, display, color, rgba, *, side=0.048, height=0.075) -> ObjectSpec:
     r = side / 2
-    parts = _solid((side, side, height), rgba, visible=False) + (
+    parts = solid_parts((side, side, height), rgba, visible=False) + (
         Part("cylinder", (r, height), (0, 0, height / 2), rgba, collide=False),
         # The handle points along +x, away from the fingers (they close along y).
         Part("box", (0.012, 0.008, height * 0.55), (r + 0.006, 0, height * 0.5), rgba, collide=False),
@@ -32,7 +33,7 @@ def _cup(name, display, color, rgba, *, side=0.048, height=0.075) -> ObjectSpec:
 
 def _bowl(name, display, color, rgba, *, side=0.05, height=0.035) -> ObjectSpec:
     r = side / 2
-    parts = _solid((side, side, height), rgba, visible=False) + (
+    parts = solid_parts((side, side, height), rgba, visible=False) + (
         Part("cylinder", (r * 0.7, height * 0.3), (0, 0, height * 0.15), rgba, collide=False),
         Part("cylinder", (r, height * 0.7), (0, 0, height * 0.65), rgba, collide=False),
         Part("cylinder", (r * 0.8, 0.002), (0, 0, height + 0.0005), (0.2, 0.2, 0.2, 1.0), collide=False))
@@ -42,14 +43,14 @@ def _bowl(name, display, color, rgba, *, side=0.05, height=0.035) -> ObjectSpec:
 def _plate(name, display, color, rgba) -> ObjectSpec:
     # An oblong snack plate: the fingers close across its 5 cm width.
     sx, sy, h = 0.075, 0.05, 0.016
-    parts = _solid((sx, sy, h), rgba, visible=False) + (
+    parts = solid_parts((sx, sy, h), rgba, visible=False) + (
         Part("box", (sx, sy, h - 0.004), (0, 0, 0.002 + (h - 0.004) / 2), rgba, collide=False),
         Part("box", (sx - 0.014, sy - 0.014, 0.002), (0, 0, h - 0.001), (0.82, 0.82, 0.80, 1.0), collide=False))
     return ObjectSpec(name, TABLEWARE, "novel", display, color, parts, 0.12, grasp_xyz=(0.0, 0.0, 0.010))
 
 
 def _can(name, display, color, rgba, *, side=0.046, height=0.095) -> ObjectSpec:
-    parts = _solid((side, side, height), rgba, visible=False) + (
+    parts = solid_parts((side, side, height), rgba, visible=False) + (
         Part("cylinder", (side / 2, height), (0, 0, height / 2), rgba, collide=False),
         Part("cylinder", (side / 2 + 0.0005, height * 0.25), (0, 0, height * 0.55), WHITE, collide=False),
         Part("cylinder", (side / 2 - 0.004, 0.003), (0, 0, height + 0.001), SILVER, collide=False))
@@ -62,13 +63,13 @@ def _paper(name, display, color, rgba, *, side=0.042) -> ObjectSpec:
     lumps = tuple(Part("ellipsoid", (r * a, r * b, r * c), (dx * r, dy * r, r + dz * r), rgba, collide=False)
                   for a, b, c, dx, dy, dz in ((0.9, 0.8, 0.85, 0, 0, 0), (0.5, 0.45, 0.5, 0.45, 0.3, 0.25),
                                               (0.45, 0.5, 0.4, -0.4, -0.3, 0.35), (0.4, 0.4, 0.45, 0.2, -0.45, -0.3)))
-    parts = _solid((side, side, side), rgba, visible=False) + lumps
+    parts = solid_parts((side, side, side), rgba, visible=False) + lumps
     return ObjectSpec(name, TRASH, "novel", display, color, parts, 0.06, grasp_xyz=(0.0, 0.0, side / 2))
 
 
 def _wrapper(name, display, color, rgba, stripe) -> ObjectSpec:
     sx, sy, h = 0.09, 0.04, 0.012
-    parts = _solid((sx, sy, h), rgba) + (
+    parts = solid_parts((sx, sy, h), rgba) + (
         Part("box", (0.02, sy + 0.001, h + 0.001), (0, 0, 0.002 + h / 2), stripe, collide=False),
         Part("box", (0.008, sy * 0.9, 0.004), (sx / 2 + 0.003, 0, 0.006), rgba, collide=False),
         Part("box", (0.008, sy * 0.9, 0.004), (-sx / 2 - 0.003, 0, 0.006), rgba, collide=False))

@@ -13,8 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from divla_drake.objects import ObjectSpec, Part
-from divla_drake.sorting_scene import TABLE_TOP_Z, _shape, add_fixed_box, contact_properties
-from divla_drake.tasks.fixtures import add_container
+from divla_drake.scene.fixtures import add_container
+from divla_drake.scene.shapes import HIDDEN, part_shape, solid_parts
+from divla_drake.scene.table import TABLE_TOP_Z, add_fixed_box, contact_properties
 
 # -- household objects -------------------------------------------------------------------------
 
@@ -24,35 +25,11 @@ DARK = (0.10, 0.10, 0.12, 1.0)
 SILVER = (0.74, 0.75, 0.78, 1.0)
 
 
-# Under point contact a box touches a flat surface in ONE point (the deepest), which jumps
-# between its corners: a box resting on the table sinks up to its own height into it and turns
-# slowly (measured: a 1.8 cm marker 1.9 cm deep). Four small collision feet under each object give
-# four contact points, and it rests still at z = 0.
-FOOT = (0.006, 0.003)  # side, height
-LIFT = 0.002  # the body's own collision box starts this high, over the feet
-
-
-HIDDEN = (0.0, 0.0, 0.0, 0.0)  # a collision part with this colour gets no visual geometry
-
-
-def _feet(sx, sy, rgba) -> tuple[Part, ...]:
-    f, h = FOOT
-    return tuple(Part("box", (f, f, h), (ix * (sx / 2 - f / 2), iy * (sy / 2 - f / 2), h / 2), rgba)
-                 for ix in (-1, 1) for iy in (-1, 1))
-
-
-def _solid(size, rgba, *, visible=True) -> tuple[Part, ...]:
-    """A collision box standing on its feet, bottom of the feet at z = 0."""
-    sx, sy, sz = size
-    body = Part("box", (sx, sy, sz - LIFT), (0, 0, LIFT + (sz - LIFT) / 2), rgba if visible else HIDDEN)
-    return (body,) + _feet(sx, sy, rgba if visible else HIDDEN)
-
-
 def _cup(name, display, color, rgba, *, side=0.055, height=0.08) -> ObjectSpec:
     # One solid collision box (a hollow one adds contact pairs and nothing the tasks need); the
     # visual is a round mug whose handle points along +x, away from the fingers (they close on y).
     r = side / 2
-    parts = _solid((side, side, height), rgba, visible=False) + (
+    parts = solid_parts((side, side, height), rgba, visible=False) + (
         Part("cylinder", (r * 1.0, height), (0, 0, height / 2), rgba, collide=False),
         Part("box", (0.012, 0.01, height * 0.55), (r + 0.008, 0, height * 0.5), rgba, collide=False),
         Part("cylinder", (r * 0.8, 0.002), (0, 0, height + 0.0005), DARK, collide=False))
@@ -61,7 +38,7 @@ def _cup(name, display, color, rgba, *, side=0.055, height=0.08) -> ObjectSpec:
 
 def _can(name, display, color, rgba) -> ObjectSpec:
     side, height = 0.052, 0.105
-    parts = _solid((side, side, height), rgba, visible=False) + (
+    parts = solid_parts((side, side, height), rgba, visible=False) + (
         Part("cylinder", (side / 2, height), (0, 0, height / 2), rgba, collide=False),
         Part("cylinder", (side / 2 + 0.0005, height * 0.3), (0, 0, height / 2), WHITE, collide=False),
         Part("cylinder", (side / 2 - 0.004, 0.003), (0, 0, height + 0.001), SILVER, collide=False))
@@ -69,27 +46,27 @@ def _can(name, display, color, rgba) -> ObjectSpec:
 
 
 def _marker(name, display, color, rgba) -> ObjectSpec:
-    parts = _solid((0.13, 0.018, 0.018), WHITE) + (
+    parts = solid_parts((0.13, 0.018, 0.018), WHITE) + (
         Part("box", (0.045, 0.0195, 0.0195), (0.045, 0, 0.0095), rgba, collide=False),
         Part("box", (0.012, 0.01, 0.01), (0.071, 0, 0.009), rgba, collide=False))
     return ObjectSpec(name, "marker", "novel", display, color, parts, 0.03, grasp_xyz=(-0.01, 0.0, 0.010))
 
 
 def _sponge(name, display, color, rgba) -> ObjectSpec:
-    parts = _solid((0.09, 0.055, 0.03), rgba, visible=False) + (
+    parts = solid_parts((0.09, 0.055, 0.03), rgba, visible=False) + (
         Part("box", (0.09, 0.055, 0.022), (0, 0, 0.011), rgba, collide=False),
         Part("box", (0.09, 0.055, 0.008), (0, 0, 0.026), (0.15, 0.55, 0.25, 1.0), collide=False))
     return ObjectSpec(name, "sponge", "novel", display, color, parts, 0.03, grasp_xyz=(0.0, 0.0, 0.018))
 
 
 def _block(name, display, color, rgba, *, side=0.04) -> ObjectSpec:
-    parts = _solid((side, side, side), rgba)
+    parts = solid_parts((side, side, side), rgba)
     return ObjectSpec(name, "cube" if name.endswith("cube") else "block", "novel", display, color, parts, 0.05,
                       grasp_xyz=(0.0, 0.0, side / 2))
 
 
 def _apple(name, display, color, rgba) -> ObjectSpec:
-    parts = _solid((0.06, 0.06, 0.06), rgba, visible=False) + (
+    parts = solid_parts((0.06, 0.06, 0.06), rgba, visible=False) + (
         Part("sphere", (0.032,), (0, 0, 0.032), rgba, collide=False),
         Part("box", (0.004, 0.004, 0.015), (0, 0, 0.068), (0.35, 0.2, 0.08, 1.0), collide=False))
     return ObjectSpec(name, "apple", "novel", display, color, parts, 0.08, grasp_xyz=(0.0, 0.0, 0.032))
@@ -164,7 +141,7 @@ def tilt(X_WO) -> float:
 
 
 def add_multitask_object(plant, placed, scenario, *, true_com: bool = False):
-    """Like sorting_scene.add_object, without visuals for HIDDEN parts.
+    """Like sorting_scene.add_object, without visuals for HIDDEN parts (scene.shapes).
 
     As there, the centre of mass is at the frame origin (the object's base) unless `true_com`:
     a top-down pinch is a free pivot (one contact point per finger pad), so a held object hangs
@@ -200,9 +177,9 @@ def add_multitask_object(plant, placed, scenario, *, true_com: bool = False):
     for k, part in enumerate(spec.parts):
         X_BP = RigidTransform(RollPitchYaw(part.rpy), np.asarray(part.xyz, float))
         if part.rgba != HIDDEN:
-            plant.RegisterVisualGeometry(body, X_BP, _shape(part), f"{placed.body_name}_v{k}", np.asarray(part.rgba))
+            plant.RegisterVisualGeometry(body, X_BP, part_shape(part), f"{placed.body_name}_v{k}", np.asarray(part.rgba))
         if part.collide:
-            plant.RegisterCollisionGeometry(body, X_BP, _shape(part), f"{placed.body_name}_c{k}", props)
+            plant.RegisterCollisionGeometry(body, X_BP, part_shape(part), f"{placed.body_name}_c{k}", props)
     return body
 
 
@@ -228,7 +205,7 @@ class LiddedBox:
     edge rises and swings away from the robot).
     """
 
-    container: object  # fixtures.Container: the inside
+    container: object  # scene.fixtures.Container: the inside
     lid: object  # the lid's RigidBody
     hinge: object  # its RevoluteJoint
     lid_length: float  # hinge to free edge, m

@@ -1,7 +1,7 @@
 """Scene fixtures shared by the tasks: open containers (baskets, bins, boxes) and flat panels.
 
 All are welded to the world and built from boxes, with walls thick enough that point contact
-cannot push an object through them (see sorting_scene.add_table_and_box).
+cannot push an object through them (see divla_drake.sorting_scene.add_table_and_box).
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from divla_drake.sorting_scene import TABLE_TOP_Z, add_fixed_box
+from divla_drake.scene.table import TABLE_TOP_Z, add_fixed_box
 
 
 @dataclass(frozen=True)
