@@ -26,13 +26,10 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 
-from divla_drake.robots.aloha import ALOHA_LIMITS, PAD_INSET
 from divla_drake.systems.policy_system import AdapterState, PolicyAdapterBase
 from divla_drake.systems.scripted_expert import min_jerk
 
 N = 7  # per-arm action: 6 joints and the opening
-CLOSED = ALOHA_LIMITS.gripper_min_opening
-MAX_OPEN = ALOHA_LIMITS.gripper_max_opening
 # The fingertips reach 9 mm below the TCP: grasps keep them 2 mm over the table.
 MIN_TCP_HEIGHT = 0.011
 PREGRASP_HEIGHT = 0.08
@@ -74,9 +71,17 @@ class BimanualMemory:
     middle: int = -1  # the arm holding the middle of the table, or -1
 
 
-def _opening(width: float, margin: float) -> float:
-    """The opening whose pad gap is `width + margin`, within the gripper's range."""
-    return float(np.clip(width + margin + PAD_INSET, CLOSED, MAX_OPEN))
+@dataclass(frozen=True)
+class GripperRange:
+    """The gripper geometry the expert plans with (the robot's: robots/aloha.py for the ViperX)."""
+
+    closed: float  # the opening at the closed limit, m
+    max_open: float  # the widest opening, m
+    pad_inset: float  # opening minus the finger pads' gap, m
+
+    def opening(self, width: float, margin: float) -> float:
+        """The opening whose pad gap is `width + margin`, within the gripper's range."""
+        return float(np.clip(width + margin + self.pad_inset, self.closed, self.max_open))
 
 
 class BimanualExpert(PolicyAdapterBase):
@@ -97,13 +102,14 @@ class BimanualExpert(PolicyAdapterBase):
     `action` is [left q (6), left opening, right q (6), right opening].
     """
 
-    def __init__(self, *, kinematics, targets: Sequence[Sequence[ArmTarget]],
+    def __init__(self, *, kinematics, gripper: GripperRange, targets: Sequence[Sequence[ArmTarget]],
                  park: Sequence[tuple[float, float, float, float]],
                  region_at: Callable[[RigidTransform], str | None], done_phrase: str,
                  v_nominal: float = 1.4, cartesian_speed: float = 0.2, **kwargs):
         """
         Args:
             kinematics: a BimanualKinematics (robots/rig.py): per arm its IK and base pose.
+            gripper: the range of each arm's gripper (both arms have the same), from the robot.
             targets: (left arm's, right arm's) objects.
             park: per arm, the world TCP point (x, y, z) and yaw where it waits, out of the
                 middle of the table.
@@ -113,6 +119,7 @@ class BimanualExpert(PolicyAdapterBase):
         """
         super().__init__(**kwargs)
         self._kin = tuple(kinematics.arms)
+        self._gripper_range = gripper
         self._X_BW = tuple(X.inverse() for X in kinematics.X_WB)
         self._base_yaw = tuple(float(np.arctan2(X.rotation().matrix()[1, 0], X.rotation().matrix()[0, 0]))
                                for X in kinematics.X_WB)
@@ -201,14 +208,15 @@ class BimanualExpert(PolicyAdapterBase):
             p[2] = max(p[2], MIN_TCP_HEIGHT)
             y = X.rotation().matrix()[:, 1]  # the fingers close along the object's y axis
             yaw = float(np.arctan2(y[1], y[0])) - np.pi / 2
-            w_open = _opening(t.width, 0.03)
+            w_open = self._gripper_range.opening(t.width, 0.03)
             q_pre = self._ik(k, p + [0, 0, PREGRASP_HEIGHT], yaw, q)
             descend = None if q_pre is None else self._line(
                 k, q_pre, p + [0, 0, PREGRASP_HEIGHT], p, yaw, w_open, t.grab_phrase)
             if descend is None:
                 return self._give_up(mem, i, q, w), (-1 if middle == k else middle)
             approach = self._joint_move(q, q_pre, w, w_open, t.grab_phrase)
-            close = self._gripper(descend[-1][0][:6], w_open, CLOSED, t.grab_phrase, CLOSE_TIME)
+            close = self._gripper(descend[-1][0][:6], w_open, self._gripper_range.closed, t.grab_phrase,
+                                  CLOSE_TIME)
             return dataclasses.replace(mem, queue=approach + descend + close + close[-1:] * 3, phase="lift",
                                        current=i, z_before_lift=float(X.translation()[2]), parked=False), k
         if mem.phase == "done":
@@ -237,7 +245,8 @@ class BimanualExpert(PolicyAdapterBase):
             lower = self._line(k, q, p_tcp, t.place_xyz, t.place_yaw, w, t.place_phrase)
             if lower is None:
                 return self._give_up(mem, mem.current, q, w), -1
-            release = self._gripper(lower[-1][0][:6], w, _opening(t.width, 0.02), t.place_phrase, 0.4)
+            release = self._gripper(lower[-1][0][:6], w, self._gripper_range.opening(t.width, 0.02),
+                                    t.place_phrase, 0.4)
             return dataclasses.replace(mem, queue=lower + release, phase="retreat"), -1
         if mem.phase == "retreat":
             up = self._line(k, q, p_tcp, p_tcp + [0, 0, 0.08], yaw, w, t.place_phrase)
@@ -256,7 +265,8 @@ class BimanualExpert(PolicyAdapterBase):
         attempts, finished = list(mem.attempts), list(mem.finished)
         attempts[mem.current] += 1
         finished[mem.current] = attempts[mem.current] >= MAX_ATTEMPTS
-        return dataclasses.replace(mem, queue=self._gripper(q, w, MAX_OPEN, text, 0.3), phase="select",
+        queue = self._gripper(q, w, self._gripper_range.max_open, text, 0.3)
+        return dataclasses.replace(mem, queue=queue, phase="select",
                                    attempts=tuple(attempts), finished=tuple(finished))
 
     def _give_up(self, mem: ArmMemory, i: int, q, w) -> ArmMemory:

@@ -152,7 +152,8 @@ def build_scene(plant, scenario: BussingScenario, layout: Layout, variant=None) 
         return "panel" if on_panel(X_WO) else None
 
     def make_expert(kinematics, **kwargs):
-        from divla_drake.systems.bimanual_expert import ArmTarget, BimanualExpert
+        from divla_drake.robots.aloha import ALOHA_LIMITS, PAD_INSET
+        from divla_drake.systems.bimanual_expert import ArmTarget, BimanualExpert, GripperRange
 
         arms = ([], [])
         slot, drop = 0, 0
@@ -182,8 +183,9 @@ def build_scene(plant, scenario: BussingScenario, layout: Layout, variant=None) 
         # Each arm waits over its own destination, 20 cm up.
         park = ((panel.center[0], panel.center[1], 0.2, np.pi / 2),
                 (trash_bin.center[0], trash_bin.center[1], 0.2, np.pi / 2))
-        return BimanualExpert(kinematics=kinematics, targets=arms, park=park, region_at=region_at,
-                              done_phrase="the table is cleared", **kwargs)
+        gripper = GripperRange(ALOHA_LIMITS.gripper_min_opening, ALOHA_LIMITS.gripper_max_opening, PAD_INSET)
+        return BimanualExpert(kinematics=kinematics, gripper=gripper, targets=arms, park=park,
+                              region_at=region_at, done_phrase="the table is cleared", **kwargs)
 
     return TaskScene(bodies=bodies, goals=layout_goals(layout), region_at=region_at, make_expert=make_expert,
                      info={"objects": [p.spec.name for p in layout.objects]})
