@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from divla_drake import bench
+from divla_drake.bench import cli as bench
 
 
 def _run(argv, tmp_path, capsys):

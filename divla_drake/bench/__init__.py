@@ -1,0 +1,48 @@
+"""Benchmarks: ``python -m divla_drake.bench [sim|render|policy|decoder|eval|collect|all] [--json FILE]``.
+
+Each benchmark is an entry of :data:`BENCHMARKS`: a function that adds its options to an argparse
+sub-parser and a function ``run(args) -> dict`` that prints a table and returns a JSON-ready
+summary. ``all`` runs every one. ``--quick`` makes every figure cheap (fewer repeats, shorter
+simulations, shorter episodes): it checks that the benchmarks run, its numbers mean little. Every
+figure is the median of ``--repeats`` runs (default 3), because the machine is shared and noisy.
+
+``sim``: real-time factor (simulated s / wall s) of the sorting scene (setting "seen", layout
+``--scene-seed``, the scripted expert sorting it), with no cameras and with its three cameras
+rendered at their 10 Hz. Each is measured in the same run as a *bare* Drake diagram: the same
+plant, contact settings, renderer and cameras, built with the same builders, but the robot held
+by a ConstantVectorSource instead of the project's interpolator, policy and monitor. "overhead"
+is project wall time / bare wall time for the same simulated time (median of the per-repeat
+ratios): what the project's own systems cost. Both loops advance in 0.1 s steps and, with
+cameras, evaluate every image port at each step: in an episode the recorder or the policy pulls
+the images, here the loop does, so both diagrams render exactly the same frames. The bare robot
+holds its home pose while the project's expert moves and grasps, so the ratio also holds the
+extra contact work of a working robot, not only the cost of the Python systems.
+
+``render``: time of one frame per camera (and of the three together, one 10 Hz tick), in the bare
+diagram; the first frame (VTK start-up) is reported apart.
+
+``policy``: latency of one :meth:`DiVLAPolicy.infer` query (batch 1, random weights, which is
+what matters for timing), in three modes: generating the reasoning, reusing a cached reasoning,
+and no reasoning. "actions/s" is what the robot receives when it executes ``n_action_steps`` of
+each predicted chunk per query: ``n_action_steps / median latency``.
+
+``decoder``: the diffusion decoder alone (``--config``'s, on a 10-D tool-pose chunk and a 128-wide
+condition), per denoiser (the U-Net and the residual MLP, ``DecoderConfig.denoiser``): one
+training step (loss, backward, AdamW) at ``--batch-size`` and one DDIM sampling at batch 1, with
+the MLP's speed-up over the U-Net, both from the same run.
+
+``eval``: evaluation throughput, episodes per minute of ``divla_drake.eval.run`` with the expert
+on setting "seen", seeds 0.., serially and with ``--workers 2`` (pool start-up included).
+
+``collect``: collection throughput. Collection means expert episodes recorded to MCAP; there is
+no separate collect command, so this is ``eval --record`` with the expert (three 224 px cameras
+JPEG-encoded at 10 Hz, joint states at 100 Hz), serially and with ``--workers 2``.
+"""
+
+import os
+
+# Before torch loads OpenMP: with the default (active) wait policy, 2 intra-op threads on a
+# 2-core machine that another process is also using spin against it. Measured: a tiny query
+# went from ~0.12 s to 6-9 s; with PASSIVE it stays ~0.16 s. setdefault keeps a user's choice.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# Here, in the package, so that it runs before any benchmark module imports torch.

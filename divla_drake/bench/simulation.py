@@ -1,0 +1,168 @@
+"""``sim`` and ``render``: the sorting scene's real-time factor against bare Drake, and frame times."""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from divla_drake.bench.common import machine, print_table, repeat_count
+
+
+def _scene(args: argparse.Namespace):
+    from divla_drake.scenario import load_scenario
+    from divla_drake.sorting_scene import sample_layout
+
+    scenario = load_scenario("sorting").replace(setting="seen")
+    return scenario, sample_layout(scenario, args.scene_seed)
+
+
+def _bare_diagram(scenario, layout, *, cameras: bool):
+    """Drake alone: the station's plant, contact settings, renderer and cameras, robot held still.
+
+    Returns:
+        (diagram, initialize(context)); the diagram exports "{camera}_image" like the station.
+    """
+    from pydrake.geometry import MakeRenderEngineVtk, RenderEngineVtkParams
+    from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import ConstantVectorSource
+
+    from divla_drake.robots import panda as panda_robot
+    from divla_drake.sorting_scene import add_object, add_table_and_box, initial_pose
+    from divla_drake.station import RENDERER, _add_camera
+
+    builder = DiagramBuilder()
+    physics = scenario.physics
+    plant, scene_graph = AddMultibodyPlant(
+        MultibodyPlantConfig(time_step=physics.time_step, discrete_contact_approximation="sap",
+                             sap_near_rigid_threshold=physics.sap_near_rigid_threshold), builder)
+    panda = panda_robot.add_panda(plant)
+    add_table_and_box(plant, scenario)
+    bodies = [add_object(plant, placed, scenario) for placed in layout.objects]
+    plant.Finalize()
+    # Registered even without cameras, as the station does: the renderer alone costs per step.
+    scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams()))
+    for spec in scenario.cameras if cameras else []:
+        sensor = _add_camera(builder, plant, scene_graph, spec)
+        builder.ExportOutput(sensor.color_image_output_port(), f"{spec.name}_image")
+    hold = builder.AddSystem(ConstantVectorSource(panda_robot.desired_state(panda_robot.Q_HOME, 0.08)))
+    builder.Connect(hold.get_output_port(), plant.get_desired_state_input_port(panda))
+    diagram = builder.Build()
+
+    def initialize(context):
+        plant_ctx = plant.GetMyMutableContextFromRoot(context)
+        panda_robot.set_panda_positions(plant, plant_ctx, panda, panda_robot.Q_HOME, 0.08)
+        for body, placed in zip(bodies, layout.objects):
+            plant.SetFreeBodyPose(plant_ctx, body, initial_pose(placed))
+
+    return diagram, initialize
+
+
+def _project_diagram(scenario, layout, *, cameras: bool):
+    """The evaluation diagram of an expert episode; without cameras, the scenario has none."""
+    from divla_drake.station import make_sorting_diagram
+
+    station = make_sorting_diagram(scenario if cameras else scenario.replace(cameras=[]), layout, "expert")
+    return station.diagram, station.initialize
+
+
+def _advance(diagram, initialize, *, duration: float, cameras: list[str], period: float,
+             frame_ms: dict[str, list[float]] | None = None) -> tuple[float, float]:
+    """Simulates `duration` s in `period` steps, evaluating every camera's image after each.
+
+    Returns:
+        (wall seconds of the loop, wall seconds of the untimed first frame of every camera).
+    """
+    from pydrake.systems.analysis import Simulator
+
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    initialize(context)
+    simulator.Initialize()
+    ports = {name: diagram.GetOutputPort(f"{name}_image") for name in cameras}
+    t0 = time.perf_counter()
+    for port in ports.values():
+        port.Eval(context)  # VTK start-up (~0.36 s, FACTS): not part of the rate
+    startup = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for k in range(1, max(1, round(duration / period)) + 1):
+        simulator.AdvanceTo(k * period)
+        for name, port in ports.items():
+            t1 = time.perf_counter()
+            port.Eval(context)
+            if frame_ms is not None:
+                frame_ms[name].append(1e3 * (time.perf_counter() - t1))
+    return time.perf_counter() - t0, startup
+
+
+def configure_scene(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scene-seed", type=int, default=0,
+                   help="layout seed of setting 'seen' (0: four objects)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="simulated seconds per sim run (10; --quick: 0.5)")
+    p.add_argument("--frames", type=int, default=None, help="timed frames per render run (30; --quick: 5)")
+
+
+def run_sim(args: argparse.Namespace) -> dict[str, Any]:
+    scenario, layout = _scene(args)
+    duration = args.duration or (0.5 if args.quick else 10.0)
+    period, repeats = 1.0 / scenario.cameras[0].rate_hz, repeat_count(args)
+    configs = [("no cameras", []),
+               (f"{len(scenario.cameras)} cameras @ {scenario.cameras[0].rate_hz:g} Hz",
+                [c.name for c in scenario.cameras])]
+    rows = []
+    bar = tqdm(total=2 * len(configs) * repeats, desc="sim", leave=False, disable=args.no_progress)
+    for label, cameras in configs:
+        bare, project = [], []
+        for _ in range(repeats):
+            # Interleaved, so the two diagrams of one repeat see the same machine load.
+            for walls, build in ((bare, _bare_diagram), (project, _project_diagram)):
+                diagram, initialize = build(scenario, layout, cameras=bool(cameras))
+                walls.append(_advance(diagram, initialize, duration=duration, cameras=cameras,
+                                      period=period)[0])
+                bar.update(1)
+        rows.append({"scene": label, "objects": len(layout.objects), "sim_s": duration, "repeats": repeats,
+                     "bare_rtf": duration / statistics.median(bare),
+                     "project_rtf": duration / statistics.median(project),
+                     "overhead": statistics.median(p / b for p, b in zip(project, bare)),
+                     "bare_wall_s": bare, "project_wall_s": project})
+    bar.close()
+    print_table(rows, f"simulation real-time factor: sorting scene 'seen' seed {args.scene_seed}, SAP "
+                       f"{scenario.physics.time_step * 1e3:g} ms, median of {repeats}; overhead = project "
+                       f"wall / bare Drake wall",
+                 [("scene", "scene", "{}"), ("objects", "objects", "{}"), ("sim s", "sim_s", "{:g}"),
+                  ("bare RTF", "bare_rtf", "{:.2f}"), ("project RTF", "project_rtf", "{:.2f}"),
+                  ("overhead", "overhead", "{:.2f}x")])
+    return {"benchmark": "sim", "machine": machine(), "rows": rows}
+
+
+def run_render(args: argparse.Namespace) -> dict[str, Any]:
+    scenario, layout = _scene(args)
+    frames, repeats = args.frames or (5 if args.quick else 30), repeat_count(args)
+    period = 1.0 / scenario.cameras[0].rate_hz
+    names = [c.name for c in scenario.cameras]
+    frame_ms: dict[str, list[float]] = {n: [] for n in names}
+    startups = []
+    for _ in tqdm(range(repeats), desc="render", leave=False, disable=args.no_progress):
+        diagram, initialize = _bare_diagram(scenario, layout, cameras=True)
+        startups.append(_advance(diagram, initialize, duration=frames * period, cameras=names,
+                                 period=period, frame_ms=frame_ms)[1])
+    rows = [{"camera": c.name, "size": f"{c.width}x{c.height}", "frames": len(frame_ms[c.name]),
+             "median_ms": statistics.median(frame_ms[c.name]),
+             "p90_ms": float(np.percentile(frame_ms[c.name], 90))} for c in scenario.cameras]
+    ticks = [sum(t) for t in zip(*frame_ms.values())]
+    rows.append({"camera": f"all {len(names)} (one tick)", "size": "", "frames": len(ticks),
+                 "median_ms": statistics.median(ticks), "p90_ms": float(np.percentile(ticks, 90))})
+    first_ms = 1e3 * statistics.median(startups)
+    print_table(rows, f"render time per frame (RenderEngineVtk, RGB), bare diagram, {repeats} x {frames} "
+                       f"frames; first frame (VTK start-up, all cameras) {first_ms:.0f} ms",
+                 [("camera", "camera", "{}"), ("size", "size", "{}"), ("frames", "frames", "{}"),
+                  ("median ms", "median_ms", "{:.1f}"), ("p90 ms", "p90_ms", "{:.1f}")])
+    return {"benchmark": "render", "machine": machine(), "rows": rows,
+            "first_frame_ms": first_ms}
+
