@@ -3,7 +3,8 @@
 `sample_visual(spec, seed)` is pure numpy (plus writing cached texture PNGs): it draws a
 `VisualVariant` from its own RNG stream, so the task's objects and poses for a seed are the same
 whatever the mode. The Drake helpers below apply a variant to a scene: `render_engine_params`
-(lights), `register_visual` (a table or floor colour and texture) and `add_distractors`.
+(lights) and `add_distractors`; a table or floor colour and texture goes through
+`divla_drake.scene.visual_geometry.register_visual`.
 
 The scenario field that chooses a variant, `VisualSpec`, lives with the other scenario
 dataclasses in divla_drake/scenario.py.
@@ -25,7 +26,7 @@ from divla_drake.scenario import VISUAL_MODES, VisualSpec
 from divla_drake.scene.shapes import part_shape
 
 if TYPE_CHECKING:
-    from pydrake.geometry import PerceptionProperties, RenderEngineVtkParams
+    from pydrake.geometry import RenderEngineVtkParams
 
 DISTRACTOR_SHAPES: tuple[str, ...] = ("box", "cylinder", "sphere")
 TEXTURE_KINDS: tuple[str, ...] = ("checker", "stripes", "wood")
@@ -264,44 +265,6 @@ def render_engine_params(variant: VisualVariant,
                                         position=list(li.position), cone_angle=li.cone_angle)
                          for li in variant.lights]
     return params
-
-
-def illustration_properties(rgba):
-    """Illustration (meshcat) properties: colour only; Drake ignores diffuse_map there."""
-    from pydrake.geometry import IllustrationProperties, Rgba
-
-    props = IllustrationProperties()
-    props.AddProperty("phong", "diffuse", Rgba(*rgba))
-    return props
-
-
-def perception_properties(rgba, texture: str | None = None) -> "PerceptionProperties":
-    """Camera properties: ("phong", "diffuse") and, if given, ("phong", "diffuse_map").
-
-    RenderEngineVtk stretches the texture once over each face of a Box and multiplies it by the
-    diffuse colour, so pass white to show the texture's own colours.
-    """
-    from pydrake.geometry import PerceptionProperties, Rgba
-
-    props = PerceptionProperties()
-    props.AddProperty("phong", "diffuse", Rgba(*rgba))
-    if texture is not None:
-        props.AddProperty("phong", "diffuse_map", str(texture))
-    return props
-
-
-def register_visual(plant, body, X_BG, shape, name: str, rgba, texture: str | None = None):
-    """Registers visual geometry with both roles; returns its GeometryId.
-
-    A GeometryInstance given only illustration properties gets no perception role and is
-    invisible to cameras, so both are set here.
-    """
-    from pydrake.geometry import GeometryInstance
-
-    instance = GeometryInstance(X_BG, shape, name)
-    instance.set_illustration_properties(illustration_properties(rgba))
-    instance.set_perception_properties(perception_properties(rgba, texture))
-    return plant.RegisterVisualGeometry(body, instance)
 
 
 def add_distractors(plant, variant: VisualVariant) -> list:

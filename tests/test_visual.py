@@ -24,10 +24,10 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
 from divla_drake.scenario import VISUAL_MODES, ScenarioError, VisualSpec
+from divla_drake.scene.visual_geometry import register_visual
 from divla_drake.visual import (
     VisualVariant,
     add_distractors,
-    register_visual,
     render_engine_params,
     sample_visual,
     texture_png,

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from divla_drake.scenario import StationScenario
-from divla_drake.visual import register_visual
+from divla_drake.scene.visual_geometry import register_visual
 
 TABLE_TOP_Z = 0.0
 
