@@ -18,8 +18,8 @@ import numpy as np
 
 from divla_drake.objects import BY_NAME, CATEGORY_NAMES
 from divla_drake.robots.panda import TCP_FRAME
+from divla_drake.scene.layout import PlacedObject, add_object
 from divla_drake.scene.table import add_fixed_box
-from divla_drake.sorting_scene import PlacedObject, add_object
 
 INTERVENTIONS = ("swap",)
 # Narrow members of two categories: one of them fits the finger gap of every other category

@@ -58,7 +58,7 @@ def _box(size, xyz, rgba, collide=True, rpy=(0.0, 0.0, 0.0)) -> Part:
 
 
 def _hidden(rgba: Rgba) -> Rgba:
-    # sorting_scene.add_object draws every part, collision boxes too: under a round visual the
+    # scene.layout.add_object draws every part, collision boxes too: under a round visual the
     # box is made fully transparent, so the object looks round (VTK and Meshcat honour alpha).
     return (*rgba[:3], 0.0)
 

@@ -11,15 +11,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from divla_drake.objects import CATEGORIES, CATEGORY_NAMES, ObjectSpec, library
+from divla_drake.objects import CATEGORIES, CATEGORY_NAMES, library
 from divla_drake.scenario import SORTING_SETTINGS, SortingScenario
 from divla_drake.scene.fixtures import place_apart
-from divla_drake.scene.shapes import part_shape
+from divla_drake.scene.layout import Layout, PlacedObject
 from divla_drake.scene.table import (
     TABLE_TOP_Z,
     add_fixed_box,
     add_table_and_floor,
-    contact_properties,
 )
 
 # Sector layout of the box, (sign of x offset, sign of y offset) from the box centre.
@@ -77,28 +76,6 @@ class SortingBox:
 
 def sorting_box(scenario: SortingScenario) -> SortingBox:
     return SortingBox(tuple(scenario.box_center), scenario.box_size, scenario.box_wall_height)
-
-
-@dataclass(frozen=True)
-class PlacedObject:
-    """One object of a layout: what it is, where it starts, and its unique body name."""
-
-    spec: ObjectSpec
-    body_name: str
-    xyz: tuple[float, float, float]
-    yaw: float
-
-
-@dataclass(frozen=True)
-class Layout:
-    setting: str
-    seed: int
-    objects: tuple[PlacedObject, ...]
-    # The episode's instruction; empty means the scenario's (sorting has one for all episodes).
-    instruction: str = ""
-    # Per object, the goal region it must end in, or None if it must stay; empty means each
-    # object's category (sorting's sectors).
-    goals: tuple = ()
 
 
 def sample_layout(scenario: SortingScenario, seed: int) -> Layout:
@@ -179,34 +156,6 @@ def add_table_and_box(plant, scenario: SortingScenario, variant=None) -> Sorting
     add_fixed_box(plant, "box_divider_x", (s, 0.012, dh), (cx, cy, TABLE_TOP_Z + dh / 2), wall_rgba, props)
     add_fixed_box(plant, "box_divider_y", (0.012, s, dh), (cx, cy, TABLE_TOP_Z + dh / 2), wall_rgba, props)
     return box
-
-
-def add_object(plant, placed: PlacedObject, scenario: SortingScenario):
-    """Adds one free rigid body built from the spec's parts. Returns the body."""
-    from pydrake.math import RigidTransform, RollPitchYaw
-    from pydrake.multibody.tree import SpatialInertia
-
-    spec = placed.spec
-    instance = plant.AddModelInstance(placed.body_name)
-    # Inertia of a solid box over the collision parts' bounds, about the body origin: close
-    # enough for grasping, and always physically valid.
-    ext = np.array([spec.half_extent * 1.2, spec.half_extent * 0.8, max(spec.height, 0.01)])
-    inertia = SpatialInertia.SolidBoxWithMass(spec.mass, *ext)
-    body = plant.AddRigidBody(placed.body_name, instance, inertia)
-    props = contact_properties(scenario)
-    for k, part in enumerate(spec.parts):
-        X_BP = RigidTransform(RollPitchYaw(part.rpy), np.asarray(part.xyz, float))
-        shape = part_shape(part)
-        plant.RegisterVisualGeometry(body, X_BP, shape, f"{placed.body_name}_v{k}", np.asarray(part.rgba))
-        if part.collide:
-            plant.RegisterCollisionGeometry(body, X_BP, shape, f"{placed.body_name}_c{k}", props)
-    return body
-
-
-def initial_pose(placed: PlacedObject):
-    from pydrake.math import RigidTransform, RollPitchYaw
-
-    return RigidTransform(RollPitchYaw(0.0, 0.0, placed.yaw), np.asarray(placed.xyz, float))
 
 
 def category_phrase(category: str) -> str:

@@ -37,7 +37,7 @@ from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
 from divla_drake.robots.rig import PandaRig, make_rig
 from divla_drake.scenario import CameraSpec, StationScenario
-from divla_drake.sorting_scene import initial_pose
+from divla_drake.scene.layout import initial_pose
 from divla_drake.systems.policy_system import PolicyAdapterBase, PolicySystem
 from divla_drake.systems.ruckig_interpolator import RuckigInterpolator
 from divla_drake.systems.task_monitor import TaskMonitor

@@ -150,7 +150,7 @@ class VQAScene:
 
     seed: int
     kind: str
-    layout: object  # sorting_scene.Layout
+    layout: object  # scene.layout.Layout
     relations: tuple[tuple[int, str, int], ...] = ()
 
     @property
@@ -168,8 +168,8 @@ def _camera_frame(scenario, name: str = "front"):
 def make_scene(scenario, seed: int, kind: str) -> VQAScene:
     """A deterministic scene of ``kind`` from ``seed`` (objects from the whole sorting library)."""
     from divla_drake.scene.fixtures import place_apart
+    from divla_drake.scene.layout import Layout, PlacedObject
     from divla_drake.scene.table import TABLE_TOP_Z
-    from divla_drake.sorting_scene import Layout, PlacedObject
     from divla_drake.tasks.base import rng_for
 
     kinds = ("single", "pair", "stack")

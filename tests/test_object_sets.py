@@ -114,7 +114,7 @@ def test_object_spec_split_rules():
 
 
 def _placed(spec, xy, yaw=0.0, z=0.0):
-    from divla_drake.sorting_scene import PlacedObject
+    from divla_drake.scene.layout import PlacedObject
 
     return PlacedObject(spec, spec.name, (float(xy[0]), float(xy[1]), z), yaw)
 
@@ -124,7 +124,7 @@ def test_all_objects_build_in_a_plant():
     from pydrake.systems.framework import DiagramBuilder
 
     from divla_drake.scenario import SortingScenario
-    from divla_drake.sorting_scene import add_object
+    from divla_drake.scene.layout import add_object
 
     scenario = SortingScenario()
     plant, _ = AddMultibodyPlantSceneGraph(DiagramBuilder(), 0.002)
@@ -145,8 +145,8 @@ def test_objects_come_to_rest_upright_under_sap():
     from pydrake.systems.framework import DiagramBuilder
 
     from divla_drake.scenario import SortingScenario
+    from divla_drake.scene.layout import add_object, initial_pose
     from divla_drake.scene.table import contact_properties
-    from divla_drake.sorting_scene import add_object, initial_pose
 
     scenario = SortingScenario()
     by_size = sorted(BP, key=size_m)

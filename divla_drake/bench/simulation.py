@@ -33,7 +33,8 @@ def _bare_diagram(scenario, layout, *, cameras: bool):
     from pydrake.systems.primitives import ConstantVectorSource
 
     from divla_drake.robots import panda as panda_robot
-    from divla_drake.sorting_scene import add_object, add_table_and_box, initial_pose
+    from divla_drake.scene.layout import add_object, initial_pose
+    from divla_drake.sorting_scene import add_table_and_box
     from divla_drake.station import RENDERER, _add_camera
 
     builder = DiagramBuilder()

@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 from divla_drake.object_sets import novel_instruction_objects
 from divla_drake.scenario import ScenarioError, StationScenario
 from divla_drake.scene.fixtures import add_container, place_apart
+from divla_drake.scene.layout import Layout, PlacedObject, add_object
 from divla_drake.scene.table import add_table_and_floor
-from divla_drake.sorting_scene import Layout, PlacedObject, add_object
 from divla_drake.tasks.base import Task, TaskScene, layout_goals, rng_for
 
 SETTINGS = ("single", "sequential")

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from divla_drake.scenario import SORTING_SETTINGS, SortingScenario
-from divla_drake.sorting_scene import add_object, add_table_and_box, category_phrase, sample_layout
+from divla_drake.scene.layout import add_object
+from divla_drake.sorting_scene import add_table_and_box, category_phrase, sample_layout
 from divla_drake.tasks.base import Task, TaskScene, layout_goals
 
 CARRY_Z = 0.17  # TCP height above the box while moving to the sector
