@@ -23,13 +23,11 @@ from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
-from divla_drake.scenario import ScenarioError
+from divla_drake.scenario import VISUAL_MODES, ScenarioError, VisualSpec
+from divla_drake.scene.visual_geometry import register_visual
 from divla_drake.visual import (
-    VISUAL_MODES,
-    VisualSpec,
     VisualVariant,
     add_distractors,
-    register_visual,
     render_engine_params,
     sample_visual,
     texture_png,

@@ -18,7 +18,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from divla_drake.scenario import CameraSpec, ScenarioError, StationScenario
-from divla_drake.sorting_scene import TABLE_TOP_Z, Layout, PlacedObject, add_table_and_floor
+from divla_drake.scene.fixtures import add_container, add_panel, place_apart
+from divla_drake.scene.layout import Layout, PlacedObject
+from divla_drake.scene.table import TABLE_TOP_Z, add_table_and_floor
 from divla_drake.tasks.base import Task, TaskScene, layout_goals, rng_for
 from divla_drake.tasks.bussing_objects import (
     SEEN,
@@ -28,7 +30,6 @@ from divla_drake.tasks.bussing_objects import (
     UNSEEN_NAMES,
     grasp_width,
 )
-from divla_drake.tasks.fixtures import add_container, add_panel, place_apart
 from divla_drake.tasks.multitask_scene import add_multitask_object, tilt
 
 SETTINGS = ("seen", "mixed")
@@ -151,7 +152,8 @@ def build_scene(plant, scenario: BussingScenario, layout: Layout, variant=None) 
         return "panel" if on_panel(X_WO) else None
 
     def make_expert(kinematics, **kwargs):
-        from divla_drake.systems.bimanual_expert import ArmTarget, BimanualExpert
+        from divla_drake.robots.aloha import ALOHA_LIMITS, PAD_INSET
+        from divla_drake.systems.bimanual_expert import ArmTarget, BimanualExpert, GripperRange
 
         arms = ([], [])
         slot, drop = 0, 0
@@ -181,8 +183,9 @@ def build_scene(plant, scenario: BussingScenario, layout: Layout, variant=None) 
         # Each arm waits over its own destination, 20 cm up.
         park = ((panel.center[0], panel.center[1], 0.2, np.pi / 2),
                 (trash_bin.center[0], trash_bin.center[1], 0.2, np.pi / 2))
-        return BimanualExpert(kinematics=kinematics, targets=arms, park=park, region_at=region_at,
-                              done_phrase="the table is cleared", **kwargs)
+        gripper = GripperRange(ALOHA_LIMITS.gripper_min_opening, ALOHA_LIMITS.gripper_max_opening, PAD_INSET)
+        return BimanualExpert(kinematics=kinematics, gripper=gripper, targets=arms, park=park,
+                              region_at=region_at, done_phrase="the table is cleared", **kwargs)
 
     return TaskScene(bodies=bodies, goals=layout_goals(layout), region_at=region_at, make_expert=make_expert,
                      info={"objects": [p.spec.name for p in layout.objects]})
