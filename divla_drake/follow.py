@@ -11,7 +11,7 @@ finished at ``--seconds``.
 A policy whose gain is near 0 while the expert's is near 1 does not read where the objects are:
 it replays a memorized motion (for example keyed by which objects a scene holds), which fits
 its training frames and misses everywhere else. With ~100 demonstrations that is what the
-identity-slot privileged policy did (README, "A policy that sees the object poses"); open-loop
+identity-slot privileged policy did (docs/experiments/privileged.md); open-loop
 errors on recorded frames do not show it, since the recorded scenes are the memorized ones.
 
 The policy is reset with the episode's seed before each run, so the diffusion noise is the same

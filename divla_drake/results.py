@@ -65,8 +65,8 @@ def summarize(episodes: Iterable[dict], settings_order: Iterable[str]) -> dict:
                                           "placed_per_episode": {}, "multi_object_episodes": 0,
                                           "second_placements": 0}
         row["episodes"] += 1
-        # A policy can place the first object of every episode and never a second (README, "One
-        # object per episode"); the per-object rate alone does not show it.
+        # A policy can place the first object of every episode and never a second (docs/experiments/privileged.md,
+        # "One object per episode"); the per-object rate alone does not show it.
         k = str(int(ep["n_correct"]))
         row["placed_per_episode"][k] = row["placed_per_episode"].get(k, 0) + 1
         if ep["n_objects"] >= 2:

@@ -119,7 +119,7 @@ def _default_cameras() -> list[CameraSpec]:
 
 @dataclass
 class PhysicsSpec:
-    # Plant time step, seconds. 2 ms with SAP gives RTF ~7.7 without cameras (FACTS.md).
+    # Plant time step, seconds. 2 ms with SAP gives RTF ~7.7 without cameras (docs/stack_facts.md).
     time_step: float = 0.002
     # SAP near-rigid threshold; 0.1 keeps the fingers from sinking 3-6 mm into grasped objects.
     sap_near_rigid_threshold: float = 0.1

@@ -153,7 +153,7 @@ def test_sorting_defaults_to_the_shipped_object_token_divla_behind_its_localizer
 
 @pytest.mark.parametrize("name, injection", [("divla_tiny_objects_no_injection", False), ("dp_objects", None)])
 def test_the_shipped_comparison_models_are_what_their_names_say(name, injection):
-    """The ablation and the Diffusion Policy baseline of the README's comparison, behind the
+    """The ablation and the Diffusion Policy baseline of docs/experiments/comparison.md, behind the
     default's own localizer: the ablation is the default's LM without the FiLM path, DP has no LM."""
     from divla_drake.models.divla.checkpoint import read_metadata
     from divla_drake.policies.localized import LocalizedPolicy

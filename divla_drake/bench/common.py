@@ -25,7 +25,7 @@ class Benchmark:
 
 
 def machine() -> dict[str, Any]:
-    """Date and hardware, for the README line that goes with a table."""
+    """Date and hardware, for the line that goes with a table."""
     cpu = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():

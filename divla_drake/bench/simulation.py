@@ -88,7 +88,7 @@ def _advance(diagram, initialize, *, duration: float, cameras: list[str], period
     ports = {name: diagram.GetOutputPort(f"{name}_image") for name in cameras}
     t0 = time.perf_counter()
     for port in ports.values():
-        port.Eval(context)  # VTK start-up (~0.36 s, FACTS): not part of the rate
+        port.Eval(context)  # VTK start-up (~0.36 s, docs/stack_facts.md): not part of the rate
     startup = time.perf_counter() - t0
     t0 = time.perf_counter()
     for k in range(1, max(1, round(duration / period)) + 1):

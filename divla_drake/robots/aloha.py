@@ -11,7 +11,7 @@ cache (:mod:`divla_drake.cache`), deterministically:
   model="vx300s">`` (Drake needs a model name); cameras and sites are dropped;
 * its 8 ``<position>`` actuators (from ``bimanual_viperx_transfer_cube.xml``) lose ``ctrlrange``
   and get an explicit ``forcerange``: Drake takes a ``ctrlrange`` as the effort limit, which
-  gives 0.06 N fingers and a sagging elbow (FACTS "Bimanual ALOHA");
+  gives 0.06 N fingers and a sagging elbow (docs/stack_facts.md, "Bimanual ALOHA");
 * a ``<contact><exclude>`` for every body pair of the arm, removing all self-collision (the
   convex hulls of neighbouring links overlap, as on the Panda). The two arms still collide.
 

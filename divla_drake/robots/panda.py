@@ -6,7 +6,7 @@ the package's Panda into the cache (:mod:`divla_drake.cache`), deterministically
 
 * visuals: each DAE's parts are merged per colour (fewer render actors), decimated with
   fast-simplification to ``decimate`` of the triangles (render cost is in the geometry:
-  43 ms -> 15 ms per 3-camera tick, FACTS "Rendering") and written as glTF, pre-rotated -90 deg
+  43 ms -> 15 ms per 3-camera tick, docs/stack_facts.md, "Rendering") and written as glTF, pre-rotated -90 deg
   about X because Drake reads glTF as y-up;
 * collisions: the links' STL (already 200-300 triangles) become OBJ with normals, declared
   convex (``drake:declare_convex``) so point contact and hydroelastic both see the convex hull;
@@ -96,7 +96,7 @@ PANDA_LIMITS = PandaLimits()
 Q_HOME = np.array([0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi / 4])
 Q_HOME.flags.writeable = False  # A shared constant: copy it to modify.
 
-# PD gains on the joint actuators (FACTS "Physics": these worked with robot gravity off).
+# PD gains on the joint actuators (docs/stack_facts.md, "Physics": these worked with robot gravity off).
 ARM_KP = (800.0,) * 4 + (300.0,) * 3
 ARM_KD = (80.0,) * 4 + (30.0,) * 3
 FINGER_KP, FINGER_KD = 1000.0, 20.0
@@ -260,7 +260,7 @@ def add_panda(
 
     Args:
         plant: a discrete plant whose contact approximation uses the SAP solver (kSap, as
-            FACTS measured; kLagged and kSimilar work too, kTamsi raises): PD actuators need
+            docs/stack_facts.md; kLagged and kSimilar work too, kTamsi raises): PD actuators need
             it. Register it with a SceneGraph first, or no geometry is added.
         X_WB: pose of the robot base in the world; None for the identity.
         name: model instance name (use distinct names for several robots).

@@ -1,7 +1,7 @@
 """DiVLA over object tokens: the paper's reasoning-and-action pipeline on a perception front end.
 
 The image DiVLA-tiny (models/divla/modeling.py) must learn to see from ~100 demonstrations on a CPU, and
-does not (README, "Trained policies"). This variant keeps everything of DiVLA after the vision
+does not (docs/experiments/image_divla.md). This variant keeps everything of DiVLA after the vision
 encoder and replaces the encoder by object tokens, one per object slot of the privileged
 observation (models/baselines/slots.py: position, tool-frame offset, rotation, identity), which a
 frozen perception module fills from the cameras at run time (divla_drake/localizer.py) or the

@@ -2,7 +2,7 @@
 
 Not in the paper. DiVLA keeps its vision encoder frozen (paper §3.1, a pretrained SigLIP); the
 built-in encoder has no pretrained weights here, and learning to localize objects through the
-diffusion loss alone did not happen in our budgets (README, "Trained policies"). So the encoder
+diffusion loss alone did not happen in our budgets (docs/experiments/image_divla.md). So the encoder
 can first be trained on the simulator's ground truth: one learned query per object identity
 cross-attends to the encoder's tokens and predicts whether that object is in the workspace and
 its normalized position(s) (pretraining asks for two: in the world, and in the gripper's frame,

@@ -1,9 +1,9 @@
 """Where each object is in each view, at pixel precision: a heatmap localizer.
 
 Not in the paper, and not DiVLA's architecture: the perception stage of a two-stage camera
-baseline (divla_drake/localizer.py). The privileged policy sorts >50% of `seen` from true object
-poses, loses a fifth of that at 2 cm of error and three fifths at 4 cm (README, "how precise
-perception must be"), and the ViT encoders tried so far localize to ~10 cm. A token or a query
+baseline (divla_drake/perception/localizer.py). The privileged policy sorts >50% of `seen` from true object
+poses, loses a fifth of that at 2 cm of error and three fifths at 4 cm (docs/experiments/privileged.md,
+"how precise perception must be"), and the ViT encoders tried so far localize to ~10 cm. A token or a query
 per 16-px patch is too coarse for that; a fully convolutional net that keeps a 4-px grid is not.
 
 Per view and object identity it predicts a distribution over the cells of a (H/4 x W/4) grid

@@ -4,7 +4,8 @@ import ast
 from pathlib import Path
 
 from divla_drake import models
-from divla_drake.bench import BENCHMARKS, bench_policy
+from divla_drake.bench.cli import BENCHMARKS
+from divla_drake.bench.policy import bench_policy
 
 
 def test_models_never_import_pydrake():
