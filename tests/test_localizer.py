@@ -15,6 +15,7 @@ from divla_drake.perception import rotation as rotations
 from divla_drake.perception import triangulation
 from divla_drake.perception.camera import camera_mounts, camera_poses, project
 from divla_drake.scenario import load_scenario
+from divla_drake.training import localizer as trainer
 
 Q = np.array([0.1, -0.4, 0.0, -2.3, 0.0, 2.0, 0.8, 0.04])
 
@@ -110,7 +111,7 @@ def test_true_labels_give_back_the_recorded_poses(expert_dir, rotation):
     the wrist camera's pose through FK are one consistent geometry (the objects stand upright,
     so the yaw labels lose nothing either)."""
     cameras = load_scenario("sorting").cameras
-    ds, ids, samples, labels = localizer.load_labels(expert_dir, cameras=cameras, stride=3, rotation=rotation,
+    ds, ids, samples, labels = trainer.load_labels(expert_dir, cameras=cameras, stride=3, rotation=rotation,
                                                      progress=False)
     assert len(ids) == 1 and labels["uv"].shape == (len(samples), 3, 1, 2)
     assert labels["rot"].shape == (len(samples), 3, 1, rotations.ROTATIONS[rotation])
@@ -156,16 +157,16 @@ def test_yaw_votes_resolve_the_half_turn_from_the_single_angle_and_name_a_bad_ki
 
 
 def test_a_trained_localizer_drives_the_privileged_policy_from_the_views(expert_dir, tmp_path):
-    metrics = localizer.run(expert_dir, steps=2, out=tmp_path / "loc", batch_size=2, width=8, stride=10,
+    metrics = trainer.run(expert_dir, steps=2, out=tmp_path / "loc", batch_size=2, width=8, stride=10,
                             val_episodes=0, threads=1, progress=False)
     assert metrics["val"] is None and (tmp_path / "loc" / "log.csv").is_file()
     # Fine-tuning starts from the checkpoint's weights; a mismatched one is named.
-    tuned = localizer.run(expert_dir, steps=1, out=tmp_path / "tuned", batch_size=2, stride=10, val_episodes=0,
+    tuned = trainer.run(expert_dir, steps=1, out=tmp_path / "tuned", batch_size=2, stride=10, val_episodes=0,
                           threads=1, progress=False, init=tmp_path / "loc", rot_weight=1.0, lr=0.0)
     assert tuned["init"] == str(tmp_path / "loc") and tuned["rot_weight"] == 1.0
     a, b = (torch.load(d / "localizer.pt", weights_only=True)["state_dict"] for d in (tmp_path / "loc", tmp_path / "tuned"))
     assert torch.equal(a["heat.weight"], b["heat.weight"])  # lr 0: the start weights, unchanged
-    errors = localizer.evaluate_checkpoint(tmp_path / "loc", expert_dir, stride=10, progress=False)
+    errors = trainer.evaluate_checkpoint(tmp_path / "loc", expert_dir, stride=10, progress=False)
     assert errors["present"] > 0 and errors["missed"] + errors["resting"] + errors["lifted"] == errors["present"]
     assert localizer.main(["--data", str(expert_dir), "--evaluate", str(tmp_path / "nowhere")]) == 2
     privileged.run(expert_dir, out=tmp_path / "p", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
@@ -216,7 +217,7 @@ def test_a_pipeline_directory_pairs_a_policy_with_its_localizer(expert_dir, tmp_
 
     pipe = tmp_path / "pipe"
     privileged.run(expert_dir, out=pipe / "policy", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
-    localizer.run(expert_dir, steps=1, out=pipe / "localizer", batch_size=2, width=8, stride=10, val_episodes=0,
+    trainer.run(expert_dir, steps=1, out=pipe / "localizer", batch_size=2, width=8, stride=10, val_episodes=0,
                   threads=1, progress=False)
     (pipe / PIPELINE_FILE).write_text(json.dumps({"policy": "policy", "localizer": "localizer"}))
     policy = resolve_policy(str(pipe))

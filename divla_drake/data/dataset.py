@@ -363,7 +363,7 @@ class EpisodeDataset(Dataset):
         return {"files": [ep["file"] for ep in self.episodes], "samples": len(self),
                 "image_size": self.image_size, "cameras": list(self.camera_names)}
 
-    def _views(self, e: int, k: int) -> torch.Tensor:
+    def views(self, e: int, k: int) -> torch.Tensor:
         if self.cache == NO_IMAGES:
             raise DatasetError(f"this dataset of {self.data_dir} was opened without views "
                                f"(cache={NO_IMAGES!r}); open it with cache='jpeg' or 'frames' to read them")
@@ -389,7 +389,7 @@ class EpisodeDataset(Dataset):
         ep = self.episodes[e]
         n = len(ep["t"])
         steps = np.arange(k, k + self.horizon)
-        images = self._views(e, k)
+        images = self.views(e, k)
         if self.augment:
             gen = None if aug_seed is None else torch.Generator().manual_seed(int(aug_seed))
             images = augment_views(images, gen)
