@@ -151,29 +151,9 @@ def run(task: str = "sorting", *, episodes: int | str = 10, workers: int = 1, ou
         ``failed`` (over all planned episodes, and per setting in ``by_setting``), and the timing
         ``wall_time_s`` and ``wall_per_episode_s`` (mean over the episodes run now).
     """
-    if task in TASKS and not train_settings(task):
-        trainable = [t for t in TASKS if train_settings(t)]
-        raise UsageError(f"{task} is a zero-shot evaluation: its objects are never in training data, so it "
-                         f"has no demonstrations to collect; tasks with them: {', '.join(trainable)}")
-    if task not in TASKS:
-        trainable = [t for t in TASKS if train_settings(t)]
-        raise UsageError(f"unknown task {task!r}{nearest(task, trainable)}; tasks with training "
-                         f"demonstrations: {', '.join(trainable)} (the others are zero-shot evaluations)")
+    check_task(task)
     settings = parse_settings(task, train_settings(task) if settings is None else settings)
-    counts = get_task(task).demo_counts
-    if episodes == "paper":
-        if not counts:
-            raise UsageError(f"--episodes paper: {task} has no demonstration counts from the paper; "
-                             f"pass a number")
-        per_setting = {s: int(counts[s]) for s in settings}
-    else:
-        try:
-            episodes = int(episodes)
-        except (TypeError, ValueError):
-            raise UsageError(f"--episodes must be a number or 'paper', got {episodes!r}") from None
-        if episodes <= 0:
-            raise UsageError(f"--episodes must be a positive number of episodes, got {episodes}")
-        per_setting = {s: episodes for s in settings}
+    per_setting = episodes_per_setting(task, settings, episodes)
     if workers <= 0:
         raise UsageError(f"--workers must be >= 1, got {workers}")
     kind, lead, window = "expert", None, parse_handover(handover)
@@ -190,8 +170,54 @@ def run(task: str = "sorting", *, episodes: int | str = 10, workers: int = 1, ou
     out = Path(out)
     check_out_dir(out)
     done = read_index(out)
+    jobs, skipped = plan_jobs(base, out, done, per_setting, seed=seed, kind=kind, lead=lead, window=window)
+    t0 = time.perf_counter()
+    ran = run_jobs(jobs, out, done, desc=f"collect {task}", workers=workers, progress=progress)
+    wall = time.perf_counter() - t0
+    planned = [done[(s, seed + i)] for s in settings for i in range(per_setting[s])]
+    summary = summarize(task, out, settings, per_setting, planned, ran, skipped=skipped, wall=wall)
+    if not quiet:
+        rows = ", ".join(f"{s}: {v['ok']} ok / {v['failed']} failed" for s, v in summary["by_setting"].items())
+        print(f"collected {summary['ran']} episodes ({summary['skipped']} already done) in {wall:.1f} s"
+              + (f", {summary['wall_per_episode_s']} s per episode" if ran else "")
+              + f"; {rows}. Failed expert episodes are excluded from training. Index: {out / INDEX_FILE}")
+    return summary
+
+
+def check_task(task: str) -> None:
+    """Refuses a task without training demonstrations (a zero-shot evaluation) or an unknown one."""
+    if task in TASKS and not train_settings(task):
+        trainable = [t for t in TASKS if train_settings(t)]
+        raise UsageError(f"{task} is a zero-shot evaluation: its objects are never in training data, so it "
+                         f"has no demonstrations to collect; tasks with them: {', '.join(trainable)}")
+    if task not in TASKS:
+        trainable = [t for t in TASKS if train_settings(t)]
+        raise UsageError(f"unknown task {task!r}{nearest(task, trainable)}; tasks with training "
+                         f"demonstrations: {', '.join(trainable)} (the others are zero-shot evaluations)")
+
+
+def episodes_per_setting(task: str, settings: tuple[str, ...], episodes: int | str) -> dict[str, int]:
+    """--episodes (a number, or "paper" for the task's counts of the paper) per setting."""
+    counts = get_task(task).demo_counts
+    if episodes == "paper":
+        if not counts:
+            raise UsageError(f"--episodes paper: {task} has no demonstration counts from the paper; "
+                             f"pass a number")
+        return {s: int(counts[s]) for s in settings}
+    try:
+        episodes = int(episodes)
+    except (TypeError, ValueError):
+        raise UsageError(f"--episodes must be a number or 'paper', got {episodes!r}") from None
+    if episodes <= 0:
+        raise UsageError(f"--episodes must be a positive number of episodes, got {episodes}")
+    return {s: episodes for s in settings}
+
+
+def plan_jobs(base, out: Path, done: dict, per_setting: dict[str, int], *, seed: int, kind: str,
+              lead: str | None, window: tuple[float, float]) -> tuple[list[tuple], int]:
+    """The jobs of the episodes not finished yet (an index line and its file), and how many were."""
     jobs, skipped = [], 0
-    for s in settings:
+    for s in per_setting:
         scenario = base.replace(setting=s)
         for i in range(per_setting[s]):
             entry = done.get((s, seed + i))
@@ -203,12 +229,17 @@ def run(task: str = "sorting", *, episodes: int | str = 10, workers: int = 1, ou
                 skipped += 1
                 continue
             jobs.append((scenario, seed + i, out, episode_filename(s, seed + i, kind), lead, window))
+    return jobs, skipped
 
+
+def run_jobs(jobs: list[tuple], out: Path, done: dict, *, desc: str, workers: int,
+             progress: bool) -> list[dict]:
+    """Runs ``jobs`` (serially, or in ``workers`` processes), appending each finished episode's
+    line to the index and to ``done``; returns their index entries in the order they finished."""
     from tqdm import tqdm
 
-    t0 = time.perf_counter()
     ran: list[dict] = []
-    with (out / INDEX_FILE).open("a") as f, tqdm(total=len(jobs), desc=f"collect {task}", unit="ep",
+    with (out / INDEX_FILE).open("a") as f, tqdm(total=len(jobs), desc=desc, unit="ep",
                                                  disable=not progress, file=sys.stderr) as bar:
         def finish(entry):
             ran.append(entry)
@@ -229,12 +260,16 @@ def run(task: str = "sorting", *, episodes: int | str = 10, workers: int = 1, ou
             with mp.get_context("spawn").Pool(workers, initializer=worker_init) as pool:
                 for entry in pool.imap_unordered(_collect_job, jobs):
                     finish(entry)
-    wall = time.perf_counter() - t0
-    planned = [done[(s, seed + i)] for s in settings for i in range(per_setting[s])]
+    return ran
+
+
+def summarize(task: str, out: Path, settings: tuple[str, ...], per_setting: dict[str, int],
+              planned: list[dict], ran: list[dict], *, skipped: int, wall: float) -> dict:
+    """run()'s summary of the ``planned`` episodes' entries, of which ``ran`` ran now."""
     by_setting = {s: {"ok": sum(e["ok"] for e in planned if e["setting"] == s),
                       "failed": sum(not e["ok"] for e in planned if e["setting"] == s)}
                   for s in settings}
-    summary = {
+    return {
         "task": task, "out": str(out), "settings": list(settings), "episodes": per_setting,
         "planned": len(planned), "skipped": skipped, "ran": len(ran),
         "ok": sum(e["ok"] for e in planned), "failed": sum(not e["ok"] for e in planned),
@@ -242,12 +277,6 @@ def run(task: str = "sorting", *, episodes: int | str = 10, workers: int = 1, ou
         "wall_per_episode_s": round(sum(e["wall_time"] for e in ran) / len(ran), 2) if ran else None,
         "sim_time_s": round(sum(e["sim_time"] for e in ran), 2),
     }
-    if not quiet:
-        rows = ", ".join(f"{s}: {v['ok']} ok / {v['failed']} failed" for s, v in by_setting.items())
-        print(f"collected {summary['ran']} episodes ({summary['skipped']} already done) in {wall:.1f} s"
-              + (f", {summary['wall_per_episode_s']} s per episode" if ran else "")
-              + f"; {rows}. Failed expert episodes are excluded from training. Index: {out / INDEX_FILE}")
-    return summary
 
 
 def build_parser() -> argparse.ArgumentParser:
