@@ -86,15 +86,7 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
                             horizon=horizon, cache="jpeg", progress=False)
     except DatasetError as e:
         raise UsageError(f"--data: {e}") from None
-    if at_tick is None:
-        idx = np.random.default_rng(seed).choice(len(ds), size=min(samples, len(ds)), replace=False)
-    else:
-        late = np.flatnonzero(ds.samples[:, 1] >= at_tick)
-        if len(late) == 0:
-            raise UsageError(f"--at-tick {at_tick}: no episode of {data} is that long (at most "
-                             f"{int(ds.samples[:, 1].max())} ticks)")
-        _, first = np.unique(ds.samples[late, 0], return_index=True)  # each episode's first late frame
-        idx = late[first]
+    idx = pick_frames(ds, samples=samples, seed=seed, at_tick=at_tick, data=data)
     if swap_views and len(ds.episodes) < 2:
         raise UsageError(f"--swap-views takes the views of another episode; {data} holds one")
     tcp = tcp_positions(policy.embodiment)
@@ -141,11 +133,7 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
             rows["follows_views"].append(swapped["reasoning"][0] == d["reasoning"])
     subtasks = np.asarray(rows.pop("subtask"))
     med = _medians(rows)
-    by_subtask = {}
-    for name in sorted(set(subtasks)):
-        pick = np.flatnonzero(subtasks == name)
-        part = {key: [v[j] for j in pick] for key, v in rows.items()}
-        by_subtask[name] = {"samples": len(pick), **{f"median_{k}": v for k, v in _medians(part).items()}}
+    by_subtask = subtask_medians(rows, subtasks)
     summary = {"policy": str(policy_dir), "data": str(data), "samples": len(idx), "seed": seed, "at_tick": at_tick,
                "steps": list(steps), "teacher_forced": teacher_forced,
                "reasoning_exact": float(np.mean(rows["reasoning_ok"])), **{f"median_{k}": v for k, v in med.items()},
@@ -162,6 +150,29 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
     if not quiet:
         print(format_summary(summary))
     return summary
+
+
+def pick_frames(ds, *, samples: int, seed: int, at_tick: int | None, data) -> np.ndarray:
+    """The dataset rows to score: ``samples`` seeded ones, or with ``at_tick`` each episode's
+    first frame at that tick or later."""
+    if at_tick is None:
+        return np.random.default_rng(seed).choice(len(ds), size=min(samples, len(ds)), replace=False)
+    late = np.flatnonzero(ds.samples[:, 1] >= at_tick)
+    if len(late) == 0:
+        raise UsageError(f"--at-tick {at_tick}: no episode of {data} is that long (at most "
+                         f"{int(ds.samples[:, 1].max())} ticks)")
+    _, first = np.unique(ds.samples[late, 0], return_index=True)  # each episode's first late frame
+    return late[first]
+
+
+def subtask_medians(rows: dict, subtasks: np.ndarray) -> dict:
+    """{subtask: its frame count and the medians of ``rows`` over its frames}."""
+    by_subtask = {}
+    for name in sorted(set(subtasks)):
+        pick = np.flatnonzero(subtasks == name)
+        part = {key: [v[j] for j in pick] for key, v in rows.items()}
+        by_subtask[name] = {"samples": len(pick), **{f"median_{k}": v for k, v in _medians(part).items()}}
+    return by_subtask
 
 
 def _predict(policy, sample: dict, images, reasoning: str | None, seed: int) -> dict:
