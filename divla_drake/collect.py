@@ -52,6 +52,8 @@ from divla_drake.tasks import TASKS, get_task
 DEFAULT_SEED = 100_000
 RECOVERY_SEED = 200_000
 DEFAULT_HANDOVER = (1.0, 10.0)
+
+
 def handover_time(seed: int, window: tuple[float, float] = DEFAULT_HANDOVER) -> float:
     """The seeded handover of a recovery episode: seconds after the settle period, in `window`."""
     import numpy as np
@@ -110,10 +112,6 @@ def _collect_job(job: tuple) -> dict:
         part.unlink(missing_ok=True)
         file = None
     return _index_entry(rec, file)
-
-
-
-
 
 
 def parse_settings(task: str, settings: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
