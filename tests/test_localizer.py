@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from divla_drake import localizer, privileged
+from divla_drake import localizer
 from divla_drake.kinematics import PandaKinematics
 from divla_drake.models.perception.localizer import HeatmapLocalizer
 from divla_drake.perception import rotation as rotations
@@ -18,6 +18,8 @@ from divla_drake.policies.localized import LocalizedPolicy
 from divla_drake.policies.resolve import PolicyLoadError, resolve_policy
 from divla_drake.policies.slot_policy import PrivilegedPolicy
 from divla_drake.scenario import load_scenario
+from divla_drake.training import localizer as trainer
+from divla_drake.training import slot_policy as slot_trainer
 
 Q = np.array([0.1, -0.4, 0.0, -2.3, 0.0, 2.0, 0.8, 0.04])
 
@@ -114,7 +116,7 @@ def test_true_labels_give_back_the_recorded_poses(expert_dir, rotation):
     the wrist camera's pose through FK are one consistent geometry (the objects stand upright,
     so the yaw labels lose nothing either)."""
     cameras = load_scenario("sorting").cameras
-    ds, ids, samples, labels = localizer.load_labels(expert_dir, cameras=cameras, stride=3, rotation=rotation,
+    ds, ids, samples, labels = trainer.load_labels(expert_dir, cameras=cameras, stride=3, rotation=rotation,
                                                      progress=False)
     assert len(ids) == 1 and labels["uv"].shape == (len(samples), 3, 1, 2)
     assert labels["rot"].shape == (len(samples), 3, 1, rotations.ROTATIONS[rotation])
@@ -161,19 +163,19 @@ def test_yaw_votes_resolve_the_half_turn_from_the_single_angle_and_name_a_bad_ki
 
 @pytest.mark.slow
 def test_a_trained_localizer_drives_the_privileged_policy_from_the_views(expert_dir, tmp_path):
-    metrics = localizer.run(expert_dir, steps=2, out=tmp_path / "loc", batch_size=2, width=8, stride=10,
+    metrics = trainer.run(expert_dir, steps=2, out=tmp_path / "loc", batch_size=2, width=8, stride=10,
                             val_episodes=0, threads=1, progress=False)
     assert metrics["val"] is None and (tmp_path / "loc" / "log.csv").is_file()
     # Fine-tuning starts from the checkpoint's weights; a mismatched one is named.
-    tuned = localizer.run(expert_dir, steps=1, out=tmp_path / "tuned", batch_size=2, stride=10, val_episodes=0,
+    tuned = trainer.run(expert_dir, steps=1, out=tmp_path / "tuned", batch_size=2, stride=10, val_episodes=0,
                           threads=1, progress=False, init=tmp_path / "loc", rot_weight=1.0, lr=0.0)
     assert tuned["init"] == str(tmp_path / "loc") and tuned["rot_weight"] == 1.0
     a, b = (torch.load(d / "localizer.pt", weights_only=True)["state_dict"] for d in (tmp_path / "loc", tmp_path / "tuned"))
     assert torch.equal(a["heat.weight"], b["heat.weight"])  # lr 0: the start weights, unchanged
-    errors = localizer.evaluate_checkpoint(tmp_path / "loc", expert_dir, stride=10, progress=False)
+    errors = trainer.evaluate_checkpoint(tmp_path / "loc", expert_dir, stride=10, progress=False)
     assert errors["present"] > 0 and errors["missed"] + errors["resting"] + errors["lifted"] == errors["present"]
     assert localizer.main(["--data", str(expert_dir), "--evaluate", str(tmp_path / "nowhere")]) == 2
-    privileged.run(expert_dir, out=tmp_path / "p", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
+    slot_trainer.run(expert_dir, out=tmp_path / "p", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
     policy = resolve_policy(f"{tmp_path / 'p'}?localizer={tmp_path / 'loc'}")
     assert isinstance(policy, LocalizedPolicy) and not policy.observes_object_poses
 
@@ -201,7 +203,7 @@ def test_a_trained_localizer_drives_the_privileged_policy_from_the_views(expert_
 
 @pytest.mark.slow
 def test_bad_localizer_options_name_the_problem(expert_dir, tmp_path):
-    privileged.run(expert_dir, out=tmp_path / "p", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
+    slot_trainer.run(expert_dir, out=tmp_path / "p", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
     with pytest.raises(PolicyLoadError, match="does not exist"):
         resolve_policy(f"{tmp_path / 'p'}?localizer={tmp_path / 'nowhere'}")
     (tmp_path / "empty").mkdir()
@@ -222,8 +224,8 @@ def test_a_pipeline_directory_pairs_a_policy_with_its_localizer(expert_dir, tmp_
     from divla_drake.policies.resolve import PIPELINE_FILE
 
     pipe = tmp_path / "pipe"
-    privileged.run(expert_dir, out=pipe / "policy", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
-    localizer.run(expert_dir, steps=1, out=pipe / "localizer", batch_size=2, width=8, stride=10, val_episodes=0,
+    slot_trainer.run(expert_dir, out=pipe / "policy", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
+    trainer.run(expert_dir, steps=1, out=pipe / "localizer", batch_size=2, width=8, stride=10, val_episodes=0,
                   threads=1, progress=False)
     (pipe / PIPELINE_FILE).write_text(json.dumps({"policy": "policy", "localizer": "localizer"}))
     policy = resolve_policy(str(pipe))
@@ -242,7 +244,7 @@ def test_a_pipeline_directory_pairs_a_policy_with_its_localizer(expert_dir, tmp_
 
 @pytest.mark.slow
 def test_tracking_keeps_hidden_objects_and_drops_one_off_detections(expert_dir, tmp_path):
-    privileged.run(expert_dir, out=tmp_path / "p", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
+    slot_trainer.run(expert_dir, out=tmp_path / "p", steps=2, batch_size=8, threads=1, hidden_dim=32, progress=False)
     priv = PrivilegedPolicy.from_checkpoint(tmp_path / "p")
     (name,) = priv.model.config.identities
     X, ghost = np.eye(4), np.eye(4)

@@ -251,7 +251,7 @@ def build(c: TrainConfig, p: Prepared):
         raise UsageError(f"--resume: the tokenizer built from {c.data} differs from the saved one")
     vision_record = None
     if c.vision_init is not None:
-        from divla_drake.pretrain_vision import load_vision
+        from divla_drake.training.vision import load_vision
 
         # Before the optimizer is built: a frozen encoder's weights are not among its parameters.
         vision_record = load_vision(model, c.vision_init, freeze=c.freeze_vision)
