@@ -26,6 +26,22 @@ def test_plot_at_the_extremes(tmp_path, correct):
     assert (tmp_path / "p.png").stat().st_size > 1000
 
 
+
+def test_plot_leaves_the_callers_backend_alone(tmp_path):
+    # eval.run in a notebook once switched the kernel to Agg, and the notebook's figures vanished.
+    import matplotlib
+
+    before = matplotlib.get_backend()
+    matplotlib.use("pdf")
+    try:
+        summary = summarize([{"setting": "seen", "n_objects": 1, "n_correct": 1, "wall_time_s": 1.0,
+                              "sim_time_s": 2.0, "objects": [{"outcome": "correct"}]}], ["seen"])
+        plot_success(tmp_path / "p.png", summary, title="t")
+        assert matplotlib.get_backend() == "pdf"
+        assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
+    finally:
+        matplotlib.use(before)
+
 def test_reasoning_grounding_counts_phrases_that_name_absent_objects():
     vocab = ["red toy car", "blue hex key", "white lamb"]
     trace = [[0.1, "grabbing the red toy car"], [0.9, "placing the red toy car in the toy car sector"],
