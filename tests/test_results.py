@@ -42,6 +42,7 @@ def test_plot_leaves_the_callers_backend_alone(tmp_path):
     finally:
         matplotlib.use(before)
 
+
 def test_reasoning_grounding_counts_phrases_that_name_absent_objects():
     vocab = ["red toy car", "blue hex key", "white lamb"]
     trace = [[0.1, "grabbing the red toy car"], [0.9, "placing the red toy car in the toy car sector"],

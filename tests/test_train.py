@@ -489,3 +489,27 @@ def test_run_takes_a_train_config_or_keywords(tmp_path):
         divla.run(c)
     with pytest.raises(TypeError, match="no other options"):
         divla.run(c, steps=2)
+
+
+def test_the_loss_plot_leaves_the_callers_backend_alone(tmp_path):
+    # A training run started from a notebook must not switch the kernel to Agg (its figures vanish).
+    import csv
+
+    import matplotlib
+
+    from divla_drake.training.common import LOG_FIELDS, plot_losses
+
+    log = tmp_path / "train_log.csv"
+    with log.open("w", newline="") as f:
+        w = csv.DictWriter(f, LOG_FIELDS)
+        w.writeheader()
+        for step, loss in ((10, 1.0), (20, 0.5)):
+            w.writerow(dict(step=step, loss=2 * loss, diffusion_loss=loss, ntp_loss=loss, lr=1e-3, wall_time=step))
+    before = matplotlib.get_backend()
+    matplotlib.use("pdf")
+    try:
+        plot_losses(log, tmp_path / "loss.png")
+        assert matplotlib.get_backend() == "pdf"
+        assert (tmp_path / "loss.png").read_bytes()[:4] == b"\x89PNG"
+    finally:
+        matplotlib.use(before)

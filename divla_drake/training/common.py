@@ -50,17 +50,18 @@ def log_window(path: Path, step: int, window: list[list[float]], wall: float) ->
 
 
 def plot_losses(log_path: Path, png_path: Path) -> None:
-    """L_diff and L_ntp of ``train_log.csv`` against the step (log scale) into a PNG."""
-    import matplotlib
+    """L_diff and L_ntp of ``train_log.csv`` against the step (log scale) into a PNG.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    Drawn on a bare matplotlib Figure, not through pyplot, so a run started from a notebook keeps
+    the notebook's backend (``matplotlib.use("Agg")`` here hid every later figure there)."""
+    from matplotlib.figure import Figure
 
     rows = read_log(log_path, sys.maxsize)
     if not rows:
         return
     step = [int(r["step"]) for r in rows]
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    fig = Figure(figsize=(9, 3.2))
+    axes = fig.subplots(1, 2)
     for ax, key, title in zip(axes, ("diffusion_loss", "ntp_loss"), ("L_diff", "L_ntp")):
         values = [float(r[key]) for r in rows]
         ax.plot(step, values)
@@ -71,7 +72,6 @@ def plot_losses(log_path: Path, png_path: Path) -> None:
         ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(png_path, dpi=100)
-    plt.close(fig)
 
 
 class StopOnInterrupt:
