@@ -160,10 +160,9 @@ def write_summary(path: Path, summary: dict, meta: dict) -> None:
 
 def plot_success(path: Path, summary: dict, *, title: str, metric: str = "objects") -> None:
     """Bar plot of per-object (metric="objects") or per-episode success, with Wilson intervals."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # A bare Figure, not pyplot: the caller's matplotlib backend (a notebook's inline one) is left
+    # as it is, and no figure is left open in pyplot's list.
+    from matplotlib.figure import Figure
 
     rows = summary["rows"]
     names = [r["setting"] for r in rows]
@@ -172,7 +171,8 @@ def plot_success(path: Path, summary: dict, *, title: str, metric: str = "object
     # Clamped: at 0% or 100% rounding can put the rate a hair outside its own interval.
     err = [[max(0.0, 100 * (r[rate] - r[ci][0])) for r in rows],
            [max(0.0, 100 * (r[ci][1] - r[rate])) for r in rows]]
-    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(rows), 3.2))
+    fig = Figure(figsize=(1.6 + 1.4 * len(rows), 3.2))
+    ax = fig.subplots()
     ax.bar(names, rates, yerr=err, capsize=4, color="#4c72b0")
     ax.set_ylim(0, 105)
     ax.set_ylabel("objects placed (%)" if metric == "objects" else "episodes succeeded (%)")
@@ -183,4 +183,3 @@ def plot_success(path: Path, summary: dict, *, title: str, metric: str = "object
         ax.text(i, min(r + 3, 100), f"{r:.0f}", ha="center", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)

@@ -26,6 +26,22 @@ def test_plot_at_the_extremes(tmp_path, correct):
     assert (tmp_path / "p.png").stat().st_size > 1000
 
 
+def test_plot_leaves_the_backend_and_pyplot_alone(tmp_path):
+    # eval.run() in a notebook writes this plot; switching to Agg would silence the notebook's plots.
+    import matplotlib
+    import matplotlib.pyplot as plt
+
+    backend, open_figures = matplotlib.get_backend(), plt.get_fignums()
+    ep = {"setting": "seen", "n_objects": 1, "n_correct": 1, "wall_time_s": 1.0, "sim_time_s": 2.0,
+          "objects": [{"outcome": "correct"}]}
+    try:
+        plt.switch_backend("svg")  # a backend other than Agg, as a notebook's inline one is
+        plot_success(tmp_path / "p.png", summarize([ep], ["seen"]), title="t")
+        assert matplotlib.get_backend() == "svg" and plt.get_fignums() == open_figures
+    finally:
+        plt.switch_backend(backend)
+
+
 def test_reasoning_grounding_counts_phrases_that_name_absent_objects():
     vocab = ["red toy car", "blue hex key", "white lamb"]
     trace = [[0.1, "grabbing the red toy car"], [0.9, "placing the red toy car in the toy car sector"],
