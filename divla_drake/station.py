@@ -30,12 +30,13 @@ from pydrake.geometry import (
     RenderCameraCore,
     RenderEngineVtkParams,
 )
-from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.math import RigidTransform
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantValueSource, MatrixGain, Multiplexer
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
+from divla_drake.perception.camera import camera_pose
 from divla_drake.policies.adapters import make_policy_system
 from divla_drake.robots.rig import PandaRig, make_rig
 from divla_drake.scenario import CameraSpec, StationScenario
@@ -58,23 +59,6 @@ def action_limits() -> tuple[np.ndarray, np.ndarray]:
 def home_action() -> np.ndarray:
     """The Panda's home action (the default robot's)."""
     return PandaRig().home_action()
-
-
-def camera_pose(spec: CameraSpec) -> RigidTransform:
-    """X_PC of a camera: from rpy if given, else looking from xyz at look_at (+z forward, +y down)."""
-    p = np.asarray(spec.xyz, float)
-    if spec.rpy_deg:
-        return RigidTransform(RollPitchYaw(np.deg2rad(spec.rpy_deg)), p)
-    f = np.asarray(spec.look_at, float) - p
-    if np.linalg.norm(f) < 1e-9:
-        raise ValueError(f"camera {spec.name!r}: look_at equals xyz")
-    z = f / np.linalg.norm(f)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    if np.linalg.norm(x) < 1e-6:  # looking straight down: any right vector will do
-        x = np.array([0.0, -1.0, 0.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    return RigidTransform(RotationMatrix(np.column_stack([x, y, z])), p)
 
 
 def add_camera(builder, plant, scene_graph, spec: CameraSpec) -> RgbdSensor:

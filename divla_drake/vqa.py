@@ -159,7 +159,7 @@ class VQAScene:
 
 
 def _camera_frame(scenario, name: str = "front"):
-    from divla_drake.station import camera_pose
+    from divla_drake.perception.camera import camera_pose
 
     (spec,) = [c for c in scenario.cameras if c.name == name]
     return camera_pose(spec)

@@ -1,14 +1,15 @@
-"""Camera mounts, poses and the pinhole projection of the station's cameras."""
+"""Camera poses, mounts and the pinhole projection of the station's cameras (the station builds
+its sensors from `camera_pose`; the localizer and the labels project with the same numbers)."""
 
 from __future__ import annotations
 
 import numpy as np
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 
 
 def camera_mounts(cameras) -> list[np.ndarray]:
     """Per view, X_WC (4, 4) of a world camera, or X_TC (in the TCP frame) of a wrist camera."""
     from divla_drake.kinematics import TCP_OFFSET
-    from divla_drake.station import camera_pose
 
     X_TH = np.eye(4)
     X_TH[2, 3] = -TCP_OFFSET  # the hand frame sits TCP_OFFSET behind the TCP along its z
@@ -44,3 +45,20 @@ def project(cameras, X_WC: np.ndarray, p_W: np.ndarray, *, crop_area: float) -> 
         ok = (p_C[:, 2] > 0.02) & (u >= 0) & (u < 1) & (v >= 0) & (v < 1)
         out[i, ok] = np.stack([u, v], -1)[ok]
     return out
+
+
+def camera_pose(spec) -> RigidTransform:
+    """X_PC of a camera: from rpy if given, else looking from xyz at look_at (+z forward, +y down)."""
+    p = np.asarray(spec.xyz, float)
+    if spec.rpy_deg:
+        return RigidTransform(RollPitchYaw(np.deg2rad(spec.rpy_deg)), p)
+    f = np.asarray(spec.look_at, float) - p
+    if np.linalg.norm(f) < 1e-9:
+        raise ValueError(f"camera {spec.name!r}: look_at equals xyz")
+    z = f / np.linalg.norm(f)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    if np.linalg.norm(x) < 1e-6:  # looking straight down: any right vector will do
+        x = np.array([0.0, -1.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return RigidTransform(RotationMatrix(np.column_stack([x, y, z])), p)
