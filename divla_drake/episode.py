@@ -107,7 +107,8 @@ def _simulate(simulator, station, monitor_ctx, approach: _ClosestApproach, swap)
             text = reasoning_port.Eval(context)
             if text and (not trace or trace[-1][1] != text):
                 trace.append([round(context.get_time(), 3), text])
-    except Exception as e:  # noqa: BLE001 - a failing policy fails its episode, not the evaluation
+    except (Exception, SystemExit) as e:  # noqa: BLE001 - a failing policy (or Drake check, which
+        # raises SystemExit) fails its episode, not the evaluation
         error = f"{type(e).__name__}: {e}"
     return trace, error
 

@@ -8,21 +8,23 @@ cluster); all three give the same per-episode results for the same seeds. --resu
 the episodes missing from (or failed in) an existing episodes.jsonl. `--policy ws://HOST:PORT`
 queries a policy server (`python -m divla_drake.serve`) instead of loading the network here.
 
-An episode that cannot run (its policy server is gone, its Ray worker died) gets a record with
-"error" set and its objects marked "not_run"; the evaluation goes on.
+An episode that cannot run gets a record with "error" set and its objects marked "not_run",
+and the evaluation goes on: whatever it raised (SystemExit from a failed Drake check too; only
+KeyboardInterrupt stops the run), a policy server that is gone, a worker process that died twice
+on it (once, and it runs again), or --episode-timeout passed (a worker stuck past it is killed).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import sys
 import time
 from pathlib import Path
 
 from divla_drake.cli import UsageError, check_out_dir, one_thread, worker_init
+from divla_drake.episode_pool import imap_supervised, watchdog
 from divla_drake.scenario import ScenarioError, load_scenario, nearest
 from divla_drake.tasks import TASKS, get_task
 
@@ -30,6 +32,9 @@ from divla_drake.tasks import TASKS, get_task
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 DEFAULT_POLICY = "expert"
+# Wall-clock limit of one episode (--episode-timeout): generous, since a DiVLA episode on a
+# loaded machine takes minutes; it exists to turn a hang into an error record.
+DEFAULT_EPISODE_TIMEOUT_S = 1800.0
 CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
 # The end-to-end DiVLA-tiny (pixels in; see its MODEL_CARD.md): the VQA probe's default.
 SHIPPED_CHECKPOINT = CHECKPOINTS / "divla_tiny"
@@ -53,20 +58,33 @@ FULL_RUNS = {"sorting": ("python -m divla_drake.eval sorting --episodes 50 --see
 
 
 def _episode_job(job: tuple) -> dict:
-    scenario, seed, policy, record_path, n_action_steps, intervene = job
+    scenario, seed, policy, record_path, n_action_steps, intervene, timeout_s = job
     from divla_drake.episode import run_episode
 
     part = None if record_path is None else record_path.with_name(record_path.name + ".part")
     try:
         # Written as .part and renamed when finished, so a killed run leaves no truncated MCAP
         # under an episode's name.
-        rec = run_episode(scenario, seed, policy, record_path=part, n_action_steps=n_action_steps,
-                          intervene=intervene)
+        with watchdog(timeout_s):
+            rec = run_episode(scenario, seed, policy, record_path=part, n_action_steps=n_action_steps,
+                              intervene=intervene)
         if part is not None:
             os.replace(part, record_path)
         return rec
-    except Exception as e:  # noqa: BLE001 - e.g. reset() on a policy server that is gone
+    except KeyboardInterrupt:
+        raise
+    except BaseException as e:  # noqa: BLE001 - SystemExit too (a failed Drake check): the run goes on
         return failed_record(job, f"{type(e).__name__}: {e}")
+
+
+def _job_label(job: tuple) -> str:
+    return f"{job[0].setting} seed {job[1]}"
+
+
+def hard_timeout(timeout_s: float) -> float:
+    """When a worker still on its episode is killed: the in-process watchdog's limit and a grace
+    period (it fires only when Python code runs; a hang in native code needs the kill)."""
+    return timeout_s + 10.0 + 0.1 * timeout_s
 
 
 def _ray_episode_job(job: tuple) -> dict:
@@ -142,7 +160,8 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
         scenario_file: str | Path | None = None, scenario_name: str | None = None,
         n_action_steps: int | None = None, progress: bool = True, quiet: bool = False,
         ray: bool | str = False, resume: bool = False, visual: str = "none", camera_shift: bool = False,
-        task_id: int | None = None, intervene: str | None = None) -> dict:
+        task_id: int | None = None, intervene: str | None = None,
+        episode_timeout: float = DEFAULT_EPISODE_TIMEOUT_S) -> dict:
     """Evaluates `policy` on `episodes` seeded episodes of each selected setting.
 
     Episode i of a setting uses seed `seed + i`; its result does not depend on `workers` or `ray`.
@@ -164,12 +183,16 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
         task_id: run only the task_id-th setting (1-based; multitask's five tasks).
         intervene: "swap" replaces the carried object by one of another category mid-transport
             (sorting, paper §4.4); each record's "intervention" holds the outcome.
+        episode_timeout: wall-clock seconds after which an episode ends with an EpisodeTimeout
+            error record (a worker stuck in native code is killed a little later).
 
     Returns:
         The summary dict (also written to out/summary.json), with "rows" per setting and
         "episodes", the per-episode records in (setting, seed) order.
     """
     task_def, settings = _check_arguments(task, setting, task_id, intervene, visual, episodes, workers, ray)
+    if not 0 < episode_timeout < float("inf"):
+        raise UsageError(f"--episode-timeout must be a positive number of seconds, got {episode_timeout}")
     if policy is None:
         policy = default_policy(task)
     from divla_drake.policies.resolve import resolve_policy
@@ -192,7 +215,7 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
         scenario = base.replace(setting=s)
         for i in range(episodes):
             rec = mcap_dir / f"{s}_seed{seed + i}.mcap" if record else None
-            jobs.append((scenario, seed + i, policy, rec, n_action_steps, intervene))
+            jobs.append((scenario, seed + i, policy, rec, n_action_steps, intervene, episode_timeout))
 
     t0 = time.perf_counter()
     jsonl = out / "episodes.jsonl"
@@ -324,10 +347,12 @@ def _run_jobs(jobs: list, records: list, jsonl: Path, *, task: str, workers: int
                 for job in jobs:
                     finish(_episode_job(job))
         elif jobs:
-            # spawn: a fresh interpreter per worker, no forked Drake/torch state.
-            with mp.get_context("spawn").Pool(workers, initializer=worker_init) as pool:
-                for rec in pool.imap_unordered(_episode_job, jobs):
-                    finish(rec)
+            # A worker that dies runs its episode once more on a new one, then records it failed;
+            # one stuck past the watchdog is killed (episode_pool.py).
+            for rec in imap_supervised(_episode_job, jobs, workers=workers, on_error=failed_record,
+                                       initializer=worker_init, hard_timeout_s=hard_timeout(jobs[0][6]),
+                                       label=_job_label):
+                finish(rec)
 
 
 def _report(out: Path, summary: dict, meta: dict, records: list, *, title: str, record: bool,
@@ -391,6 +416,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default=None, help="scenario name in the file (default: the task's)")
     p.add_argument("--n-action-steps", type=int, default=None,
                    help="chunk rows executed per policy query (default: the checkpoint's)")
+    p.add_argument("--episode-timeout", type=float, default=DEFAULT_EPISODE_TIMEOUT_S, metavar="S",
+                   help="wall-clock seconds after which an episode is stopped and recorded with an "
+                        f"error, the run going on (default {DEFAULT_EPISODE_TIMEOUT_S:g})")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return p
 
@@ -408,7 +436,8 @@ def main(argv: list[str] | None = None) -> int:
             workers=args.workers, out=args.out, record=args.record, scenario_file=args.scenario_file,
             scenario_name=args.scenario, n_action_steps=args.n_action_steps,
             progress=not args.no_progress, ray=args.ray, resume=args.resume, visual=args.visual,
-            camera_shift=args.camera_shift, task_id=args.task_id, intervene=args.intervene)
+            camera_shift=args.camera_shift, task_id=args.task_id, intervene=args.intervene,
+            episode_timeout=args.episode_timeout)
     except (UsageError, ScenarioError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
