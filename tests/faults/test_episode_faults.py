@@ -216,3 +216,21 @@ def test_a_bad_episode_timeout_is_one_line_and_exit_2(value, tmp_path):
 def test_help_documents_the_episode_timeout():
     text = divla_eval.build_parser().format_help()
     assert "--episode-timeout S" in text and "default 1800" in " ".join(text.split())
+
+
+@pytest.mark.slow
+def test_with_ray_a_system_exit_and_a_hang_are_error_records(tmp_path, short_scenario):
+    ray = pytest.importorskip("ray", reason="Ray is an optional extra: pip install 'divla_drake[ray]'")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=100 * 2**20)
+    # The policies defined in this (non-importable) test module travel by value to the workers.
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    try:
+        exits = _run(tmp_path, "exit", _Hold("exit"), short_scenario, ray=True)
+        hangs = _run(tmp_path, "hang", _Hold("sleep"), short_scenario, ray=True, episode_timeout=10)
+    finally:
+        ray.cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
+        ray.shutdown()
+    for result, error in ((exits, "SystemExit: Failure at"), (hangs, "EpisodeTimeout: the episode ran past")):
+        ok, bad = result["episodes"]
+        assert ok["error"] is None and bad["error"].startswith(error)
+    assert (tmp_path / "hang" / "summary.json").exists()
