@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
+import pickle
 import signal
 import sys
 import threading
@@ -62,18 +63,42 @@ def watchdog(seconds: float | None):
 
 
 def _serve(conn, fn, initializer) -> None:
-    """A worker's loop: one job in, one result out, until the parent sends None or goes away."""
+    """A worker's loop: one job in, one result out, until the parent sends None or goes away.
+
+    A job that cannot be unpickled here (a class defined in a notebook's __main__), an
+    exception from fn, or a result that cannot be pickled comes back as _Failed: the job's
+    error, not the worker's death.
+    """
     if initializer is not None:
         initializer()
     while True:
         try:
-            job = conn.recv()
+            data = conn.recv_bytes()
         except (EOFError, OSError):
             return
+        try:
+            job = pickle.loads(data)
+        except Exception as e:  # noqa: BLE001 - e.g. AttributeError: Can't get attribute 'Policy'
+            conn.send(_Failed(f"the worker process could not unpickle its job ({type(e).__name__}: {e})"))
+            continue
         if job is None:
             return
         conn.send(_Started)  # the parent's hard timeout counts from here, not from the spawn
-        conn.send(fn(job))
+        try:
+            result = fn(job)
+        except Exception as e:  # noqa: BLE001 - fn should not raise; if it does, it is this job's error
+            result = _Failed(f"{type(e).__name__}: {e}")
+        try:
+            conn.send(result)
+        except (pickle.PicklingError, TypeError, AttributeError) as e:
+            conn.send(_Failed(f"the worker process could not pickle the result ({type(e).__name__}: {e})"))
+
+
+class _Failed:
+    """A job's error, as the worker reports it."""
+
+    def __init__(self, text: str):
+        self.text = text
 
 
 class _Worker:
@@ -86,7 +111,8 @@ class _Worker:
 
     def give(self, job) -> None:
         self.job, self.started = job, time.monotonic()
-        self.conn.send(job[1])
+        with contextlib.suppress(OSError):  # it died: its sentinel says so, and the job is retried
+            self.conn.send(job[1])
 
     def stop(self, *, kill: bool = False) -> None:
         if not kill:
@@ -147,7 +173,7 @@ def imap_supervised(fn: Callable[[Any], Any], jobs: Iterable[Any], *, workers: i
                     busy.remove(worker)
                     if result is not _DEAD:
                         idle.append(worker)
-                        yield result
+                        yield on_error(worker.job[1], result.text) if isinstance(result, _Failed) else result
                         continue
                     worker.stop(kill=True)
                     index, job = worker.job
@@ -180,15 +206,14 @@ class _Started:
 
 
 def _give(job, idle: list, ctx, fn, initializer) -> _Worker:
-    """Hands `job` to an idle worker, or to a new one if none is idle or the idle one died."""
+    """Hands `job` to an idle worker, or to a new one if none is idle (or alive)."""
     while idle:
         worker = idle.pop()
-        try:
-            worker.give(job)
-            return worker
-        except OSError:  # it died while idle (a broken pipe): its job was done, nothing is lost
-            worker.stop(kill=True)
-    worker = _Worker(ctx, fn, initializer)
+        if worker.process.is_alive():
+            break
+        worker.stop(kill=True)  # it died while idle: its jobs were done, nothing is lost
+    else:
+        worker = _Worker(ctx, fn, initializer)
     worker.give(job)
     return worker
 

@@ -185,6 +185,30 @@ def test_the_pool_records_a_job_whose_worker_dies_twice_and_kills_a_stuck_one(ca
     assert err.count("warning: a worker process died") == 1 and "running job -1; running it once more" in err
 
 
+def _fails_to_load():
+    raise ImportError("No module named 'notebook_policy'")
+
+
+class _LoadsNowhere:
+    """Pickles, but does not unpickle in a worker (like a class defined in a notebook)."""
+
+    def __reduce__(self):
+        return (_fails_to_load, ())
+
+
+def _raise_or_square(job):
+    if job == 5:
+        raise ValueError("five")
+    return 4 if isinstance(job, _LoadsNowhere) else job * job
+
+
+def test_a_job_that_does_not_unpickle_or_raises_is_its_error_and_the_worker_goes_on():
+    results = list(imap_supervised(_raise_or_square, [_LoadsNowhere(), 5, 3], workers=1,
+                                   on_error=lambda job, msg: msg))
+    assert results == ["the worker process could not unpickle its job (ImportError: No module named "
+                       "'notebook_policy')", "ValueError: five", 9]
+
+
 def test_the_watchdog_interrupts_python_code_and_is_disarmed_after():
     before = signal.getsignal(signal.SIGALRM)
     t0 = time.monotonic()
