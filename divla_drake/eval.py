@@ -169,13 +169,15 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
         The summary dict (also written to out/summary.json), with "rows" per setting and
         "episodes", the per-episode records in (setting, seed) order.
     """
-    task_def, settings = _check_arguments(task, setting, task_id, intervene, visual, episodes, workers, ray)
+    task_def, settings = _check_arguments(task, setting, task_id, intervene, visual, episodes, workers, ray,
+                                          seed=seed, n_action_steps=n_action_steps)
     if policy is None:
         policy = default_policy(task)
     from divla_drake.policies.resolve import resolve_policy
 
-    policy_obj = resolve_policy(policy)  # fail fast on a missing checkpoint, before any worker starts
+    # The scenario first: it is cheaper to check than a checkpoint is to load.
     base = load_scenario(task, name=scenario_name, filename=scenario_file)
+    policy_obj = resolve_policy(policy)  # fail fast on a missing checkpoint, before any worker starts
     if camera_shift:
         base = base.with_camera_shift()
     if visual != "none":
@@ -222,7 +224,8 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
     return {**meta, **summary, "episodes": records}
 
 
-def _check_arguments(task, setting, task_id, intervene, visual, episodes, workers, ray):
+def _check_arguments(task, setting, task_id, intervene, visual, episodes, workers, ray, *, seed=0,
+                     n_action_steps=None):
     """Validates run()'s choices (UsageError names the bad one); returns the task and its settings
     to run."""
     if task not in TASKS:
@@ -246,6 +249,10 @@ def _check_arguments(task, setting, task_id, intervene, visual, episodes, worker
         raise UsageError(f"--episodes must be a positive number of episodes, got {episodes}")
     if workers <= 0:
         raise UsageError(f"--workers must be >= 1, got {workers}")
+    if seed < 0:
+        raise UsageError(f"--seed must be >= 0 (episode i uses seed + i), got {seed}")
+    if n_action_steps is not None and n_action_steps < 1:
+        raise UsageError(f"--n-action-steps must be >= 1 (chunk rows per policy query), got {n_action_steps}")
     if ray is not False:
         from divla_drake.distributed import RayUnavailableError, import_ray
 

@@ -13,6 +13,7 @@ from importlib import resources
 from pathlib import Path
 
 from divla_drake.errors import ScenarioError, nearest  # noqa: F401 - re-exported
+from divla_drake.scenario_checks import check_area_fits, check_keys, check_numbers, check_range
 
 SORTING_SETTINGS: tuple[str, ...] = ("seen", "mixed", "cluttered_seen", "cluttered_mixed")
 # The robots a station can hold (divla_drake/robots/rig.py: RIGS).
@@ -134,10 +135,12 @@ class PhysicsSpec:
         self.validate()
 
     def validate(self):
-        if not 1e-4 <= self.time_step <= 0.01:
-            raise ScenarioError(f"physics: {self.time_step=} must be within [1e-4, 0.01] s")
-        if self.friction <= 0:
-            raise ScenarioError(f"physics: {self.friction=} must be > 0")
+        check_numbers(self, "physics.")
+        check_range(self, "time_step", 1e-4, 0.01, where="physics.", hint=" s")
+        check_range(self, "friction", 0.0, 10.0, where="physics.", lo_open=True)
+        check_range(self, "sap_near_rigid_threshold", 0.0, 1.0, where="physics.")
+        check_range(self, "point_stiffness", 0.0, 1e9, where="physics.", lo_open=True, hint=" N/m")
+        check_range(self, "dissipation", 0.0, 100.0, where="physics.", hint=" s")
 
 
 @dataclass
@@ -194,6 +197,8 @@ class StationScenario:
         self.validate()
 
     def validate(self):
+        # First: NaN and inf compare False, so the range checks below would let them through.
+        check_numbers(self)
         if self.TASK and self.task != self.TASK:
             raise ScenarioError(f"{self.task=} is not a {self.TASK} scenario ({type(self).__name__})")
         if self.SETTINGS and self.setting not in self.SETTINGS:
@@ -214,11 +219,13 @@ class StationScenario:
         for name in ("velocity_scale", "acceleration_scale", "jerk_scale"):
             if not 0 < getattr(self, name) <= 1:
                 raise ScenarioError(f"{name}={getattr(self, name)} must be in (0, 1]")
-        if self.policy_rate_hz <= 0:
-            raise ScenarioError(f"{self.policy_rate_hz=} must be > 0")
-        if self.settle_time < 0 or self.time_limit_base <= 0 or self.time_limit_per_object < 0:
-            raise ScenarioError(f"time limits must be positive: {self.settle_time=}, "
-                                f"{self.time_limit_base=}, {self.time_limit_per_object=}")
+        check_range(self, "policy_rate_hz", 0.0, 1000.0, lo_open=True, hint=" Hz")
+        # A zero period never updates the interpolator or the monitor (nothing is ever scored).
+        check_range(self, "interpolator_period", 0.0, 0.1, lo_open=True, hint=" s")
+        check_range(self, "monitor_period", 0.0, 1.0, lo_open=True, hint=" s")
+        check_range(self, "settle_time", 0.0, 60.0, hint=" s")
+        check_range(self, "time_limit_base", 0.0, 3600.0, lo_open=True, hint=" s")
+        check_range(self, "time_limit_per_object", 0.0, 3600.0, hint=" s")
 
     def time_limit(self, n_objects: int) -> float:
         return self.settle_time + self.time_limit_base + self.time_limit_per_object * n_objects
@@ -280,6 +287,15 @@ class SortingScenario(StationScenario):
         if self.expert_order not in ("", "nearest", "highest"):
             raise ScenarioError(f"expert_order={self.expert_order!r} must be 'nearest', 'highest' or "
                                 "empty (by setting)")
+        check_range(self, "box_size", 0.1, 1.0, hint=" m")
+        check_range(self, "box_wall_height", 0.0, 0.3, lo_open=True, hint=" m")
+        if not self.cluttered:  # the cluttered settings pile objects on purpose
+            from divla_drake.objects import library
+
+            # sorting_scene places the easy settings' objects apart, centres anywhere in the area.
+            radii = sorted((o.half_extent for o in library(None if self.split == "all" else "seen")),
+                           reverse=True)[:self.n_objects_easy[1]]
+            check_area_fits(("area_x", "area_y"), self.area_x, self.area_y, radii, gap=0.015, inset=False)
 
     @property
     def resolved_expert_order(self) -> str:
@@ -319,26 +335,53 @@ def load_scenario(task: str = "sorting", *, name: str | None = None,
 
     The task's scenario class (divla_drake.tasks) is the YAML schema.
     """
-    import yaml
-
     from divla_drake.tasks import get_task
 
     schema = get_task(task).scenario_type
     path = Path(filename) if filename is not None else builtin_scenario_file(task)
-    if not path.is_file():
-        raise ScenarioError(f"scenario file {str(path)!r} does not exist; pass an existing YAML "
-                            f"file to --scenario-file")
-    try:
-        keys = list((yaml.safe_load(path.read_text()) or {}).keys())
-    except yaml.YAMLError as e:
-        raise ScenarioError(f"{path}: not valid YAML ({' '.join(str(e).split())})") from None
+    raw = read_scenario_file(path)
+    keys = [str(k) for k in raw]
     name = name or (keys[0] if filename is not None and keys else task)
     if name not in keys:
         raise ScenarioError(f"{path}: no scenario named {name!r}{nearest(name, keys)}; "
                             f"it has {', '.join(keys)}")
-    scenario = _load_yaml_typed(schema, filename=str(path), child_name=name)
-    if scenario.task != task:
-        raise ScenarioError(f"{path}: scenario {name!r} is for task {scenario.task!r}, not {task!r}")
-    # yaml_load_typed assigns fields after construction, so __post_init__ saw only defaults.
-    scenario.validate()
+    if not isinstance(raw[name], dict):
+        raise ScenarioError(f"{path}: scenario {name!r} must be a mapping of fields (field: value), got "
+                            f"{type(raw[name]).__name__} {str(raw[name])[:40]!r}")
+    try:
+        check_keys(schema, raw[name])
+        scenario = _load_yaml_typed(schema, filename=str(path), child_name=name)
+        if scenario.task != task:
+            raise ScenarioError(f"scenario {name!r} is for task {scenario.task!r}, not {task!r}")
+        # yaml_load_typed assigns fields after construction, so __post_init__ saw only defaults.
+        scenario.validate()
+    except ScenarioError as e:
+        msg = str(e)
+        raise ScenarioError(msg if msg.startswith(str(path)) else f"{path}: {msg}") from None
     return scenario
+
+
+def read_scenario_file(path: Path) -> dict:
+    """The raw YAML of a scenario file: a mapping of scenario names, or ScenarioError saying why not."""
+    import yaml
+
+    if path.is_dir():
+        raise ScenarioError(f"scenario file {str(path)!r} is a directory; pass a YAML file to --scenario-file")
+    if not path.is_file():
+        raise ScenarioError(f"scenario file {str(path)!r} does not exist; pass an existing YAML "
+                            f"file to --scenario-file")
+    try:
+        raw = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise ScenarioError(f"{path}: not a text file (not UTF-8); pass a YAML scenario file") from None
+    except OSError as e:
+        raise ScenarioError(f"{path}: cannot be read ({e.strerror or e}); check its permissions") from None
+    except yaml.YAMLError as e:
+        raise ScenarioError(f"{path}: not valid YAML ({' '.join(str(e).split())})") from None
+    if raw is None:
+        raise ScenarioError(f"{path}: the file is empty; it must map scenario names to scenarios "
+                            f"(e.g. 'sorting: {{task: sorting}}')")
+    if not isinstance(raw, dict):
+        raise ScenarioError(f"{path}: the top level is a {type(raw).__name__} ({str(raw)[:40]!r}), not a mapping of scenario "
+                            f"names to scenarios (e.g. 'sorting: {{task: sorting}}')")
+    return {str(k): v for k, v in raw.items()}
