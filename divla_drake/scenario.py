@@ -295,7 +295,7 @@ class SortingScenario(StationScenario):
             # sorting_scene places the easy settings' objects apart, centres anywhere in the area.
             radii = sorted((o.half_extent for o in library(None if self.split == "all" else "seen")),
                            reverse=True)[:self.n_objects_easy[1]]
-            check_area_fits(("area_x", "area_y"), self.area_x, self.area_y, radii, gap=0.015, inset=False)
+            check_area_fits(f"area_x={self.area_x}, area_y={self.area_y}", self.area_x, self.area_y, radii, gap=0.015, inset=False)
 
     @property
     def resolved_expert_order(self) -> str:

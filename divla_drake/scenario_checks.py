@@ -90,21 +90,28 @@ def check_range(obj, name: str, lo: float, hi: float, *, where: str = "", lo_ope
         raise ScenarioError(f"scenario field {where}{name}={v} must be in {bounds}{hint}")
 
 
-def check_area_fits(names: tuple[str, str], area_x, area_y, radii, *, gap: float, inset: bool) -> None:
+def check_area_fits(label: str, area_x, area_y, radii, *, gap: float, inset: bool) -> None:
     """Refuses an area that cannot hold non-touching footprints of `radii`, `gap` apart.
 
-    A necessary condition only (footprint discs cannot cover more than the region they lie in),
-    so no area that could work is refused. inset: footprints lie wholly inside the area (else
-    only their centres; `divla_drake.scene.fixtures.place_apart`).
+    `label` names the fields the area comes from, with their values. Two necessary conditions
+    only, so no area that could work is refused: the footprint discs cannot cover more than the
+    region they lie in, and their centres, at least d apart, number at most Oler's bound
+    (2/sqrt(3)) A/d^2 + P/(2d) + 1 for a convex region of area A and perimeter P, which is what
+    refuses a long thin strip. inset: footprints lie wholly inside the area (else only their
+    centres; `divla_drake.scene.fixtures.place_apart`).
     """
     wx, wy = area_x[1] - area_x[0], area_y[1] - area_y[0]
     if wx <= 0 or wy <= 0:
-        raise ScenarioError(f"scenario fields {names[0]}={area_x} and {names[1]}={area_y} must each be "
-                            f"[min, max] with min < max")
+        raise ScenarioError(f"scenario fields {label}: the area must have x and y ranges [min, max] with "
+                            f"min < max")
+    if len(radii) < 2:
+        return
     grow = gap if inset else 2 * max(radii) + gap
     region = (wx + grow) * (wy + grow)
     needed = sum(math.pi * (r + gap / 2) ** 2 for r in radii)
-    if needed > region or (inset and 2 * max(radii) > min(wx, wy)):
-        raise ScenarioError(f"scenario fields {names[0]}={area_x}, {names[1]}={area_y}: the area cannot hold "
-                            f"{len(radii)} objects apart (they need about {needed:.4f} m^2, it gives "
-                            f"{region:.4f}); enlarge the area or lower the object count")
+    d = 2 * min(radii) + gap
+    cx, cy = (max(wx - 2 * min(radii), 0.0), max(wy - 2 * min(radii), 0.0)) if inset else (wx, wy)
+    most = 2 / math.sqrt(3) * cx * cy / d**2 + (cx + cy) / d + 1
+    if needed > region or len(radii) > most:
+        raise ScenarioError(f"scenario fields {label}: the area ({wx:.3f} x {wy:.3f} m) cannot hold "
+                            f"{len(radii)} of the largest objects apart; enlarge it or lower the object count")

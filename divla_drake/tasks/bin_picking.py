@@ -14,6 +14,7 @@ import numpy as np
 
 from divla_drake.object_sets import bin_picking_objects
 from divla_drake.scenario import ScenarioError, StationScenario
+from divla_drake.scenario_checks import check_area_fits
 from divla_drake.scene.fixtures import add_container, add_panel, place_apart
 from divla_drake.scene.layout import Layout, PlacedObject, add_object
 from divla_drake.scene.table import add_table_and_floor
@@ -57,6 +58,16 @@ class BinPickingScenario(StationScenario):
         for name in ("panel_size", "basket_inner"):
             if len(getattr(self, name)) != 2 or min(getattr(self, name)) <= 0.05:
                 raise ScenarioError(f"{name}={getattr(self, name)} must be two sizes > 0.05 m")
+        # sample_layout places each seed's objects apart, wholly inside the panel less 1 cm a side;
+        # the seeds' groups of objects_per_episode cover all objects, so the largest group must fit.
+        n, objects = self.objects_per_episode, bin_picking_objects()
+        groups = [[objects[PERMUTATION[(n * s + j) % len(objects)]].half_extent for j in range(n)]
+                  for s in range(len(objects))]
+        radii = max(groups, key=lambda g: sum(r * r for r in g))
+        cx, cy = self.panel_center
+        hx, hy = self.panel_size[0] / 2 - 0.01, self.panel_size[1] / 2 - 0.01
+        check_area_fits(f"panel_center={self.panel_center}, panel_size={self.panel_size}", [cx - hx, cx + hx], [cy - hy, cy + hy], radii,
+                        gap=0.02, inset=True)
 
 
 def episode_objects(scenario: BinPickingScenario, seed: int):

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from divla_drake.scenario import CameraSpec, ScenarioError, StationScenario
+from divla_drake.scenario_checks import check_area_fits
 from divla_drake.scene.fixtures import add_container, add_panel, place_apart
 from divla_drake.scene.layout import Layout, PlacedObject
 from divla_drake.scene.table import TABLE_TOP_Z, add_table_and_floor
@@ -91,6 +92,9 @@ class BussingScenario(StationScenario):
                 raise ScenarioError(f"{name}={getattr(self, name)} must be two numbers")
         if self.panel_slot_pitch * 4 > self.panel_size[1]:
             raise ScenarioError(f"5 slots {self.panel_slot_pitch=} apart do not fit {self.panel_size=}")
+        # sample_layout places the objects apart, centres anywhere in the area ("mixed": any of them).
+        radii = sorted((s.half_extent for s in SEEN + UNSEEN), reverse=True)[:self.n_objects[1]]
+        check_area_fits(f"area_x={self.area_x}, area_y={self.area_y}", self.area_x, self.area_y, radii, gap=0.035, inset=False)
 
 
 def _pick(rng, pool, k):

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 from divla_drake.object_sets import novel_instruction_objects
 from divla_drake.scenario import ScenarioError, StationScenario
+from divla_drake.scenario_checks import check_area_fits
 from divla_drake.scene.fixtures import add_container, place_apart
 from divla_drake.scene.layout import Layout, PlacedObject, add_object
 from divla_drake.scene.table import add_table_and_floor
@@ -56,6 +57,9 @@ class NovelInstructionsScenario(StationScenario):
         super().validate()
         if self.sequence_length != 3:
             raise ScenarioError(f"{self.sequence_length=}: the paper's sequential template names 3 objects")
+        # sample_layout places all four objects apart, wholly inside the area.
+        radii = [novel_instruction_objects()[n].half_extent for n in OBJECTS]
+        check_area_fits(f"area_x={self.area_x}, area_y={self.area_y}", self.area_x, self.area_y, radii, gap=0.03, inset=True)
 
 
 def sample_layout(scenario: NovelInstructionsScenario, seed: int) -> Layout:

@@ -32,7 +32,7 @@ SCENARIO_CASES = [
     ("top_level_string", "just some words\n", ["top level is a str", "mapping"]),
     ("area_x_one_number", "sorting: {task: sorting, area_x: [0.5]}", ["area_x=[0.5]", "needs 2 numbers"]),
     ("area_too_small", "sorting: {task: sorting, area_x: [0.5, 0.52], area_y: [0.0, 0.02]}",
-     ["area_x=[0.5, 0.52]", "cannot hold 4 objects", "enlarge the area"]),
+     ["area_x=[0.5, 0.52]", "cannot hold 4 of the largest objects", "enlarge it"]),
     ("misspelt_field", "sorting: {task: sorting, box_sise: 0.3}", ["'box_sise'", "did you mean 'box_size'"]),
     ("misspelt_nested_field", "sorting: {task: sorting, physics: {frction: 1.0}}",
      ["'physics.frction'", "did you mean 'friction'"]),
@@ -123,6 +123,36 @@ def test_bad_scenario_file_is_one_line_exit_2(tmp_path, text, words):
     f.write_text(text)
     line = assert_one_line_exit_2(eval_with_scenario(tmp_path, f), words)
     assert str(f) in line  # which file
+
+
+# Areas too small for the other tasks' objects (each failed every episode under exit 0).
+OTHER_TASK_CASES = [
+    ("sorting_thin_strip", "sorting", "sorting: {task: sorting, area_x: [0.5, 0.51]}", ["area_x=[0.5, 0.51]"]),
+    ("novel_thin_area", "novel_instructions", "n: {task: novel_instructions, area_x: [0.5, 0.55]}",
+     ["area_x=[0.5, 0.55]", "cannot hold 4"]),
+    ("bin_picking_small_panel", "bin_picking", "b: {task: bin_picking, panel_size: [0.1, 0.1]}",
+     ["panel_size=[0.1, 0.1]", "cannot hold 3"]),
+    ("bin_picking_six_on_small_panel", "bin_picking",
+     "b: {task: bin_picking, objects_per_episode: 6, panel_size: [0.12, 0.2]}", ["cannot hold 6"]),
+    ("bussing_thin_area", "bussing", "b: {task: bussing, area_x: [0.0, 0.02]}", ["area_x=[0.0, 0.02]", "cannot hold 5"]),
+    ("bussing_area_nan", "bussing", "b: {task: bussing, area_y: [.nan, 0.6]}", ["area_y[0]=nan"]),
+    ("multitask_tray_one", "multitask", "m: {task: multitask, tray_size: [0.2]}", ["tray_size=[0.2]", "needs 2"]),
+    ("multitask_lid_inf", "multitask", "m: {task: multitask, lid_damping: .inf}", ["lid_damping=inf"]),
+    ("multitask_misspelt", "multitask", "m: {task: multitask, pot_yaw_noise: 10}",
+     ["'pot_yaw_noise'", "did you mean 'pot_yaw_noise_deg'"]),
+]
+
+
+@pytest.mark.parametrize("task, text, words", [c[1:] for c in OTHER_TASK_CASES],
+                         ids=[c[0] for c in OTHER_TASK_CASES])
+def test_bad_scenario_of_other_tasks(tmp_path, task, text, words):
+    f = tmp_path / "bad.yaml"
+    f.write_text(text)
+    out = tmp_path / "out"
+    proc = run_cli("eval", task, "--scenario-file", f, "--episodes", 1, "--workers", 1, "--policy", "expert",
+                   "--out", out, "--no-progress", cwd=tmp_path)
+    assert_one_line_exit_2(proc, words)
+    assert not (out / "episodes.jsonl").exists()
 
 
 def test_binary_scenario_file(tmp_path):
