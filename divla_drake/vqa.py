@@ -273,6 +273,8 @@ def run(policy_spec: str, *, episodes: int = 20, seed: int = 0, out: str | Path 
                          "checkpoint directory) or --policy ws://HOST:PORT")
     if episodes < 1:
         raise UsageError(f"--episodes must be >= 1, got {episodes}")
+    if seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {seed}")
     policy = resolve_policy(policy_spec)
     scenario = scenario or load_scenario("sorting")
     names = tuple(getattr(policy, "camera_names", ()) or ())

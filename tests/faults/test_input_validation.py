@@ -90,6 +90,13 @@ SCENARIO_CASES = [
     ("only_comment", "# nothing here\n", ["the file is empty"]),
     ("not_yaml", "sorting: {task: sorting\n", ["not valid YAML"]),
     ("wrong_task", "sorting: {task: bin_picking}\n", ["bin_picking"]),
+    ("camera_width_zero", "sorting: {task: sorting, cameras: [{name: front, width: 0}]}", ["width=0"]),
+    ("visual_mode_misspelt", "sorting: {task: sorting, visual: {mode: distractor}}",
+     ["visual.mode", "did you mean 'distractors'"]),
+    ("aloha_base_nan", "sorting: {task: sorting, aloha_base_x: .nan}", ["aloha_base_x=nan"]),
+    ("setting_misspelt", "sorting: {task: sorting, setting: sen}", ["did you mean 'seen'"]),
+    ("robot_misspelt", "sorting: {task: sorting, robot: pnda}", ["did you mean 'panda'"]),
+    ("unknown_top_field_far", "sorting: {task: sorting, zzzzzz: 1}", ["unknown scenario field 'zzzzzz'"]),
 ]
 
 
@@ -222,6 +229,17 @@ def test_eval_bad_flag_leaves_earlier_results_unchanged(tmp_path):
                    "--scenario-file", f, cwd=tmp_path)
     assert_one_line_exit_2(proc, ["policy_rate_hz=inf"])
     assert hashlib.sha256(jsonl.read_bytes()).hexdigest() == before
+
+
+@pytest.mark.parametrize("flag, value, words", [
+    ("--seed", -1, ["--seed must be >= 0", "-1"]),
+    ("--episodes", 0, ["--episodes must be >= 1", "0"]),
+])
+def test_eval_vqa_bad_flag(tmp_path, flag, value, words):
+    out = tmp_path / "out"
+    proc = run_cli("eval", "vqa", "--out", out, "--no-progress", "--episodes", 1, flag, value, cwd=tmp_path)
+    assert_one_line_exit_2(proc, words)
+    assert not out.exists() or not any(out.iterdir())
 
 
 @pytest.mark.parametrize("flag, value, words", [
