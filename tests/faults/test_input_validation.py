@@ -278,3 +278,19 @@ def test_shipped_scenarios_and_all_settings_still_load():
         for setting in get_task(task).settings:
             for mode in ("none", "distractors", "background", "lighting"):
                 base.replace(setting=setting).with_visual(mode)
+
+
+@pytest.mark.parametrize("text, words", [
+    ("sorting: {task: sorting, box_size: .nan}", ["box_size=nan"]),
+    ("sorting: {task: sorting, physics: {friction: .nan}}", ["physics.friction=nan"]),
+])
+def test_issue_nan_with_two_workers_and_the_default_policy(tmp_path, text, words):
+    """Issue #37's hang: NaN reached a Drake check in a pool worker. Now refused before the pool
+    starts, and before the default checkpoint is loaded."""
+    f = tmp_path / "bad.yaml"
+    f.write_text(text)
+    out = tmp_path / "out"
+    proc = run_cli("eval", "sorting", "--scenario-file", f, "--episodes", 1, "--workers", 2, "--out", out,
+                   "--no-progress", cwd=tmp_path)
+    assert_one_line_exit_2(proc, words)
+    assert not (out / "episodes.jsonl").exists()
