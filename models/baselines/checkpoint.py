@@ -9,7 +9,8 @@ from pathlib import Path
 
 from safetensors.torch import load_file, save_file
 
-from ..common.config_io import config_to_dict, from_dict
+from ..common.checkpoint_files import CheckpointError, reading
+from ..common.config_io import ConfigError, config_to_dict, from_dict
 from ..common.normalization import Normalizer
 from ..common.tokenizer import load_tokenizer
 from .object_divla import ObjectDiVLA
@@ -41,17 +42,37 @@ def is_privileged_checkpoint(path: str | Path) -> bool:
 
 
 def load_privileged(path: str | Path) -> SlotPolicy:
-    """Rebuilds a model written by :func:`save_privileged`, in eval mode."""
+    """Rebuilds a model written by :func:`save_privileged`, in eval mode.
+
+    Raises:
+        CheckpointError: a file is missing, cut or corrupt (the message names it and the fix).
+        ConfigError: privileged.json lacks a key or has an unknown one.
+    """
     path = Path(path)
     missing = [f for f in (FILE_CONFIG, FILE_WEIGHTS, FILE_NORM) if not (path / f).is_file()]
     if missing:
-        raise FileNotFoundError(f"{path} is not a privileged-policy checkpoint: {missing} missing; "
-                                "train one with python -m divla_drake.privileged --out DIR")
-    config = from_dict(PrivilegedConfig, json.loads((path / FILE_CONFIG).read_text()), "")
+        raise CheckpointError(f"{path} is not a privileged-policy checkpoint: {missing} missing; "
+                              "train one with python -m divla_drake.privileged --out DIR")
+    with reading(path / FILE_CONFIG, _RETRAIN, passthrough=(ConfigError,)):
+        config = from_dict(PrivilegedConfig, _json_object(path / FILE_CONFIG), "")
     if config.lm is not None:
-        model = ObjectDiVLA(config, load_tokenizer(path))
+        with reading(path, f"its word tokenizer is missing or damaged; {_RETRAIN}"):
+            model = ObjectDiVLA(config, load_tokenizer(path))
     else:
         model = PrivilegedPolicyNet(config)
-    model.load_state_dict(load_file(str(path / FILE_WEIGHTS)))
-    model.normalizer = Normalizer.from_dict(json.loads((path / FILE_NORM).read_text()))
+    with reading(path / FILE_WEIGHTS, f"the weights are truncated or corrupt, or were saved for another "
+                 f"{FILE_CONFIG}; {_RETRAIN}"):
+        model.load_state_dict(load_file(str(path / FILE_WEIGHTS)))
+    with reading(path / FILE_NORM, _RETRAIN):
+        model.normalizer = Normalizer.from_dict(_json_object(path / FILE_NORM))
     return model.eval()
+
+
+_RETRAIN = "copy the directory again, or retrain it with python -m divla_drake.privileged --out DIR"
+
+
+def _json_object(file: Path) -> dict:
+    value = json.loads(file.read_text())
+    if not isinstance(value, dict):
+        raise ValueError(f"expected a JSON object, got {type(value).__name__}")
+    return value

@@ -19,6 +19,7 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
+from ..common.checkpoint_files import CheckpointError, reading
 from ..common.config_io import ConfigError, config_to_dict
 from ..common.normalization import Normalizer
 from ..common.tokenizer import load_tokenizer
@@ -27,10 +28,9 @@ from .modeling import DiVLA
 
 FORMAT_VERSION = 1
 _FILES = ("config.json", "model.safetensors", "normalization.json", "meta.json")
+_RESAVE = "re-save it with models.divla.checkpoint.save_checkpoint (or copy the directory again)"
 
-
-class CheckpointError(FileNotFoundError):
-    """A checkpoint directory is missing or incomplete."""
+__all__ = ["CheckpointError", "load_checkpoint", "read_metadata", "save_checkpoint"]
 
 
 def save_checkpoint(model: DiVLA, path: str | Path, metadata: dict[str, Any] | None = None) -> Path:
@@ -58,7 +58,8 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> DiV
     """Rebuilds a model saved by :func:`save_checkpoint`, in eval mode.
 
     Raises:
-        CheckpointError: the directory or one of its files is missing.
+        CheckpointError: the directory or one of its files is missing, cut or corrupt (the message
+            names the file and the fix).
         ConfigError: config.json lacks a key or has an unknown one.
     """
     path = Path(path)
@@ -73,30 +74,47 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> DiV
             f"checkpoint {str(path)!r} is incomplete: missing {missing}. Fix: re-save it with "
             "models.divla.checkpoint.save_checkpoint."
         )
-    meta = json.loads((path / "meta.json").read_text())
+    meta = read_metadata(path)
     if meta.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(
             f"checkpoint {str(path)!r} has format_version={meta.get('format_version')!r}, "
             f"this code reads {FORMAT_VERSION}"
         )
     try:
-        config = config_from_dict(json.loads((path / "config.json").read_text()))
+        with reading(path / "config.json", _RESAVE, passthrough=(ConfigError,)):
+            config = config_from_dict(_read_json_object(path / "config.json"))
     except ConfigError as e:
         raise ConfigError(f"{path / 'config.json'}: {e}") from None
-    tokenizer = load_tokenizer(path / "tokenizer")
+    with reading(path / "tokenizer", _RESAVE):
+        tokenizer = load_tokenizer(path / "tokenizer")
     hf_config = None
     if config.backbone.kind == "qwen2vl":
         from transformers import AutoConfig
 
-        hf_config = AutoConfig.from_pretrained(str(path / "backbone"), local_files_only=True)
+        with reading(path / "backbone", _RESAVE):
+            hf_config = AutoConfig.from_pretrained(str(path / "backbone"), local_files_only=True)
     # Extra embodiments are part of config.embodiments, so the module tree matches the weights.
     model = DiVLA(config, tokenizer, hf_config=hf_config)
-    state = load_file(str(path / "model.safetensors"))
-    model.load_state_dict(state, strict=True)
-    model.normalizer = Normalizer.from_dict(json.loads((path / "normalization.json").read_text()))
+    with reading(path / "model.safetensors", "the weights are truncated or corrupt, or were saved "
+                 f"for another config.json; {_RESAVE}"):
+        model.load_state_dict(load_file(str(path / "model.safetensors")), strict=True)
+    with reading(path / "normalization.json", _RESAVE):
+        model.normalizer = Normalizer.from_dict(_read_json_object(path / "normalization.json"))
     return model.to(device).eval()
 
 
 def read_metadata(path: str | Path) -> dict[str, Any]:
-    """The free-form metadata stored with a checkpoint."""
-    return json.loads((Path(path) / "meta.json").read_text())
+    """The free-form metadata stored with a checkpoint.
+
+    Raises:
+        CheckpointError: meta.json is missing, cut or not a JSON object.
+    """
+    with reading(Path(path) / "meta.json", _RESAVE):
+        return _read_json_object(Path(path) / "meta.json")
+
+
+def _read_json_object(file: Path) -> dict[str, Any]:
+    value = json.loads(file.read_text())
+    if not isinstance(value, dict):
+        raise ValueError(f"expected a JSON object, got {type(value).__name__}")
+    return value

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .checkpoint import load_checkpoint, read_metadata
+from .checkpoint import CheckpointError, load_checkpoint, read_metadata
 from .configuration import DiVLAConfig
 from .modeling import DiVLA
 
@@ -74,6 +74,12 @@ class DiVLAPolicy:
         model = load_checkpoint(path, device=device)  # first: it explains a missing directory
         if kwargs.get("embodiment") is None:
             kwargs["embodiment"] = read_metadata(path).get("embodiment")
+            known = [e.name for e in model.config.embodiments]
+            if kwargs["embodiment"] is not None and kwargs["embodiment"] not in known:
+                raise CheckpointError(
+                    f"{Path(path) / 'meta.json'} names embodiment {kwargs['embodiment']!r}, which its "
+                    f"config.json does not have (known: {known}). Fix: set meta.json's embodiment to "
+                    f"one of them, or re-save the checkpoint")
         return cls(model, **kwargs)
 
     # ------------------------------------------------------------------ properties from the config

@@ -10,6 +10,7 @@ from divla_drake.models.baselines.slot_config import PrivilegedConfig
 from divla_drake.models.baselines.slot_policy import relative_mask
 from divla_drake.models.baselines.slots import OBJECT_FEATURES, order_slots, slot_features
 from divla_drake.models.baselines.tcp import pose_from_tcp_vector, tcp_vector
+from divla_drake.models.common.checkpoint_files import CheckpointError
 from divla_drake.models.common.config_io import ConfigError
 from divla_drake.models.common.normalization import compute_stats
 from divla_drake.models.divla.configuration import DecoderConfig
@@ -155,7 +156,8 @@ def test_a_checkpoint_from_before_the_slot_orders_loads_with_identity_slots(tmp_
     cfg = json.loads(path.read_text())
     assert cfg.pop("slot_order") == "nearest" and cfg.pop("max_objects") == 4
     path.write_text(json.dumps(cfg))
-    with pytest.raises(RuntimeError, match="size mismatch"):  # its encoder reads the identity layout
+    # its encoder reads the identity layout: the weights do not fit, said in one line naming the file
+    with pytest.raises(CheckpointError, match="model.safetensors.*size mismatch"):
         load_privileged(tmp_path / "ckpt")
     old = _toy_model()
     save_privileged(old, tmp_path / "old")
