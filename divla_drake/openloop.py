@@ -74,7 +74,7 @@ def run(policy_dir: str | Path, data: str | Path, *, samples: int = 40, seed: in
         raise UsageError(f"--at-tick must be >= 0, got {at_tick}")
     try:
         policy = DiVLAPolicy.from_checkpoint(policy_dir)
-    except (CheckpointError, FileNotFoundError) as e:
+    except (CheckpointError, FileNotFoundError, ValueError) as e:  # ValueError: ConfigError, statistics
         raise UsageError(f"--policy: {e}") from None
     cfg = policy.config
     horizon = cfg.decoder.horizon

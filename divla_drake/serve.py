@@ -177,6 +177,23 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _unservable(path: Path) -> str | None:
+    """Why ``path`` is a policy directory that serve cannot serve yet (it serves DiVLA checkpoints
+    only), or None."""
+    from divla_drake.models.baselines.checkpoint import is_privileged_checkpoint
+    from divla_drake.policies.resolve import PIPELINE_FILE
+
+    if (path / PIPELINE_FILE).is_file():
+        return (f"{str(path)!r} is a policy pipeline ({PIPELINE_FILE}: a slot policy behind a camera "
+                f"localizer), which serve cannot serve yet; serve takes a DiVLA checkpoint directory. "
+                f"Run the pipeline in process instead: python -m divla_drake.eval sorting --policy {path}")
+    if is_privileged_checkpoint(path):
+        return (f"{str(path)!r} is a slot-policy (privileged) checkpoint, which serve cannot serve yet; "
+                f"serve takes a DiVLA checkpoint directory. Run it in process instead: "
+                f"python -m divla_drake.eval sorting --policy {path}")
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if not 0 <= args.port <= 65535:
@@ -188,6 +205,10 @@ def main(argv: list[str] | None = None) -> int:
     if not Path(args.policy).is_dir():
         print(f"error: policy checkpoint {args.policy!r} does not exist; pass the directory of a "
               f"checkpoint to --policy", file=sys.stderr)
+        return 2
+    unservable = _unservable(Path(args.policy))
+    if unservable:
+        print(f"error: {unservable}", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     import torch

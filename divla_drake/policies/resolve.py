@@ -44,7 +44,14 @@ def _load_privileged_policy(path: str, position_noise: float = 0.0, yaw_noise: f
                          "perception is real: pass one or the other")
     if not Path(localizer).exists():
         raise ValueError(f"localizer {localizer!r} does not exist; train one with python -m divla_drake.localizer")
-    return LocalizedPolicy(policy, Localizer.load(localizer), track=bool(track))
+    try:
+        loaded = Localizer.load(localizer)
+    except Exception as e:  # noqa: BLE001 - a cut or corrupt localizer.pt fails in torch.load's own way
+        from divla_drake.models.common.checkpoint_files import one_line
+
+        raise ValueError(f"localizer {localizer!r} is unreadable or damaged ({one_line(e)}); copy it "
+                         f"again or retrain it with python -m divla_drake.localizer") from None
+    return LocalizedPolicy(policy, loaded, track=bool(track))
 
 
 # Options a checkpoint path takes as a query string ("ckpt/x?position_noise=0.02"), per kind;
@@ -137,10 +144,21 @@ def resolve_policy(spec: str):
     if is_privileged_checkpoint(path):
         try:
             return _load_privileged_policy(str(path.resolve()), **options)
-        except ValueError as e:
-            raise PolicyLoadError(f"{spec}: {e}") from None
+        except (ValueError, KeyError, OSError) as e:  # CheckpointError is both
+            raise PolicyLoadError(f"{spec}: {_message(e)}") from None
     if options:
         raise PolicyLoadError(f"{spec} is a DiVLA checkpoint; the options {sorted(options)} apply to "
                               f"privileged checkpoints (python -m divla_drake.privileged) only")
-    return _load_checkpoint_policy(str(path.resolve()))
+    try:
+        return _load_checkpoint_policy(str(path.resolve()))
+    except (ValueError, KeyError, OSError) as e:  # CheckpointError, ConfigError, missing statistics
+        raise PolicyLoadError(f"cannot load policy checkpoint {spec!r}: {_message(e)}") from None
+
+
+def _message(e: BaseException) -> str:
+    """One line: a KeyError's str() is the repr of its argument, with quotes."""
+    from divla_drake.models.common.checkpoint_files import one_line
+
+    text = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
+    return " ".join(str(text).split()) or one_line(e)
 
