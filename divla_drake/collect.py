@@ -167,7 +167,10 @@ def run(task: str = "sorting", *, episodes: int | str = 10, workers: int = 1, ou
     base = load_scenario(task, name=scenario_name, filename=scenario_file)
     out = Path(out)
     check_out_dir(out)
-    done = read_index(out)
+    try:
+        done = read_index(out)
+    except ValueError as e:  # IndexLineError: a line that is JSON but no episode entry
+        raise UsageError(str(e)) from None
     jobs, skipped = plan_jobs(base, out, done, per_setting, seed=seed, kind=kind, lead=lead, window=window)
     t0 = time.perf_counter()
     ran = run_jobs(jobs, out, done, desc=f"collect {task}", workers=workers, progress=progress)

@@ -41,6 +41,7 @@ Each cache also stores the low-dimensional arrays (times, states, 10 Hz actions,
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections.abc import Iterator, Sequence
@@ -52,7 +53,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset
 
-from divla_drake.data.index import read_index
+from divla_drake.data.index import IndexLineError, read_index
 from divla_drake.models.divla.configuration import TRAIN_CROP_AREA
 from divla_drake.models.divla.vision import crop_size
 
@@ -79,7 +80,10 @@ def load_index(data_dir: str | Path) -> list[dict]:
     if not data_dir.is_dir():
         raise DatasetError(f"data directory {str(data_dir)!r} does not exist; collect one with "
                            f"python -m divla_drake.collect sorting --out {data_dir}")
-    entries = read_index(data_dir)
+    try:
+        entries = read_index(data_dir)
+    except IndexLineError as e:
+        raise DatasetError(str(e)) from None
     if not entries:
         raise DatasetError(f"{data_dir} has no episodes in index.jsonl; collect some with "
                            f"python -m divla_drake.collect sorting --out {data_dir}")
@@ -187,10 +191,12 @@ def build_cache(mcap_path: str | Path, cache_dir: str | Path, *, image_size: int
             if (np.array_equal(meta["source"], source)
                     and list(meta["camera_names"]) == list(camera_names)):
                 return meta_path
-    cache_dir.mkdir(parents=True, exist_ok=True)
     # The JPEG cache copies the recorded bytes (_raw_jpegs): decoding them here would be wasted.
-    episode = read_episode(mcap_path, images=fmt == "frames")
+    with _readable(mcap_path):
+        episode = read_episode(mcap_path, images=fmt == "frames")
+        raw = _raw_jpegs(mcap_path, camera_names) if fmt == "jpeg" else None
     arrays = episode_arrays(episode, camera_names)
+    cache_dir.mkdir(parents=True, exist_ok=True)  # after reading: a damaged episode leaves no trace
     n = len(arrays["t"])
     tmp = pixels_path.with_suffix(f".tmp{os.getpid()}.npy")  # np.save insists on ".npy"
     extra = {}
@@ -203,7 +209,6 @@ def build_cache(mcap_path: str | Path, cache_dir: str | Path, *, image_size: int
         frames.flush()
         del frames
     elif fmt == "jpeg":
-        raw = _raw_jpegs(mcap_path, camera_names)
         blobs = [raw[cam][k] for k in range(n) for cam in camera_names]
         offsets = np.zeros(len(blobs) + 1, np.int64)
         offsets[1:] = np.cumsum([len(b) for b in blobs])
@@ -220,14 +225,26 @@ def build_cache(mcap_path: str | Path, cache_dir: str | Path, *, image_size: int
     return meta_path
 
 
+@contextlib.contextmanager
+def _readable(mcap_path: Path):
+    """Turns any failure reading a recorded episode (cut, corrupt, not an MCAP) into a DatasetError."""
+    try:
+        yield
+    except DatasetError:
+        raise
+    except Exception as e:  # noqa: BLE001 - any damage reads as "unusable episode"
+        text = " ".join(str(e).split())[:200]
+        raise DatasetError(f"{mcap_path} is not a readable MCAP episode ({type(e).__name__}: {text}); "
+                           f"re-run the collect command to record it again, or delete its line from "
+                           f"index.jsonl") from None
+
+
 def _episode_meta(mcap_path: Path, camera_names: Sequence[str]) -> dict:
     """The per-tick arrays of one episode (what a cache's meta file holds), no frame decoded."""
     from divla_drake.systems.mcap_recorder import read_episode
 
-    try:
+    with _readable(mcap_path):
         episode = read_episode(mcap_path, images=False)
-    except ValueError as e:
-        raise DatasetError(str(e)) from None
     arrays = episode_arrays(episode, camera_names)
     # Kept, since they are decoded anyway: the privileged trainer reads them (one pass per file).
     js = episode["joint_state"]
