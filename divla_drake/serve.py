@@ -219,7 +219,9 @@ def main(argv: list[str] | None = None) -> int:
         server = PolicyServer.from_checkpoint(args.policy, device=args.device, host=args.host,
                                               port=args.port)
     except (ValueError, KeyError, FileNotFoundError, RuntimeError) as e:
-        print(f"error: cannot load policy checkpoint {args.policy!r}: {_one_line(e)}", file=sys.stderr)
+        # A CheckpointError names the file and the fix already; others need their type to make sense.
+        reason = " ".join(str(e).split()) if type(e).__name__ == "CheckpointError" else _one_line(e)
+        print(f"error: cannot load policy checkpoint {args.policy!r}: {reason}", file=sys.stderr)
         return 2
 
     def ready(url: str) -> None:

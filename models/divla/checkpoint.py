@@ -68,6 +68,11 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> DiV
             f"checkpoint directory {str(path)!r} does not exist. Fix: pass a directory written by "
             "models.divla.checkpoint.save_checkpoint (or models.divla.testing.make_untrained_checkpoint)."
         )
+    if not any(path.iterdir()):
+        raise CheckpointError(
+            f"checkpoint directory {str(path)!r} is empty. Fix: pass the --out of a divla_drake.train "
+            "run, or save one there with models.divla.checkpoint.save_checkpoint."
+        )
     missing = [f for f in _FILES if not (path / f).is_file()]
     if missing:
         raise CheckpointError(

@@ -87,6 +87,12 @@ def drop_a_weight(file: Path) -> None:
     save_file(tensors, str(file))
 
 
+def nan_statistic(file: Path) -> None:
+    norm = json.loads(file.read_text())
+    norm["stats"]["franka"]["action"]["min"][0] = float("nan")
+    file.write_text(json.dumps(norm))  # json writes NaN, which json reads back
+
+
 def corrupt_header(file: Path) -> None:
     data = bytearray(file.read_bytes())
     data[8:40] = b"\xff" * 32  # inside the JSON header that follows its 8-byte length
@@ -96,7 +102,7 @@ def corrupt_header(file: Path) -> None:
 # (case id, damage applied to the checkpoint directory, fragments the one line must hold)
 DIVLA_DAMAGE = [
     ("empty_dir", lambda d: [p.unlink() if p.is_file() else shutil.rmtree(p) for p in list(d.iterdir())],
-     ["incomplete", "Fix"]),
+     ["is empty", "Fix"]),
     ("weights_cut", lambda d: cut(d / "model.safetensors"), ["model.safetensors", "Fix"]),
     ("weights_empty", lambda d: (d / "model.safetensors").write_bytes(b""), ["model.safetensors", "Fix"]),
     ("weights_header_corrupt", lambda d: corrupt_header(d / "model.safetensors"), ["model.safetensors", "Fix"]),
@@ -105,7 +111,11 @@ DIVLA_DAMAGE = [
     ("normalization_cut", lambda d: cut(d / "normalization.json"), ["normalization.json", "Fix"]),
     ("normalization_list", lambda d: (d / "normalization.json").write_text("[1, 2]"),
      ["normalization.json", "JSON object", "Fix"]),
+    ("normalization_nan", lambda d: nan_statistic(d / "normalization.json"), ["normalization.json", "Fix"]),
+    ("normalization_no_stats", lambda d: edit_json(d / "normalization.json", stats={}), ["franka"]),
     ("config_cut", lambda d: cut(d / "config.json"), ["config.json", "Fix"]),
+    ("config_list", lambda d: (d / "config.json").write_text("[]"), ["config.json", "JSON object", "Fix"]),
+    ("meta_format_version", lambda d: edit_json(d / "meta.json", format_version=99), ["format_version=99"]),
     ("meta_cut", lambda d: cut(d / "meta.json"), ["meta.json", "Fix"]),
     ("meta_unknown_embodiment", lambda d: edit_json(d / "meta.json", embodiment="hexapod"),
      ["meta.json", "hexapod", "Fix"]),
@@ -167,6 +177,25 @@ def test_eval_on_a_pipeline_with_a_cut_localizer(pipeline, tmp_path):
     cut(pipeline / "localizer" / "localizer.pt")
     check("eval", ["sorting", "--policy", pipeline, "--episodes", "1", "--no-progress",
                    "--out", tmp_path / "out"], pipeline, "localizer", "damaged", cwd=tmp_path)
+
+
+def test_eval_on_a_cut_pipeline_file(pipeline, tmp_path):
+    cut(pipeline / "pipeline.json")
+    check("eval", ["sorting", "--policy", pipeline, "--episodes", "1", "--no-progress",
+                   "--out", tmp_path / "out"], pipeline, "pipeline.json", "not a policy pipeline", cwd=tmp_path)
+
+
+def test_eval_on_a_pipeline_whose_localizer_is_gone(pipeline, tmp_path):
+    shutil.rmtree(pipeline / "localizer")
+    check("eval", ["sorting", "--policy", pipeline, "--episodes", "1", "--no-progress",
+                   "--out", tmp_path / "out"], pipeline, "localizer", "does not exist", cwd=tmp_path)
+
+
+def test_eval_on_a_slot_policy_with_a_cut_localizer_option(slot_ckpt, pipeline, tmp_path):
+    cut(pipeline / "localizer" / "localizer.pt", 0.3)
+    spec = f"{slot_ckpt}?localizer={pipeline / 'localizer'}"
+    check("eval", ["sorting", "--policy", spec, "--episodes", "1", "--no-progress", "--out", tmp_path / "out"],
+          pipeline, "localizer", "damaged", cwd=tmp_path)
 
 
 # --- serve ----------------------------------------------------------------------------------------
