@@ -18,6 +18,9 @@ from pathlib import Path
 
 import pytest
 
+# Each case starts a CLI that loads a (damaged copy of a) checkpoint: 3-6 s apiece, 54 of them.
+pytestmark = pytest.mark.slow
+
 SHIPPED = Path(__file__).resolve().parents[2] / "divla_drake" / "checkpoints"
 TIMEOUT_S = 240
 
