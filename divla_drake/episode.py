@@ -113,6 +113,12 @@ def _simulate(simulator, station, monitor_ctx, approach: _ClosestApproach, swap)
     return trace, error
 
 
+def _object_labels(placed) -> list[dict]:
+    """What each body is, for training labels: procedural instances are in no library."""
+    return [{"body": p.body_name, "category": p.spec.category, "color": p.spec.color,
+             "display": p.spec.display} for p in placed]
+
+
 def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
                 record_path: Path | None = None, n_action_steps: int | None = None,
                 intervene: str | None = None, lead=None, handover_s: float | None = None) -> dict:
@@ -174,7 +180,7 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
         station.recorder.close(outcomes={o["body"]: o["outcome"] for o in objects},
                                metadata={"seed": str(seed), "setting": scenario.setting, "task": scenario.task,
                                          "policy": str(policy), "instruction": station.instruction,
-                                         **lead_fields})
+                                         "objects": _object_labels(placed), **lead_fields})
     return {
         "seed": int(seed),
         "task": scenario.task,

@@ -69,6 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "beside the action tokens (a departure from the paper; ObjectLMConfig.slot_skip)")
     p.add_argument("--init", default=None, metavar="CKPT",
                    help="start from this checkpoint's weights (a fresh optimizer and schedule)")
+    p.add_argument("--tokens", default=None, metavar="ENCODER",
+                   help="train the pixel DiVLA: observe the cached image tokens of this frozen encoder "
+                        "(python -m divla_drake.encoder) instead of object slots; needs --encoder lm")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ckpt-every", type=int, default=1000)
     p.add_argument("--threads", type=int, default=2)
@@ -87,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
             slot_order=args.slot_order, action_space=args.action_space, denoiser=args.denoiser,
             hide_sorted=args.hide_sorted, encoder=args.encoder,
             reasoning_injection=not args.no_reasoning_injection, slot_skip=args.slot_skip, init=args.init,
-            ckpt_every=args.ckpt_every, threads=args.threads, stop_at=args.stop_at))
+            tokens=args.tokens, ckpt_every=args.ckpt_every, threads=args.threads, stop_at=args.stop_at))
     except (UsageError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -274,6 +274,10 @@ class SortingScenario(StationScenario):
     # Which object the scripted expert picks next: "nearest" (to the gripper) or "highest";
     # empty: "highest" in the cluttered settings (piles come apart from the top), else "nearest".
     expert_order: str = ""
+    # Share of the `seen` settings' objects replaced by procedural instances of the same
+    # category (divla_drake/scene/variety.py): training data for a category-level encoder.
+    # 0 in every evaluation scenario; the unseen instances never appear through it.
+    variety: float = 0.0
 
     TASK = "sorting"
     SETTINGS = SORTING_SETTINGS
@@ -287,6 +291,10 @@ class SortingScenario(StationScenario):
         if self.expert_order not in ("", "nearest", "highest"):
             raise ScenarioError(f"expert_order={self.expert_order!r} must be 'nearest', 'highest' or "
                                 "empty (by setting)")
+        check_range(self, "variety", 0.0, 1.0)
+        if self.variety > 0 and self.split != "seen":
+            raise ScenarioError(f"variety={self.variety} needs a seen setting (seen, cluttered_seen), not "
+                                f"{self.setting!r}: procedural instances are training data")
         check_range(self, "box_size", 0.1, 1.0, hint=" m")
         check_range(self, "box_wall_height", 0.0, 0.3, lo_open=True, hint=" m")
         if not self.cluttered:  # the cluttered settings pile objects on purpose

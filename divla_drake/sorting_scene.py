@@ -20,6 +20,7 @@ from divla_drake.scene.table import (
     add_fixed_box,
     add_table_and_floor,
 )
+from divla_drake.scene.variety import variety_object
 
 # Sector layout of the box, (sign of x offset, sign of y offset) from the box centre.
 SECTOR_SIGNS: dict[str, tuple[int, int]] = {
@@ -94,6 +95,8 @@ def sample_layout(scenario: SortingScenario, seed: int) -> Layout:
         rest = [rest_pool[i] for i in rng.choice(len(rest_pool), size=n - 1, replace=False)]
         picks = [first] + rest
         rng.shuffle(picks)
+    if scenario.variety > 0:
+        picks = _with_variety(picks, scenario.variety, np.random.default_rng([int(seed), setting_index, 13]))
     if scenario.cluttered:
         poses = _place_cluttered(rng, picks, scenario)
     else:
@@ -101,6 +104,12 @@ def sample_layout(scenario: SortingScenario, seed: int) -> Layout:
     objects = tuple(PlacedObject(spec, f"{spec.name}_{i}", xyz, yaw)
                     for i, (spec, (xyz, yaw)) in enumerate(zip(picks, poses)))
     return Layout(scenario.setting, int(seed), objects)
+
+
+def _with_variety(picks, share, rng):
+    """Each pick replaced, with probability ``share``, by a procedural instance of its category.
+    Its own random stream, so the draws of a scenario without variety are unchanged."""
+    return [variety_object(o.category, rng) if rng.random() < share else o for o in picks]
 
 
 def _place_apart(rng, picks, scenario):

@@ -32,9 +32,12 @@ def _load_checkpoint_policy(path: str):
 
 @lru_cache(maxsize=4)
 def _load_privileged_policy(path: str, position_noise: float = 0.0, yaw_noise: float = 0.0,
-                            localizer: str | None = None, track: float = 1.0, hold: float = 1.0):
+                            localizer: str | None = None, track: float = 1.0, hold: float = 1.0,
+                            encoder: str | None = None):
     policy = PrivilegedPolicy.from_checkpoint(path, position_noise=position_noise, yaw_noise=yaw_noise,
                                               hold=hold)
+    if policy.model.config.image_tokens is not None or encoder is not None:
+        return _pixel_policy(path, policy, encoder, localizer, position_noise or yaw_noise)
     if localizer is None:
         if track != 1.0:
             raise ValueError("track applies to a localizer's estimates: pass localizer=LOC with it")
@@ -54,10 +57,27 @@ def _load_privileged_policy(path: str, position_noise: float = 0.0, yaw_noise: f
     return LocalizedPolicy(policy, loaded, track=bool(track))
 
 
+def _pixel_policy(path: str, policy, encoder: str | None, localizer: str | None, noise: float):
+    """The pixel DiVLA (divla_drake/policies/pixel.py): its checkpoint behind its frozen encoder."""
+    from divla_drake.perception.category_encoder import FrozenEncoder
+    from divla_drake.policies.pixel import PixelPolicy
+
+    if policy.model.config.image_tokens is None:
+        raise ValueError("encoder= applies to a pixel DiVLA checkpoint (trained with --tokens); this one "
+                         "reads object slots: pass localizer=LOC instead")
+    if encoder is None:
+        raise ValueError(f"{path} reads image tokens: pass its encoder, PATH?encoder=DIR, or a pipeline "
+                         f"directory naming both")
+    if localizer is not None or noise:
+        raise ValueError("a pixel DiVLA sees through its encoder only: localizer, position_noise and "
+                         "yaw_noise do not apply")
+    return PixelPolicy(policy, FrozenEncoder.load(encoder))
+
+
 # Options a checkpoint path takes as a query string ("ckpt/x?position_noise=0.02"), per kind;
-# all are numbers but the localizer, a path.
-PRIVILEGED_OPTIONS = ("position_noise", "yaw_noise", "localizer", "track", "hold")
-PATH_OPTIONS = ("localizer",)
+# all are numbers but the localizer and the encoder, paths.
+PRIVILEGED_OPTIONS = ("position_noise", "yaw_noise", "localizer", "track", "hold", "encoder")
+PATH_OPTIONS = ("localizer", "encoder")
 
 
 # A directory that pairs a privileged-format policy with the localizer it was evaluated behind, so
@@ -71,18 +91,21 @@ def read_pipeline(path: Path, options: dict) -> tuple[Path, dict]:
     file = path / PIPELINE_FILE
     try:
         spec = json.loads(file.read_text())
-        policy, localizer = path / spec["policy"], path / spec["localizer"]
+        # A slot policy behind a localizer, or the pixel DiVLA behind its encoder.
+        stage = "encoder" if "encoder" in spec else "localizer"
+        policy, front = path / spec["policy"], path / spec[stage]
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise PolicyLoadError(f"{file} is not a policy pipeline ({e}); it holds "
-                              '{"policy": "DIR", "localizer": "DIR"}, relative to it') from None
-    for part in (policy, localizer):
+                              '{"policy": "DIR", "localizer": "DIR"} or {"policy": "DIR", "encoder": "DIR"}, '
+                              "relative to it") from None
+    for part in (policy, front):
         if not part.exists():
             raise PolicyLoadError(f"{file} names {part}, which does not exist")
     simulated = sorted({"position_noise", "yaw_noise"} & set(options))
     if simulated:
-        raise PolicyLoadError(f"{path} sees through its localizer; {', '.join(simulated)} simulate perception "
+        raise PolicyLoadError(f"{path} sees through its {stage}; {', '.join(simulated)} simulate perception "
                               f"on the true poses: pass them to its policy alone, {policy}?{simulated[0]}=...")
-    return policy, {"localizer": str(localizer.resolve()), **options}
+    return policy, {stage: str(front.resolve()), **options}
 
 
 def _split_options(spec: str) -> tuple[str, dict[str, float]]:

@@ -41,6 +41,16 @@ def observation_vector(identities, names, p_W, R_W, X_WT, velocity=None, velocit
     return np.concatenate([out.reshape(-1), v.astype(np.float32)])
 
 
+def token_observation(tokens: np.ndarray, velocity=None, velocity_scale=None) -> np.ndarray:
+    """The flat observation of the pixel DiVLA (models/divla/pixel.py): the (V, K, D) image tokens
+    flattened, then, with ``velocity_scale``, the joint velocities divided by it (clipped)."""
+    out = np.asarray(tokens, np.float32).reshape(-1)
+    if velocity_scale is None:
+        return out
+    v = np.clip(np.asarray(velocity, float) / np.asarray(velocity_scale), -VELOCITY_CLIP, VELOCITY_CLIP)
+    return np.concatenate([out, v.astype(np.float32)])
+
+
 def tcp_rows(kin, q: np.ndarray) -> np.ndarray:
     """(..., 8) Panda joint rows [arm (7), gripper width] -> (..., TCP_DIM) tool-pose rows."""
     from divla_drake.models.baselines.tcp import tcp_vector
@@ -138,10 +148,6 @@ class PrivilegedPolicy:
         self._phrase, self._pending = None, (None, 0)
 
     def infer(self, obs: dict) -> dict:
-        import torch
-
-        from divla_drake.models.baselines.tcp import tcp_vector
-
         if "object_poses" not in obs:
             raise ValueError("the privileged policy needs obs['object_poses'] ({body: X_WO}); run it in a "
                              "station (make_station wires systems/privileged_policy_system.py)")
@@ -155,10 +161,26 @@ class PrivilegedPolicy:
                 X[i, :3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ X[i, :3, :3]
                 X[i, :3, 3] += dp
         cfg = self.model.config
-        velocity = None if cfg.velocity_scale is None else np.asarray(obs["joint_state"], float)[len(state):2 * len(state)]
         X_tool = self._kin.fk(state[:7])
         vec = observation_vector(cfg.identities, names, X[:, :3, 3], X[:, :3, :3], X_tool,
-                                 velocity, cfg.velocity_scale, cfg.absent_region)
+                                 self._velocity(obs, state), cfg.velocity_scale, cfg.absent_region)
+        return self.act(vec, obs)
+
+    def _velocity(self, obs: dict, state: np.ndarray) -> np.ndarray | None:
+        if self.model.config.velocity_scale is None:
+            return None
+        return np.asarray(obs["joint_state"], float)[len(state):2 * len(state)]
+
+    def act(self, vec: np.ndarray, obs: dict) -> dict:
+        """The reasoning and the joint-target chunk for the flat observation ``vec`` (object slots
+        or image tokens, then velocities) and the query's state and instruction."""
+        import torch
+
+        from divla_drake.models.baselines.tcp import tcp_vector
+
+        cfg = self.model.config
+        state = np.asarray(obs["state"], np.float32)
+        X_tool = self._kin.fk(state[:7])
         tcp = cfg.action_space == "tcp"
         model_state = tcp_vector(X_tool, state[7]) if tcp else state
         obs_t, state_t = torch.from_numpy(vec)[None], torch.from_numpy(model_state)[None]

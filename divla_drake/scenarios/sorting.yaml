@@ -34,3 +34,9 @@ sorting_camera_shift:
 sorting_highest_first:
   <<: *sorting
   expert_order: highest
+
+# Training data of the category-level encoder and the pixel DiVLA (issue #36): half the `seen`
+# objects replaced by procedural instances of their category (divla_drake/scene/variety.py).
+sorting_variety:
+  <<: *sorting
+  variety: 0.5

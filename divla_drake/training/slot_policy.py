@@ -74,6 +74,9 @@ class SlotPolicyTrainConfig:
     reasoning_injection: bool = True  # with encoder "lm": False is the ablation
     slot_skip: bool = False  # with encoder "lm": the decoder also reads the slots
     init: str | Path | None = None  # start from this checkpoint's weights (fresh optimizer)
+    # An encoder directory (python -m divla_drake.encoder): observe its cached image tokens of the
+    # views instead of object slots, i.e. train the pixel DiVLA (models/divla/pixel.py).
+    tokens: str | Path | None = None
     stop_at: int | None = None  # end this call at that step of the schedule (resume later)
     progress: bool = True  # show the progress bar
 
@@ -89,6 +92,9 @@ class SlotPolicyTrainConfig:
             raise UsageError("--no-reasoning-injection needs --encoder lm (the MLP encoder has no reasoning)")
         if self.encoder == "mlp" and self.slot_skip:
             raise UsageError("--slot-skip needs --encoder lm (the MLP encoder already reads the slots)")
+        if self.tokens is not None and (self.encoder != "lm" or self.hide_sorted):
+            raise UsageError("--tokens trains the pixel DiVLA: it needs --encoder lm, and no --hide-sorted "
+                             "(nothing is hidden from a policy that sees only the views)")
         if self.encoder == "lm" and self.slot_order != "nearest":
             raise UsageError("--encoder lm reads one token per slot: it needs --slot-order nearest")
         check_at_least_one(self, ("steps", "batch_size", "ckpt_every", "log_every", "threads"))
@@ -105,7 +111,8 @@ class SlotPolicyTrainConfig:
                 "slot_order": self.slot_order, "action_space": self.action_space,
                 "denoiser": self.denoiser, "hide_sorted": self.hide_sorted, "encoder": self.encoder,
                 "reasoning_injection": self.reasoning_injection, "slot_skip": self.slot_skip,
-                "init": None if self.init is None else str(Path(self.init).resolve())}
+                "init": None if self.init is None else str(Path(self.init).resolve()),
+                "tokens": None if self.tokens is None else str(Path(self.tokens).resolve())}
 
 
 def added_later() -> dict:
@@ -118,7 +125,8 @@ def added_later() -> dict:
 
     legacy = {k: ADDED_LATER[(PrivilegedConfig, k)] for k in ("slot_order", "action_space")}
     legacy["denoiser"] = ADDED_LATER[(DecoderConfig, "denoiser")]
-    legacy.update(hide_sorted=False, encoder="mlp", reasoning_injection=True, slot_skip=False, init=None)
+    legacy.update(hide_sorted=False, encoder="mlp", reasoning_injection=True, slot_skip=False, init=None,
+                  tokens=None)
     return legacy
 
 
@@ -136,16 +144,20 @@ class SlotRun:
 
 
 def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool = True,
-                 velocity_scale=None, action_space: str = "joint", absent_region=None) -> dict:
+                 velocity_scale=None, action_space: str = "joint", absent_region=None,
+                 tokens: dict | None = None) -> dict:
     """Every training sample of ``data`` in memory: obs (N, F), state (N, S), actions (N, H, D),
     action_is_pad (N, H), velocity (N, S), instruction and reasoning (N strings each), the
     identities (their slot order), and the EpisodeDataset they come from (its normalization
     statistics) with its fingerprint. ``velocity_scale``: "data" (each joint's velocity std), given
-    scales, or None (no velocity in obs); the scales used are returned as ``velocity_scale``."""
+    scales, or None (no velocity in obs); the scales used are returned as ``velocity_scale``.
+
+    ``tokens`` (:func:`load_token_cache`): obs are the cached image tokens of the ticks it holds
+    (and only those ticks are samples), the identities the encoder's categories."""
 
     from divla_drake.data.dataset import NO_IMAGES, EpisodeDataset, chunk_ticks, recorded_cameras
     from divla_drake.kinematics import PandaKinematics
-    from divla_drake.policies.slot_policy import observation_vector, tcp_rows
+    from divla_drake.policies.slot_policy import observation_vector, tcp_rows, token_observation
 
     # The ticks, states and actions only: no frame is decoded (image_size is only fingerprinted).
     ds = EpisodeDataset(data, image_size=96, camera_names=recorded_cameras(data), horizon=horizon,
@@ -161,7 +173,8 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
         j = np.clip(np.searchsorted(jv["t"], ep["t"] + 1e-6, side="right") - 1, 0, None)
         poses.append((names, xyz[i], quat_to_matrix(quat[i]), np.asarray(jv["velocity"], np.float32)[j]))
     if identities is None:
-        identities = sorted({identity(n) for names, _, _, _ in poses for n in names})
+        identities = tokens["categories"] if tokens is not None else \
+            sorted({identity(n) for names, _, _, _ in poses for n in names})
     if isinstance(velocity_scale, str) and velocity_scale == "data":
         v = np.concatenate([vel[ep["start"]:] for ep, (_, _, _, vel) in zip(ds.episodes, poses)])
         velocity_scale = tuple(float(s) for s in np.maximum(v.std(0), 1e-3))
@@ -173,11 +186,16 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
     for ep, (names, xyz, R, vel) in zip(ds.episodes, poses):
         n = len(ep["t"])
         ks = np.arange(ep["start"], n)
+        if tokens is not None:
+            ks, ep_tokens = token_rows(tokens, ep, data)
         if not len(ks):  # a recovery episode that ended before its handover: no expert labels
             continue
         X_tool = [kin.fk(ep["state"][k][:7]) for k in ks]
-        obs += [observation_vector(identities, names, xyz[k], R[k], X, vel[k], velocity_scale, absent_region)
-                for k, X in zip(ks, X_tool)]
+        if tokens is not None:
+            obs += [token_observation(t, vel[k], velocity_scale) for k, t in zip(ks, ep_tokens)]
+        else:
+            obs += [observation_vector(identities, names, xyz[k], R[k], X, vel[k], velocity_scale, absent_region)
+                    for k, X in zip(ks, X_tool)]
         # Tool rows once per tick, before chunking (each tick's action is in up to H chunks).
         state.append(tcp_vector(np.array(X_tool), ep["state"][ks, 7]) if tcp else ep["state"][ks])
         velocity.append(vel[ks])
@@ -190,7 +208,38 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
     return {"obs": np.stack(obs), "state": state, "actions": actions, "action_is_pad": np.concatenate(pad),
             "velocity": np.concatenate(velocity), "velocity_scale": velocity_scale,
             "instruction": instruction, "reasoning": reasoning,
-            "identities": list(identities), "fingerprint": ds.fingerprint(), "dataset": ds}
+            "identities": list(identities), "fingerprint": ds.fingerprint(), "dataset": ds,
+            "image_tokens": None if tokens is None else tuple(tokens["tokens"].shape[1:])}
+
+
+def load_token_cache(data: str | Path, encoder: str | Path) -> dict:
+    """The encoder's cached image tokens of ``data`` (python -m divla_drake.encoder cache):
+    ``tokens`` (N, V, K, D), ``files`` and ``ticks`` (N,) and the encoder's ``categories``."""
+    from divla_drake.perception.category_encoder import EncoderLoadError, FrozenEncoder
+    from divla_drake.training.category_encoder import token_cache_path
+
+    try:
+        enc = FrozenEncoder.load(encoder)
+    except EncoderLoadError as e:
+        raise UsageError(f"--tokens: {e}") from None
+    path = token_cache_path(data, encoder)
+    if not path.is_file():
+        raise UsageError(f"--tokens {encoder}: {data} has no cache of its tokens ({path}); run python -m "
+                         f"divla_drake.encoder cache --encoder {encoder} --data {data}")
+    with np.load(path) as z:
+        return {"tokens": z["tokens"].astype(np.float32), "files": z["files"], "ticks": z["ticks"],
+                "fingerprint": str(z["fingerprint"]), "categories": list(enc.categories)}
+
+
+def token_rows(tokens: dict, ep: dict, data) -> tuple[np.ndarray, np.ndarray]:
+    """The ticks of episode ``ep`` that the cache holds (from its settle on) and their tokens."""
+    rows = np.flatnonzero(tokens["files"] == ep["file"])
+    if not len(rows):
+        raise UsageError(f"the token cache of {data} lacks {ep['file']}: re-run python -m divla_drake.encoder "
+                         f"cache after collecting into it")
+    ks = tokens["ticks"][rows]
+    keep = ks >= ep["start"]
+    return ks[keep], tokens["tokens"][rows[keep]]
 
 
 def prepare(c: SlotPolicyTrainConfig):
@@ -221,16 +270,17 @@ def prepare(c: SlotPolicyTrainConfig):
 
         config = from_dict(PrivilegedConfig, saved["config"], "")
     absent_region = None
+    tokens = None if c.tokens is None else load_token_cache(c.data, c.tokens)
     if config is None:
         from divla_drake.policies.slot_policy import sorted_region
 
         absent_region = sorted_region() if c.hide_sorted else None
         arrays = build_arrays(c.data, 16, progress=c.progress, velocity_scale="data" if c.velocity else None,
-                              action_space=c.action_space, absent_region=absent_region)
+                              action_space=c.action_space, absent_region=absent_region, tokens=tokens)
     else:
         arrays = build_arrays(c.data, config.decoder.horizon, config.identities, progress=c.progress,
                               velocity_scale=config.velocity_scale, action_space=config.action_space,
-                              absent_region=config.absent_region)
+                              absent_region=config.absent_region, tokens=tokens)
     if saved is not None and saved["fingerprint"] != arrays["fingerprint"]:
         raise UsageError(f"--resume: the data in {c.data} changed since the run in {out} started")
     if config is None:
@@ -252,7 +302,7 @@ def model_config(c: SlotPolicyTrainConfig, arrays: dict, absent_region):
                             action_norm_per_step=c.per_step_norm,
                             velocity_scale=arrays["velocity_scale"], slot_order=c.slot_order,
                             action_space=c.action_space,
-                            absent_region=absent_region,
+                            absent_region=absent_region, image_tokens=arrays["image_tokens"],
                             lm=ObjectLMConfig(reasoning_injection=c.reasoning_injection, slot_skip=c.slot_skip)
                             if c.encoder == "lm" else None,
                             **({"embodiment": EmbodimentConfig("franka", TCP_DIM, TCP_DIM, action_frame="relative")}
@@ -270,6 +320,7 @@ def build_model(config, arrays: dict):
     if config.lm is not None:
         from divla_drake.models.baselines.object_divla import ObjectDiVLA, clone_for_ema
         from divla_drake.models.common.tokenizer import WordTokenizer, collate_text
+        from divla_drake.models.divla.pixel import PixelDiVLA
 
         # The same data builds the same vocabulary (WordTokenizer.build is deterministic), so a
         # resumed run needs no saved tokenizer; each distinct text is tokenized once.
@@ -279,7 +330,7 @@ def build_model(config, arrays: dict):
         text = collate_text(tokenizer, [a for a, _ in pairs], [b for _, b in pairs],
                             max_len=config.lm.max_text_len, add_eos=True)
         text["row"] = torch.tensor([row[pair] for pair in zip(arrays["instruction"], arrays["reasoning"])])
-        model = ObjectDiVLA(config, tokenizer)
+        model = PixelDiVLA(config, tokenizer) if config.image_tokens is not None else ObjectDiVLA(config, tokenizer)
     else:
         model = PrivilegedPolicyNet(config)
     if config.action_space == "joint":

@@ -13,6 +13,7 @@ from ..common.checkpoint_files import CheckpointError, reading
 from ..common.config_io import ConfigError, config_to_dict, from_dict
 from ..common.normalization import Normalizer
 from ..common.tokenizer import load_tokenizer
+from ..divla.pixel import PixelDiVLA
 from .object_divla import ObjectDiVLA
 from .privileged import PrivilegedPolicyNet
 from .slot_config import PrivilegedConfig
@@ -56,8 +57,9 @@ def load_privileged(path: str | Path) -> SlotPolicy:
     with reading(path / FILE_CONFIG, _RETRAIN, passthrough=(ConfigError,)):
         config = from_dict(PrivilegedConfig, _json_object(path / FILE_CONFIG), "")
     if config.lm is not None:
+        cls = PixelDiVLA if config.image_tokens is not None else ObjectDiVLA
         with reading(path, f"its word tokenizer is missing or damaged; {_RETRAIN}"):
-            model = ObjectDiVLA(config, load_tokenizer(path))
+            model = cls(config, load_tokenizer(path))
     else:
         model = PrivilegedPolicyNet(config)
     with reading(path / FILE_WEIGHTS, f"the weights are truncated or corrupt, or were saved for another "

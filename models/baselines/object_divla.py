@@ -119,10 +119,13 @@ class ObjectDiVLA(SlotPolicy):
                    obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         cond = self.projection(h[:, text_end:].float()).flatten(1)
         if self.slot_mlp is not None:
-            n = len(self.config.identities)
-            cond = cond + self.slot_mlp(order_slots(obs, n, self.config.max_objects))
+            cond = cond + self._skip(obs)
         reasoning = h[:, text_end - 1].float() if self.decoder.injection is not None else None
         return cond, reasoning
+
+    def _skip(self, obs: torch.Tensor) -> torch.Tensor:
+        """The slot skip: the MLP over the ordered slots, added to the decoder's condition."""
+        return self.slot_mlp(order_slots(obs, len(self.config.identities), self.config.max_objects))
 
     # ------------------------------------------------------------------ training
     def compute_loss(self, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
@@ -203,7 +206,8 @@ class ObjectDiVLA(SlotPolicy):
 
 
 def clone_for_ema(model: ObjectDiVLA) -> ObjectDiVLA:
-    ema = ObjectDiVLA(copy.deepcopy(model.config), model.tokenizer).eval().requires_grad_(False)
+    """A frozen copy of ``model`` (of its own class: ObjectDiVLA or a subclass) for the EMA."""
+    ema = type(model)(copy.deepcopy(model.config), model.tokenizer).eval().requires_grad_(False)
     ema.load_state_dict(model.state_dict())
     ema.normalizer = model.normalizer
     return ema

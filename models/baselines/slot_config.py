@@ -93,6 +93,10 @@ class PrivilegedConfig:
     absent_region: tuple[float, ...] | None = None
     # DiVLA's LM over object tokens instead of the MLP encoder (models/baselines/object_divla.py), or None.
     lm: ObjectLMConfig | None = None
+    # (views, tokens per view, token width) of a frozen vision encoder's image tokens
+    # (models/perception/category_encoder.py), observed instead of object slots: the pixel DiVLA
+    # (models/divla/pixel.py). ``identities`` then name the encoder's categories.
+    image_tokens: tuple[int, int, int] | None = None
 
     def __post_init__(self):
         self.identities = tuple(self.identities)
@@ -109,6 +113,13 @@ class PrivilegedConfig:
             if len(r) != 6 or not all(lo < hi for lo, hi in zip(r[:3], r[3:])):
                 raise ConfigError(f"absent_region must be (x_lo, y_lo, z_lo, x_hi, y_hi, z_hi) with "
                                   f"lo < hi, got {r}")
+        if self.image_tokens is not None:
+            self.image_tokens = tuple(int(v) for v in self.image_tokens)
+            if len(self.image_tokens) != 3 or min(self.image_tokens) < 1:
+                raise ConfigError(f"image_tokens must be (views, tokens per view, token width), each >= 1, "
+                                  f"got {self.image_tokens}")
+            if self.lm is None:
+                raise ConfigError("image_tokens needs lm (the pixel DiVLA reads them with its language model)")
         if self.max_objects < 1:
             raise ConfigError(f"max_objects must be >= 1, got {self.max_objects}")
         if self.velocity_scale is not None:
@@ -125,13 +136,17 @@ class PrivilegedConfig:
 
     @property
     def obs_dim(self) -> int:
-        """Width of the observation vector the policy is given (identity slots, velocities)."""
+        """Width of the observation vector the policy is given (identity slots or image tokens,
+        then velocities)."""
+        if self.image_tokens is not None:
+            v, k, d = self.image_tokens
+            return v * k * d + self._extra
         return len(self.identities) * OBJECT_FEATURES + self._extra
 
     @property
     def encoder_dim(self) -> int:
         """Width of what the encoder reads, after :func:`order_slots`."""
-        if self.slot_order == "identity":
+        if self.slot_order == "identity" or self.image_tokens is not None:
             return self.obs_dim
         n = len(self.identities)
         return min(self.max_objects, n) * (OBJECT_FEATURES + n) + self._extra
@@ -144,5 +159,5 @@ class PrivilegedConfig:
 # Checkpoints from before the nearest-first slots had the identity layout.
 ADDED_LATER.update({(PrivilegedConfig, "slot_order"): "identity", (PrivilegedConfig, "max_objects"): 4,
                      (PrivilegedConfig, "action_space"): "joint", (PrivilegedConfig, "absent_region"): None,
-                     (PrivilegedConfig, "lm"): None,
+                     (PrivilegedConfig, "lm"): None, (PrivilegedConfig, "image_tokens"): None,
                      (ObjectLMConfig, "state_token"): False, (ObjectLMConfig, "slot_skip"): False})

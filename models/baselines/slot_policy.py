@@ -57,11 +57,14 @@ class SlotPolicy(nn.Module):
         self.normalizer.set_stats(self._emb, "state", state)
 
     def _check(self, obs: torch.Tensor, state: torch.Tensor) -> None:
-        emb = self.config.embodiment
         if obs.ndim != 2 or obs.shape[1] != self.config.obs_dim:
             raise ValueError(f"obs must be (B, {self.config.obs_dim}) ({len(self.config.identities)} "
                              f"identities x {OBJECT_FEATURES}, then the scaled joint velocities if "
                              f"velocity_scale is set), got {tuple(obs.shape)}")
+        self._check_state(obs, state)
+
+    def _check_state(self, obs: torch.Tensor, state: torch.Tensor) -> None:
+        emb = self.config.embodiment
         if state.ndim != 2 or state.shape != (obs.shape[0], emb.state_dim):
             raise ValueError(f"state must be (B, {emb.state_dim}), got {tuple(state.shape)}")
 

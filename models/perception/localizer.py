@@ -28,19 +28,16 @@ def _block(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True))
 
 
-class HeatmapLocalizer(nn.Module):
-    """Images (B, V, 3, H, W) uint8 -> per view and identity: logits over the grid cells and
-    "absent", image points in [0, 1]^2 and camera-frame rotation features (``rot_dim`` of them: the
-    labels say what they mean)."""
+class ConvPyramid(nn.Module):
+    """The fully convolutional trunk: images (B, V, 3, H, W) uint8 -> a (2w) feature map on the
+    4-px grid (a small feature pyramid, top-down) and the /32 context. The view's one-hot enters
+    as constant channels: one net serves the fixed and the wrist cameras, whose images look
+    nothing alike."""
 
-    def __init__(self, num_objects: int, num_views: int, width: int = 32, rot_dim: int = ROT_DIM):
+    def __init__(self, num_views: int, width: int):
         super().__init__()
-        if num_objects < 1 or num_views < 1:
-            raise ValueError(f"{num_objects=} and {num_views=} must be >= 1")
-        self.num_objects, self.num_views, self.width, self.rot_dim = num_objects, num_views, width, rot_dim
+        self.num_views, self.width = num_views, width
         w = width
-        # The view's one-hot enters as constant channels: one net serves the fixed and the wrist
-        # cameras, whose images look nothing alike.
         self.stem = nn.Sequential(_block(3 + num_views, w // 2, 2), _block(w // 2, w, 2), _block(w, w))  # /4
         self.down1 = nn.Sequential(_block(w, 2 * w, 2), _block(2 * w, 2 * w))  # /8
         self.down2 = nn.Sequential(_block(2 * w, 4 * w, 2), _block(4 * w, 4 * w))  # /16
@@ -50,13 +47,9 @@ class HeatmapLocalizer(nn.Module):
         self.lat0 = nn.Conv2d(w, 2 * w, 1)
         self.top = nn.Conv2d(4 * w, 2 * w, 1)
         self.fuse = nn.Sequential(_block(2 * w, 2 * w), _block(2 * w, 2 * w))
-        m = num_objects
-        self.heat = nn.Conv2d(2 * w, m, 1)
-        self.offset = nn.Conv2d(2 * w, 2 * m, 1)
-        self.rot = nn.Conv2d(2 * w, rot_dim * m, 1)
-        self.absent = nn.Linear(4 * w, m)  # from the pooled context: is this identity in view?
 
-    def forward(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
+    def pyramid(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B*V, 2w, H/4, W/4) features and the (B*V, 4w, H/32, W/32) context."""
         b, v, _, h, w_ = images.shape
         if v != self.num_views:
             raise ValueError(f"expected {self.num_views} views, got {v}")
@@ -73,7 +66,28 @@ class HeatmapLocalizer(nn.Module):
         y = F.interpolate(y, size=f2.shape[-2:], mode="nearest") + self.lat2(f2)
         y = F.interpolate(y, size=f1.shape[-2:], mode="nearest") + self.lat1(f1)
         y = F.interpolate(y, size=f0.shape[-2:], mode="nearest") + self.lat0(f0)
-        y = self.fuse(y)
+        return self.fuse(y), f3
+
+
+class HeatmapLocalizer(ConvPyramid):
+    """Images (B, V, 3, H, W) uint8 -> per view and identity: logits over the grid cells and
+    "absent", image points in [0, 1]^2 and camera-frame rotation features (``rot_dim`` of them: the
+    labels say what they mean)."""
+
+    def __init__(self, num_objects: int, num_views: int, width: int = 32, rot_dim: int = ROT_DIM):
+        if num_objects < 1 or num_views < 1:
+            raise ValueError(f"{num_objects=} and {num_views=} must be >= 1")
+        super().__init__(num_views, width)
+        self.num_objects, self.rot_dim = num_objects, rot_dim
+        w, m = width, num_objects
+        self.heat = nn.Conv2d(2 * w, m, 1)
+        self.offset = nn.Conv2d(2 * w, 2 * m, 1)
+        self.rot = nn.Conv2d(2 * w, rot_dim * m, 1)
+        self.absent = nn.Linear(4 * w, m)  # from the pooled context: is this identity in view?
+
+    def forward(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
+        b, v = images.shape[:2]
+        y, f3 = self.pyramid(images)
         gh, gw = y.shape[-2:]
         m = self.num_objects
         cells = self.heat(y).flatten(2)  # (BV, M, P)

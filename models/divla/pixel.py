@@ -1,0 +1,66 @@
+"""DiVLA from pixels: the language model reads a frozen vision encoder's image tokens (issue #36).
+
+The paper's pipeline (§3) at CPU scale. A frozen encoder pretrained in simulation
+(models/perception/category_encoder.py, standing where the paper's SigLIP stands) turns each
+camera view into K image tokens; the language model reads
+
+``[V x K image tokens][velocity + state token][instruction][reasoning][eos][action tokens]``,
+
+generates the reasoning autoregressively (which object it takes next: nothing orders the tokens
+by object or hides the sorted ones), and the action tokens' final states, through the two-layer
+LayerNorm projection, condition the diffusion decoder, which the reasoning's final embedding
+FiLM-modulates (reasoning injection; off for the ablation). Per-embodiment head, and
+L = L_diff + 10 L_ntp, as in :class:`ObjectDiVLA`, whose LM and decoder this shares: only the
+prefix differs (image tokens, each with its view's embedding, instead of object slots).
+
+With ``lm.slot_skip`` the decoder's condition also adds an MLP over the flattened image tokens
+(a departure from the paper, whose decoder sees the scene only through the action tokens).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ..baselines.object_divla import ObjectDiVLA
+from ..baselines.slot_config import PrivilegedConfig
+from ..common.config_io import ConfigError
+from ..common.tokenizer import TextTokenizer
+from .lm import init_weights
+
+
+class PixelDiVLA(ObjectDiVLA):
+    """DiVLA's LM, action tokens, projection and reasoning injection over image tokens."""
+
+    def __init__(self, config: PrivilegedConfig, tokenizer: TextTokenizer):
+        if config.image_tokens is None:
+            raise ConfigError("PixelDiVLA needs config.image_tokens (views, tokens per view, token width)")
+        super().__init__(config, tokenizer)
+        v, _, d = self.config.image_tokens
+        width = self.config.lm.width
+        self.slot_in = nn.Linear(d, width)  # one image token in
+        self.view_emb = nn.Embedding(v, width)  # which camera a token comes from
+        self.slot_in.apply(init_weights)
+        self.view_emb.apply(init_weights)
+
+    def _check(self, obs: torch.Tensor, state: torch.Tensor) -> None:
+        v, k, d = self.config.image_tokens
+        if obs.ndim != 2 or obs.shape[1] != self.config.obs_dim:
+            raise ValueError(f"obs must be (B, {self.config.obs_dim}): {v} views x {k} image tokens x {d}, "
+                             f"then the scaled joint velocities if velocity_scale is set; got {tuple(obs.shape)}")
+        super()._check_state(obs, state)
+
+    def _prefix(self, obs: torch.Tensor, state_n: torch.Tensor) -> torch.Tensor:
+        v, k, d = self.config.image_tokens
+        b = obs.shape[0]
+        x = self.slot_in(obs[:, :v * k * d].reshape(b, v, k, d)) + self.view_emb.weight[None, :, None]
+        tokens = [x.reshape(b, v * k, -1)]
+        extra = None if self.velocity_in is None else self.velocity_in(obs[:, v * k * d:])
+        if self.state_in is not None:
+            extra = self.state_in(state_n) if extra is None else extra + self.state_in(state_n)
+        if extra is not None:
+            tokens.append(extra[:, None])
+        return torch.cat(tokens, 1)
+
+    def _skip(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.slot_mlp(obs)

@@ -1,0 +1,127 @@
+"""The pixel DiVLA's run time and data (issue #36): procedural instances that never resemble an
+unseen one, the encoder's labels, and a checkpoint behind its frozen encoder as a policy on the
+views, the joint state and the instruction alone."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from divla_drake.models.baselines.checkpoint import save_privileged
+from divla_drake.models.baselines.slot_config import ObjectLMConfig, PrivilegedConfig
+from divla_drake.models.common.tokenizer import WordTokenizer
+from divla_drake.models.divla.configuration import DecoderConfig, EmbodimentConfig
+from divla_drake.models.divla.pixel import PixelDiVLA
+from divla_drake.models.perception.category_encoder import CategoryEncoder
+from divla_drake.objects import CATEGORIES, library
+from divla_drake.policies.pixel import PixelPolicy
+from divla_drake.policies.resolve import PolicyLoadError, resolve_policy
+from divla_drake.scenario import ScenarioError, load_scenario
+from divla_drake.scene import variety
+from divla_drake.sorting_scene import sample_layout
+from divla_drake.training.category_encoder import SIGMA_CELLS, save_encoder, targets
+
+INSTRUCTION = "Sort all items into corresponding areas"
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    torch.set_num_threads(1)
+
+
+def test_procedural_instances_never_resemble_an_unseen_one():
+    rng = np.random.default_rng(0)
+    unseen = library("unseen")
+    for _ in range(2000):
+        cat = CATEGORIES[int(rng.integers(4))]
+        spec = variety.variety_object(cat, rng)
+        assert spec.category == cat and spec.split == "seen" and spec.name.startswith("variety_")
+        assert spec.display == f"{spec.color} {cat.replace('_', ' ')}"
+        body = np.array(spec.parts[0].rgba[:3])
+        for u in unseen:
+            if u.category == cat and cat != "hex_key":
+                assert np.linalg.norm(body - np.array(u.parts[0].rgba[:3])) >= variety.NEAR
+        if cat == "hex_key":  # the L-key's two bars, never a screwdriver's handle or a t-handle
+            assert len(spec.parts) == 2 and spec.parts[0].size[1] == spec.parts[0].size[2]
+    assert "green" not in variety.allowed_colours("toy_car")
+    assert "purple" not in variety.allowed_colours("knit_glove")
+    assert "orange" not in variety.allowed_colours("stuffed_toy")
+
+
+def test_variety_replaces_objects_by_instances_of_their_category_and_keeps_the_rest():
+    base = load_scenario("sorting")
+    mixed = load_scenario("sorting", name="sorting_variety")
+    assert mixed.variety == 0.5
+    replaced = 0
+    for seed in range(100000, 100030):
+        a, b = sample_layout(base, seed).objects, sample_layout(mixed, seed).objects
+        assert [o.spec.category for o in a] == [o.spec.category for o in b]
+        for x, y in zip(a, b):
+            if y.spec.name.startswith("variety_"):
+                replaced += 1
+            else:
+                assert x.spec is y.spec
+        assert sample_layout(mixed, seed) == sample_layout(mixed, seed)
+    assert 0.3 < replaced / sum(len(sample_layout(base, s).objects) for s in range(100000, 100030)) < 0.7
+    with pytest.raises(ScenarioError, match="variety=0.5 needs a seen setting"):
+        mixed.replace(setting="mixed").validate()
+
+
+def test_encoder_targets_peak_at_each_visible_object_of_its_category():
+    labels = {"uv": np.array([[[[0.5, 0.25], [np.nan, np.nan]]]], np.float32),  # (1 sample, 1 view, 2 objects)
+              "cat": np.array([[2, 0]]), "col": np.array([[1, 0]]), "rot": np.zeros((1, 1, 2, 4), np.float32)}
+    t = targets(labels, np.array([0]), 8, 4)
+    assert t["heat"].shape == (1, 4, 8, 8)
+    assert t["heat"][0, 2, 2, 4] == 1.0 and t["heat"][0, 0].max() == 0  # the absent object: no peak
+    assert t["cell"].tolist() == [2 * 8 + 4] and t["colour"].tolist() == [1]
+    # A neighbour cell: the Gaussian of its centre's distance (in cells) to the point (4.0, 2.0).
+    near = float(t["heat"][0, 2, 2, 5])
+    assert near == pytest.approx(np.exp(-((5.5 - 4.0) ** 2 + (2.5 - 2.0) ** 2) / (2 * SIGMA_CELLS ** 2)), rel=1e-5)
+
+
+def _pipeline(tmp_path):
+    cameras = load_scenario("sorting").cameras
+    torch.manual_seed(0)
+    net = CategoryEncoder(4, 5, len(cameras), width=8, feat_dim=4, tokens_per_view=2)
+    save_encoder(net, tmp_path / "encoder", colours=["red", "blue", "white", "grey", "black"], cameras=cameras)
+    emb = EmbodimentConfig("franka", 10, 10, action_frame="relative")
+    cfg = PrivilegedConfig(identities=tuple(CATEGORIES), image_tokens=(len(cameras), 2, net.token_dim),
+                           embodiment=emb, action_space="tcp", slot_order="nearest", velocity_scale=(1.0,) * 8,
+                           decoder=DecoderConfig(prediction_type="sample", denoiser="mlp", horizon=8,
+                                                 mlp_width=32, mlp_depth=2), n_action_steps=4,
+                           lm=ObjectLMConfig(width=32, layers=1, heads=2, num_action_tokens=2))
+    model = PixelDiVLA(cfg, WordTokenizer.build([INSTRUCTION, "grabbing the red toy car"]))
+    model.set_normalization(action={"min": [-1.0] * 10, "max": [1.0] * 10}, state={"min": [-1.0] * 10, "max": [1.0] * 10})
+    save_privileged(model.eval(), tmp_path / "policy")
+    (tmp_path / "pipeline.json").write_text(json.dumps({"policy": "policy", "encoder": "encoder"}))
+    return cameras
+
+
+def test_a_pixel_pipeline_acts_on_the_views_state_and_instruction_alone(tmp_path):
+    cameras = _pipeline(tmp_path)
+    policy = resolve_policy(str(tmp_path))
+    assert isinstance(policy, PixelPolicy) and policy.observes_object_poses is False
+    rng = np.random.default_rng(0)
+    obs = {"images": {c.name: rng.integers(0, 255, (224, 224, 3), dtype=np.uint8) for c in cameras},
+           "state": np.array([0.1, -0.4, 0.0, -2.3, 0.0, 2.0, 0.8, 0.04]), "instruction": INSTRUCTION,
+           "joint_state": np.zeros(18)}
+    policy.reset(0)
+    out = policy.infer(obs)
+    assert out["actions"].shape == (8, 8) and np.isfinite(out["actions"]).all()
+    assert isinstance(out["reasoning"], str)
+    assert policy.last_tokens.shape == (len(cameras), 2, 3 + 4 + 4)
+    policy.reset(0)
+    np.testing.assert_array_equal(policy.infer(obs)["actions"], out["actions"])  # same seed, same chunk
+    del obs["images"][cameras[0].name]
+    with pytest.raises(ValueError, match="lacks"):
+        policy.infer(obs)
+
+
+def test_a_pixel_checkpoint_without_its_encoder_is_named(tmp_path):
+    _pipeline(tmp_path)
+    with pytest.raises(PolicyLoadError, match="reads image tokens: pass its encoder"):
+        resolve_policy(str(tmp_path / "policy"))
+    (tmp_path / "encoder" / "encoder.pt").write_bytes(b"cut")
+    with pytest.raises(PolicyLoadError, match="not a readable encoder"):
+        resolve_policy(f"{tmp_path / 'policy'}?encoder={tmp_path / 'encoder'}")
