@@ -78,10 +78,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, parser: argparse.ArgumentParser | None = None) -> int:
     from divla_drake.data.dataset import DatasetError
 
-    args = build_parser().parse_args(argv)
+    args = (parser or build_parser()).parse_args(argv)
     try:
         run(SlotPolicyTrainConfig(
             args.data, steps=args.steps, out=args.out, resume=args.resume, batch_size=args.batch_size,

@@ -21,7 +21,8 @@ import pytest
 
 # Trainer CLIs: `python -m divla_drake.X` that train or record training data.
 TRAINER_CLIS = ("divla_drake.train", "divla_drake.privileged", "divla_drake.localizer",
-                "divla_drake.pretrain_vision", "divla_drake.collect", "divla_drake.openloop")
+                "divla_drake.pretrain_vision", "divla_drake.collect", "divla_drake.openloop",
+                "divla_drake.encoder", "divla_drake.train_pixel")
 CLIS = TRAINER_CLIS + ("divla_drake.eval",)
 TRAINING = ("divla_drake.training",)
 DATA = ("divla_drake.data",)

@@ -16,7 +16,8 @@ from divla_drake.policies.slot_policy import PrivilegedPolicy, token_observation
 
 class PixelPolicy:
     """An ``infer(obs)`` policy on the views, the joint state and the instruction alone (a plain
-    PolicySystem renders the cameras for it)."""
+    PolicySystem renders the cameras for it): the pixel DiVLA, its ablation, or Diffusion Policy
+    over the same image tokens (a checkpoint trained with ``--tokens`` and no LM)."""
 
     observes_object_poses = False
 

@@ -63,7 +63,7 @@ def _pixel_policy(path: str, policy, encoder: str | None, localizer: str | None,
     from divla_drake.policies.pixel import PixelPolicy
 
     if policy.model.config.image_tokens is None:
-        raise ValueError("encoder= applies to a pixel DiVLA checkpoint (trained with --tokens); this one "
+        raise ValueError("encoder= applies to a checkpoint trained on image tokens (--tokens); this one "
                          "reads object slots: pass localizer=LOC instead")
     if encoder is None:
         raise ValueError(f"{path} reads image tokens: pass its encoder, PATH?encoder=DIR, or a pipeline "

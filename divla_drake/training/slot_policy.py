@@ -92,9 +92,9 @@ class SlotPolicyTrainConfig:
             raise UsageError("--no-reasoning-injection needs --encoder lm (the MLP encoder has no reasoning)")
         if self.encoder == "mlp" and self.slot_skip:
             raise UsageError("--slot-skip needs --encoder lm (the MLP encoder already reads the slots)")
-        if self.tokens is not None and (self.encoder != "lm" or self.hide_sorted):
-            raise UsageError("--tokens trains the pixel DiVLA: it needs --encoder lm, and no --hide-sorted "
-                             "(nothing is hidden from a policy that sees only the views)")
+        if self.tokens is not None and self.hide_sorted:
+            raise UsageError("--tokens observes the views' image tokens: --hide-sorted does not apply (nothing "
+                             "is hidden from a policy that sees only the views)")
         if self.encoder == "lm" and self.slot_order != "nearest":
             raise UsageError("--encoder lm reads one token per slot: it needs --slot-order nearest")
         check_at_least_one(self, ("steps", "batch_size", "ckpt_every", "log_every", "threads"))

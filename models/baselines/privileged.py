@@ -35,7 +35,7 @@ class PrivilegedPolicyNet(SlotPolicy):
 
     def encode(self, obs: torch.Tensor) -> torch.Tensor:
         """(B, obs_dim) observations -> (B, cond_dim) decoder condition."""
-        if self.config.slot_order == "nearest":
+        if self.config.slot_order == "nearest" and self.config.image_tokens is None:
             obs = order_slots(obs, len(self.config.identities), self.config.max_objects)
         return self.encoder(obs)
 

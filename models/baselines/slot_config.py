@@ -94,8 +94,9 @@ class PrivilegedConfig:
     # DiVLA's LM over object tokens instead of the MLP encoder (models/baselines/object_divla.py), or None.
     lm: ObjectLMConfig | None = None
     # (views, tokens per view, token width) of a frozen vision encoder's image tokens
-    # (models/perception/category_encoder.py), observed instead of object slots: the pixel DiVLA
-    # (models/divla/pixel.py). ``identities`` then name the encoder's categories.
+    # (models/perception/category_encoder.py), observed instead of object slots: with ``lm`` the
+    # pixel DiVLA (models/divla/pixel.py), without it Diffusion Policy over the flattened tokens.
+    # ``identities`` then name the encoder's categories.
     image_tokens: tuple[int, int, int] | None = None
 
     def __post_init__(self):
@@ -118,8 +119,6 @@ class PrivilegedConfig:
             if len(self.image_tokens) != 3 or min(self.image_tokens) < 1:
                 raise ConfigError(f"image_tokens must be (views, tokens per view, token width), each >= 1, "
                                   f"got {self.image_tokens}")
-            if self.lm is None:
-                raise ConfigError("image_tokens needs lm (the pixel DiVLA reads them with its language model)")
         if self.max_objects < 1:
             raise ConfigError(f"max_objects must be >= 1, got {self.max_objects}")
         if self.velocity_scale is not None:

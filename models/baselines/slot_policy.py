@@ -58,6 +58,10 @@ class SlotPolicy(nn.Module):
 
     def _check(self, obs: torch.Tensor, state: torch.Tensor) -> None:
         if obs.ndim != 2 or obs.shape[1] != self.config.obs_dim:
+            if self.config.image_tokens is not None:
+                v, k, d = self.config.image_tokens
+                raise ValueError(f"obs must be (B, {self.config.obs_dim}): {v} views x {k} image tokens x {d}, "
+                                 f"then the scaled joint velocities if velocity_scale is set; got {tuple(obs.shape)}")
             raise ValueError(f"obs must be (B, {self.config.obs_dim}) ({len(self.config.identities)} "
                              f"identities x {OBJECT_FEATURES}, then the scaled joint velocities if "
                              f"velocity_scale is set), got {tuple(obs.shape)}")

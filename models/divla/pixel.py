@@ -43,13 +43,6 @@ class PixelDiVLA(ObjectDiVLA):
         self.slot_in.apply(init_weights)
         self.view_emb.apply(init_weights)
 
-    def _check(self, obs: torch.Tensor, state: torch.Tensor) -> None:
-        v, k, d = self.config.image_tokens
-        if obs.ndim != 2 or obs.shape[1] != self.config.obs_dim:
-            raise ValueError(f"obs must be (B, {self.config.obs_dim}): {v} views x {k} image tokens x {d}, "
-                             f"then the scaled joint velocities if velocity_scale is set; got {tuple(obs.shape)}")
-        super()._check_state(obs, state)
-
     def _prefix(self, obs: torch.Tensor, state_n: torch.Tensor) -> torch.Tensor:
         v, k, d = self.config.image_tokens
         b = obs.shape[0]

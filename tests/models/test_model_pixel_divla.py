@@ -137,7 +137,22 @@ def test_a_pixel_checkpoint_round_trips_and_its_ema_copy_is_a_pixel_model(tmp_pa
 
 
 def test_bad_image_token_configs_are_named():
-    with pytest.raises(ConfigError, match="needs lm"):
-        PrivilegedConfig(identities=CATS, image_tokens=(3, 2, 11))
     with pytest.raises(ConfigError, match="views, tokens per view, token width"):
         PrivilegedConfig(identities=CATS, image_tokens=(3, 0, 11), lm=ObjectLMConfig())
+
+
+def test_diffusion_policy_over_the_same_image_tokens_has_no_language_model():
+    from divla_drake.models.baselines.privileged import PrivilegedPolicyNet
+
+    cfg = PrivilegedConfig(identities=CATS, image_tokens=(3, 2, 11), slot_order="nearest",
+                           decoder=DecoderConfig(prediction_type="sample", denoiser="mlp", horizon=8,
+                                                 mlp_width=32, mlp_depth=2), n_action_steps=4)
+    net = PrivilegedPolicyNet(cfg)
+    d = cfg.embodiment.action_dim
+    net.set_normalization(action={"min": [-1.0] * d, "max": [1.0] * d},
+                          state={"min": [-1.0] * cfg.embodiment.state_dim, "max": [1.0] * cfg.embodiment.state_dim})
+    obs = torch.rand(2, cfg.obs_dim)
+    assert net.encode(obs).shape == (2, cfg.cond_dim)
+    assert net.predict_action_chunk(obs, torch.rand(2, 8), torch.Generator().manual_seed(0)).shape == (2, 8, 8)
+    with pytest.raises(ValueError, match="3 views x 2 image tokens x 11"):
+        net.predict_action_chunk(obs[:, 1:], torch.rand(2, 8))
