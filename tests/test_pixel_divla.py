@@ -125,3 +125,32 @@ def test_a_pixel_checkpoint_without_its_encoder_is_named(tmp_path):
     (tmp_path / "encoder" / "encoder.pt").write_bytes(b"cut")
     with pytest.raises(PolicyLoadError, match="not a readable encoder"):
         resolve_policy(f"{tmp_path / 'policy'}?encoder={tmp_path / 'encoder'}")
+
+
+def test_the_counterfactual_measures_how_far_the_named_object_pulls_the_chunk():
+    from types import SimpleNamespace
+
+    from divla_drake import counterfactual
+
+    a, b = np.array([0.5, 0.0]), np.array([0.5, 0.2])
+
+    class Follows:  # ends at whichever object the phrase names
+        config = SimpleNamespace(action_space="tcp")
+
+        def predict(self, obs, state, instructions, generator=None, reasoning=None):
+            end = b if "lamb" in reasoning[0] else a
+            rows = np.zeros((1, 4, 10), np.float32)
+            rows[0, :, :2] = end
+            return {"actions": torch.from_numpy(rows)}
+
+    arrays = {"obs": np.zeros((3, 5), np.float32), "state": np.zeros((3, 10), np.float32),
+              "instruction": [INSTRUCTION] * 3}
+    frames = [{"sample": i, "a_xy": a.tolist(), "b_xy": b.tolist(), "phrase": "grabbing the red toy car",
+               "b_phrase": "grabbing the white lamb"} for i in range(3)]
+    r = counterfactual.measure(Follows(), arrays, frames)
+    assert r["frames"] == 3 and r["shift_cm_mean"] == pytest.approx(20.0)
+    assert r["toward_share"] == 1.0 and r["closer_share"] == 1.0
+    Follows.predict = lambda self, obs, state, ins, generator=None, reasoning=None: {
+        "actions": torch.from_numpy(np.tile(np.r_[a, np.zeros(8)].astype(np.float32), (1, 4, 1)))}
+    r = counterfactual.measure(Follows(), arrays, frames)  # deaf to the phrase
+    assert r["shift_cm_mean"] == 0.0 and r["toward_share"] == 0.0

@@ -21,8 +21,9 @@ class EncoderLoadError(ValueError):
 class FrozenEncoder:
     """A frozen :class:`CategoryEncoder` with its categories, colours and view order."""
 
-    def __init__(self, net, *, categories, colours, cameras, meta=None):
+    def __init__(self, net, *, categories, colours, cameras, meta=None, path=None):
         self.net = net.eval().requires_grad_(False)
+        self.path = None if path is None else Path(path)  # the directory it was loaded from
         self.categories, self.colours = list(categories), list(colours)
         self.cameras, self.meta = list(cameras), dict(meta or {})
 
@@ -53,7 +54,7 @@ class FrozenEncoder:
             raise EncoderLoadError(f"{file} is not a readable encoder ({type(e).__name__}: "
                                    f"{' '.join(str(e).split())[:160]}); copy it again or retrain it") from None
         return cls(net, categories=cfg["categories"], colours=cfg["colours"], cameras=cameras,
-                   meta=saved.get("meta"))
+                   meta=saved.get("meta"), path=path)
 
     def views(self, images: dict) -> np.ndarray:
         """(V, 3, H, W) uint8 of the query's images ({camera: (H, W, 3) uint8}) in the encoder's order."""

@@ -180,10 +180,11 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
         velocity_scale = tuple(float(s) for s in np.maximum(v.std(0), 1e-3))
     kin = PandaKinematics()  # the arm's base is the world origin in every station
     obs, state, actions, pad, velocity, instruction, reasoning = [], [], [], [], [], [], []
+    where = []  # (episode, tick) of each sample
     from divla_drake.models.baselines.tcp import tcp_vector
 
     tcp = action_space == "tcp"
-    for ep, (names, xyz, R, vel) in zip(ds.episodes, poses):
+    for e, (ep, (names, xyz, R, vel)) in enumerate(zip(ds.episodes, poses)):
         n = len(ep["t"])
         ks = np.arange(ep["start"], n)
         if tokens is not None:
@@ -199,6 +200,7 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
         # Tool rows once per tick, before chunking (each tick's action is in up to H chunks).
         state.append(tcp_vector(np.array(X_tool), ep["state"][ks, 7]) if tcp else ep["state"][ks])
         velocity.append(vel[ks])
+        where += [(e, int(k)) for k in ks]
         instruction += [ep["instruction"]] * len(ks)
         reasoning += [str(r) for r in ep["reasoning"][ks]]
         ep_actions = tcp_rows(kin, ep["actions"]) if tcp else ep["actions"]
@@ -207,7 +209,7 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
     state, actions = np.concatenate(state).astype(np.float32), np.concatenate(actions).astype(np.float32)
     return {"obs": np.stack(obs), "state": state, "actions": actions, "action_is_pad": np.concatenate(pad),
             "velocity": np.concatenate(velocity), "velocity_scale": velocity_scale,
-            "instruction": instruction, "reasoning": reasoning,
+            "instruction": instruction, "reasoning": reasoning, "where": np.array(where, np.int64).reshape(-1, 2),
             "identities": list(identities), "fingerprint": ds.fingerprint(), "dataset": ds,
             "image_tokens": None if tokens is None else tuple(tokens["tokens"].shape[1:])}
 
