@@ -26,6 +26,7 @@ INTERVENTIONS = ("swap",)
 # except the hex keys and the yellow car itself (widths at the grasp: yellow car 4.2 cm, bunny
 # 4.3 cm, other cars and stuffed toys 4.5-4.7 cm, gloves 7.6-7.8 cm with the thumb).
 RESERVE = ("yellow_toy_car", "pink_bunny")
+NAMES_WITHIN_S = 1.0  # sim seconds after the swap in which the reasoning should name the new object
 SHELF_Y = 1.05  # beyond the table's edge (0.75) and outside the external cameras' views
 CARRY_LIFT = 0.08
 CARRY_AWAY = 0.05  # sideways from its start: in transport, past the grasp check
@@ -146,6 +147,9 @@ class SwapIntervention:
         rec["released_at"] = self.released_at
         rec["reasoning_while_held"] = after
         rec["reasoning_names_new_object"] = any(w in text for text in after for w in words)
+        # Paper §4.4 / issue #36: does the reasoning catch up within a second of the swap?
+        soon = [text for t, text in trace if rec["time"] <= t <= min(end, rec["time"] + NAMES_WITHIN_S)]
+        rec["names_new_within_1s"] = any(w in text for text in soon for w in words)
         # Any change counts here; naming the new object or its category is paper §4.4's finding.
         rec["reasoning_changed"] = any(text != rec["reasoning_before"] for text in after)
         rec["new_outcome"] = outcomes[rec["body_index"]]
@@ -165,6 +169,7 @@ def summarize_swaps(records) -> dict:
     return {"episodes": len(records), "swapped": len(swaps),
             "reasoning_changed": sum(s["reasoning_changed"] for s in swaps),
             "reasoning_names_new_object": sum(s["reasoning_names_new_object"] for s in swaps),
+            "names_new_within_1s": sum(bool(s.get("names_new_within_1s")) for s in swaps),
             "new_object_ended": ended}
 
 
@@ -173,4 +178,5 @@ def format_swaps(summary: dict) -> str:
     ended = ", ".join(f"{k}: {v}" for k, v in sorted(summary["new_object_ended"].items())) or "-"
     return (f"swap intervention: {n} of {summary['episodes']} episodes swapped; reasoning changed in "
             f"{summary['reasoning_changed']}, named the new object or its category in "
-            f"{summary['reasoning_names_new_object']}; the new object ended in: {ended}")
+            f"{summary['reasoning_names_new_object']} (within 1 s: {summary['names_new_within_1s']}); "
+            f"the new object ended in: {ended}")
