@@ -42,5 +42,10 @@ class PixelPolicy:
         self.last_tokens = self.encoder(obs["images"])
         state = np.asarray(obs["state"], np.float32)
         cfg = self.policy.model.config
-        velocity = None if cfg.velocity_scale is None else np.asarray(obs["joint_state"], float)[len(state):2 * len(state)]
+        velocity = None
+        if cfg.velocity_scale is not None:
+            # A still scene (the VQA probe's) may come without the joint state: the arm is at rest.
+            joint_state = obs.get("joint_state")
+            velocity = np.zeros(len(state)) if joint_state is None else \
+                np.asarray(joint_state, float)[len(state):2 * len(state)]
         return self.policy.act(token_observation(self.last_tokens, velocity, cfg.velocity_scale), obs)
