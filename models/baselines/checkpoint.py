@@ -21,13 +21,23 @@ from .slot_policy import SlotPolicy
 
 FILE_CONFIG, FILE_WEIGHTS, FILE_NORM, FILE_META = ("privileged.json", "model.safetensors",
                                                     "normalization.json", "meta.json")
+# A policy over a frozen encoder's image tokens (the pixel DiVLA, or DP over the same tokens) is not
+# privileged: its config file says so by its name.
+FILE_CONFIG_TOKENS = "policy.json"
+
+
+def config_file(path: str | Path) -> Path:
+    """The config file of a slot-policy checkpoint: policy.json (image tokens) or privileged.json."""
+    tokens = Path(path) / FILE_CONFIG_TOKENS
+    return tokens if tokens.is_file() else Path(path) / FILE_CONFIG
 
 
 def save_privileged(model: SlotPolicy, path: str | Path, metadata: dict | None = None) -> Path:
     """Writes the config, weights, statistics and metadata into the directory ``path``."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    (path / FILE_CONFIG).write_text(json.dumps(config_to_dict(model.config), indent=1))
+    name = FILE_CONFIG_TOKENS if model.config.image_tokens is not None else FILE_CONFIG
+    (path / name).write_text(json.dumps(config_to_dict(model.config), indent=1))
     save_file({k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()},
               str(path / FILE_WEIGHTS))
     (path / FILE_NORM).write_text(json.dumps(model.normalizer.to_dict()))
@@ -39,7 +49,7 @@ def save_privileged(model: SlotPolicy, path: str | Path, metadata: dict | None =
 
 def is_privileged_checkpoint(path: str | Path) -> bool:
     """Whether ``path`` is a directory written by :func:`save_privileged`."""
-    return (Path(path) / FILE_CONFIG).is_file()
+    return config_file(path).is_file()
 
 
 def load_privileged(path: str | Path) -> SlotPolicy:
@@ -50,12 +60,13 @@ def load_privileged(path: str | Path) -> SlotPolicy:
         ConfigError: privileged.json lacks a key or has an unknown one.
     """
     path = Path(path)
-    missing = [f for f in (FILE_CONFIG, FILE_WEIGHTS, FILE_NORM) if not (path / f).is_file()]
+    config_path = config_file(path)
+    missing = [f for f in (config_path.name, FILE_WEIGHTS, FILE_NORM) if not (path / f).is_file()]
     if missing:
         raise CheckpointError(f"{path} is not a privileged-policy checkpoint: {missing} missing; "
                               "train one with python -m divla_drake.privileged --out DIR")
-    with reading(path / FILE_CONFIG, _RETRAIN, passthrough=(ConfigError,)):
-        config = from_dict(PrivilegedConfig, _json_object(path / FILE_CONFIG), "")
+    with reading(config_path, _RETRAIN, passthrough=(ConfigError,)):
+        config = from_dict(PrivilegedConfig, _json_object(config_path), "")
     if config.lm is not None:
         cls = PixelDiVLA if config.image_tokens is not None else ObjectDiVLA
         with reading(path, f"its word tokenizer is missing or damaged; {_RETRAIN}"):
@@ -63,7 +74,7 @@ def load_privileged(path: str | Path) -> SlotPolicy:
     else:
         model = PrivilegedPolicyNet(config)
     with reading(path / FILE_WEIGHTS, f"the weights are truncated or corrupt, or were saved for another "
-                 f"{FILE_CONFIG}; {_RETRAIN}"):
+                 f"{config_path.name}; {_RETRAIN}"):
         model.load_state_dict(load_file(str(path / FILE_WEIGHTS)))
     with reading(path / FILE_NORM, _RETRAIN):
         model.normalizer = Normalizer.from_dict(_json_object(path / FILE_NORM))

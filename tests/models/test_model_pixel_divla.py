@@ -126,6 +126,7 @@ def test_a_pixel_checkpoint_round_trips_and_its_ema_copy_is_a_pixel_model(tmp_pa
     model = _pixel_model().eval()
     assert type(clone_for_ema(model)) is PixelDiVLA
     save_privileged(model, tmp_path)
+    assert (tmp_path / "policy.json").is_file() and not (tmp_path / "privileged.json").exists()
     back = load_privileged(tmp_path)
     assert type(back) is PixelDiVLA and back.config.image_tokens == (3, 2, 11)
     b = _batch(model, 2)
