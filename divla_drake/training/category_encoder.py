@@ -106,12 +106,14 @@ def load_labels(data_dir, *, cameras, stride: int, colours: list[str] | None = N
         per_ep[e] = episode_labels(ds.data_dir / ep["file"], ep["t"][ticks], ep["state"][ticks], cameras, kin,
                                    mounts, colours)
     n_max = max(len(lab[2]) for lab in per_ep.values())
-    labels = {"uv": [], "rot": [], "cat": [], "col": []}
+    labels = {"uv": [], "rot": [], "cat": [], "col": [], "name": []}
     # Labels are concatenated per episode in order: the samples must be grouped the same way.
     if np.any(np.diff(samples[:, 0]) < 0):
         raise AssertionError("the dataset's samples are not grouped by episode")
-    for uv, rot, cat, col in per_ep.values():
+    for e, (uv, rot, cat, col) in per_ep.items():
         pad = n_max - len(cat)
+        names = [identity(n) for n in read_object_poses(ds.data_dir / ds.episodes[e]["file"])[1]]
+        labels["name"].append(np.repeat(np.array(names + [""] * pad, object)[None], len(uv), 0))
         labels["uv"].append(np.pad(uv, ((0, 0), (0, 0), (0, pad), (0, 0)), constant_values=np.nan))
         labels["rot"].append(np.pad(rot, ((0, 0), (0, 0), (0, pad), (0, 0))))
         labels["cat"].append(np.repeat(np.pad(cat, (0, pad), constant_values=-1)[None], len(uv), 0))
@@ -271,6 +273,7 @@ def evaluate(net, ds, samples, labels, colours, *, batch: int = 8, min_score: fl
     import torch
 
     hit, n_obj, true_tok, n_tok = ({c: 0 for c in CATEGORIES} for _ in range(4))
+    per_name: dict[str, list[int]] = {}  # identity: [found, in view]
     err, colour_ok = [], []
     n_cat = len(CATEGORIES)
     for s in range(0, len(samples), batch):
@@ -293,11 +296,14 @@ def evaluate(net, ds, samples, labels, colours, *, batch: int = 8, min_score: fl
                         continue
                     name = CATEGORIES[c]
                     n_obj[name] += 1
+                    found = per_name.setdefault(str(labels["name"][i, m]), [0, 0])
+                    found[1] += 1
                     d = np.linalg.norm((t[:, :2] - labels["uv"][i, v, m]) * size / 4, axis=1)
                     ok = keep & (t_cat == c) & (d <= MATCH_CELLS)
                     if ok.any():
                         j = int(np.flatnonzero(ok)[np.argmin(d[ok])])
                         hit[name] += 1
+                        found[0] += 1
                         used[j] = True
                         err.append(float(d[j] * 4))
                         colour_ok.append(int(net.colour(feat[b, v, j]).argmax()) == labels["col"][i, m])
@@ -312,7 +318,8 @@ def evaluate(net, ds, samples, labels, colours, *, batch: int = 8, min_score: fl
             "recall_all": ratio(sum(hit.values()), sum(n_obj.values())),
             "precision_all": ratio(sum(true_tok.values()), sum(n_tok.values())),
             "pixel_error_median": float(np.median(err)) if err else None,
-            "colour_accuracy": ratio(sum(colour_ok), len(colour_ok)), "objects_in_view": sum(n_obj.values())}
+            "colour_accuracy": ratio(sum(colour_ok), len(colour_ok)), "objects_in_view": sum(n_obj.values()),
+            "recall_by_identity": {k: ratio(*v) for k, v in sorted(per_name.items())}}
 
 
 def encoder_hash(encoder_dir: str | Path) -> str:
