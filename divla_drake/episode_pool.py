@@ -62,6 +62,24 @@ def watchdog(seconds: float | None):
         signal.signal(signal.SIGALRM, previous)
 
 
+def hard_timeout(timeout_s: float) -> float:
+    """When a worker still on its episode is killed: the in-process watchdog's limit and a grace
+    period (it fires only when Python code runs; a hang in native code needs the kill)."""
+    return timeout_s + 10.0 + 0.1 * timeout_s
+
+
+def process_rss_mb() -> float | None:
+    """This process's resident memory (VmRSS in /proc/self/status) in MiB, or None without /proc."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return round(int(line.split()[1]) / 1024, 1)
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
 def _serve(conn, fn, initializer) -> None:
     """A worker's loop: one job in, one result out, until the parent sends None or goes away.
 

@@ -1,7 +1,10 @@
 """Closed-loop evaluation: `python -m divla_drake.eval sorting [...]`, or `run(...)` in a notebook.
 
-Writes to --out: `episodes.jsonl` (one line per episode, appended as each finishes, so nothing
-finished is lost), `summary.json`, `success.png`, and with --record one MCAP file per episode.
+Writes to --out: `episodes.jsonl` (a run manifest first, then one line per episode, appended as
+each finishes, so nothing finished is lost), `summary.json` (with the same manifest),
+`success.png`, and with --record one MCAP file per episode. An --out that holds results already
+is continued with --resume (which refuses a run whose manifest differs: runs never mix) or
+replaced with --overwrite; without either it is refused.
 
 Episodes run serially, in --workers processes, or as Ray tasks (--ray, on a local instance or a
 cluster); all three give the same per-episode results for the same seeds. --resume reruns only
@@ -24,7 +27,7 @@ import time
 from pathlib import Path
 
 from divla_drake.cli import UsageError, check_out_dir, one_thread, worker_init
-from divla_drake.episode_pool import imap_supervised, watchdog
+from divla_drake.episode_pool import hard_timeout, imap_supervised, process_rss_mb, watchdog
 from divla_drake.scenario import ScenarioError, load_scenario, nearest
 from divla_drake.tasks import TASKS, get_task
 
@@ -70,21 +73,16 @@ def _episode_job(job: tuple) -> dict:
                               intervene=intervene)
         if part is not None:
             os.replace(part, record_path)
-        return rec
     except KeyboardInterrupt:
         raise
     except BaseException as e:  # noqa: BLE001 - SystemExit too (a failed Drake check): the run goes on
-        return failed_record(job, f"{type(e).__name__}: {e}")
+        rec = failed_record(job, f"{type(e).__name__}: {e}")
+    # The process's memory after the episode (issue #38): flat over a long run, or a leak.
+    return {**rec, "worker_pid": os.getpid(), "worker_rss_mb": process_rss_mb()}
 
 
 def _job_label(job: tuple) -> str:
     return f"{job[0].setting} seed {job[1]}"
-
-
-def hard_timeout(timeout_s: float) -> float:
-    """When a worker still on its episode is killed: the in-process watchdog's limit and a grace
-    period (it fires only when Python code runs; a hang in native code needs the kill)."""
-    return timeout_s + 10.0 + 0.1 * timeout_s
 
 
 def _ray_episode_job(job: tuple) -> dict:
@@ -118,6 +116,8 @@ RECORD_FIELDS = ("n_correct", "n_objects", "wall_time_s", "sim_time_s", "objects
 
 def _previous_records(jsonl: Path, policy: str, wanted: set[tuple[str, int]]) -> dict:
     """--resume: the newest record of each wanted (setting, seed) in an existing episodes.jsonl."""
+    from divla_drake.results import is_manifest_line
+
     found: dict[tuple[str, int], dict] = {}
     if not jsonl.exists():
         return found
@@ -125,6 +125,8 @@ def _previous_records(jsonl: Path, policy: str, wanted: set[tuple[str, int]]) ->
     for number, line in enumerate(jsonl.read_text().splitlines(), 1):
         try:
             rec = json.loads(line)
+            if is_manifest_line(rec):
+                continue
             key = (rec["setting"], int(rec["seed"]))
         except (json.JSONDecodeError, KeyError, TypeError, ValueError):
             skipped += 1  # e.g. the half-written last line of a killed run
@@ -143,10 +145,6 @@ def _previous_records(jsonl: Path, policy: str, wanted: set[tuple[str, int]]) ->
     if skipped:
         print(f"warning: --resume ignored {skipped} unreadable line(s) of {jsonl}", file=sys.stderr)
     return found
-
-
-
-
 
 
 def _check_policy_server(remote, scenario, n_action_steps: int | None) -> int:
@@ -170,7 +168,7 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
         n_action_steps: int | None = None, progress: bool = True, quiet: bool = False,
         ray: bool | str = False, resume: bool = False, visual: str = "none", camera_shift: bool = False,
         task_id: int | None = None, intervene: str | None = None,
-        episode_timeout: float = DEFAULT_EPISODE_TIMEOUT_S) -> dict:
+        episode_timeout: float = DEFAULT_EPISODE_TIMEOUT_S, overwrite: bool = False) -> dict:
     """Evaluates `policy` on `episodes` seeded episodes of each selected setting.
 
     Episode i of a setting uses seed `seed + i`; its result does not depend on `workers` or `ray`.
@@ -185,7 +183,10 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
         workers: processes (or, with `ray=True`, the local Ray instance's CPUs; 1 means all).
         ray: False; True for a local Ray instance; or a cluster address for `ray.init`.
         resume: keep the episodes already in out/episodes.jsonl without an error and run only
-            the others, appending their records; the summary covers both.
+            the others, appending their records; the summary covers both. Refused (UsageError)
+            when that file's manifest differs from this run's (`check_same_run`).
+        overwrite: replace the results already in `out`; without it (or `resume`) an `out`
+            holding results is refused.
         visual: visual-generalization variant, applied to every episode: none, distractors,
             background or lighting (paper §4.2). Objects and poses stay those of the seed.
         camera_shift: move the cameras to the scenario's `shifted_cameras` (paper Table 7).
@@ -218,21 +219,23 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
         n_action_steps = _check_policy_server(policy_obj, base, n_action_steps)
     out = Path(out)
     check_out_dir(out)
-    mcap_dir = out / "mcap"
-    if record:
-        mcap_dir.mkdir(exist_ok=True)
-    jobs = []
-    for s in settings:
-        scenario = base.replace(setting=s)
-        for i in range(episodes):
-            rec = mcap_dir / f"{s}_seed{seed + i}.mcap" if record else None
-            jobs.append((scenario, seed + i, policy, rec, n_action_steps, intervene, episode_timeout))
+    from divla_drake.results import check_previous_results, check_same_run, run_manifest
+
+    check_previous_results(out, resume=resume, overwrite=overwrite)
+    manifest = run_manifest(task=task, scenario=base, policy=policy, visual=visual, camera_shift=camera_shift,
+                            intervene=intervene, n_action_steps=n_action_steps, episode_timeout_s=episode_timeout)
+    jsonl = out / "episodes.jsonl"
+    continuing = resume and jsonl.is_file() and jsonl.stat().st_size > 0
+    if continuing:
+        check_same_run(jsonl, manifest)
+    jobs = _plan_jobs(base, settings, episodes, seed, policy, out / "mcap" if record else None,
+                      (n_action_steps, intervene, episode_timeout))
 
     t0 = time.perf_counter()
-    jsonl = out / "episodes.jsonl"
-    records, jobs = _resume(jsonl, policy, jobs) if resume else ([], jobs)
+    records, jobs = _resume(jsonl, policy, jobs) if continuing else ([], jobs)
     resumed = len(records)
-    _run_jobs(jobs, records, jsonl, task=task, workers=workers, ray=ray, resume=resume, progress=progress)
+    _run_jobs(jobs, records, jsonl, task=task, workers=workers, ray=ray, progress=progress,
+              header=None if continuing else manifest)
     order = {s: k for k, s in enumerate(settings)}
     records.sort(key=lambda r: (order[r["setting"]], r["seed"]))
     from divla_drake.results import per_object_report, summarize
@@ -245,7 +248,7 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
     meta = {"task": task, "policy": str(policy), "seed": seed, "episodes_per_setting": episodes,
             "visual": visual, "camera_shift": camera_shift, "intervene": intervene, "metric": task_def.metric,
             "workers": workers, "ray": ray, "resumed_episodes": resumed,
-            "wall_time_s": round(time.perf_counter() - t0, 2)}
+            "wall_time_s": round(time.perf_counter() - t0, 2), "manifest": manifest}
     if intervene == "swap":
         from divla_drake.intervention import summarize_swaps
 
@@ -254,6 +257,15 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
     if not quiet and task in FULL_RUNS and (settings != task_def.settings or episodes < FULL_RUNS[task][1]):
         print(f"the full {len(task_def.settings)}-setting evaluation: {FULL_RUNS[task][0]}")
     return {**meta, **summary, "episodes": records}
+
+
+def _plan_jobs(base, settings, episodes: int, seed: int, policy, mcap_dir: Path | None, options: tuple) -> list:
+    """One job per (setting, seed): scenario, seed, policy, MCAP path (or None), then options
+    (n_action_steps, intervene, episode_timeout)."""
+    if mcap_dir is not None:
+        mcap_dir.mkdir(exist_ok=True)
+    return [(base.replace(setting=s), seed + i, policy, None if mcap_dir is None else mcap_dir / f"{s}_seed{seed + i}.mcap",
+             *options) for s in settings for i in range(episodes)]
 
 
 def _check_arguments(task, setting, task_id, intervene, visual, episodes, workers, ray, *, seed=0,
@@ -328,10 +340,12 @@ def _resume(jsonl: Path, policy, jobs: list) -> tuple[list, list]:
     return list(previous.values()), jobs
 
 
-def _run_jobs(jobs: list, records: list, jsonl: Path, *, task: str, workers: int, ray, resume: bool,
-              progress: bool) -> None:
+def _run_jobs(jobs: list, records: list, jsonl: Path, *, task: str, workers: int, ray, progress: bool,
+              header: dict | None) -> None:
     """Runs the episodes of ``jobs`` serially, in a process pool or as Ray tasks, appending each
-    record to ``records`` and to ``jsonl`` as it finishes."""
+    record to ``records`` and to ``jsonl`` as it finishes. With a ``header`` (a manifest: a new
+    run, not a resumed one) the old results in jsonl's directory are removed first, and jsonl
+    starts with it."""
     from tqdm import tqdm
 
     previous = len(records)
@@ -345,7 +359,12 @@ def _run_jobs(jobs: list, records: list, jsonl: Path, *, task: str, workers: int
                                          num_cpus=workers if workers > 1 else os.cpu_count())
         except RayStartError as e:
             raise UsageError(f"--ray: {e}") from None
-    with jsonl.open("a" if resume else "w") as f, tqdm(
+    if header is not None:
+        from divla_drake.results import manifest_line, remove_previous_results
+
+        remove_previous_results(jsonl.parent)
+        jsonl.write_text(manifest_line(header))
+    with jsonl.open("a") as f, tqdm(
             total=len(jobs) + previous, initial=previous, desc=f"eval {task}", unit="ep",
             disable=not progress, file=sys.stderr) as bar:
         def finish(rec):
@@ -380,6 +399,10 @@ def _report(out: Path, summary: dict, meta: dict, records: list, *, title: str, 
     write_summary(out / "summary.json", summary, meta)
     plot_success(out / "success.png", summary, title=title, metric=meta["metric"])
     failed = [r for r in records if r.get("error")]
+    from divla_drake.results import nan_warning
+
+    if nan_warning(summary) and not quiet:
+        print(nan_warning(summary), file=sys.stderr)
     if failed and not quiet:
         # The table counts their objects as not sorted; say why, so a broken setup is not
         # mistaken for a bad policy.
@@ -426,6 +449,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true",
                    help="keep the finished episodes in --out/episodes.jsonl, run only the missing or "
                         "failed ones")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the results already in --out (without it, or --resume, such an --out "
+                        "is refused)")
     p.add_argument("--out", default="out/eval", help="output directory")
     p.add_argument("--record", action="store_true", help="write one MCAP file per episode")
     p.add_argument("--scenario-file", default=None, help="YAML file of named scenarios")
@@ -453,7 +479,7 @@ def main(argv: list[str] | None = None) -> int:
             scenario_name=args.scenario, n_action_steps=args.n_action_steps,
             progress=not args.no_progress, ray=args.ray, resume=args.resume, visual=args.visual,
             camera_shift=args.camera_shift, task_id=args.task_id, intervene=args.intervene,
-            episode_timeout=args.episode_timeout)
+            episode_timeout=args.episode_timeout, overwrite=args.overwrite)
     except (UsageError, ScenarioError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

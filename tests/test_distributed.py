@@ -9,6 +9,8 @@ import pytest
 
 from divla_drake import eval as divla_eval
 from divla_drake.distributed import ray_imap_unordered
+from divla_drake.results import manifest_line, read_episodes, run_manifest
+from divla_drake.scenario import load_scenario
 
 needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
                                reason="Ray is an optional extra: pip install 'divla_drake[ray]'")
@@ -64,8 +66,7 @@ def test_ray_eval_matches_serial(local_ray, tmp_path, short_scenario):
     on_ray = divla_eval.run("sorting", out=tmp_path / "ray", ray=True, **kw)
     assert [_key(e) for e in on_ray["episodes"]] == [_key(e) for e in serial["episodes"]]
     assert any(e["reasoning_trace"] for e in serial["episodes"])  # the comparison saw the expert act
-    lines = (tmp_path / "ray" / "episodes.jsonl").read_text().splitlines()
-    assert sorted(json.loads(line)["seed"] for line in lines) == [1, 2]
+    assert sorted(r["seed"] for r in read_episodes(tmp_path / "ray" / "episodes.jsonl")) == [1, 2]
 
 
 def _record(seed, *, error=None, wall=123.0):
@@ -75,6 +76,13 @@ def _record(seed, *, error=None, wall=123.0):
             "wall_time_s": wall, "policy_queries": 0, "nan_actions": 0, "clipped_actions": 0, "error": error}
 
 
+def _header(scenario_file=None, policy="expert") -> str:
+    """The manifest line that `eval sorting --policy POLICY` with this scenario file writes."""
+    return manifest_line(run_manifest(task="sorting", scenario=load_scenario("sorting", filename=scenario_file),
+                                      policy=policy, visual="none", camera_shift=False, intervene=None,
+                                      n_action_steps=None, episode_timeout_s=divla_eval.DEFAULT_EPISODE_TIMEOUT_S))
+
+
 @pytest.mark.slow
 def test_resume_runs_only_missing_and_failed_episodes(tmp_path, short_scenario):
     out = tmp_path / "eval"
@@ -82,19 +90,14 @@ def test_resume_runs_only_missing_and_failed_episodes(tmp_path, short_scenario):
     jsonl = out / "episodes.jsonl"
     kept, failed = _record(1), _record(2, error="RemotePolicyError: gone")
     # ...and the half-written line a killed run leaves behind.
-    jsonl.write_text(json.dumps(kept) + "\n" + json.dumps(failed) + "\n" + '{"seed": 3, "sett')
+    jsonl.write_text(_header(short_scenario) + json.dumps(kept) + "\n" + json.dumps(failed) + "\n" + '{"seed": 3, "sett')
     result = divla_eval.run("sorting", policy="expert", setting="seen", episodes=2, seed=1, out=out, resume=True,
                             scenario_file=short_scenario, progress=False, quiet=True)
     first, second = result["episodes"]
     assert first == kept  # not rerun
     assert second["seed"] == 2 and second["error"] is None and second["wall_time_s"] != 123.0
     assert result["resumed_episodes"] == 1
-    records = []
-    for line in jsonl.read_text().splitlines():
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            pass
+    records = read_episodes(jsonl)
     assert [(r["seed"], r["error"] is None) for r in records] == [(1, True), (2, False), (2, True)]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["rows"][0]["episodes"] == 2 and summary["rows"][0]["failed_episodes"] == 0
@@ -103,15 +106,16 @@ def test_resume_runs_only_missing_and_failed_episodes(tmp_path, short_scenario):
     again = divla_eval.run("sorting", policy="expert", setting="seen", episodes=2, seed=1, out=out, resume=True,
                            scenario_file=short_scenario, progress=False, quiet=True)
     assert [e["seed"] for e in again["episodes"]] == [1, 2] and again["resumed_episodes"] == 2
-    assert len(jsonl.read_text().splitlines()) == 4
+    assert len(jsonl.read_text().splitlines()) == 5  # the manifest, 2 records, the cut line, 1 rerun
 
 
 def test_resume_with_another_policy_is_exit_2(tmp_path, capsys):
-    (tmp_path / "episodes.jsonl").write_text(json.dumps({**_record(0), "policy": "/some/checkpoint"}) + "\n")
+    (tmp_path / "episodes.jsonl").write_text(_header(policy="/some/checkpoint")
+                                             + json.dumps({**_record(0), "policy": "/some/checkpoint"}) + "\n")
     argv = ["sorting", "--policy", "expert", "--setting", "seen", "--episodes", "1", "--resume", "--out", str(tmp_path), "--no-progress"]
     assert divla_eval.main(argv) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "'/some/checkpoint', not 'expert'" in err
+    assert len(err.splitlines()) == 1 and "policy was '/some/checkpoint', now 'expert'" in err
 
 
 def test_ray_not_installed_is_exit_2(monkeypatch, tmp_path, capsys):

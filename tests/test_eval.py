@@ -7,6 +7,7 @@ import pytest
 
 from divla_drake import eval as divla_eval
 from divla_drake.episode import run_episode
+from divla_drake.results import read_episodes
 from divla_drake.robots.panda import PANDA_LIMITS
 from divla_drake.scenario import SortingScenario
 from divla_drake.systems.mcap_recorder import read_episode
@@ -80,9 +81,13 @@ def test_eval_files_parallel_determinism_and_recording(tmp_path):
 
     assert [key(e) for e in serial["episodes"]] == [key(e) for e in parallel["episodes"]]
     out = tmp_path / "serial"
-    lines = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    lines = read_episodes(out / "episodes.jsonl")
     assert sorted(e["seed"] for e in lines) == [1, 2]
+    # The first line is the run's manifest, and summary.json holds the same.
+    manifest = json.loads((out / "episodes.jsonl").read_text().splitlines()[0])["manifest"]
+    assert manifest["policy"] == "expert" and manifest["scenario"]["physics"]["friction"] == 1.0
     summary = json.loads((out / "summary.json").read_text())
+    assert summary["manifest"] == manifest
     row = summary["rows"][0]
     assert row["setting"] == "seen" and row["objects"] == sum(e["n_objects"] for e in lines)
     assert 0.0 <= row["wilson95"][0] <= row["success_rate"] <= row["wilson95"][1] <= 1.0
@@ -200,7 +205,7 @@ def test_setting_takes_a_comma_list_in_order_and_points_to_the_full_run(tmp_path
     argv = ["sorting", "--policy", "expert", "--setting", "mixed,seen", "--episodes", "1", "--seed", "1",
             "--out", str(tmp_path), "--no-progress"]
     assert divla_eval.main(argv) == 0
-    records = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
+    records = read_episodes(tmp_path / "episodes.jsonl")
     assert [r["setting"] for r in records] == ["mixed", "seen"]
     assert capsys.readouterr().out.strip().splitlines()[-1] == (
         "the full 4-setting evaluation: python -m divla_drake.eval sorting --episodes 50 --seed 1000 "

@@ -18,6 +18,7 @@ from divla_drake import eval as divla_eval
 from divla_drake.episode import run_episode
 from divla_drake.models.divla.policy import DiVLAPolicy
 from divla_drake.models.divla.testing import fake_obs, make_untrained_checkpoint
+from divla_drake.results import read_episodes
 from divla_drake.scenario import load_scenario
 
 # Raises ImportError (so: skip) without msgpack and websockets, which the test extra installs.
@@ -170,7 +171,7 @@ def test_eval_through_server_matches_in_process_and_survives_its_death(checkpoin
         thread = threading.Thread(target=evaluate, daemon=True)
         thread.start()
         deadline = time.monotonic() + 120
-        while not ((out / "episodes.jsonl").exists() and (out / "episodes.jsonl").read_text().count("\n")):
+        while not ((out / "episodes.jsonl").exists() and read_episodes(out / "episodes.jsonl")):
             assert time.monotonic() < deadline and thread.is_alive(), "the first episode did not finish"
             time.sleep(0.05)
         proc.kill()  # mid-run: episode 2 is starting or running
@@ -186,7 +187,7 @@ def test_eval_through_server_matches_in_process_and_survives_its_death(checkpoin
     for ep in rest:
         assert ep["error"] and f"policy server {url}" in ep["error"] and HINT in ep["error"]
     assert result["rows"][0]["failed_episodes"] == 2
-    assert len((out / "episodes.jsonl").read_text().splitlines()) == 3
+    assert len(read_episodes(out / "episodes.jsonl")) == 3
     assert json.loads((out / "summary.json").read_text())["rows"][0]["episodes"] == 3
 
 

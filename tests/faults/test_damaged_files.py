@@ -297,9 +297,9 @@ def test_openloop_on_an_unreadable_mcap(tiny_ckpt, tmp_path):
 @pytest.mark.parametrize("record", [{"setting": "seen", "seed": 0, "policy": "expert"},
                                     {"setting": "seen", "seed": 0, "policy": "expert", "n_correct": 1}],
                          ids=["bare", "partial"])
-def test_eval_resume_on_a_record_missing_fields(tmp_path, record):
+def test_eval_resume_on_a_record_missing_fields(tmp_path, record, manifest_header):
     out = tmp_path / "out"
     out.mkdir()
-    (out / "episodes.jsonl").write_text(json.dumps(record) + "\n")
+    (out / "episodes.jsonl").write_text(manifest_header() + json.dumps(record) + "\n")
     check("eval", ["sorting", "--policy", "expert", "--setting", "seen", "--episodes", "1", "--resume", "--no-progress",
-                   "--out", out], out, "episodes.jsonl line 1", "n_objects", "delete that line", cwd=tmp_path)
+                   "--out", out], out, "episodes.jsonl line 2", "n_objects", "delete that line", cwd=tmp_path)

@@ -15,6 +15,7 @@ import pytest
 
 from divla_drake import eval as divla_eval
 from divla_drake.episode_pool import EpisodeTimeout, imap_supervised, watchdog
+from divla_drake.results import read_episodes
 
 # Episodes end after 0.6 + 1 + 1 s per object of simulated time: cheap, and still a real episode.
 SHORT = "sorting:\n  time_limit_base: 1.0\n  time_limit_per_object: 1.0\n"
@@ -58,7 +59,7 @@ def _run(tmp_path, name, policy, short_scenario, **kw):
 
 
 def _jsonl(out):
-    return [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    return read_episodes(out / "episodes.jsonl")
 
 
 def _same(ep):
@@ -144,7 +145,7 @@ def test_a_killed_worker_loses_no_episode(tmp_path, short_scenario):
     try:
         deadline = time.monotonic() + 300
         # Once the first episode is written both workers are busy with the five left.
-        while not ((out / "episodes.jsonl").exists() and (out / "episodes.jsonl").read_text().strip()):
+        while not ((out / "episodes.jsonl").exists() and _jsonl(out)):
             assert proc.poll() is None and time.monotonic() < deadline
             time.sleep(0.1)
         victim = _workers(proc.pid)[0]
