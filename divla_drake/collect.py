@@ -32,13 +32,16 @@ Resumable: an episode whose (setting, seed) already has an index line and whose 
 skipped, so re-running the same command continues an interrupted collection (an episode that
 raised before its file was finished has ``file: null`` and runs again). Episodes are
 deterministic per (setting, seed), whatever --workers is.
+
+An episode cannot fail the collection, as in eval: whatever it raises (SystemExit from a Drake
+check too) is its index line's ``error``; a worker process that dies has its episode run once
+more, then recorded as failed; ``--episode-timeout`` turns a hang into an error line.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import sys
 import time
@@ -46,12 +49,15 @@ from pathlib import Path
 
 from divla_drake.cli import UsageError, check_out_dir, one_thread, worker_init
 from divla_drake.data.index import INDEX_FILE, episode_filename, read_index
+from divla_drake.episode_pool import hard_timeout, imap_supervised, watchdog
 from divla_drake.scenario import ScenarioError, load_scenario, nearest
 from divla_drake.tasks import TASKS, get_task
 
 DEFAULT_SEED = 100_000
 RECOVERY_SEED = 200_000
 DEFAULT_HANDOVER = (1.0, 10.0)
+# Wall-clock limit of one episode (--episode-timeout), as eval's: it turns a hang into an error line.
+DEFAULT_EPISODE_TIMEOUT_S = 1800.0
 
 
 def handover_time(seed: int, window: tuple[float, float] = DEFAULT_HANDOVER) -> float:
@@ -94,7 +100,8 @@ def _index_entry(rec: dict, file: str | None) -> dict:
 
 def _collect_job(job: tuple) -> dict:
     """Runs one expert episode into ``{out}/{file}``; returns its index entry (never raises)."""
-    scenario, seed, out, file, lead, window = job
+    scenario, seed, out, file, lead, window = job[:6]
+    timeout_s = job[6] if len(job) > 6 else None
     final = Path(out) / file
     part = final.with_name(final.name + ".part")
     t0 = time.perf_counter()
@@ -102,16 +109,26 @@ def _collect_job(job: tuple) -> dict:
     try:
         from divla_drake.episode import run_episode
 
-        rec = run_episode(scenario, seed, "expert", record_path=part, lead=lead, handover_s=handover)
+        with watchdog(timeout_s):
+            rec = run_episode(scenario, seed, "expert", record_path=part, lead=lead, handover_s=handover)
         os.replace(part, final)
-    except Exception as e:  # noqa: BLE001 - a crashing episode is one failed demo, not the run
-        rec = {"seed": int(seed), "setting": scenario.setting, "objects": [], "n_objects": 0, "success": False,
-               "n_correct": 0, "sim_time_s": 0.0, "error": f"{type(e).__name__}: {e}",
-               "wall_time_s": round(time.perf_counter() - t0, 3),
-               **({"lead": lead, "expert_from_s": scenario.settle_time + handover} if lead is not None else {})}
-        part.unlink(missing_ok=True)
-        file = None
+    except KeyboardInterrupt:
+        raise
+    except BaseException as e:  # noqa: BLE001 - SystemExit too: a crashing episode is one failed demo
+        return failed_entry(job, f"{type(e).__name__}: {e}", wall=time.perf_counter() - t0)
     return _index_entry(rec, file)
+
+
+def failed_entry(job: tuple, error: str, *, wall: float = 0.0) -> dict:
+    """The index line of an episode that did not finish (``file: null``: it runs again next time);
+    its half-written ``.part`` file is removed."""
+    scenario, seed, out, file, lead, window = job[:6]
+    (Path(out) / f"{file}.part").unlink(missing_ok=True)
+    handover = handover_time(seed, window) if lead is not None else None
+    rec = {"seed": int(seed), "setting": scenario.setting, "objects": [], "n_objects": 0, "success": False,
+           "n_correct": 0, "sim_time_s": 0.0, "error": error, "wall_time_s": round(wall, 3),
+           **({"lead": lead, "expert_from_s": scenario.settle_time + handover} if lead is not None else {})}
+    return _index_entry(rec, None)
 
 
 def parse_settings(task: str, settings: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
@@ -136,13 +153,14 @@ def run(task: str = "sorting", *, episodes: int | str = 10, workers: int = 1, ou
         settings: str | tuple[str, ...] | None = None, seed: int | None = None,
         scenario_file: str | Path | None = None, scenario_name: str | None = None,
         recovery_from: str | Path | None = None, handover: str | tuple = DEFAULT_HANDOVER,
-        progress: bool = True, quiet: bool = False) -> dict:
+        progress: bool = True, quiet: bool = False, episode_timeout: float = DEFAULT_EPISODE_TIMEOUT_S) -> dict:
     """Collects `episodes` expert episodes per setting into `out`, skipping finished ones.
 
     `episodes` is a number per setting, or "paper" for the task's demonstration counts of the
     paper (multitask: Table 4). `settings` defaults to all of the task's training settings.
     `recovery_from` (a checkpoint) collects recovery episodes instead (module docstring), led by
     it for a seeded time in `handover` (LO, HI seconds); `seed` then defaults to RECOVERY_SEED.
+    `episode_timeout`: wall-clock seconds after which an episode is stopped and indexed as failed.
 
     Returns:
         A summary dict: ``planned``, ``skipped`` (finished before this call), ``ran``, ``ok`` and
@@ -154,6 +172,8 @@ def run(task: str = "sorting", *, episodes: int | str = 10, workers: int = 1, ou
     per_setting = episodes_per_setting(task, settings, episodes)
     if workers <= 0:
         raise UsageError(f"--workers must be >= 1, got {workers}")
+    if not 0 < episode_timeout < float("inf"):
+        raise UsageError(f"--episode-timeout must be a positive number of seconds, got {episode_timeout}")
     kind, lead, window = "expert", None, parse_handover(handover)
     if recovery_from is not None:
         if not Path(recovery_from).is_dir():
@@ -172,6 +192,7 @@ def run(task: str = "sorting", *, episodes: int | str = 10, workers: int = 1, ou
     except ValueError as e:  # IndexLineError: a line that is JSON but no episode entry
         raise UsageError(str(e)) from None
     jobs, skipped = plan_jobs(base, out, done, per_setting, seed=seed, kind=kind, lead=lead, window=window)
+    jobs = [(*job, episode_timeout) for job in jobs]
     t0 = time.perf_counter()
     ran = run_jobs(jobs, out, done, desc=f"collect {task}", workers=workers, progress=progress)
     wall = time.perf_counter() - t0
@@ -257,10 +278,13 @@ def run_jobs(jobs: list[tuple], out: Path, done: dict, *, desc: str, workers: in
                 for job in jobs:
                     finish(_collect_job(job))
         else:
-            # spawn: a fresh interpreter per worker, no forked Drake/torch state (as eval.py).
-            with mp.get_context("spawn").Pool(workers, initializer=worker_init) as pool:
-                for entry in pool.imap_unordered(_collect_job, jobs):
-                    finish(entry)
+            # As eval's: a worker that dies runs its episode once more, then it is indexed as
+            # failed; one stuck past the watchdog is killed (episode_pool.py).
+            hard = hard_timeout(jobs[0][6]) if len(jobs[0]) > 6 else None
+            for entry in imap_supervised(_collect_job, jobs, workers=workers, on_error=failed_entry,
+                                         initializer=worker_init, hard_timeout_s=hard,
+                                         label=lambda job: f"{job[0].setting} seed {job[1]}"):
+                finish(entry)
     return ran
 
 
@@ -301,6 +325,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"with --recovery-from: the learner drives a seeded time in [LO, HI] s (default {handover})")
     p.add_argument("--scenario-file", default=None, help="YAML file of named scenarios")
     p.add_argument("--scenario", default=None, help="scenario name in the file (default: the task's)")
+    p.add_argument("--episode-timeout", type=float, default=DEFAULT_EPISODE_TIMEOUT_S, metavar="S",
+                   help="wall-clock seconds after which an episode is stopped and indexed as failed, the "
+                        f"collection going on (default {DEFAULT_EPISODE_TIMEOUT_S:g})")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return p
 
@@ -310,7 +337,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         run(args.task, episodes=args.episodes, workers=args.workers, out=args.out, settings=args.settings,
             seed=args.seed, scenario_file=args.scenario_file, scenario_name=args.scenario,
-            recovery_from=args.recovery_from, handover=args.handover, progress=not args.no_progress)
+            recovery_from=args.recovery_from, handover=args.handover, progress=not args.no_progress,
+            episode_timeout=args.episode_timeout)
     except (UsageError, ScenarioError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
