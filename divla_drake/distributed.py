@@ -2,8 +2,10 @@
 
 `ray_imap_unordered(fn, jobs)` runs `fn(job)` for every job as one Ray task and yields the
 results as they arrive, so `eval` writes each episode's record the moment it exists. A task
-that fails (its worker process died, its node was lost) yields `on_error(job, message)` in
-its place: a lost worker loses only its own episode, and the evaluation goes on.
+whose worker process dies (SIGKILL, the out-of-memory killer, a lost node) is run once more, as
+in eval's process pool (episode_pool.py); if it fails again, or raises, it yields
+`on_error(job, message)` in its place: a lost worker loses only its own episode, and the
+evaluation goes on.
 
 Ray is an optional extra (`pip install 'divla_drake[ray]'`). On a cluster every node needs
 this package installed, and paths in the jobs (a checkpoint, --record's MCAP directory) are
@@ -19,6 +21,8 @@ from typing import Any
 # object store; Ray's default (30% of RAM) would reserve GiBs on a shared 24 GiB machine.
 LOCAL_OBJECT_STORE_BYTES = 256 * 2**20
 INSTALL_HINT = "pip install 'divla_drake[ray]'"
+# How often a task whose worker process died is run again before it is recorded as failed.
+MAX_RETRIES = 1
 
 
 class RayUnavailableError(ImportError):
@@ -91,9 +95,9 @@ def ray_imap_unordered(fn: Callable[[Any], Any], jobs: Iterable[Any], *,
 def _results(ray, fn, jobs: list, on_error, *, shutdown: bool) -> Iterator[Any]:
     try:
         # One CPU per task: an episode is single-threaded (eval's worker init pins torch to one
-        # thread). max_retries=0: a task that kills its worker would most likely kill the next
-        # one too, so it is reported as that episode's failure instead of being retried.
-        task = ray.remote(num_cpus=1, max_retries=0)(fn)
+        # thread). max_retries=1: a task whose worker died runs once more (Ray retries system
+        # failures only, never an exception the task raised), as in eval's process pool.
+        task = ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(fn)
         pending = {task.remote(job): job for job in jobs}
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
