@@ -13,6 +13,11 @@ Wire protocol (one websocket per client; msgpack frames, numpy arrays as ext typ
   "nan_count", "reasoning_regenerated", "query_index", "server_time_ms"}``;
 * a request the server cannot serve -> ``{"type": "error", "error": "one line"}``.
 
+Whatever the peer does, a call ends within ``timeout_s`` (per connection attempt and per reply)
+with a one-line `RemotePolicyError`: refused or dropped connections, a server that is frozen
+(SIGSTOP) or slow, replies that are not msgpack maps, of the wrong type, or without the fields
+the protocol names.
+
 The server keeps one policy state (generator, reasoning cache) per connection, so several
 clients never share an episode's randomness.
 
@@ -22,6 +27,7 @@ This module imports neither pydrake nor torch: the server imports its codec too.
 from __future__ import annotations
 
 import functools
+import logging
 import time
 from typing import Any
 from urllib.parse import parse_qs, urlsplit, urlunsplit
@@ -40,6 +46,14 @@ NDARRAY_EXT = 1
 # Three 224 px RGB views are ~450 KiB; the websockets default cap is 1 MiB.
 MAX_MESSAGE_BYTES = 64 * 2**20
 DEFAULT_TIMEOUT_S = 30.0
+# websockets' own log: its I/O thread logs a peer's protocol garbage with a traceback ("unexpected
+# internal error") that the RemotePolicyError raised here already reports in one line.
+_WS_LOG = logging.getLogger(__name__ + ".websockets")
+_WS_LOG.addHandler(logging.NullHandler())
+_WS_LOG.propagate = False
+# What a server must send: on connect, and in each infer reply.
+METADATA_FIELDS = ("camera_names", "n_action_steps")
+INFER_FIELDS = ("actions", "reasoning")
 
 
 class RemotePolicyError(RuntimeError):
@@ -149,7 +163,7 @@ class RemotePolicy:
                                  f"running?", connection_lost=connection_lost)
 
     def _connect(self) -> None:
-        from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
+        from websockets.exceptions import InvalidURI
         from websockets.sync.client import connect
 
         self.close()
@@ -161,14 +175,15 @@ class RemotePolicy:
                 # not the context-manager form. No compression: images barely shrink.
                 ws = connect(self.url, open_timeout=max(deadline - time.monotonic(), 0.05),
                              compression=None, proxy=None, max_size=MAX_MESSAGE_BYTES,
-                             close_timeout=1.0, legacy=True)
+                             close_timeout=1.0, legacy=True, logger=_WS_LOG)
                 break
             except InvalidURI as e:
                 raise RemotePolicyError(f"policy URL {self.url!r} is not a websocket URL ({e})") from None
-            except (OSError, TimeoutError, InvalidHandshake, ConnectionClosed):
+            except Exception:  # noqa: BLE001 - OSError, TimeoutError, InvalidHandshake, ConnectionClosed, ...
                 # The server may still be starting (loading its checkpoint), or be dying between its
                 # TCP accept and the handshake (sending the request then raises ConnectionClosed):
-                # retry until the deadline.
+                # retry until the deadline. Any exception: a peer that answers the handshake with
+                # garbage can trip an assertion inside websockets (17.4).
                 if time.monotonic() + 0.2 >= deadline:
                     raise self._gone(f"did not answer within {self.timeout_s:g} s") from None
                 time.sleep(0.2)
@@ -178,18 +193,55 @@ class RemotePolicy:
             ws.close()
             raise
         metadata.pop("type")
+        try:
+            self._check_fields(metadata, METADATA_FIELDS, "metadata")
+            if not (isinstance(metadata["camera_names"], list) and all(isinstance(c, str) for c in metadata["camera_names"])):
+                raise RemotePolicyError(f"policy server {self.url} sent camera_names="
+                                        f"{metadata['camera_names']!r}, not a list of names")
+            if not (isinstance(metadata["n_action_steps"], int) and metadata["n_action_steps"] >= 1):
+                raise RemotePolicyError(f"policy server {self.url} sent n_action_steps="
+                                        f"{metadata['n_action_steps']!r}, not a positive integer")
+        except RemotePolicyError:
+            ws.close()
+            raise
         self._metadata, self._ws = metadata, ws
+
+    def _check_fields(self, message: dict, fields, what: str) -> None:
+        missing = [k for k in fields if k not in message]
+        if missing:
+            raise RemotePolicyError(f"policy server {self.url} sent {what} without {', '.join(missing)}; "
+                                    f"is it a divla_drake.serve server of this version?")
+
+    def _decode(self, data) -> dict:
+        """One received frame as a message (a msgpack map), or a RemotePolicyError saying what it was."""
+        if not isinstance(data, bytes):
+            raise RemotePolicyError(f"policy server {self.url} sent a text frame, not a msgpack message; "
+                                    f"is it a divla_drake.serve server?")
+        try:
+            message = unpackb(data)
+        except Exception as e:  # noqa: BLE001 - msgpack's errors, a bad array header: the peer's fault
+            text = " ".join(str(e).split())[:120]
+            raise RemotePolicyError(f"policy server {self.url} sent a reply that is not a msgpack message "
+                                    f"({type(e).__name__}: {text}); is it a divla_drake.serve server?") from None
+        if not isinstance(message, dict):
+            raise RemotePolicyError(f"policy server {self.url} sent a msgpack {type(message).__name__}, not a "
+                                    f"message (a map); is it a divla_drake.serve server?")
+        return message
 
     def _expect(self, ws, kind: str, timeout: float) -> dict:
         """Receives one message of type `kind` (an "error" reply raises with the server's words)."""
         from websockets.exceptions import ConnectionClosed
 
         try:
-            message = unpackb(ws.recv(timeout=max(timeout, 0.01)))
+            data = ws.recv(timeout=max(timeout, 0.01))
         except TimeoutError:
             raise self._gone(f"did not answer within {self.timeout_s:g} s") from None
         except ConnectionClosed as e:
             raise self._gone(f"closed the connection ({e})", connection_lost=True) from None
+        except Exception as e:  # noqa: BLE001 - websockets' internals on a peer's garbage: the peer's fault
+            raise self._gone(f"broke the connection ({type(e).__name__}: {' '.join(str(e).split())[:120]})",
+                             connection_lost=True) from None
+        message = self._decode(data)
         if message.get("type") == "error":
             raise RemotePolicyError(f"policy server {self.url} refused the request: {message.get('error')}")
         if message.get("type") != kind:
@@ -270,6 +322,7 @@ class RemotePolicy:
         """
         t0 = time.perf_counter()
         reply = self._request({"type": "infer", "obs": obs}, "infer")
+        self._check_fields(reply, INFER_FIELDS, "an infer reply")
         self.last_round_trip_ms = 1e3 * (time.perf_counter() - t0)
         self.last_server_time_ms = reply.get("server_time_ms")
         reply.pop("type", None)
