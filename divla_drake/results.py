@@ -299,7 +299,8 @@ def read_manifest(jsonl: Path) -> dict | None:
         record = json.loads(first)
     except json.JSONDecodeError:
         return None
-    return record[MANIFEST_KEY] if is_manifest_line(record) else None
+    manifest = record[MANIFEST_KEY] if is_manifest_line(record) else None
+    return manifest if isinstance(manifest, dict) else None
 
 
 def read_episodes(jsonl: Path) -> list[dict]:
