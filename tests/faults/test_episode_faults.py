@@ -259,3 +259,128 @@ def test_with_ray_a_system_exit_and_a_hang_are_error_records(tmp_path, short_sce
         ok, bad = result["episodes"]
         assert ok["error"] is None and bad["error"].startswith(error)
     assert (tmp_path / "hang" / "summary.json").exists()
+
+
+# -- collect: the same supervised pool and watchdog ----------------------------------------------------
+def _collect_job(tmp_path, scenario_file, timeout_s=60.0):
+    from divla_drake.scenario import load_scenario
+
+    scenario = load_scenario("sorting", filename=scenario_file).replace(setting="seen")
+    return (scenario, 100_001, tmp_path, "seen_seed100001.mcap", None, (1.0, 10.0), timeout_s)
+
+
+def test_collect_a_system_exit_is_the_index_lines_error_and_its_part_file_goes(monkeypatch, tmp_path, short_scenario):
+    from divla_drake import collect
+    import divla_drake.episode as episode
+
+    def exits(scenario, seed, policy, *, record_path, **kwargs):
+        record_path.write_bytes(b"half an mcap")
+        raise SystemExit("Failure at multibody_plant.cc: condition 'friction >= 0' failed.")
+
+    monkeypatch.setattr(episode, "run_episode", exits)
+    entry = collect._collect_job(_collect_job(tmp_path, short_scenario))
+    assert entry["error"].startswith("SystemExit: Failure at multibody_plant.cc") and entry["file"] is None
+    assert entry["ok"] is False and not list(tmp_path.glob("*.part"))
+
+
+def test_collect_a_hang_ends_at_its_episode_timeout(monkeypatch, tmp_path, short_scenario):
+    from divla_drake import collect
+    import divla_drake.episode as episode
+
+    monkeypatch.setattr(episode, "run_episode", lambda *a, **k: time.sleep(60))
+    t0 = time.monotonic()
+    entry = collect._collect_job(_collect_job(tmp_path, short_scenario, timeout_s=0.5))
+    assert time.monotonic() - t0 < 10
+    assert entry["error"].startswith("EpisodeTimeout: the episode ran past its wall-clock limit of 0.5 s")
+
+
+def test_collect_a_lost_episode_is_indexed_as_failed_and_runs_again_next_time(tmp_path, short_scenario):
+    from divla_drake import collect
+
+    job = _collect_job(tmp_path, short_scenario)
+    (tmp_path / "seen_seed100001.mcap.part").write_bytes(b"cut by a kill")
+    entry = collect.failed_entry(job, "WorkerDied: the worker process running this episode died twice")
+    assert entry["file"] is None and entry["ok"] is False and entry["seed"] == 100_001
+    assert not (tmp_path / "seen_seed100001.mcap.part").exists()
+
+
+@pytest.mark.parametrize("value", ["0", "-5", "nan", "inf"])
+def test_collect_bad_episode_timeout_is_one_line_and_exit_2(value, tmp_path):
+    out = tmp_path / "data"
+    out.mkdir()
+    index = out / "index.jsonl"
+    index.write_text('{"file": null, "seed": 100000, "setting": "seen", "ok": false}\n')
+    before = hashlib.sha256(index.read_bytes()).hexdigest()
+    proc = subprocess.run([sys.executable, "-m", "divla_drake.collect", "sorting", "--episode-timeout", value,
+                           "--out", str(out), "--no-progress"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip() == f"error: --episode-timeout must be a positive number of seconds, got {float(value)}"
+    assert hashlib.sha256(index.read_bytes()).hexdigest() == before
+
+
+@pytest.mark.slow
+def test_collect_a_killed_worker_loses_no_episode(tmp_path, short_scenario):
+    pytest.importorskip("psutil")
+    out = tmp_path / "data"
+    cmd = [sys.executable, "-m", "divla_drake.collect", "sorting", "--settings", "seen", "--episodes", "5",
+           "--workers", "2", "--scenario-file", str(short_scenario), "--out", str(out), "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not ((out / "index.jsonl").exists() and (out / "index.jsonl").read_text().strip()):
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.1)
+        os.kill(_workers(proc.pid)[0].pid, signal.SIGKILL)
+        stdout, stderr = proc.communicate(timeout=300)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0 and "Traceback" not in stderr, stderr[-3000:]
+    assert "warning: a worker process died (killed by SIGKILL" in stderr
+    entries = [json.loads(line) for line in (out / "index.jsonl").read_text().splitlines()]
+    assert sorted(e["seed"] for e in entries) == list(range(100_000, 100_005))
+    assert all(e["error"] is None and (out / e["file"]).is_file() for e in entries)
+    assert not list(out.glob("*.part"))
+
+
+# -- --ray: a worker that dies ---------------------------------------------------------------------------
+class _DiesOnce:
+    """Kills its own process at seed `bad_seed`: every time, or (with a marker file) only the first."""
+
+    def __init__(self, bad_seed: int, marker=None):
+        self.bad_seed, self.marker, self.seed = bad_seed, marker, None
+
+    def reset(self, seed):
+        self.seed = seed
+
+    def infer(self, obs):
+        if self.seed == self.bad_seed and not (self.marker is not None and self.marker.exists()):
+            if self.marker is not None:
+                self.marker.write_text("died once")
+            os.kill(os.getpid(), signal.SIGKILL)
+        from divla_drake.robots.rig import PandaRig
+
+        return {"actions": np.tile(PandaRig().home_action(), (16, 1)), "reasoning": ""}
+
+    def __str__(self):
+        return "dies"
+
+
+@pytest.mark.slow
+def test_with_ray_a_dead_worker_is_retried_once_then_recorded_and_the_run_finishes(tmp_path, short_scenario):
+    ray = pytest.importorskip("ray", reason="Ray is an optional extra: pip install 'divla_drake[ray]'")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=100 * 2**20)
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    try:
+        always = _run(tmp_path, "always", _DiesOnce(2), short_scenario, ray=True)
+        once = _run(tmp_path, "once", _DiesOnce(1, tmp_path / "marker"), short_scenario, ray=True)
+    finally:
+        ray.cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
+        ray.shutdown()
+    ok, dead = always["episodes"]
+    assert ok["error"] is None and dead["seed"] == 2
+    assert dead["error"].startswith(("WorkerCrashedError", "ActorDiedError", "RayTaskError", "NodeDiedError"))
+    assert all(o["outcome"] == "not_run" for o in dead["objects"])
+    assert json.loads((tmp_path / "always" / "summary.json").read_text())["rows"][0]["failed_episodes"] == 1
+    assert (tmp_path / "marker").exists()  # seed 1's worker died once ...
+    assert all(e["error"] is None for e in once["episodes"])  # ... and its rerun finished it
+    assert sorted(r["seed"] for r in _jsonl(tmp_path / "once")) == [1, 2]
