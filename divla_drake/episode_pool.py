@@ -13,6 +13,10 @@ without saying which job was lost; here:
   the in-process `watchdog` cannot interrupt) is killed and replaced, its result
   `on_error(job, message)`.
 
+- a worker that has run `recycle_after` jobs is stopped and replaced by a fresh one: pydrake
+  1.51 never frees a diagram that holds a Python LeafSystem (RobotLocomotion/drake#22515), so
+  each episode's station stays in its process, about 15 MB of it; a recycled worker bounds that.
+
 `watchdog(seconds)` is the in-process half: it raises `EpisodeTimeout` in the main thread when
 the time is up (SIGALRM), so a stuck policy ends its own episode with an error record.
 """
@@ -30,6 +34,11 @@ from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from multiprocessing.connection import wait
 from typing import Any
+
+
+# Jobs a worker runs before it is replaced (imap_supervised's recycle_after default): with the
+# ~15 MB each episode's diagram leaks (module docstring), a worker stays within ~300 MB of its start.
+RECYCLE_AFTER_JOBS = 20
 
 
 class EpisodeTimeout(Exception):
@@ -126,6 +135,7 @@ class _Worker:
         self.process.start()
         child.close()  # the parent's copy: without it a dead worker's pipe never reads EOF
         self.job = self.started = None
+        self.jobs_done = 0
 
     def give(self, job) -> None:
         self.job, self.started = job, time.monotonic()
@@ -154,8 +164,8 @@ def death_text(exitcode: int | None) -> str:
 
 def imap_supervised(fn: Callable[[Any], Any], jobs: Iterable[Any], *, workers: int,
                     on_error: Callable[[Any, str], Any], initializer: Callable[[], None] | None = None,
-                    hard_timeout_s: float | None = None,
-                    label: Callable[[Any], str] = repr) -> Iterator[Any]:
+                    hard_timeout_s: float | None = None, label: Callable[[Any], str] = repr,
+                    recycle_after: int | None = RECYCLE_AFTER_JOBS) -> Iterator[Any]:
     """Runs `fn(job)` for every job in `workers` spawned processes; yields results as they finish.
 
     Args:
@@ -166,6 +176,7 @@ def imap_supervised(fn: Callable[[Any], Any], jobs: Iterable[Any], *, workers: i
         initializer: run once in each worker before its first job.
         hard_timeout_s: kill a worker still on its job after this many seconds (None: never).
         label: names a job in the warning printed when it is run again.
+        recycle_after: replace a worker once it has run this many jobs (None: never).
 
     Returns:
         An iterator of fn(job) or on_error(job, message), one per job, in order of completion.
@@ -190,7 +201,11 @@ def imap_supervised(fn: Callable[[Any], Any], jobs: Iterable[Any], *, workers: i
                         continue
                     busy.remove(worker)
                     if result is not _DEAD:
-                        idle.append(worker)
+                        worker.jobs_done += 1
+                        if recycle_after is not None and worker.jobs_done >= recycle_after:
+                            worker.stop()  # a fresh process takes the next job (module docstring)
+                        else:
+                            idle.append(worker)
                         yield on_error(worker.job[1], result.text) if isinstance(result, _Failed) else result
                         continue
                     worker.stop(kill=True)

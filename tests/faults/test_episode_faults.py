@@ -186,6 +186,21 @@ def test_the_pool_records_a_job_whose_worker_dies_twice_and_kills_a_stuck_one(ca
     assert err.count("warning: a worker process died") == 1 and "running job -1; running it once more" in err
 
 
+def _pid(job):
+    return job, os.getpid()
+
+
+def test_the_pool_replaces_a_worker_after_recycle_after_jobs():
+    """pydrake leaks each episode's diagram (episode_pool's docstring): a worker runs at most
+    recycle_after jobs, then a fresh process takes over; no job is lost or run twice."""
+    results = list(imap_supervised(_pid, list(range(7)), workers=2, recycle_after=2, on_error=lambda j, m: m))
+    assert sorted(job for job, _ in results) == list(range(7))
+    per_pid = {}
+    for _, pid in results:
+        per_pid[pid] = per_pid.get(pid, 0) + 1
+    assert max(per_pid.values()) <= 2 and len(per_pid) >= 4
+
+
 def _fails_to_load():
     raise ImportError("No module named 'notebook_policy'")
 
