@@ -399,3 +399,35 @@ def test_with_ray_a_dead_worker_is_retried_once_then_recorded_and_the_run_finish
     assert (tmp_path / "marker").exists()  # seed 1's worker died once ...
     assert all(e["error"] is None for e in once["episodes"])  # ... and its rerun finished it
     assert sorted(r["seed"] for r in _jsonl(tmp_path / "once")) == [1, 2]
+
+
+@pytest.mark.slow
+def test_a_checkpoint_that_outputs_only_nan_is_visibly_broken(tmp_path, short_scenario):
+    """Issue #37: such a checkpoint exited 0 and looked like a bad policy; its NaN actions (held at
+    the last finite command, never sent to the robot) now show in the table, summary.json and a
+    warning."""
+    import torch
+
+    from divla_drake.models.divla.checkpoint import save_checkpoint
+    from divla_drake.models.divla.testing import make_untrained_model
+
+    model = make_untrained_model("tiny", ["Sort all items into corresponding areas", "grabbing the red toy car"])
+    with torch.no_grad():
+        for p in model.parameters():
+            if p.is_floating_point():
+                p.fill_(float("nan"))
+    ckpt = save_checkpoint(model, tmp_path / "nan_ckpt", metadata={"untrained": True})
+    out = tmp_path / "eval"
+    proc = subprocess.run([sys.executable, "-m", "divla_drake.eval", "sorting", "--policy", str(ckpt),
+                           "--setting", "seen", "--episodes", "1", "--seed", "1", "--scenario-file",
+                           str(short_scenario), "--out", str(out), "--no-progress"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    (rec,) = _jsonl(out)
+    assert rec["nan_actions"] > 0 and rec["error"] is None
+    row = json.loads((out / "summary.json").read_text())["rows"][0]
+    assert row["nan_episodes"] == 1 and row["nan_actions"] == rec["nan_actions"]
+    assert "warning: the policy emitted NaN actions in 1 of 1 episodes" in proc.stderr
+    assert "check its checkpoint" in proc.stderr
+    line = proc.stdout.splitlines()[3]
+    assert line.split()[-6:-4] == ["1", str(rec["nan_actions"])]
