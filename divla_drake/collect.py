@@ -153,7 +153,8 @@ def run(task: str = "sorting", *, episodes: int | str = 10, workers: int = 1, ou
         settings: str | tuple[str, ...] | None = None, seed: int | None = None,
         scenario_file: str | Path | None = None, scenario_name: str | None = None,
         recovery_from: str | Path | None = None, handover: str | tuple = DEFAULT_HANDOVER,
-        progress: bool = True, quiet: bool = False, episode_timeout: float = DEFAULT_EPISODE_TIMEOUT_S) -> dict:
+        progress: bool = True, quiet: bool = False,
+        episode_timeout: float = DEFAULT_EPISODE_TIMEOUT_S) -> dict:
     """Collects `episodes` expert episodes per setting into `out`, skipping finished ones.
 
     `episodes` is a number per setting, or "paper" for the task's demonstration counts of the

@@ -17,6 +17,8 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
+from divla_drake.episode_pool import RECYCLE_AFTER_JOBS
+
 # An episode's record is a few KiB, so the local instance needs little of the shared-memory
 # object store; Ray's default (30% of RAM) would reserve GiBs on a shared 24 GiB machine.
 LOCAL_OBJECT_STORE_BYTES = 256 * 2**20
@@ -97,7 +99,9 @@ def _results(ray, fn, jobs: list, on_error, *, shutdown: bool) -> Iterator[Any]:
         # One CPU per task: an episode is single-threaded (eval's worker init pins torch to one
         # thread). max_retries=1: a task whose worker died runs once more (Ray retries system
         # failures only, never an exception the task raised), as in eval's process pool.
-        task = ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(fn)
+        # max_calls: a worker process is replaced after that many episodes, as in eval's pool (pydrake
+        # leaks each episode's diagram, episode_pool.RECYCLE_AFTER_JOBS).
+        task = ray.remote(num_cpus=1, max_retries=MAX_RETRIES, max_calls=RECYCLE_AFTER_JOBS)(fn)
         pending = {task.remote(job): job for job in jobs}
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)

@@ -259,13 +259,16 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
     return {**meta, **summary, "episodes": records}
 
 
-def _plan_jobs(base, settings, episodes: int, seed: int, policy, mcap_dir: Path | None, options: tuple) -> list:
+def _plan_jobs(base, settings, episodes: int, seed: int, policy, mcap_dir: Path | None,
+               options: tuple) -> list:
     """One job per (setting, seed): scenario, seed, policy, MCAP path (or None), then options
     (n_action_steps, intervene, episode_timeout)."""
     if mcap_dir is not None:
         mcap_dir.mkdir(exist_ok=True)
-    return [(base.replace(setting=s), seed + i, policy, None if mcap_dir is None else mcap_dir / f"{s}_seed{seed + i}.mcap",
-             *options) for s in settings for i in range(episodes)]
+    def mcap(s: str, i: int) -> Path | None:
+        return None if mcap_dir is None else mcap_dir / f"{s}_seed{seed + i}.mcap"
+
+    return [(base.replace(setting=s), seed + i, policy, mcap(s, i), *options) for s in settings for i in range(episodes)]
 
 
 def _check_arguments(task, setting, task_id, intervene, visual, episodes, workers, ray, *, seed=0,

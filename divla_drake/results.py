@@ -207,10 +207,10 @@ def run_manifest(*, task: str, scenario, policy, visual: str, camera_shift: bool
     """
     fields = {k: v for k, v in dataclasses.asdict(scenario).items() if k != "setting"}
     manifest = {"task": task, "scenario": fields, "policy": str(policy),
-                "checkpoint_sha256": checkpoint_hash(policy), "visual": visual, "camera_shift": bool(camera_shift),
-                "intervene": intervene, "n_action_steps": n_action_steps, "episode_timeout_s": episode_timeout_s,
-                "versions": package_versions(), "git_revision": git_revision(),
-                "python": platform.python_version()}
+                "checkpoint_sha256": checkpoint_hash(policy), "visual": visual,
+                "camera_shift": bool(camera_shift), "intervene": intervene, "n_action_steps": n_action_steps,
+                "episode_timeout_s": episode_timeout_s, "versions": package_versions(),
+                "git_revision": git_revision(), "python": platform.python_version()}
     return json.loads(json.dumps(manifest))
 
 
@@ -245,9 +245,9 @@ def git_revision() -> str | None:
 def checkpoint_paths(policy) -> list[Path]:
     """The directories a --policy value loads: its checkpoint (with a pipeline's parts) and a
     `?localizer=LOC`; none for the expert, a policy server or an object."""
-    if not isinstance(policy, (str, Path)) or str(policy) == "expert" or str(policy).startswith(("ws:", "wss:")):
-        return []
     spec = str(policy)
+    if not isinstance(policy, (str, Path)) or spec == "expert" or spec.startswith(("ws://", "wss://")):
+        return []
     paths = [Path(spec)]
     if "?" in spec and not Path(spec).exists():
         path, query = spec.rsplit("?", 1)
@@ -270,7 +270,8 @@ def checkpoint_hash(policy) -> str | None:
     files = set()
     for root in paths:
         found = [root] if root.is_file() else [p for p in root.rglob("*") if p.is_file()]
-        files.update(p.resolve() for p in found if p.suffix not in UNHASHED_SUFFIXES and "__pycache__" not in p.parts)
+        files.update(p.resolve() for p in found
+                     if p.suffix not in UNHASHED_SUFFIXES and "__pycache__" not in p.parts)
     base = paths[0].resolve()
     digest = hashlib.sha256()
     for file in sorted(files):

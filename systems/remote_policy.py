@@ -195,7 +195,8 @@ class RemotePolicy:
         metadata.pop("type")
         try:
             self._check_fields(metadata, METADATA_FIELDS, "metadata")
-            if not (isinstance(metadata["camera_names"], list) and all(isinstance(c, str) for c in metadata["camera_names"])):
+            names = metadata["camera_names"]
+            if not (isinstance(names, list) and all(isinstance(c, str) for c in names)):
                 raise RemotePolicyError(f"policy server {self.url} sent camera_names="
                                         f"{metadata['camera_names']!r}, not a list of names")
             if not (isinstance(metadata["n_action_steps"], int) and metadata["n_action_steps"] >= 1):
