@@ -15,6 +15,7 @@ import pytest
 
 from divla_drake import eval as divla_eval
 from divla_drake.episode_pool import EpisodeTimeout, imap_supervised, watchdog
+from divla_drake.results import read_episodes
 
 # Episodes end after 0.6 + 1 + 1 s per object of simulated time: cheap, and still a real episode.
 SHORT = "sorting:\n  time_limit_base: 1.0\n  time_limit_per_object: 1.0\n"
@@ -58,7 +59,7 @@ def _run(tmp_path, name, policy, short_scenario, **kw):
 
 
 def _jsonl(out):
-    return [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    return read_episodes(out / "episodes.jsonl")
 
 
 def _same(ep):
@@ -144,7 +145,7 @@ def test_a_killed_worker_loses_no_episode(tmp_path, short_scenario):
     try:
         deadline = time.monotonic() + 300
         # Once the first episode is written both workers are busy with the five left.
-        while not ((out / "episodes.jsonl").exists() and (out / "episodes.jsonl").read_text().strip()):
+        while not ((out / "episodes.jsonl").exists() and _jsonl(out)):
             assert proc.poll() is None and time.monotonic() < deadline
             time.sleep(0.1)
         victim = _workers(proc.pid)[0]
@@ -183,6 +184,21 @@ def test_the_pool_records_a_job_whose_worker_dies_twice_and_kills_a_stuck_one(ca
                       0: "EpisodeTimeout: no result after 5 s; its worker process was killed"}
     err = capsys.readouterr().err
     assert err.count("warning: a worker process died") == 1 and "running job -1; running it once more" in err
+
+
+def _pid(job):
+    return job, os.getpid()
+
+
+def test_the_pool_replaces_a_worker_after_recycle_after_jobs():
+    """pydrake leaks each episode's diagram (episode_pool's docstring): a worker runs at most
+    recycle_after jobs, then a fresh process takes over; no job is lost or run twice."""
+    results = list(imap_supervised(_pid, list(range(7)), workers=2, recycle_after=2, on_error=lambda j, m: m))
+    assert sorted(job for job, _ in results) == list(range(7))
+    per_pid = {}
+    for _, pid in results:
+        per_pid[pid] = per_pid.get(pid, 0) + 1
+    assert max(per_pid.values()) <= 2 and len(per_pid) >= 4
 
 
 def _fails_to_load():
@@ -258,3 +274,160 @@ def test_with_ray_a_system_exit_and_a_hang_are_error_records(tmp_path, short_sce
         ok, bad = result["episodes"]
         assert ok["error"] is None and bad["error"].startswith(error)
     assert (tmp_path / "hang" / "summary.json").exists()
+
+
+# -- collect: the same supervised pool and watchdog ----------------------------------------------------
+def _collect_job(tmp_path, scenario_file, timeout_s=60.0):
+    from divla_drake.scenario import load_scenario
+
+    scenario = load_scenario("sorting", filename=scenario_file).replace(setting="seen")
+    return (scenario, 100_001, tmp_path, "seen_seed100001.mcap", None, (1.0, 10.0), timeout_s)
+
+
+def test_collect_a_system_exit_is_the_index_lines_error_and_its_part_file_goes(monkeypatch, tmp_path, short_scenario):
+    from divla_drake import collect
+    import divla_drake.episode as episode
+
+    def exits(scenario, seed, policy, *, record_path, **kwargs):
+        record_path.write_bytes(b"half an mcap")
+        raise SystemExit("Failure at multibody_plant.cc: condition 'friction >= 0' failed.")
+
+    monkeypatch.setattr(episode, "run_episode", exits)
+    entry = collect._collect_job(_collect_job(tmp_path, short_scenario))
+    assert entry["error"].startswith("SystemExit: Failure at multibody_plant.cc") and entry["file"] is None
+    assert entry["ok"] is False and not list(tmp_path.glob("*.part"))
+
+
+def test_collect_a_hang_ends_at_its_episode_timeout(monkeypatch, tmp_path, short_scenario):
+    from divla_drake import collect
+    import divla_drake.episode as episode
+
+    monkeypatch.setattr(episode, "run_episode", lambda *a, **k: time.sleep(60))
+    t0 = time.monotonic()
+    entry = collect._collect_job(_collect_job(tmp_path, short_scenario, timeout_s=0.5))
+    assert time.monotonic() - t0 < 10
+    assert entry["error"].startswith("EpisodeTimeout: the episode ran past its wall-clock limit of 0.5 s")
+
+
+def test_collect_a_lost_episode_is_indexed_as_failed_and_runs_again_next_time(tmp_path, short_scenario):
+    from divla_drake import collect
+
+    job = _collect_job(tmp_path, short_scenario)
+    (tmp_path / "seen_seed100001.mcap.part").write_bytes(b"cut by a kill")
+    entry = collect.failed_entry(job, "WorkerDied: the worker process running this episode died twice")
+    assert entry["file"] is None and entry["ok"] is False and entry["seed"] == 100_001
+    assert not (tmp_path / "seen_seed100001.mcap.part").exists()
+
+
+@pytest.mark.parametrize("value", ["0", "-5", "nan", "inf"])
+def test_collect_bad_episode_timeout_is_one_line_and_exit_2(value, tmp_path):
+    out = tmp_path / "data"
+    out.mkdir()
+    index = out / "index.jsonl"
+    index.write_text('{"file": null, "seed": 100000, "setting": "seen", "ok": false}\n')
+    before = hashlib.sha256(index.read_bytes()).hexdigest()
+    proc = subprocess.run([sys.executable, "-m", "divla_drake.collect", "sorting", "--episode-timeout", value,
+                           "--out", str(out), "--no-progress"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip() == f"error: --episode-timeout must be a positive number of seconds, got {float(value)}"
+    assert hashlib.sha256(index.read_bytes()).hexdigest() == before
+
+
+@pytest.mark.slow
+def test_collect_a_killed_worker_loses_no_episode(tmp_path, short_scenario):
+    pytest.importorskip("psutil")
+    out = tmp_path / "data"
+    cmd = [sys.executable, "-m", "divla_drake.collect", "sorting", "--settings", "seen", "--episodes", "5",
+           "--workers", "2", "--scenario-file", str(short_scenario), "--out", str(out), "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not ((out / "index.jsonl").exists() and (out / "index.jsonl").read_text().strip()):
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.1)
+        os.kill(_workers(proc.pid)[0].pid, signal.SIGKILL)
+        stdout, stderr = proc.communicate(timeout=300)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0 and "Traceback" not in stderr, stderr[-3000:]
+    assert "warning: a worker process died (killed by SIGKILL" in stderr
+    entries = [json.loads(line) for line in (out / "index.jsonl").read_text().splitlines()]
+    assert sorted(e["seed"] for e in entries) == list(range(100_000, 100_005))
+    assert all(e["error"] is None and (out / e["file"]).is_file() for e in entries)
+    assert not list(out.glob("*.part"))
+
+
+# -- --ray: a worker that dies ---------------------------------------------------------------------------
+class _DiesOnce:
+    """Kills its own process at seed `bad_seed`: every time, or (with a marker file) only the first."""
+
+    def __init__(self, bad_seed: int, marker=None):
+        self.bad_seed, self.marker, self.seed = bad_seed, marker, None
+
+    def reset(self, seed):
+        self.seed = seed
+
+    def infer(self, obs):
+        if self.seed == self.bad_seed and not (self.marker is not None and self.marker.exists()):
+            if self.marker is not None:
+                self.marker.write_text("died once")
+            os.kill(os.getpid(), signal.SIGKILL)
+        from divla_drake.robots.rig import PandaRig
+
+        return {"actions": np.tile(PandaRig().home_action(), (16, 1)), "reasoning": ""}
+
+    def __str__(self):
+        return "dies"
+
+
+@pytest.mark.slow
+def test_with_ray_a_dead_worker_is_retried_once_then_recorded_and_the_run_finishes(tmp_path, short_scenario):
+    ray = pytest.importorskip("ray", reason="Ray is an optional extra: pip install 'divla_drake[ray]'")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=100 * 2**20)
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    try:
+        always = _run(tmp_path, "always", _DiesOnce(2), short_scenario, ray=True)
+        once = _run(tmp_path, "once", _DiesOnce(1, tmp_path / "marker"), short_scenario, ray=True)
+    finally:
+        ray.cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
+        ray.shutdown()
+    ok, dead = always["episodes"]
+    assert ok["error"] is None and dead["seed"] == 2
+    assert dead["error"].startswith(("WorkerCrashedError", "ActorDiedError", "RayTaskError", "NodeDiedError"))
+    assert all(o["outcome"] == "not_run" for o in dead["objects"])
+    assert json.loads((tmp_path / "always" / "summary.json").read_text())["rows"][0]["failed_episodes"] == 1
+    assert (tmp_path / "marker").exists()  # seed 1's worker died once ...
+    assert all(e["error"] is None for e in once["episodes"])  # ... and its rerun finished it
+    assert sorted(r["seed"] for r in _jsonl(tmp_path / "once")) == [1, 2]
+
+
+@pytest.mark.slow
+def test_a_checkpoint_that_outputs_only_nan_is_visibly_broken(tmp_path, short_scenario):
+    """Issue #37: such a checkpoint exited 0 and looked like a bad policy; its NaN actions (held at
+    the last finite command, never sent to the robot) now show in the table, summary.json and a
+    warning."""
+    import torch
+
+    from divla_drake.models.divla.checkpoint import save_checkpoint
+    from divla_drake.models.divla.testing import make_untrained_model
+
+    model = make_untrained_model("tiny", ["Sort all items into corresponding areas", "grabbing the red toy car"])
+    with torch.no_grad():
+        for p in model.parameters():
+            if p.is_floating_point():
+                p.fill_(float("nan"))
+    ckpt = save_checkpoint(model, tmp_path / "nan_ckpt", metadata={"untrained": True})
+    out = tmp_path / "eval"
+    proc = subprocess.run([sys.executable, "-m", "divla_drake.eval", "sorting", "--policy", str(ckpt),
+                           "--setting", "seen", "--episodes", "1", "--seed", "1", "--scenario-file",
+                           str(short_scenario), "--out", str(out), "--no-progress"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    (rec,) = _jsonl(out)
+    assert rec["nan_actions"] > 0 and rec["error"] is None
+    row = json.loads((out / "summary.json").read_text())["rows"][0]
+    assert row["nan_episodes"] == 1 and row["nan_actions"] == rec["nan_actions"]
+    assert "warning: the policy emitted NaN actions in 1 of 1 episodes" in proc.stderr
+    assert "check its checkpoint" in proc.stderr
+    line = proc.stdout.splitlines()[3]
+    assert line.split()[-6:-4] == ["1", str(rec["nan_actions"])]
