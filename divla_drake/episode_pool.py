@@ -35,7 +35,6 @@ from collections.abc import Callable, Iterable, Iterator
 from multiprocessing.connection import wait
 from typing import Any
 
-
 # Jobs a worker runs before it is replaced (imap_supervised's recycle_after default): with the
 # ~15 MB each episode's diagram leaks (module docstring), a worker stays within ~300 MB of its start.
 RECYCLE_AFTER_JOBS = 20

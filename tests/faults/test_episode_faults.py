@@ -285,8 +285,8 @@ def _collect_job(tmp_path, scenario_file, timeout_s=60.0):
 
 
 def test_collect_a_system_exit_is_the_index_lines_error_and_its_part_file_goes(monkeypatch, tmp_path, short_scenario):
-    from divla_drake import collect
     import divla_drake.episode as episode
+    from divla_drake import collect
 
     def exits(scenario, seed, policy, *, record_path, **kwargs):
         record_path.write_bytes(b"half an mcap")
@@ -299,8 +299,8 @@ def test_collect_a_system_exit_is_the_index_lines_error_and_its_part_file_goes(m
 
 
 def test_collect_a_hang_ends_at_its_episode_timeout(monkeypatch, tmp_path, short_scenario):
-    from divla_drake import collect
     import divla_drake.episode as episode
+    from divla_drake import collect
 
     monkeypatch.setattr(episode, "run_episode", lambda *a, **k: time.sleep(60))
     t0 = time.monotonic()
