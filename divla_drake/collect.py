@@ -179,7 +179,7 @@ def run(task: str = "sorting", *, episodes: int | str = 10, workers: int = 1, ou
     if recovery_from is not None:
         if not Path(recovery_from).is_dir():
             raise UsageError(f"--recovery-from {str(recovery_from)!r} is not a checkpoint directory; pass the "
-                             f"--out of a divla_drake.train run (e.g. divla_drake/checkpoints/divla_tiny)")
+                             f"--out of a divla_drake.train run (e.g. divla_drake/checkpoints/divla_tiny_vit)")
         kind, lead = "recovery", str(Path(recovery_from).resolve())
         seed = RECOVERY_SEED if seed is None else seed
     seed = DEFAULT_SEED if seed is None else seed

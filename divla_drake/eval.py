@@ -39,12 +39,17 @@ DEFAULT_POLICY = "expert"
 # loaded machine takes minutes; it exists to turn a hang into an error record.
 DEFAULT_EPISODE_TIMEOUT_S = 1800.0
 CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
-# The end-to-end DiVLA-tiny (pixels in; see its MODEL_CARD.md): the VQA probe's default.
-SHIPPED_CHECKPOINT = CHECKPOINTS / "divla_tiny"
-# The sorting default: DiVLA-tiny over object tokens behind the camera localizer, a pipeline
-# directory (policies.resolve.PIPELINE_FILE) that sees only the views and the joint state; the other tasks
-# default to their scripted expert.
-SORTING_CHECKPOINT = CHECKPOINTS / "divla_tiny_objects"
+# The pixel DiVLA-tiny (issue #36; its MODEL_CARD.md): a pipeline directory of the frozen category
+# encoder and the DiVLA over its image tokens, which sees the views, the joint state and the
+# instruction only. The default of `eval sorting` and `eval vqa`; the other tasks default to
+# their scripted expert.
+DIVLA_CHECKPOINT = CHECKPOINTS / "divla_tiny"
+SORTING_CHECKPOINT = DIVLA_CHECKPOINT
+# The end-to-end image DiVLA-tiny with its own ViT (3% of held-out objects), a DiVLA checkpoint
+# in the models/divla format: what the DiVLAPolicy tools (openloop, follow, recovery) take.
+VIT_CHECKPOINT = CHECKPOINTS / "divla_tiny_vit"
+# The former sorting default, a baseline: a heatmap localizer + a slot policy (object-token DiVLA).
+LOCALIZER_BASELINE = CHECKPOINTS / "localizer_slot_policy"
 TASK_DEFAULT_POLICIES = {"sorting": str(SORTING_CHECKPOINT)}
 
 
@@ -474,7 +479,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.task == "vqa":  # not a manipulation task: the probe asks questions (divla_drake/vqa.py)
             from divla_drake import vqa
 
-            vqa.run(args.policy or str(SHIPPED_CHECKPOINT), episodes=args.episodes, seed=args.seed, out=args.out,
+            vqa.run(args.policy or str(DIVLA_CHECKPOINT), episodes=args.episodes, seed=args.seed, out=args.out,
                     progress=not args.no_progress)
             return 0
         run(args.task, policy=args.policy, setting=args.setting, episodes=args.episodes, seed=args.seed,

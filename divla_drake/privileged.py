@@ -46,13 +46,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--velocity", action="store_true",
                    help="joint velocities in the observation (scaled by their std in the data)")
     p.add_argument("--per-step-norm", action="store_true",
-                   help="statistics per chunk step, not pooled over the chunk (models/baselines/privileged.py)")
+                   help="statistics per chunk step, not pooled over the chunk (models/baselines/slot_dp.py)")
     p.add_argument("--slot-order", default="nearest", choices=("nearest", "identity"),
                    help="how the encoder sees the objects: nearest the tool first (default), or one "
-                        "block per identity (models/baselines/privileged.py, PrivilegedConfig.slot_order)")
+                        "block per identity (models/baselines/slot_dp.py, PrivilegedConfig.slot_order)")
     p.add_argument("--action-space", default="joint", choices=("joint", "tcp"),
                    help="chunk rows: joint targets, or tool poses turned into joint targets by IK "
-                        "(models/baselines/privileged.py, PrivilegedConfig.action_space)")
+                        "(models/baselines/slot_dp.py, PrivilegedConfig.action_space)")
     p.add_argument("--denoiser", default="unet", choices=("unet", "mlp"),
                    help="Diffusion Policy's 1D U-Net, or a residual MLP over the chunk, ~4x cheaper per "
                         "CPU step (models/divla/mlp_denoiser.py; bench decoder)")

@@ -137,17 +137,22 @@ def test_bad_scenario_field_exit_2(tmp_path, capsys):
     assert len(err.splitlines()) == 1 and "time_stp" in err
 
 
-def test_sorting_defaults_to_the_shipped_object_token_divla_behind_its_localizer():
-    from divla_drake.policies.localized import LocalizedPolicy
+def test_sorting_and_vqa_default_to_the_pixel_divla_on_views_state_and_instruction_alone():
+    """Issue #36: the default is the paper's DiVLA from pixels, behind its frozen encoder: no object
+    poses, no camera calibration (it has no use_cameras), no slot order, no sorted-region mask."""
+    from divla_drake.policies.pixel import PixelPolicy
     from divla_drake.policies.resolve import resolve_policy
 
-    assert divla_eval.default_policy("sorting") == str(divla_eval.SORTING_CHECKPOINT)
+    assert divla_eval.default_policy("sorting") == str(divla_eval.DIVLA_CHECKPOINT)
     assert divla_eval.default_policy("bin_picking") == "expert"
-    assert (divla_eval.SORTING_CHECKPOINT / "MODEL_CARD.md").is_file()
+    assert (divla_eval.DIVLA_CHECKPOINT / "MODEL_CARD.md").is_file()
     policy = resolve_policy(divla_eval.default_policy("sorting"))
-    assert isinstance(policy, LocalizedPolicy) and not policy.observes_object_poses and policy.track
-    lm = policy.policy.model.config.lm
-    assert lm.reasoning_injection and lm.ntp_weight == 10.0 and lm.slot_skip
+    assert isinstance(policy, PixelPolicy) and not policy.observes_object_poses
+    assert not hasattr(policy, "use_cameras")
+    cfg = policy.policy.model.config
+    assert cfg.image_tokens is not None and cfg.absent_region is None
+    assert cfg.lm.reasoning_injection and cfg.lm.ntp_weight == 10.0
+    assert policy.encoder.camera_names == ["front", "side", "wrist"]
     policy.reset(0)
     views = {c: np.zeros((224, 224, 3), np.uint8) for c in ("front", "side", "wrist")}
     q = np.append(np.array([0.0, -0.4, 0.0, -2.3, 0.0, 2.0, 0.8]), 0.08)  # the station's joint_state: q, then v
@@ -156,7 +161,18 @@ def test_sorting_defaults_to_the_shipped_object_token_divla_behind_its_localizer
     assert out["actions"].shape[0] == 16 and np.isfinite(out["actions"]).all() and out["reasoning"]
 
 
-@pytest.mark.parametrize("name, injection", [("divla_tiny_objects_no_injection", False), ("dp_objects", None)])
+def test_the_former_default_is_the_localizer_slot_policy_baseline():
+    from divla_drake.policies.localized import LocalizedPolicy
+    from divla_drake.policies.resolve import resolve_policy
+
+    assert (divla_eval.LOCALIZER_BASELINE / "MODEL_CARD.md").is_file()
+    policy = resolve_policy(str(divla_eval.LOCALIZER_BASELINE))
+    assert isinstance(policy, LocalizedPolicy) and not policy.observes_object_poses and policy.track
+    lm = policy.policy.model.config.lm
+    assert lm.reasoning_injection and lm.ntp_weight == 10.0 and lm.slot_skip
+
+
+@pytest.mark.parametrize("name, injection", [("localizer_slot_policy_no_injection", False), ("localizer_slot_dp", None)])
 def test_the_shipped_comparison_models_are_what_their_names_say(name, injection):
     """The ablation and the Diffusion Policy baseline of docs/experiments/comparison.md, behind the
     default's own localizer: the ablation is the default's LM without the FiLM path, DP has no LM."""
@@ -169,7 +185,7 @@ def test_the_shipped_comparison_models_are_what_their_names_say(name, injection)
     policy = resolve_policy(str(path))
     assert isinstance(policy, LocalizedPolicy) and not policy.observes_object_poses
     policy_dir, options = read_pipeline(path, {})
-    assert options["localizer"] == str((divla_eval.SORTING_CHECKPOINT / "localizer").resolve())
+    assert options["localizer"] == str((divla_eval.LOCALIZER_BASELINE / "localizer").resolve())
     lm = policy.policy.model.config.lm
     if injection is None:
         assert lm is None
@@ -180,14 +196,14 @@ def test_the_shipped_comparison_models_are_what_their_names_say(name, injection)
     assert meta["step"] == 10000 and meta["options"]["lr"] == 3e-4 and meta["samples"] == 44958
 
 
-def test_vqa_defaults_to_the_end_to_end_checkpoint():
+def test_the_end_to_end_vit_checkpoint_loads_and_acts():
     from divla_drake.models.divla.checkpoint import read_metadata
     from divla_drake.models.divla.policy import DiVLAPolicy
 
-    meta = read_metadata(divla_eval.SHIPPED_CHECKPOINT)
+    meta = read_metadata(divla_eval.VIT_CHECKPOINT)
     assert meta["weights"] == "ema" and meta["step"] > 0
-    assert (divla_eval.SHIPPED_CHECKPOINT / "MODEL_CARD.md").is_file()
-    policy = DiVLAPolicy.from_checkpoint(divla_eval.SHIPPED_CHECKPOINT)
+    assert (divla_eval.VIT_CHECKPOINT / "MODEL_CARD.md").is_file()
+    policy = DiVLAPolicy.from_checkpoint(divla_eval.VIT_CHECKPOINT)
     assert policy.embodiment == "franka" and policy.camera_names == ("front", "side", "wrist")
     s = policy.image_size
     out = policy.infer({"images": {c: np.zeros((s, s, 3), np.uint8) for c in policy.camera_names},

@@ -228,7 +228,7 @@ def test_a_recovery_episode_that_ended_before_its_handover_adds_no_samples(exper
 
 @pytest.mark.slow
 def test_pose_noise_moves_each_object_by_a_fixed_error_per_episode(expert_dir, tmp_path):
-    from divla_drake.eval import SHIPPED_CHECKPOINT
+    from divla_drake.eval import VIT_CHECKPOINT
     from divla_drake.policies.resolve import PolicyLoadError, resolve_policy
 
     _run(expert_dir, tmp_path / "p")
@@ -272,7 +272,7 @@ def test_pose_noise_moves_each_object_by_a_fixed_error_per_episode(expert_dir, t
     with pytest.raises(PolicyLoadError, match=">= 0"):
         resolve_policy(f"{tmp_path / 'p'}?yaw_noise=-1")
     with pytest.raises(PolicyLoadError, match="privileged checkpoints"):
-        resolve_policy(f"{SHIPPED_CHECKPOINT}?position_noise=0.02")
+        resolve_policy(f"{VIT_CHECKPOINT}?position_noise=0.02")
 
 
 @pytest.mark.slow

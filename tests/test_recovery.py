@@ -12,7 +12,7 @@ from pydrake.systems.analysis import Simulator
 
 from divla_drake import collect
 from divla_drake.data.dataset import EpisodeDataset
-from divla_drake.eval import SHIPPED_CHECKPOINT
+from divla_drake.eval import VIT_CHECKPOINT
 from divla_drake.scenario import SortingScenario
 from divla_drake.sorting_scene import sample_layout
 from divla_drake.station import make_station
@@ -26,12 +26,12 @@ pytestmark = pytest.mark.slow
 
 def test_recovery_episode_is_led_then_sorted_and_trains_from_the_handover(tmp_path):
     summary = collect.run("sorting", episodes=1, settings="seen", seed=ONE_OBJECT_SEED, out=tmp_path,
-                          recovery_from=SHIPPED_CHECKPOINT, handover="2,2", progress=False, quiet=True)
+                          recovery_from=VIT_CHECKPOINT, handover="2,2", progress=False, quiet=True)
     assert summary["ok"] == 1, (tmp_path / "index.jsonl").read_text()
     entry = json.loads((tmp_path / "index.jsonl").read_text())
     settle = SortingScenario().settle_time
     assert entry["file"] == f"seen_seed{ONE_OBJECT_SEED}_recovery.mcap" and entry["kind"] == "recovery"
-    assert entry["lead"] == str(SHIPPED_CHECKPOINT.resolve())
+    assert entry["lead"] == str(VIT_CHECKPOINT.resolve())
     assert entry["expert_from_s"] == pytest.approx(settle + 2.0)
 
     data = EpisodeDataset(tmp_path, image_size=32, progress=False)

@@ -8,7 +8,7 @@ import numpy as np
 # -- labels ------------------------------------------------------------------------------------
 def camera_rotations(R_W: np.ndarray, X_WC: np.ndarray) -> np.ndarray:
     """Rotations (M, 3, 3) in the world -> their first two columns in each camera's frame (V, M, 6),
-    in the order of models/baselines/privileged.py's slot features (column 0, then column 1)."""
+    in the order of models/baselines/slot_dp.py's slot features (column 0, then column 1)."""
     R_C = np.einsum("vji,mjk->vmik", X_WC[:, :3, :3], R_W)  # R_WC^T R_WO
     return np.swapaxes(R_C[..., :2], -1, -2).reshape(*R_C.shape[:2], 6)
 

@@ -1,4 +1,4 @@
-"""The slot policy at run time: a trained privileged-format checkpoint (models/baselines/privileged.py) as an
+"""The slot policy at run time: a trained privileged-format checkpoint (models/baselines/slot_dp.py) as an
 ``infer(obs)`` policy on the object poses, and the observation helpers it shares with its trainer.
 
 It sees the object poses (``obs["object_poses"]``), one slot per object identity of its data,
@@ -23,7 +23,7 @@ VELOCITY_CLIP = 5.0
 
 def observation_vector(identities, names, p_W, R_W, X_WT, velocity=None, velocity_scale=None,
                        absent_region=None) -> np.ndarray:
-    """The flat observation (models/baselines/privileged.py) for bodies ``names`` at positions (m, 3) and
+    """The flat observation (models/baselines/slot_dp.py) for bodies ``names`` at positions (m, 3) and
     rotations (m, 3, 3), with the tool at X_WT; identities not in ``identities`` are ignored, and
     objects in ``absent_region`` read as absent. With ``velocity_scale``, the joint ``velocity``
     divided by it follows."""

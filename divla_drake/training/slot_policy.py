@@ -3,7 +3,7 @@
 
 It learns from the same `collect` episodes as DiVLA, but instead of the views it sees the recorded
 object poses (``/objects/poses``), one slot per object identity of the data, and the arm's tool
-pose from the joint state's forward kinematics (models/baselines/privileged.py).
+pose from the joint state's forward kinematics (models/baselines/slot_dp.py).
 
 Training is AdamW with warmup and cosine decay and an EMA of the weights (DiVLA's,
 training/divla.py), on the whole dataset held in memory (no images are read). Each step's batch
@@ -316,7 +316,7 @@ def build_model(config, arrays: dict):
     object-token DiVLA also the tokenized texts."""
     import torch
 
-    from divla_drake.models.baselines.privileged import PrivilegedPolicyNet
+    from divla_drake.models.baselines.slot_dp import SlotDiffusionPolicy
 
     text = None
     if config.lm is not None:
@@ -334,7 +334,7 @@ def build_model(config, arrays: dict):
         text["row"] = torch.tensor([row[pair] for pair in zip(arrays["instruction"], arrays["reasoning"])])
         model = PixelDiVLA(config, tokenizer) if config.image_tokens is not None else ObjectDiVLA(config, tokenizer)
     else:
-        model = PrivilegedPolicyNet(config)
+        model = SlotDiffusionPolicy(config)
     if config.action_space == "joint":
         model.set_normalization(**arrays["dataset"].normalization_stats(
             config.action_norm, config.state_norm, config.embodiment.action_frame,
@@ -351,7 +351,7 @@ def build_model(config, arrays: dict):
     if text is not None:
         ema = clone_for_ema(model)
     else:
-        ema = PrivilegedPolicyNet(config).eval().requires_grad_(False)
+        ema = SlotDiffusionPolicy(config).eval().requires_grad_(False)
         ema.load_state_dict(model.state_dict())
         ema.normalizer = model.normalizer
     return model, ema, text

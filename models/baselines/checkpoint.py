@@ -1,4 +1,4 @@
-"""Save and load of the slot policies (:class:`PrivilegedPolicyNet`, :class:`ObjectDiVLA`): one
+"""Save and load of the slot policies (:class:`SlotDiffusionPolicy`, :class:`ObjectDiVLA`): one
 directory with the config, the weights, the normalization statistics, metadata and, for the LM
 policy, its word tokenizer. Which class to build is read from the config (``lm`` set or not)."""
 
@@ -15,14 +15,15 @@ from ..common.normalization import Normalizer
 from ..common.tokenizer import load_tokenizer
 from ..divla.pixel import PixelDiVLA
 from .object_divla import ObjectDiVLA
-from .privileged import PrivilegedPolicyNet
 from .slot_config import PrivilegedConfig
+from .slot_dp import SlotDiffusionPolicy
 from .slot_policy import SlotPolicy
 
 FILE_CONFIG, FILE_WEIGHTS, FILE_NORM, FILE_META = ("privileged.json", "model.safetensors",
                                                     "normalization.json", "meta.json")
 # A policy over a frozen encoder's image tokens (the pixel DiVLA, or DP over the same tokens) is not
-# privileged: its config file says so by its name.
+# privileged: its config file says so by its name. The shipped camera-only pipelines' slot policies
+# (behind a localizer) carry the same name; either name loads.
 FILE_CONFIG_TOKENS = "policy.json"
 
 
@@ -72,7 +73,7 @@ def load_privileged(path: str | Path) -> SlotPolicy:
         with reading(path, f"its word tokenizer is missing or damaged; {_RETRAIN}"):
             model = cls(config, load_tokenizer(path))
     else:
-        model = PrivilegedPolicyNet(config)
+        model = SlotDiffusionPolicy(config)
     with reading(path / FILE_WEIGHTS, f"the weights are truncated or corrupt, or were saved for another "
                  f"{config_path.name}; {_RETRAIN}"):
         model.load_state_dict(load_file(str(path / FILE_WEIGHTS)))

@@ -146,13 +146,13 @@ def test_eval_on_a_config_missing_a_key(ckpt, tmp_path):
 @pytest.fixture
 def slot_ckpt(tmp_path) -> Path:
     """A copy of the shipped slot (privileged-format) policy."""
-    return Path(shutil.copytree(SHIPPED / "dp_objects" / "policy", tmp_path / "slot"))
+    return Path(shutil.copytree(SHIPPED / "localizer_slot_dp" / "policy", tmp_path / "slot"))
 
 
 SLOT_DAMAGE = [
     ("weights_cut", lambda d: cut(d / "model.safetensors"), ["model.safetensors", "Fix"]),
     ("weights_missing", lambda d: (d / "model.safetensors").unlink(), ["model.safetensors", "missing"]),
-    ("config_cut", lambda d: cut(d / "privileged.json"), ["privileged.json", "Fix"]),
+    ("config_cut", lambda d: cut(d / "policy.json"), ["policy.json", "Fix"]),
     ("normalization_cut", lambda d: cut(d / "normalization.json"), ["normalization.json", "Fix"]),
 ]
 
@@ -167,7 +167,7 @@ def test_eval_on_a_damaged_slot_policy(slot_ckpt, tmp_path, damage, fragments):
 @pytest.fixture
 def pipeline(tmp_path) -> Path:
     """A copy of the shipped camera-only pipeline (pipeline.json, policy/, localizer/)."""
-    return Path(shutil.copytree(SHIPPED / "divla_tiny_objects", tmp_path / "pipeline"))
+    return Path(shutil.copytree(SHIPPED / "localizer_slot_policy", tmp_path / "pipeline"))
 
 
 def test_eval_on_a_pipeline_with_cut_policy_weights(pipeline, tmp_path):

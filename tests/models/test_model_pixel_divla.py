@@ -143,12 +143,12 @@ def test_bad_image_token_configs_are_named():
 
 
 def test_diffusion_policy_over_the_same_image_tokens_has_no_language_model():
-    from divla_drake.models.baselines.privileged import PrivilegedPolicyNet
+    from divla_drake.models.baselines.slot_dp import SlotDiffusionPolicy
 
     cfg = PrivilegedConfig(identities=CATS, image_tokens=(3, 2, 11), slot_order="nearest",
                            decoder=DecoderConfig(prediction_type="sample", denoiser="mlp", horizon=8,
                                                  mlp_width=32, mlp_depth=2), n_action_steps=4)
-    net = PrivilegedPolicyNet(cfg)
+    net = SlotDiffusionPolicy(cfg)
     d = cfg.embodiment.action_dim
     net.set_normalization(action={"min": [-1.0] * d, "max": [1.0] * d},
                           state={"min": [-1.0] * cfg.embodiment.state_dim, "max": [1.0] * cfg.embodiment.state_dim})

@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from divla_drake.models.baselines.checkpoint import load_privileged, save_privileged
-from divla_drake.models.baselines.privileged import PrivilegedPolicyNet
 from divla_drake.models.baselines.slot_config import PrivilegedConfig
+from divla_drake.models.baselines.slot_dp import SlotDiffusionPolicy
 from divla_drake.models.baselines.slot_policy import relative_mask
 from divla_drake.models.baselines.slots import OBJECT_FEATURES, order_slots, slot_features
 from divla_drake.models.baselines.tcp import pose_from_tcp_vector, tcp_vector
@@ -104,7 +104,7 @@ def _toy_model(**kw):
     from divla_drake.models.divla.configuration import EmbodimentConfig
 
     torch.manual_seed(0)
-    model = PrivilegedPolicyNet(_config(embodiment=EmbodimentConfig("toy", 2, 2, action_frame="relative"), **kw))
+    model = SlotDiffusionPolicy(_config(embodiment=EmbodimentConfig("toy", 2, 2, action_frame="relative"), **kw))
     big = _toy_batch(torch.Generator().manual_seed(9), 2048)
     rel = (big["actions"] - big["state"][:, None]).reshape(-1, 2).numpy()
     model.set_normalization(action=compute_stats(rel, "min_max"), state=compute_stats(big["state"].numpy(), "min_max"))

@@ -1,11 +1,11 @@
-"""A privileged-state diffusion policy: the DiVLA decoder conditioned on true object poses.
+"""Diffusion Policy over object slots or image tokens: the DiVLA decoder without a language model.
 
-Not a model of the paper: a diagnostic, robomimic's "low-dim" policy. It sees what no camera
-policy can, the simulator's object poses, through a small MLP instead of a VLM, and otherwise
-decodes exactly as DiVLA does (the same ActionDecoder: U-Net, schedules, prediction type, action
-frame, per-embodiment head; no reasoning injection). Trained on the same demonstrations, it
-separates the two ways a camera policy can fail: if it sorts, the imitation recipe works and what
-is missing is perception; if it does not, vision is not the first thing to fix.
+Not a model of the paper: its Diffusion Policy comparison, and robomimic's "low-dim" policy. Its
+observation is either the simulator's true object poses (the privileged diagnostic: it sees what
+no camera policy can) or, in a camera-only pipeline, a localizer's slots or a frozen encoder's
+image tokens (``config.image_tokens``, the DP arm of issue #36). A small MLP stands where the VLM
+would, and it otherwise decodes exactly as DiVLA does (the same ActionDecoder: denoiser,
+schedules, prediction type, action frame, per-embodiment head; no reasoning injection).
 
 The observation (built outside this package, e.g. by divla_drake.privileged, which has the robot's
 kinematics) is a flat float vector: ``len(identities) * OBJECT_FEATURES`` entries, one slot per
@@ -24,7 +24,7 @@ from .slot_policy import SlotPolicy, slot_encoder
 from .slots import order_slots
 
 
-class PrivilegedPolicyNet(SlotPolicy):
+class SlotDiffusionPolicy(SlotPolicy):
     """MLP over (object slots, normalized state) -> condition -> DiVLA's ActionDecoder."""
 
     def __init__(self, config: PrivilegedConfig):
