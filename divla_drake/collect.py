@@ -15,7 +15,9 @@ Writes to --out:
   finished, so an interrupted episode never looks finished);
 * ``index.jsonl``, one line per finished episode, appended as each finishes: ``file`` (relative to
   --out), ``seed``, ``setting``, ``objects``, ``outcomes``, ``n_correct``, ``n_objects``,
-  ``sim_time``, ``wall_time``, ``error`` and ``ok`` (no error and every object correct). Failed
+  ``sim_time``, ``wall_time``, ``error``, ``ok`` (no error and every object correct), and what
+  made it: ``task``, ``scenario`` (and ``scenario_file``). A (setting, seed) that another task or
+  scenario already wrote is refused, not skipped as done. Failed
   episodes keep their file for inspection (Foxglove), but ``ok=false`` excludes them from training
   (divla_drake/data/dataset.py reads only ``ok`` lines).
 
@@ -192,10 +194,15 @@ def run(task: str = "sorting", *, episodes: int | str = 10, workers: int = 1, ou
         done = read_index(out)
     except ValueError as e:  # IndexLineError: a line that is JSON but no episode entry
         raise UsageError(str(e)) from None
-    jobs, skipped = plan_jobs(base, out, done, per_setting, seed=seed, kind=kind, lead=lead, window=window)
+    # Index lines say what made them, so another task's or scenario's episode of the same
+    # (setting, seed) is never counted as this one's.
+    origin = {"task": task, "scenario": scenario_name or task,
+              **({"scenario_file": str(Path(scenario_file).resolve())} if scenario_file else {})}
+    jobs, skipped = plan_jobs(base, out, done, per_setting, seed=seed, kind=kind, lead=lead, window=window,
+                              origin=origin)
     jobs = [(*job, episode_timeout) for job in jobs]
     t0 = time.perf_counter()
-    ran = run_jobs(jobs, out, done, desc=f"collect {task}", workers=workers, progress=progress)
+    ran = run_jobs(jobs, out, done, desc=f"collect {task}", workers=workers, progress=progress, origin=origin)
     wall = time.perf_counter() - t0
     planned = [done[(s, seed + i)] for s in settings for i in range(per_setting[s])]
     summary = summarize(task, out, settings, per_setting, planned, ran, skipped=skipped, wall=wall)
@@ -237,13 +244,21 @@ def episodes_per_setting(task: str, settings: tuple[str, ...], episodes: int | s
 
 
 def plan_jobs(base, out: Path, done: dict, per_setting: dict[str, int], *, seed: int, kind: str,
-              lead: str | None, window: tuple[float, float]) -> tuple[list[tuple], int]:
-    """The jobs of the episodes not finished yet (an index line and its file), and how many were."""
+              lead: str | None, window: tuple[float, float],
+              origin: dict | None = None) -> tuple[list[tuple], int]:
+    """The jobs of the episodes not finished yet (an index line and its file), and how many were.
+
+    Raises:
+        UsageError: the index already holds one of these (setting, seed) pairs from another task,
+            scenario or scenario file (``origin``), or of another kind.
+    """
     jobs, skipped = [], 0
     for s in per_setting:
         scenario = base.replace(setting=s)
         for i in range(per_setting[s]):
             entry = done.get((s, seed + i))
+            if entry is not None and origin is not None:
+                check_origin(entry, origin, out, s, seed + i)
             if entry is not None and entry.get("kind", "expert") != kind:
                 raise UsageError(f"{out / INDEX_FILE} already lists {s} seed {seed + i} as an "
                                  f"{entry.get('kind', 'expert')!r} episode; {kind!r} episodes need other "
@@ -255,8 +270,20 @@ def plan_jobs(base, out: Path, done: dict, per_setting: dict[str, int], *, seed:
     return jobs, skipped
 
 
+def check_origin(entry: dict, origin: dict, out: Path, setting: str, seed: int) -> None:
+    """Refuses an index line of (setting, seed) that another task, scenario or scenario file
+    wrote. Lines from before these fields were written carry none, and are taken as they are."""
+    if "task" not in entry:
+        return
+    for field in ("task", "scenario", "scenario_file"):
+        if entry.get(field) != origin.get(field):
+            raise UsageError(f"{out / INDEX_FILE} already lists {setting} seed {seed} from {field} "
+                             f"{entry.get(field)!r}, not {origin.get(field)!r}; collect into another --out, "
+                             f"or pass another --seed")
+
+
 def run_jobs(jobs: list[tuple], out: Path, done: dict, *, desc: str, workers: int,
-             progress: bool) -> list[dict]:
+             progress: bool, origin: dict | None = None) -> list[dict]:
     """Runs ``jobs`` (serially, or in ``workers`` processes), appending each finished episode's
     line to the index and to ``done``; returns their index entries in the order they finished."""
     from tqdm import tqdm
@@ -265,6 +292,7 @@ def run_jobs(jobs: list[tuple], out: Path, done: dict, *, desc: str, workers: in
     with (out / INDEX_FILE).open("a") as f, tqdm(total=len(jobs), desc=desc, unit="ep",
                                                  disable=not progress, file=sys.stderr) as bar:
         def finish(entry):
+            entry.update(origin or {})
             ran.append(entry)
             done[(entry["setting"], entry["seed"])] = entry
             f.write(json.dumps(entry) + "\n")
@@ -307,7 +335,8 @@ def summarize(task: str, out: Path, settings: tuple[str, ...], per_setting: dict
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m divla_drake.collect", description=__doc__.splitlines()[0])
-    p.add_argument("task", help="task: sorting or multitask (the others are zero-shot evaluations)")
+    p.add_argument("task", help="task with training demonstrations: "
+                   f"{', '.join(t for t in TASKS if train_settings(t))} (the others are zero-shot evaluations)")
     p.add_argument("--episodes", default="10",
                    help="episodes per setting, or 'paper' for the paper's counts (multitask: Table 4)")
     p.add_argument("--workers", type=int, default=1, help="episodes run in this many processes")

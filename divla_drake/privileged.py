@@ -70,8 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init", default=None, metavar="CKPT",
                    help="start from this checkpoint's weights (a fresh optimizer and schedule)")
     p.add_argument("--tokens", default=None, metavar="ENCODER",
-                   help="train the pixel DiVLA: observe the cached image tokens of this frozen encoder "
-                        "(python -m divla_drake.encoder) instead of object slots; needs --encoder lm")
+                   help="observe the cached image tokens of this frozen encoder (python -m divla_drake.encoder) "
+                        "instead of object slots: with --encoder lm the pixel DiVLA, with mlp Diffusion "
+                        "Policy over the same tokens")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ckpt-every", type=int, default=1000)
     p.add_argument("--threads", type=int, default=2)

@@ -32,6 +32,7 @@ def test_index_line_and_resume_skips_finished(expert_dir):
     entry = json.loads(lines[0])
     assert entry["file"] == f"seen_seed{ONE_OBJECT_SEED}.mcap" and (expert_dir / entry["file"]).is_file()
     assert entry["seed"] == ONE_OBJECT_SEED and entry["setting"] == "seen" and entry["ok"] is True
+    assert entry["task"] == "sorting" and entry["scenario"] == "sorting" and "scenario_file" not in entry
     assert entry["n_objects"] == entry["n_correct"] == 1 and entry["error"] is None
     assert [o["name"] for o in entry["objects"]] == ["red_toy_car"]
     assert entry["outcomes"] == {"red_toy_car_0": "correct"}
@@ -94,6 +95,25 @@ def test_recovery_refuses_a_missing_checkpoint_and_seeds_of_demonstrations(tmp_p
     with pytest.raises(collect.UsageError, match="already lists seen seed 5 as an 'expert' episode"):
         collect.run("sorting", episodes=1, settings="seen", seed=5, recovery_from=tmp_path / "ckpt",
                     out=tmp_path / "out", progress=False, quiet=True)
+
+
+@pytest.mark.parametrize("origin, field", [
+    ({"task": "bussing", "scenario": "bussing"}, "task 'bussing', not 'sorting'"),
+    ({"task": "sorting", "scenario": "sorting_variety"}, "scenario 'sorting_variety', not 'sorting'"),
+    ({"task": "sorting", "scenario": "sorting", "scenario_file": "/x/mine.yaml"}, "scenario_file '/x/mine.yaml'"),
+])
+def test_an_episode_another_task_or_scenario_wrote_is_refused_not_counted_as_done(tmp_path, origin, field):
+    """Issue #39: `collect bussing`, then `collect sorting` into the same --out counted the bussing
+    episode of that seed as sorting's. Index lines now say what made them."""
+    (tmp_path / "seen_seed5.mcap").write_bytes(b"not read")
+    entry = {"file": "seen_seed5.mcap", "seed": 5, "setting": "seen", "ok": True, **origin}
+    (tmp_path / "index.jsonl").write_text(json.dumps(entry) + "\n")
+    with pytest.raises(collect.UsageError, match=f"already lists seen seed 5 from {field}.*another --out"):
+        collect.run("sorting", episodes=1, settings="seen", seed=5, out=tmp_path, progress=False, quiet=True)
+    legacy = {k: v for k, v in entry.items() if k not in origin}  # lines written before the fields: as they are
+    (tmp_path / "index.jsonl").write_text(json.dumps(legacy) + "\n")
+    assert collect.run("sorting", episodes=1, settings="seen", seed=5, out=tmp_path, progress=False,
+                       quiet=True)["skipped"] == 1
 
 
 @pytest.mark.parametrize("argv, message", [
