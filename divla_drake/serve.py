@@ -1,6 +1,8 @@
 """Policy server: `python -m divla_drake.serve --policy PATH --port 8000`.
 
-Serves a DiVLA checkpoint's `infer(obs) -> {"reasoning", "actions"}` over a websocket, so the
+Serves a DiVLA checkpoint's, or a pixel DiVLA pipeline's (``{"policy", "encoder"}``, such as the
+sorting default `divla_drake/checkpoints/divla_tiny`), `infer(obs) -> {"reasoning", "actions"}`
+over a websocket, so the
 simulation (`python -m divla_drake.eval sorting --policy ws://HOST:8000`) and the network can
 run on different machines, e.g. the policy on a GPU host. The wire protocol and its msgpack /
 numpy codec live in `divla_drake.systems.remote_policy`, beside the client.
@@ -65,7 +67,12 @@ class PolicyServer:
     @classmethod
     def from_checkpoint(cls, path: str | Path, *, device: str = "cpu", host: str = "127.0.0.1",
                         port: int = 8000) -> PolicyServer:
-        """Loads a checkpoint directory once; connections share its model."""
+        """Loads a checkpoint directory once; connections share its model. A pixel pipeline
+        directory (:meth:`from_pipeline`) is served too."""
+        from divla_drake.policies.resolve import PIPELINE_FILE
+
+        if (Path(path) / PIPELINE_FILE).is_file():
+            return cls.from_pipeline(path, host=host, port=port)
         from divla_drake.models.divla.checkpoint import load_checkpoint
         from divla_drake.models.divla.policy import DiVLAPolicy
 
@@ -76,6 +83,25 @@ class PolicyServer:
                     "state_dim": probe.state_dim, "horizon": probe.horizon,
                     "embodiment": probe.embodiment, "checkpoint": str(path)}
         return cls(lambda: DiVLAPolicy(model), metadata, host=host, port=port)
+
+    @classmethod
+    def from_pipeline(cls, path: str | Path, *, host: str = "127.0.0.1", port: int = 8000) -> PolicyServer:
+        """A pixel DiVLA pipeline (its frozen encoder, then the policy over the image tokens): it
+        needs nothing but what the wire carries (the views, the joint state, the instruction).
+        Connections share the networks; each gets its own episode state (:meth:`PixelPolicy.fork`),
+        so its generator and reasoning belong to that client alone."""
+        from divla_drake.policies.pixel import PixelPolicy
+        from divla_drake.policies.resolve import resolve_policy
+
+        probe = resolve_policy(str(path))
+        if not isinstance(probe, PixelPolicy):
+            raise ValueError(f"{path} is not a pixel DiVLA pipeline")
+        config = probe.policy.model.config
+        metadata = {"camera_names": list(probe.encoder.camera_names),
+                    "image_size": int(probe.encoder.cameras[0].width), "n_action_steps": probe.n_action_steps,
+                    "horizon": int(config.decoder.horizon), "embodiment": config.embodiment.name,
+                    "checkpoint": str(path)}  # its actions are joint targets whatever space it predicts in
+        return cls(probe.fork, metadata, host=host, port=port)
 
     # -- per connection ---------------------------------------------------------------------------
     def _timed_infer(self, policy, obs: dict) -> dict:
@@ -167,7 +193,7 @@ class PolicyServer:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m divla_drake.serve", description=__doc__.splitlines()[0])
-    p.add_argument("--policy", required=True, help="DiVLA checkpoint directory")
+    p.add_argument("--policy", required=True, help="DiVLA checkpoint directory, or a pixel DiVLA pipeline directory")
     p.add_argument("--host", default="127.0.0.1",
                    help="interface to listen on (default 127.0.0.1; 0.0.0.0 serves other machines)")
     p.add_argument("--port", type=int, default=8000, help="TCP port (0: any free port)")
@@ -178,15 +204,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _unservable(path: Path) -> str | None:
-    """Why ``path`` is a policy directory that serve cannot serve yet (it serves DiVLA checkpoints
-    only), or None."""
+    """Why ``path`` is a policy directory that serve cannot serve (it serves DiVLA checkpoints and
+    pixel DiVLA pipelines), or None."""
+    import json
+
     from divla_drake.models.baselines.checkpoint import is_privileged_checkpoint
     from divla_drake.policies.resolve import PIPELINE_FILE
 
     if (path / PIPELINE_FILE).is_file():
-        return (f"{str(path)!r} is a policy pipeline ({PIPELINE_FILE}: a slot policy behind a camera "
-                f"localizer), which serve cannot serve yet; serve takes a DiVLA checkpoint directory. "
-                f"Run the pipeline in process instead: python -m divla_drake.eval sorting --policy {path}")
+        try:
+            behind_localizer = "localizer" in json.loads((path / PIPELINE_FILE).read_text())
+        except (ValueError, TypeError):
+            behind_localizer = False  # a damaged pipeline.json: loading it names the problem
+        if not behind_localizer:
+            return None
+        return (f"{str(path)!r} is a localizer pipeline ({PIPELINE_FILE}: a slot policy behind a camera "
+                f"localizer, which triangulates with the station's camera calibration, and the wire does "
+                f"not carry it), which serve cannot serve; serve takes a DiVLA checkpoint or a pixel "
+                f"DiVLA pipeline ({{\"policy\", \"encoder\"}}). Run it in process instead: "
+                f"python -m divla_drake.eval sorting --policy {path}")
     if is_privileged_checkpoint(path):
         return (f"{str(path)!r} is a slot-policy (privileged) checkpoint, which serve cannot serve yet; "
                 f"serve takes a DiVLA checkpoint directory. Run it in process instead: "
@@ -220,7 +256,8 @@ def main(argv: list[str] | None = None) -> int:
                                               port=args.port)
     except (ValueError, KeyError, FileNotFoundError, RuntimeError) as e:
         # A CheckpointError names the file and the fix already; others need their type to make sense.
-        reason = " ".join(str(e).split()) if type(e).__name__ == "CheckpointError" else _one_line(e)
+        reason = (" ".join(str(e).split()) if type(e).__name__ in ("CheckpointError", "PolicyLoadError")
+                  else _one_line(e))
         print(f"error: cannot load policy checkpoint {args.policy!r}: {reason}", file=sys.stderr)
         return 2
 

@@ -154,3 +154,34 @@ def test_the_counterfactual_measures_how_far_the_named_object_pulls_the_chunk():
         "actions": torch.from_numpy(np.tile(np.r_[a, np.zeros(8)].astype(np.float32), (1, 4, 1)))}
     r = counterfactual.measure(Follows(), arrays, frames)  # deaf to the phrase
     assert r["shift_cm_mean"] == 0.0 and r["toward_share"] == 0.0
+
+
+def test_a_pixel_pipeline_is_served_and_answers_as_in_process(tmp_path):
+    """Issue #39: the sorting default (a pixel pipeline) can be served; each connection has its own
+    policy state, and a remote reply equals the in-process one."""
+    from divla_drake import serve
+    from divla_drake.systems.remote_policy import RemotePolicy
+
+    cameras = _pipeline(tmp_path)
+    rng = np.random.default_rng(1)
+    obs = {"images": {c.name: rng.integers(0, 255, (224, 224, 3), dtype=np.uint8) for c in cameras},
+           "state": np.array([0.1, -0.4, 0.0, -2.3, 0.0, 2.0, 0.8, 0.04]), "instruction": INSTRUCTION,
+           "joint_state": np.zeros(18)}
+    local = resolve_policy(str(tmp_path))
+    server = serve.PolicyServer.from_checkpoint(tmp_path, port=0)
+    with server.running() as url, RemotePolicy(url, timeout_s=60) as client:
+        assert client.metadata["camera_names"] == [c.name for c in cameras]
+        assert client.metadata["n_action_steps"] == local.n_action_steps == 4
+        client.reset(3)
+        local.reset(3)
+        expected = [local.infer(obs) for _ in range(2)]
+        for k in range(2):  # the second query continues the same generator on both sides
+            remote = client.infer(obs)
+            assert remote["reasoning"] == expected[k]["reasoning"]
+            np.testing.assert_allclose(remote["actions"], expected[k]["actions"], rtol=0, atol=1e-6)
+        with RemotePolicy(url, timeout_s=60) as other:  # a second client does not disturb the first
+            client.reset(3)
+            other.reset(3)
+            for k in range(2):
+                np.testing.assert_allclose(client.infer(obs)["actions"], expected[k]["actions"], atol=1e-6)
+                np.testing.assert_allclose(other.infer(obs)["actions"], expected[k]["actions"], atol=1e-6)

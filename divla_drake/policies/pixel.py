@@ -34,6 +34,11 @@ class PixelPolicy:
     def n_action_steps(self) -> int:
         return self.policy.n_action_steps
 
+    def fork(self) -> PixelPolicy:
+        """The same networks with episode state of its own (the loaders share one policy per
+        process; a policy server gives each connection a fork)."""
+        return PixelPolicy(self.policy.fork(), self.encoder)
+
     def reset(self, seed: int) -> None:
         self.policy.reset(seed)
         self.last_tokens = None

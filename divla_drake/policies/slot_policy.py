@@ -142,6 +142,12 @@ class PrivilegedPolicy:
     def n_action_steps(self) -> int:
         return self.model.config.n_action_steps
 
+    def fork(self) -> PrivilegedPolicy:
+        """The same network and options with episode state of its own (generator, reasoning,
+        perception errors): a policy server's connections must not share one."""
+        return type(self)(self.model, seed=self._episode_seed, position_noise=self.position_noise,
+                          yaw_noise=self.yaw_noise, hold=self.hold)
+
     def reset(self, seed: int) -> None:
         self._gen.manual_seed(int(seed))
         self._episode_seed, self._errors = int(seed), {}
