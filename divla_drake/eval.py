@@ -35,18 +35,13 @@ from divla_drake.tasks import TASKS, get_task
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 DEFAULT_POLICY = "expert"
-# Wall-clock limit of one episode (--episode-timeout): generous, since a DiVLA episode on a
-# loaded machine takes minutes; it exists to turn a hang into an error record.
+# --episode-timeout: generous (a DiVLA episode on a loaded machine takes minutes); it turns a hang into an error.
 DEFAULT_EPISODE_TIMEOUT_S = 1800.0
 CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
-# The pixel DiVLA-tiny (issue #36; its MODEL_CARD.md): a pipeline directory of the frozen category
-# encoder and the DiVLA over its image tokens, which sees the views, the joint state and the
-# instruction only. The default of `eval sorting` and `eval vqa`; the other tasks default to
-# their scripted expert.
-DIVLA_CHECKPOINT = CHECKPOINTS / "divla_tiny"
-SORTING_CHECKPOINT = DIVLA_CHECKPOINT
-# The end-to-end image DiVLA-tiny with its own ViT (3% of held-out objects), a DiVLA checkpoint
-# in the models/divla format: what the DiVLAPolicy tools (openloop, follow, recovery) take.
+# The default of `eval sorting` and `eval vqa` (the other tasks: their scripted expert): the pixel
+# DiVLA-tiny, its frozen encoder and the DiVLA over its image tokens (issue #36, MODEL_CARD.md).
+DIVLA_CHECKPOINT = SORTING_CHECKPOINT = CHECKPOINTS / "divla_tiny"
+# The end-to-end image DiVLA-tiny with its own ViT, for the DiVLAPolicy tools (openloop, follow, ...).
 VIT_CHECKPOINT = CHECKPOINTS / "divla_tiny_vit"
 # The former sorting default, a baseline: a heatmap localizer + a slot policy (object-token DiVLA).
 LOCALIZER_BASELINE = CHECKPOINTS / "localizer_slot_policy"

@@ -196,6 +196,32 @@ def test_the_shipped_comparison_models_are_what_their_names_say(name, injection)
     assert meta["step"] == 10000 and meta["options"]["lr"] == 3e-4 and meta["samples"] == 44958
 
 
+@pytest.mark.parametrize("name, injection", [("divla_tiny_no_injection", False), ("dp_image_tokens", None)])
+def test_the_pixel_comparison_arms_share_the_defaults_encoder_data_and_budget(name, injection):
+    """Issue #36's three arms over one frozen encoder: the ablation is the default's LM without the
+    FiLM path; Diffusion Policy reads the same image tokens with no LM."""
+    from divla_drake.models.divla.checkpoint import read_metadata
+    from divla_drake.policies.pixel import PixelPolicy
+    from divla_drake.policies.resolve import read_pipeline, resolve_policy
+
+    path = divla_eval.CHECKPOINTS / name
+    assert (path / "MODEL_CARD.md").is_file()
+    policy = resolve_policy(str(path))
+    assert isinstance(policy, PixelPolicy) and not policy.observes_object_poses
+    policy_dir, options = read_pipeline(path, {})
+    assert options["encoder"] == str((divla_eval.DIVLA_CHECKPOINT / "encoder").resolve())
+    cfg = policy.policy.model.config
+    if injection is None:
+        assert cfg.lm is None
+    else:
+        assert cfg.lm.reasoning_injection is injection and cfg.lm.slot_skip and cfg.lm.ntp_weight == 10.0
+    default_dir, _ = read_pipeline(divla_eval.DIVLA_CHECKPOINT, {})
+    meta, default = read_metadata(policy_dir), read_metadata(default_dir)
+    for key in ("step", "samples"):
+        assert meta[key] == default[key]
+    assert meta["options"]["lr"] == default["options"]["lr"] and meta["options"]["data"] == default["options"]["data"]
+
+
 def test_the_end_to_end_vit_checkpoint_loads_and_acts():
     from divla_drake.models.divla.checkpoint import read_metadata
     from divla_drake.models.divla.policy import DiVLAPolicy
