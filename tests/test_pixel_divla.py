@@ -9,10 +9,10 @@ import pytest
 import torch
 
 from divla_drake.models.baselines.checkpoint import save_privileged
+from divla_drake.models.baselines.pixel_divla import PixelDiVLA
 from divla_drake.models.baselines.slot_config import ObjectLMConfig, PrivilegedConfig
 from divla_drake.models.common.tokenizer import WordTokenizer
 from divla_drake.models.divla.configuration import DecoderConfig, EmbodimentConfig
-from divla_drake.models.divla.pixel import PixelDiVLA
 from divla_drake.models.perception.category_encoder import CategoryEncoder
 from divla_drake.objects import CATEGORIES, library
 from divla_drake.policies.pixel import PixelPolicy

@@ -3,7 +3,7 @@
 It sees what the paper's robot has: the camera images, the joint state and the instruction. No
 camera calibration, no object poses, no ordering of objects and no mask of the sorted ones: the
 encoder (divla_drake/perception/category_encoder.py) turns the views into image tokens, and the
-language model (models/divla/pixel.py) decides from them what to take and says so.
+language model (models/baselines/pixel_divla.py) decides from them what to take and says so.
 """
 
 from __future__ import annotations

@@ -42,7 +42,7 @@ def observation_vector(identities, names, p_W, R_W, X_WT, velocity=None, velocit
 
 
 def token_observation(tokens: np.ndarray, velocity=None, velocity_scale=None) -> np.ndarray:
-    """The flat observation of the pixel DiVLA (models/divla/pixel.py): the (V, K, D) image tokens
+    """The flat observation of the pixel DiVLA (models/baselines/pixel_divla.py): the (V, K, D) image tokens
     flattened, then, with ``velocity_scale``, the joint velocities divided by it (clipped)."""
     out = np.asarray(tokens, np.float32).reshape(-1)
     if velocity_scale is None:

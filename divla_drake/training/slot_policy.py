@@ -75,7 +75,7 @@ class SlotPolicyTrainConfig:
     slot_skip: bool = False  # with encoder "lm": the decoder also reads the slots
     init: str | Path | None = None  # start from this checkpoint's weights (fresh optimizer)
     # An encoder directory (python -m divla_drake.encoder): observe its cached image tokens of the
-    # views instead of object slots, i.e. train the pixel DiVLA (models/divla/pixel.py).
+    # views instead of object slots, i.e. train the pixel DiVLA (models/baselines/pixel_divla.py).
     tokens: str | Path | None = None
     stop_at: int | None = None  # end this call at that step of the schedule (resume later)
     progress: bool = True  # show the progress bar
@@ -321,8 +321,8 @@ def build_model(config, arrays: dict):
     text = None
     if config.lm is not None:
         from divla_drake.models.baselines.object_divla import ObjectDiVLA, clone_for_ema
+        from divla_drake.models.baselines.pixel_divla import PixelDiVLA
         from divla_drake.models.common.tokenizer import WordTokenizer, collate_text
-        from divla_drake.models.divla.pixel import PixelDiVLA
 
         # The same data builds the same vocabulary (WordTokenizer.build is deterministic), so a
         # resumed run needs no saved tokenizer; each distinct text is tokenized once.

@@ -13,8 +13,8 @@ from ..common.checkpoint_files import CheckpointError, reading
 from ..common.config_io import ConfigError, config_to_dict, from_dict
 from ..common.normalization import Normalizer
 from ..common.tokenizer import load_tokenizer
-from ..divla.pixel import PixelDiVLA
 from .object_divla import ObjectDiVLA
+from .pixel_divla import PixelDiVLA
 from .slot_config import PrivilegedConfig
 from .slot_dp import SlotDiffusionPolicy
 from .slot_policy import SlotPolicy

@@ -95,7 +95,7 @@ class PrivilegedConfig:
     lm: ObjectLMConfig | None = None
     # (views, tokens per view, token width) of a frozen vision encoder's image tokens
     # (models/perception/category_encoder.py), observed instead of object slots: with ``lm`` the
-    # pixel DiVLA (models/divla/pixel.py), without it Diffusion Policy over the flattened tokens.
+    # pixel DiVLA (models/baselines/pixel_divla.py), without it Diffusion Policy over the flattened tokens.
     # ``identities`` then name the encoder's categories.
     image_tokens: tuple[int, int, int] | None = None
 

@@ -1,5 +1,5 @@
 """The pixel DiVLA's pieces, pure torch: the category encoder's image tokens, its loss, and the
-language model over them (models/divla/pixel.py)."""
+language model over them (models/baselines/pixel_divla.py)."""
 
 import numpy as np
 import pytest
@@ -7,11 +7,11 @@ import torch
 
 from divla_drake.models.baselines.checkpoint import load_privileged, save_privileged
 from divla_drake.models.baselines.object_divla import clone_for_ema
+from divla_drake.models.baselines.pixel_divla import PixelDiVLA
 from divla_drake.models.baselines.slot_config import ObjectLMConfig, PrivilegedConfig
 from divla_drake.models.common.config_io import ConfigError, config_to_dict, from_dict
 from divla_drake.models.common.tokenizer import WordTokenizer, collate_text
 from divla_drake.models.divla.configuration import DecoderConfig
-from divla_drake.models.divla.pixel import PixelDiVLA
 from divla_drake.models.perception.category_encoder import (
     CategoryEncoder,
     encoder_loss,

@@ -13,6 +13,9 @@ FiLM-modulates (reasoning injection; off for the ablation). Per-embodiment head,
 L = L_diff + 10 L_ntp, as in :class:`ObjectDiVLA`, whose LM and decoder this shares: only the
 prefix differs (image tokens, each with its view's embedding, instead of object slots).
 
+It lives beside :class:`ObjectDiVLA` (models/baselines/, the slot-token models) because it is that
+model with another prefix; it is the paper's model, not a baseline.
+
 With ``lm.slot_skip`` the decoder's condition also adds an MLP over the flattened image tokens
 (a departure from the paper, whose decoder sees the scene only through the action tokens).
 """
@@ -22,11 +25,11 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ..baselines.object_divla import ObjectDiVLA
-from ..baselines.slot_config import PrivilegedConfig
 from ..common.config_io import ConfigError
 from ..common.tokenizer import TextTokenizer
-from .lm import init_weights
+from ..divla.lm import init_weights
+from .object_divla import ObjectDiVLA
+from .slot_config import PrivilegedConfig
 
 
 class PixelDiVLA(ObjectDiVLA):
