@@ -266,7 +266,8 @@ def test_with_ray_a_system_exit_and_a_hang_are_error_records(tmp_path, short_sce
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     try:
         exits = _run(tmp_path, "exit", _Hold("exit"), short_scenario, ray=True)
-        hangs = _run(tmp_path, "hang", _Hold("sleep"), short_scenario, ray=True, episode_timeout=10)
+        # 30 s: the good episode (and a Ray worker's start) must fit in it on a loaded 2-core machine.
+        hangs = _run(tmp_path, "hang", _Hold("sleep"), short_scenario, ray=True, episode_timeout=30)
     finally:
         ray.cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
         ray.shutdown()
