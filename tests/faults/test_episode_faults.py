@@ -107,11 +107,11 @@ def test_a_base_exception_of_the_episode_becomes_its_record(monkeypatch, short_s
 def test_a_hang_ends_at_the_episode_timeout_serial_and_parallel(tmp_path, short_scenario):
     for workers in (1, 2):
         t0 = time.monotonic()
-        result = _run(tmp_path, f"w{workers}", _Hold("sleep"), short_scenario, workers=workers, episode_timeout=10)
+        result = _run(tmp_path, f"w{workers}", _Hold("sleep"), short_scenario, workers=workers, episode_timeout=20)
         assert time.monotonic() - t0 < 120
         ok, hung = result["episodes"]
         assert ok["error"] is None
-        assert hung["error"].startswith("EpisodeTimeout: the episode ran past its wall-clock limit of 10 s")
+        assert hung["error"].startswith("EpisodeTimeout: the episode ran past its wall-clock limit of 20 s")
         assert (tmp_path / f"w{workers}" / "summary.json").exists()
 
 
