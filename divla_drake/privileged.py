@@ -45,6 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how the action chunks are normalized (min_max: DiVLA's)")
     p.add_argument("--velocity", action="store_true",
                    help="joint velocities in the observation (scaled by their std in the data)")
+    p.add_argument("--no-velocity", dest="velocity", action="store_false",
+                   help="no joint velocities (train_pixel's default has them)")
     p.add_argument("--per-step-norm", action="store_true",
                    help="statistics per chunk step, not pooled over the chunk (models/baselines/slot_dp.py)")
     p.add_argument("--slot-order", default="nearest", choices=("nearest", "identity"),
@@ -73,6 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="observe the cached image tokens of this frozen encoder (python -m divla_drake.encoder) "
                         "instead of object slots: with --encoder lm the pixel DiVLA, with mlp Diffusion "
                         "Policy over the same tokens")
+    p.add_argument("--token-fourier", type=int, default=0, metavar="BANDS",
+                   help="with --tokens: each token's (u, v) also as sin/cos of 2^j pi u, j < BANDS "
+                        "(PrivilegedConfig.token_fourier)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ckpt-every", type=int, default=1000)
     p.add_argument("--threads", type=int, default=2)
@@ -91,7 +96,8 @@ def main(argv: list[str] | None = None, parser: argparse.ArgumentParser | None =
             slot_order=args.slot_order, action_space=args.action_space, denoiser=args.denoiser,
             hide_sorted=args.hide_sorted, encoder=args.encoder,
             reasoning_injection=not args.no_reasoning_injection, slot_skip=args.slot_skip, init=args.init,
-            tokens=args.tokens, ckpt_every=args.ckpt_every, threads=args.threads, stop_at=args.stop_at))
+            tokens=args.tokens, token_fourier=args.token_fourier, ckpt_every=args.ckpt_every,
+            threads=args.threads, stop_at=args.stop_at))
     except (UsageError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

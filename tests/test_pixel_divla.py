@@ -3,6 +3,7 @@ unseen one, the encoder's labels, and a checkpoint behind its frozen encoder as 
 views, the joint state and the instruction alone."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ import torch
 from divla_drake.models.baselines.checkpoint import save_privileged
 from divla_drake.models.baselines.pixel_divla import PixelDiVLA
 from divla_drake.models.baselines.slot_config import ObjectLMConfig, PrivilegedConfig
+from divla_drake.models.common.config_io import ConfigError
 from divla_drake.models.common.tokenizer import WordTokenizer
 from divla_drake.models.divla.configuration import DecoderConfig, EmbodimentConfig
 from divla_drake.models.perception.category_encoder import CategoryEncoder
@@ -185,3 +187,38 @@ def test_a_pixel_pipeline_is_served_and_answers_as_in_process(tmp_path):
             for k in range(2):
                 np.testing.assert_allclose(client.infer(obs)["actions"], expected[k]["actions"], atol=1e-6)
                 np.testing.assert_allclose(other.infer(obs)["actions"], expected[k]["actions"], atol=1e-6)
+
+
+def test_token_fourier_features_resolve_a_token_coordinate_and_reach_both_paths():
+    from divla_drake.models.baselines.slots import expand_image_tokens
+
+    v, k, d, bands = 2, 3, 5, 4
+    obs = torch.rand(2, v * k * d + 8)
+    out = expand_image_tokens(obs, (v, k, d), bands)
+    assert out.shape == (2, v * k * (d + 4 * bands) + 8)
+    t = out[:, :v * k * (d + 4 * bands)].reshape(2, v * k, d + 4 * bands)
+    raw = obs[:, :v * k * d].reshape(2, v * k, d)
+    torch.testing.assert_close(t[..., :d], raw)  # the token itself is unchanged
+    torch.testing.assert_close(out[:, -8:], obs[:, -8:])  # and so are the velocities after it
+    # Band j of u is sin(2^j pi u): the finest band tells apart coordinates 1/64 of a view apart.
+    torch.testing.assert_close(t[..., d + bands - 1], torch.sin(math.pi * 2 ** (bands - 1) * raw[..., 0]))
+    torch.testing.assert_close(t[..., d + 2 * bands], torch.cos(math.pi * raw[..., 0]))
+    assert expand_image_tokens(obs, (v, k, d), 0) is obs
+
+    emb = EmbodimentConfig("franka", 10, 10, action_frame="relative")
+    base = dict(identities=tuple(CATEGORIES), image_tokens=(v, k, d), embodiment=emb, action_space="tcp",
+                slot_order="nearest", velocity_scale=(1.0,) * 8,
+                decoder=DecoderConfig(prediction_type="sample", denoiser="mlp", horizon=8, mlp_width=32, mlp_depth=2),
+                n_action_steps=4, lm=ObjectLMConfig(width=32, layers=1, heads=2, num_action_tokens=2, slot_skip=True))
+    model = PixelDiVLA(PrivilegedConfig(**base, token_fourier=bands), WordTokenizer.build([INSTRUCTION, "grabbing"]))
+    assert model.slot_in.in_features == d + 4 * bands
+    assert model.slot_mlp[0].in_features == v * k * (d + 4 * bands) + 8
+    state = torch.zeros(2, 10)
+    model.set_normalization(action={"min": [-1.0] * 10, "max": [1.0] * 10}, state={"min": [-1.0] * 10, "max": [1.0] * 10})
+    # Moving one token by 1/64 of the view changes the prefix it reads (a linear layer over the raw
+    # coordinate would change it by 1/64 of one weight).
+    moved = obs.clone()
+    moved[:, 0] += 1 / 64
+    assert (model._prefix(moved, state) - model._prefix(obs, state)).abs().max() > 1e-3
+    with pytest.raises(ConfigError, match="token_fourier"):
+        PrivilegedConfig(**{**base, "image_tokens": None}, token_fourier=2)

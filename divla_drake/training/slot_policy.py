@@ -77,6 +77,7 @@ class SlotPolicyTrainConfig:
     # An encoder directory (python -m divla_drake.encoder): observe its cached image tokens of the
     # views instead of object slots, i.e. train the pixel DiVLA (models/baselines/pixel_divla.py).
     tokens: str | Path | None = None
+    token_fourier: int = 0  # with tokens: Fourier bands of each token's (u, v) (PrivilegedConfig)
     stop_at: int | None = None  # end this call at that step of the schedule (resume later)
     progress: bool = True  # show the progress bar
 
@@ -95,6 +96,10 @@ class SlotPolicyTrainConfig:
         if self.tokens is not None and self.hide_sorted:
             raise UsageError("--tokens observes the views' image tokens: --hide-sorted does not apply (nothing "
                              "is hidden from a policy that sees only the views)")
+        if self.token_fourier and self.tokens is None:
+            raise UsageError("--token-fourier encodes image tokens' coordinates: it needs --tokens")
+        if self.token_fourier < 0:
+            raise UsageError(f"--token-fourier must be >= 0, got {self.token_fourier}")
         if self.encoder == "lm" and self.slot_order != "nearest":
             raise UsageError("--encoder lm reads one token per slot: it needs --slot-order nearest")
         check_at_least_one(self, ("steps", "batch_size", "ckpt_every", "log_every", "threads"))
@@ -112,7 +117,8 @@ class SlotPolicyTrainConfig:
                 "denoiser": self.denoiser, "hide_sorted": self.hide_sorted, "encoder": self.encoder,
                 "reasoning_injection": self.reasoning_injection, "slot_skip": self.slot_skip,
                 "init": None if self.init is None else str(Path(self.init).resolve()),
-                "tokens": None if self.tokens is None else str(Path(self.tokens).resolve())}
+                "tokens": None if self.tokens is None else str(Path(self.tokens).resolve()),
+                "token_fourier": self.token_fourier}
 
 
 def added_later() -> dict:
@@ -126,7 +132,7 @@ def added_later() -> dict:
     legacy = {k: ADDED_LATER[(PrivilegedConfig, k)] for k in ("slot_order", "action_space")}
     legacy["denoiser"] = ADDED_LATER[(DecoderConfig, "denoiser")]
     legacy.update(hide_sorted=False, encoder="mlp", reasoning_injection=True, slot_skip=False, init=None,
-                  tokens=None)
+                  tokens=None, token_fourier=0)
     return legacy
 
 
@@ -305,6 +311,7 @@ def model_config(c: SlotPolicyTrainConfig, arrays: dict, absent_region):
                             velocity_scale=arrays["velocity_scale"], slot_order=c.slot_order,
                             action_space=c.action_space,
                             absent_region=absent_region, image_tokens=arrays["image_tokens"],
+                            token_fourier=c.token_fourier,
                             lm=ObjectLMConfig(reasoning_injection=c.reasoning_injection, slot_skip=c.slot_skip)
                             if c.encoder == "lm" else None,
                             **({"embodiment": EmbodimentConfig("franka", TCP_DIM, TCP_DIM, action_frame="relative")}

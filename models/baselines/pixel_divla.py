@@ -18,6 +18,7 @@ model with another prefix; it is the paper's model, not a baseline.
 
 With ``lm.slot_skip`` the decoder's condition also adds an MLP over the flattened image tokens
 (a departure from the paper, whose decoder sees the scene only through the action tokens).
+With ``token_fourier`` each token's (u, v) also enters as Fourier features (both paths).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from ..common.tokenizer import TextTokenizer
 from ..divla.lm import init_weights
 from .object_divla import ObjectDiVLA
 from .slot_config import PrivilegedConfig
+from .slots import expand_image_tokens
 
 
 class PixelDiVLA(ObjectDiVLA):
@@ -41,14 +43,16 @@ class PixelDiVLA(ObjectDiVLA):
         super().__init__(config, tokenizer)
         v, _, d = self.config.image_tokens
         width = self.config.lm.width
-        self.slot_in = nn.Linear(d, width)  # one image token in
+        self.slot_in = nn.Linear(d + 4 * self.config.token_fourier, width)  # one image token in
         self.view_emb = nn.Embedding(v, width)  # which camera a token comes from
         self.slot_in.apply(init_weights)
         self.view_emb.apply(init_weights)
 
     def _prefix(self, obs: torch.Tensor, state_n: torch.Tensor) -> torch.Tensor:
         v, k, d = self.config.image_tokens
+        d += 4 * self.config.token_fourier
         b = obs.shape[0]
+        obs = expand_image_tokens(obs, self.config.image_tokens, self.config.token_fourier)
         x = self.slot_in(obs[:, :v * k * d].reshape(b, v, k, d)) + self.view_emb.weight[None, :, None]
         tokens = [x.reshape(b, v * k, -1)]
         extra = None if self.velocity_in is None else self.velocity_in(obs[:, v * k * d:])
@@ -59,4 +63,4 @@ class PixelDiVLA(ObjectDiVLA):
         return torch.cat(tokens, 1)
 
     def _skip(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.slot_mlp(obs)
+        return self.slot_mlp(expand_image_tokens(obs, self.config.image_tokens, self.config.token_fourier))

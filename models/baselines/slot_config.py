@@ -98,6 +98,11 @@ class PrivilegedConfig:
     # pixel DiVLA (models/baselines/pixel_divla.py), without it Diffusion Policy over the flattened tokens.
     # ``identities`` then name the encoder's categories.
     image_tokens: tuple[int, int, int] | None = None
+    # Fourier features of each image token's (u, v): sin and cos of 2^j * pi * u for j < this many
+    # bands, appended to the token (0: the raw coordinates only). A linear layer over a raw [0, 1]
+    # coordinate cannot resolve the centimetres a grasp needs (NeRF's and DETR's reason for
+    # positional encodings); the pixel DiVLA's first chunk from the home pose missed by ~8 cm.
+    token_fourier: int = 0
 
     def __post_init__(self):
         self.identities = tuple(self.identities)
@@ -119,6 +124,9 @@ class PrivilegedConfig:
             if len(self.image_tokens) != 3 or min(self.image_tokens) < 1:
                 raise ConfigError(f"image_tokens must be (views, tokens per view, token width), each >= 1, "
                                   f"got {self.image_tokens}")
+        if self.token_fourier < 0 or (self.token_fourier and self.image_tokens is None):
+            raise ConfigError(f"token_fourier must be >= 0 and applies to image tokens only, got "
+                              f"{self.token_fourier} with image_tokens={self.image_tokens}")
         if self.max_objects < 1:
             raise ConfigError(f"max_objects must be >= 1, got {self.max_objects}")
         if self.velocity_scale is not None:
@@ -145,7 +153,10 @@ class PrivilegedConfig:
     @property
     def encoder_dim(self) -> int:
         """Width of what the encoder reads, after :func:`order_slots`."""
-        if self.slot_order == "identity" or self.image_tokens is not None:
+        if self.image_tokens is not None:
+            v, k, _ = self.image_tokens
+            return self.obs_dim + v * k * 4 * self.token_fourier
+        if self.slot_order == "identity":
             return self.obs_dim
         n = len(self.identities)
         return min(self.max_objects, n) * (OBJECT_FEATURES + n) + self._extra
@@ -159,4 +170,5 @@ class PrivilegedConfig:
 ADDED_LATER.update({(PrivilegedConfig, "slot_order"): "identity", (PrivilegedConfig, "max_objects"): 4,
                      (PrivilegedConfig, "action_space"): "joint", (PrivilegedConfig, "absent_region"): None,
                      (PrivilegedConfig, "lm"): None, (PrivilegedConfig, "image_tokens"): None,
+                     (PrivilegedConfig, "token_fourier"): 0,
                      (ObjectLMConfig, "state_token"): False, (ObjectLMConfig, "slot_skip"): False})

@@ -21,7 +21,7 @@ import torch
 from ..divla.action_decoder import ActionDecoder
 from .slot_config import PrivilegedConfig
 from .slot_policy import SlotPolicy, slot_encoder
-from .slots import order_slots
+from .slots import expand_image_tokens, order_slots
 
 
 class SlotDiffusionPolicy(SlotPolicy):
@@ -37,6 +37,8 @@ class SlotDiffusionPolicy(SlotPolicy):
         """(B, obs_dim) observations -> (B, cond_dim) decoder condition."""
         if self.config.slot_order == "nearest" and self.config.image_tokens is None:
             obs = order_slots(obs, len(self.config.identities), self.config.max_objects)
+        if self.config.image_tokens is not None:
+            obs = expand_image_tokens(obs, self.config.image_tokens, self.config.token_fourier)
         return self.encoder(obs)
 
     def compute_loss(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:

@@ -9,6 +9,8 @@ scene; then, with ``config.velocity_scale``, the joint velocities divided by it.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from torch import nn
@@ -63,3 +65,17 @@ def order_slots(obs: torch.Tensor, n_identities: int, max_objects: int) -> torch
     picked = slots.gather(1, idx[..., None].expand(-1, -1, OBJECT_FEATURES))
     onehot = nn.functional.one_hot(idx, n_identities).to(obs.dtype) * picked[..., :1]
     return torch.cat([torch.cat([picked, onehot], -1).reshape(b, -1), obs[:, width:]], 1)
+
+
+def expand_image_tokens(obs: torch.Tensor, image_tokens: tuple[int, int, int], bands: int) -> torch.Tensor:
+    """(B, V*K*D + E) image tokens then extras -> (B, V*K*(D + 4*bands) + E): each token with the
+    Fourier features of its (u, v) (its first two entries) appended (PrivilegedConfig.token_fourier)."""
+    if not bands:
+        return obs
+    v, k, d = image_tokens
+    b = obs.shape[0]
+    t = obs[:, :v * k * d].reshape(b, v * k, d)
+    freq = math.pi * 2.0 ** torch.arange(bands, dtype=obs.dtype, device=obs.device)
+    angle = (t[..., :2, None] * freq).flatten(2)  # (B, VK, 2 * bands)
+    t = torch.cat([t, angle.sin(), angle.cos()], -1)
+    return torch.cat([t.reshape(b, -1), obs[:, v * k * d:]], 1)
