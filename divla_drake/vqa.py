@@ -229,7 +229,8 @@ def scenes_for(scenario, n: int, seed: int) -> list[tuple[VQAScene, tuple[str, .
     return out
 
 
-def _obs(policy, images: dict, state: np.ndarray, question: str) -> dict:
+def probe_obs(policy, images: dict, state: np.ndarray, question: str) -> dict:
+    """The query of one rendered scene: views resized to the policy's input, state, question."""
     import cv2
 
     size = getattr(policy, "image_size", None)
@@ -296,7 +297,7 @@ def run(policy_spec: str, *, episodes: int = 20, seed: int = 0, out: str | Path 
         for kind in kinds:
             if hasattr(policy, "reset"):
                 policy.reset(scene.seed)
-            answer = str(policy.infer(_obs(policy, images, state, QUESTIONS[kind]))["reasoning"])
+            answer = str(policy.infer(probe_obs(policy, images, state, QUESTIONS[kind]))["reasoning"])
             rec = {"question_type": kind, "question": QUESTIONS[kind], "scene": scene.kind,
                    "seed": scene.seed, "objects": [s.name for s in scene.specs],
                    "truth": truth_text(kind, scene), "answer": answer, "image": image_file,

@@ -1,10 +1,13 @@
 """The benchmark suite in --quick mode: every figure runs, prints its table and writes its JSON."""
 
 import json
+import time
 
 import pytest
 
 from divla_drake.bench import cli as bench
+from divla_drake.bench import shipped
+from divla_drake.eval import DIVLA_CHECKPOINT as DEFAULT
 
 
 def _run(argv, tmp_path, capsys):
@@ -36,9 +39,39 @@ def test_render_reports_each_camera_and_the_tick(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_policy_quick(tmp_path, capsys):
-    data, out = _run(["policy", "--queries", "1", "--warmup", "0"], tmp_path, capsys)
+    data, out = _run(["policy", "--queries", "1", "--warmup", "0", "--policy", str(DEFAULT)], tmp_path, capsys)
     assert {r["mode"] for r in data["rows"]} >= {"no reasoning", "cached reasoning"}
     assert all(r["median_ms"] > 0 and r["n"] == 1 for r in data["rows"])
+    # The shipped default by stage: it sees, reasons and denoises (10 DDIM steps), inside one query.
+    (row,) = data["policies"]
+    assert row["policy"] == "divla_tiny" and row["kind"] == "PixelPolicy" and row["n"] == 1
+    assert row["vision_ms"] > 0 and row["reasoning_ms"] > 0 and row["denoising_ms"] > 0
+    assert row["denoise_step_ms"] == pytest.approx(row["denoising_ms"] / 10)
+    assert row["vision_ms"] + row["reasoning_ms"] + row["denoising_ms"] <= row["median_ms"]
+    assert row["actions_per_s"] == pytest.approx(8 / (row["median_ms"] / 1e3))
+    assert "trained policies" in out and "divla_tiny" in out
+
+
+def test_stage_times_are_exclusive_of_the_stages_called_inside():
+    stages = shipped._Stages()
+
+    def inner():
+        time.sleep(0.02)
+
+    wrapped_inner = stages.wrap("vision", inner)
+
+    def outer():
+        wrapped_inner()
+        time.sleep(0.01)
+
+    stages.wrap("reasoning", outer)()
+    assert 0.02 <= stages.seconds["vision"] < 0.2
+    assert 0.01 <= stages.seconds["reasoning"] < stages.seconds["vision"]  # the inner 20 ms is not counted twice
+
+
+def test_an_unloadable_policy_spec_is_exit_2(tmp_path, capsys):
+    assert bench.main(["policy", "--quick", "--no-progress", "--policy", "expert"]) == 2
+    assert "bench times a trained policy" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -65,7 +65,13 @@ def main(argv: list[str] | None = None) -> int:
     m = machine()
     print(f"divla_drake bench {args.name}{' --quick' if args.quick else ''}: {m['date']}, {m['cpu']}, "
           f"{m['cores']} cores, Python {m['python']}, drake {m['drake']}, torch {m['torch']}\n")
-    summary = BENCHMARKS[args.name].run(args)
+    from divla_drake.cli import UsageError
+
+    try:
+        summary = BENCHMARKS[args.name].run(args)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(summary, indent=1))

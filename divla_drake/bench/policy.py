@@ -102,9 +102,18 @@ def configure_policy(p: argparse.ArgumentParser) -> None:
     p.add_argument("--queries", type=int, default=None, help="timed queries per mode (20; --quick: 3)")
     p.add_argument("--warmup", type=int, default=None, help="untimed queries per mode (2; --quick: 1)")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (machine: 2 cores)")
+    p.add_argument("--policy", action="append", default=None, metavar="SPEC",
+                   help="also time this trained policy (any eval --policy spec but expert and ws://), "
+                        "by stage; repeatable (default: every shipped checkpoint; 'none': skip them)")
 
 
 def run_policy(args: argparse.Namespace) -> dict[str, Any]:
+    from divla_drake.cli import UsageError
+
+    for spec in args.policy or ():  # before the minutes of timing
+        if spec == "expert" or "://" in spec:
+            raise UsageError(f"--policy {spec}: bench times a trained policy in this process (a checkpoint "
+                             f"or pipeline directory, CKPT?encoder=ENC, CKPT?localizer=LOC)")
     torch.set_num_threads(args.threads)
     common = {"reasoning_tokens": args.reasoning_tokens, "queries": args.queries or (3 if args.quick else 20),
               "warmup": args.warmup if args.warmup is not None else (1 if args.quick else 2),
@@ -126,9 +135,32 @@ def run_policy(args: argparse.Namespace) -> dict[str, Any]:
         f"n_action_steps {cfg.n_action_steps}, DDIM {cfg.decoder.num_inference_steps} steps"
     )
     print_table(rows, header, POLICY_COLUMNS)
+    shipped = _run_shipped(args, common)
     for n in notes:
         print(f"note: {n}")
-    return {"benchmark": "policy", "machine": machine(), "rows": rows, "notes": notes}
+    return {"benchmark": "policy", "machine": machine(), "rows": rows, "policies": shipped, "notes": notes}
+
+
+def _run_shipped(args: argparse.Namespace, common: dict) -> list[dict[str, Any]]:
+    """The trained policies' rows (divla_drake/bench/shipped.py), printed as a second table."""
+    from divla_drake.bench.shipped import SHIPPED_COLUMNS, shipped_specs, time_policy
+
+    specs = args.policy or shipped_specs()
+    if specs == ["none"]:
+        return []
+    from divla_drake.cli import UsageError
+    from divla_drake.policies.resolve import PolicyLoadError
+
+    rows = []
+    for spec in tqdm(specs, desc="trained policies", disable=not common["progress"], leave=False):
+        try:
+            rows.append(time_policy(spec, queries=common["queries"], warmup=common["warmup"]))
+        except PolicyLoadError as e:
+            raise UsageError(f"--policy {spec}: {e}") from None
+    print()
+    print_table(rows, f"trained policies, batch 1, one query from the home pose (reasoning, then actions); "
+                      f"{torch.get_num_threads()} CPU threads; medians", SHIPPED_COLUMNS)
+    return rows
 
 
 # --------------------------------------------------------------------------- decoder
