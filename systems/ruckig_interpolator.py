@@ -14,6 +14,22 @@ from ruckig import InputParameter, Result, Ruckig, RuckigError, Trajectory
 _LIMIT_TOLERANCE = 1e-6
 
 
+def checked_joint_targets(q: np.ndarray, lower: np.ndarray, upper: np.ndarray, *, who: str,
+                          fix: str) -> np.ndarray:
+    """``q`` clipped into [lower, upper] when it is finite and at most ``_LIMIT_TOLERANCE`` outside.
+
+    Otherwise raises a ValueError naming the first bad entry, ``who[i] = value``, the limits and ``fix``.
+    """
+    if np.all(q >= lower - _LIMIT_TOLERANCE) and np.all(q <= upper + _LIMIT_TOLERANCE):
+        return np.minimum(np.maximum(q, lower), upper)  # The fast path; False for NaN too.
+    for i in np.flatnonzero(~np.isfinite(q)):
+        raise ValueError(f"{who}[{i}] = {q[i]} is not finite; {fix}.")
+    bad = (q < lower - _LIMIT_TOLERANCE) | (q > upper + _LIMIT_TOLERANCE)
+    i = int(np.flatnonzero(bad)[0])
+    raise ValueError(f"{who}[{i}] = {q[i]:.6g} is outside the joint limits [{lower[i]:.6g}, "
+                     f"{upper[i]:.6g}]; {fix}.")
+
+
 class _RuckigHandles:
     """The Ruckig objects of one interpolator, plus the memo of its last trajectory."""
 
@@ -135,19 +151,9 @@ class RuckigInterpolator(LeafSystem):
     def _checked_target(self, q: np.ndarray) -> np.ndarray:
         if q.shape != (self._n,):
             raise ValueError(f"target must have shape ({self._n},), got {q.shape}")
-        if np.all(q >= self._q_lower - _LIMIT_TOLERANCE) and np.all(
-                q <= self._q_upper + _LIMIT_TOLERANCE):  # Fast path; False for NaN too.
-            return np.minimum(np.maximum(q, self._q_lower), self._q_upper)
-        for i in np.flatnonzero(~np.isfinite(q)):
-            raise ValueError(f"RuckigInterpolator: target[{i}] = {q[i]} is not finite; the "
-                             "policy adapter must send finite joint targets.")
-        bad = (q < self._q_lower - _LIMIT_TOLERANCE) | (q > self._q_upper + _LIMIT_TOLERANCE)
-        for i in np.flatnonzero(bad):
-            raise ValueError(
-                f"RuckigInterpolator: target[{i}] = {q[i]:.6g} is outside the joint limits "
-                f"[{self._q_lower[i]:.6g}, {self._q_upper[i]:.6g}]; the policy adapter must clip "
-                "its targets to the joint limits.")
-        raise AssertionError("unreachable")
+        return checked_joint_targets(q, self._q_lower, self._q_upper, who="RuckigInterpolator: target",
+                                     fix="the policy adapter must clip its targets to the joint "
+                                         "limits and send no NaN")
 
     def _trajectory(self, x: np.ndarray) -> Trajectory:
         """Returns the segment's Ruckig trajectory (memoised)."""

@@ -190,10 +190,12 @@ class TaskMonitor(LeafSystem):
     def _calc_outcomes(self, context, output):
         output.set_value(self.outcomes(context))
 
+    def is_finished(self, context) -> bool:
+        """Every goal object has rested in a region (or fell off) for `settle_ticks` updates."""
+        return self._split(context.get_discrete_state(0).get_value())[4] >= self._settle_ticks
+
     def is_done(self, context) -> bool:
-        x = context.get_discrete_state(0).get_value()
-        ticks = self._split(x)[4]
-        return ticks >= self._settle_ticks or context.get_time() >= self._time_limit
+        return self.is_finished(context) or context.get_time() >= self._time_limit
 
     def _calc_done(self, context, output: BasicVector):
         output.SetAtIndex(0, 1.0 if self.is_done(context) else 0.0)
