@@ -5,6 +5,8 @@ notebook or a test) and asks `make_policy_system` for the policy adapter (system
 its observations. The table names each kind of policy once:
 
 - a ready `PolicyAdapterBase` system is used as it is;
+- the `CommandedAction` marker (the gymnasium environment's) gets `CommandedActionSystem`, whose
+  action is an input port that the caller fixes each control period;
 - a DiVLA network policy (models/divla/policy.py) gets `DiVLAPolicySystem` (its cameras, action size
   and chunk length come from its checkpoint);
 - a policy that sets ``observes_object_poses`` (the slot policy, policies/slot_policy.py) gets
@@ -19,6 +21,7 @@ from __future__ import annotations
 import sys
 from typing import Any, Callable
 
+from divla_drake.systems.commanded_action import CommandedAction, CommandedActionSystem
 from divla_drake.systems.divla_policy_system import DiVLAPolicySystem
 from divla_drake.systems.policy_system import PolicyAdapterBase, PolicySystem
 from divla_drake.systems.privileged_policy_system import PrivilegedPolicySystem
@@ -29,6 +32,10 @@ DEFAULT_ACTION_STEPS = 8
 
 def is_adapter(policy: Any) -> bool:
     return isinstance(policy, PolicyAdapterBase)
+
+
+def is_commanded(policy: Any) -> bool:
+    return isinstance(policy, CommandedAction)
 
 
 def is_divla_policy(policy: Any) -> bool:
@@ -59,6 +66,10 @@ def use_as_is(policy: PolicyAdapterBase, *, bodies, n_action_steps, **common) ->
     return policy
 
 
+def commanded_system(policy, *, bodies, n_action_steps, **common) -> CommandedActionSystem:
+    return CommandedActionSystem(**common)
+
+
 def divla_system(policy, *, bodies, n_action_steps, **common) -> DiVLAPolicySystem:
     return DiVLAPolicySystem(policy, n_action_steps=n_action_steps, **common)
 
@@ -75,6 +86,7 @@ def plain_system(policy, *, bodies, n_action_steps, **common) -> PolicySystem:
 # (which policies, the adapter that runs them), tried in this order: the first match wins.
 ADAPTERS: tuple[tuple[Callable[[Any], bool], Callable[..., PolicyAdapterBase]], ...] = (
     (is_adapter, use_as_is),
+    (is_commanded, commanded_system),
     (is_divla_policy, divla_system),
     (observes_object_poses, object_pose_system),
     (has_infer, plain_system),
