@@ -30,8 +30,8 @@ MODELS = ("divla_drake.models",)
 SYSTEMS = ("divla_drake.systems",)
 PERCEPTION = ("divla_drake.perception",)
 RUN_TIME = ("divla_drake.episode", "divla_drake.eval", "divla_drake.station", "divla_drake.serve",
-            "divla_drake.follow", "divla_drake.vqa", "divla_drake.intervention", "divla_drake.policies",
-            "divla_drake.perception", "divla_drake.systems")
+            "divla_drake.gym", "divla_drake.follow", "divla_drake.vqa", "divla_drake.intervention",
+            "divla_drake.policies", "divla_drake.perception", "divla_drake.systems")
 
 
 def within(module: str, prefixes) -> bool:
