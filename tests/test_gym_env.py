@@ -21,6 +21,9 @@ def test_one_id_per_eval_task():
     assert divla_gym.ENV_IDS["bin_picking"] == "divla_drake/BinPicking-v0"
     for name in divla_gym.ENV_IDS.values():
         assert gymnasium.spec(name).entry_point == "divla_drake.gym:DivlaEnv"
+    # The module-qualified id imports divla_drake.gym itself (gymnasium 1.x has no plugins).
+    env = gymnasium.make("divla_drake.gym:divla_drake/Multitask-v0", setting="flip_pot")
+    assert env.unwrapped.scenario.task == "multitask" and env.unwrapped.scenario.setting == "flip_pot"
 
 
 def test_bad_arguments_name_the_fix():
