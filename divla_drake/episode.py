@@ -96,11 +96,13 @@ def _simulate(simulator, station, monitor_ctx, approach: _ClosestApproach, swap)
     trace: list[list] = []
     error = None
     dt = 1.0 / station.scenario.policy_rate_hz
-    t = 0.0
+    k = 0
     try:
         while not station.monitor.is_done(monitor_ctx):
-            t = min(t + dt, station.monitor.time_limit)
-            simulator.AdvanceTo(t)
+            # Each stop exactly on a policy tick, k * dt as Drake times it (a running sum drifts
+            # across the ticks), so the gymnasium env (divla_drake/gym.py) stops where this does.
+            k += 1
+            simulator.AdvanceTo(min(k * dt, station.monitor.time_limit))
             approach.update()
             if swap is not None:
                 swap.step(context)
