@@ -48,6 +48,9 @@ NAMESPACE = "divla_drake"
 # Instructions are printable ASCII; the Text space needs a bound and a character set.
 _TEXT = spaces.Text(max_length=1000, charset=string.printable)
 _VISUAL = ("none", "distractors", "background", "lighting")
+# An unseeded reset draws its episode seed at or above collect's first training seed, clear of
+# every evaluation split (development 0..4999, test 10000..10199; docs/experiments/pixel_divla.md).
+UNSEEDED_FROM = 100_000
 
 
 def env_id(task: str) -> str:
@@ -117,11 +120,12 @@ class DivlaEnv(gymnasium.Env):
 
     # -- gymnasium API ------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
-        """Starts the episode of `seed`, the layout of `eval --seed SEED`'s first episode.
+        """Starts the episode of `seed`, the one `eval --seed SEED` runs first.
 
-        Without a seed, the next episode is the previous one's seed + 1 (so the i-th reset after
-        ``reset(seed=s)`` is `eval --seed s`'s episode i); the first without any is drawn from
-        ``self.np_random``.
+        Without a seed, the episode seed is drawn from ``self.np_random`` (seeded by the last
+        `seed` given, so a sequence of resets is reproducible), in [UNSEEDED_FROM, 2**31): never
+        an evaluation seed, and distinct across a vector env's copies. ``info["seed"]`` is the
+        episode's seed, for `eval --seed`.
         """
         from pydrake.systems.analysis import Simulator
 
@@ -134,10 +138,8 @@ class DivlaEnv(gymnasium.Env):
         super().reset(seed=seed)
         if seed is not None:
             episode_seed = int(seed)
-        elif self._episode_seed is None:
-            episode_seed = int(self.np_random.integers(2 ** 31))
         else:
-            episode_seed = self._episode_seed + 1
+            episode_seed = int(self.np_random.integers(UNSEEDED_FROM, 2 ** 31))
         self.close()
         layout = self._task.sample_layout(self.scenario, episode_seed)
         self.station = station = make_station(self.scenario, layout, CommandedAction())

@@ -150,9 +150,9 @@ def test_reset_seed_is_evals_episode(monkeypatch):
     assert info["outcomes"] == [o["outcome"] for o in record["objects"]] == ["correct"]
     assert total == info["n_correct"] == record["n_correct"] == 1 and info["is_success"]
     assert info["sim_time_s"] == pytest.approx(record["sim_time_s"], abs=1e-9)
-    # With no seed, the next reset is eval's next episode.
+    # Without a seed, reset draws a training seed (check_env tests that it is reproducible).
     _, info = env.reset()
-    assert info["seed"] == ONE_OBJECT_SEED + 1
+    assert divla_gym.UNSEEDED_FROM <= info["seed"] < 2 ** 31
     env.close()
 
 
