@@ -46,7 +46,7 @@ from divla_drake.tasks import TASKS, get_task
 
 NAMESPACE = "divla_drake"
 # Instructions are printable ASCII; the Text space needs a bound and a character set.
-_TEXT = spaces.Text(max_length=1000, charset=string.printable)
+_TEXT_MAX_LENGTH = 1000
 _VISUAL = ("none", "distractors", "background", "lighting")
 # An unseeded reset draws its episode seed at or above collect's first training seed, clear of
 # every evaluation split (development 0..4999, test 10000..10199; docs/experiments/pixel_divla.md).
@@ -80,8 +80,8 @@ class DivlaEnv(gymnasium.Env):
 
     def __init__(self, task: str = "sorting", setting: str | None = None, *, render_mode: str | None = None,
                  render_camera: str | None = None, images: bool = True, visual: str = "none",
-                 camera_shift: bool = False,
-                 scenario_file: str | None = None, scenario_name: str | None = None):
+                 camera_shift: bool = False, scenario_file: str | None = None,
+                 scenario_name: str | None = None):
         self._task = get_task(task)  # an unknown task names the nearest
         setting = self._task.settings[0] if setting is None else setting
         if setting not in self._task.settings:
@@ -113,10 +113,11 @@ class DivlaEnv(gymnasium.Env):
                for c in self.scenario.cameras if self._images}
         obs["observation.state"] = spaces.Box(-np.inf, np.inf, (n,), np.float64)
         obs["observation.velocity"] = spaces.Box(-np.inf, np.inf, (n,), np.float64)
-        obs["task"] = _TEXT
+        obs["task"] = spaces.Text(max_length=_TEXT_MAX_LENGTH, charset=string.printable)
         self.observation_space = spaces.Dict(obs)
         self.dt = 1.0 / self.scenario.policy_rate_hz
-        self.station = self._simulator = self._episode_seed = None
+        self._episode_seed = None
+        self.close()  # no episode until reset()
 
     # -- gymnasium API ------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
