@@ -53,3 +53,19 @@ def worker_init() -> None:
         torch.set_num_threads(1)
     except ImportError:
         pass
+
+
+def live_meshcat(meshcat, *, workers: int = 1, ray=False):
+    """The Meshcat an evaluation draws its episodes in: ``meshcat`` itself, or a new one for True.
+
+    Episodes run in this process only: a worker process or Ray task would draw in a server the
+    caller cannot see, so ``workers > 1`` and ``ray`` are refused.
+    """
+    if workers != 1 or ray is not False:
+        raise UsageError(f"--meshcat shows the episodes run in this process; run them with --workers 1 "
+                         f"and without --ray (got workers={workers}, ray={ray!r})")
+    if meshcat is True:
+        from pydrake.geometry import StartMeshcat
+
+        meshcat = StartMeshcat()  # loopback only; prints its URL (port 7000, or the next free one)
+    return meshcat

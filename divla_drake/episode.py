@@ -121,7 +121,8 @@ def _object_labels(placed) -> list[dict]:
 
 def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
                 record_path: Path | None = None, n_action_steps: int | None = None,
-                intervene: str | None = None, lead=None, handover_s: float | None = None) -> dict:
+                intervene: str | None = None, lead=None, handover_s: float | None = None,
+                meshcat=None) -> dict:
     """Runs one episode and returns its JSON-ready record (also when the policy fails).
 
     intervene="swap" swaps the carried object for one of another category mid-transport
@@ -130,6 +131,8 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
     lead (a --policy value) with policy="expert" records a recovery demonstration: the lead
     policy drives for `handover_s` seconds after the settle period, then the expert takes over
     (ScriptedExpert.lead_with); the record's "expert_from_s" is the handover's sim time.
+
+    meshcat (a pydrake Meshcat) shows the episode live, and keeps its recording to replay.
     """
     from pydrake.systems.analysis import Simulator
 
@@ -144,7 +147,7 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
     if hasattr(policy_obj, "use_cameras"):  # a localizer triangulates with the cameras that render
         policy_obj.use_cameras(scenario.cameras)
     station = make_station(scenario, layout, policy_obj, record=record_path is not None,
-                           n_action_steps=n_action_steps, intervene=intervene)
+                           n_action_steps=n_action_steps, intervene=intervene, meshcat=meshcat)
     expert_from = None
     if lead is not None:
         if not (policy_obj == "expert" and hasattr(station.policy, "lead_with")):
@@ -164,7 +167,16 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
     simulator.Initialize()
     monitor_ctx = station.monitor.GetMyContextFromRoot(context)
     approach = _ClosestApproach(station, context)
+    if meshcat is not None:
+        view = scenario.cameras[0]
+        if view.parent == "world":  # look along the first fixed camera, from twice as far
+            target = np.asarray(view.look_at, float)
+            meshcat.SetCameraPose(target + 2.0 * (np.asarray(view.xyz, float) - target), target)
+        station.visualizer.StartRecording()
     trace, error = _simulate(simulator, station, monitor_ctx, approach, swap)
+    if meshcat is not None:
+        station.visualizer.StopRecording()
+        station.visualizer.PublishRecording()  # the slider in Meshcat's "Animations" replays the episode
     outcomes = station.monitor.outcomes(monitor_ctx)
     state = station.policy.adapter_state(station.policy.GetMyContextFromRoot(context))
     objects = episode_objects(station.placed_objects, station.monitor.goals, outcomes)

@@ -20,13 +20,14 @@ on it (once, and it runs again), or --episode-timeout passed (a worker stuck pas
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
 import time
 from pathlib import Path
 
-from divla_drake.cli import UsageError, check_out_dir, one_thread, worker_init
+from divla_drake.cli import UsageError, check_out_dir, live_meshcat, one_thread, worker_init
 from divla_drake.episode_pool import hard_timeout, imap_supervised, process_rss_mb, watchdog
 from divla_drake.scenario import ScenarioError, load_scenario, nearest
 from divla_drake.tasks import TASKS, get_task
@@ -61,7 +62,8 @@ FULL_RUNS = {"sorting": ("python -m divla_drake.eval sorting --episodes 50 --see
 
 
 def _episode_job(job: tuple) -> dict:
-    scenario, seed, policy, record_path, n_action_steps, intervene, timeout_s = job
+    scenario, seed, policy, record_path, n_action_steps, intervene, timeout_s = job[:7]
+    meshcat = job[7] if len(job) > 7 else None  # a live Meshcat: serial runs only (cli.live_meshcat)
     from divla_drake.episode import run_episode
 
     part = None if record_path is None else record_path.with_name(record_path.name + ".part")
@@ -70,7 +72,7 @@ def _episode_job(job: tuple) -> dict:
         # under an episode's name.
         with watchdog(timeout_s):
             rec = run_episode(scenario, seed, policy, record_path=part, n_action_steps=n_action_steps,
-                              intervene=intervene)
+                              intervene=intervene, meshcat=meshcat)
         if part is not None:
             os.replace(part, record_path)
     except KeyboardInterrupt:
@@ -110,43 +112,6 @@ def failed_record(job: tuple, error: str) -> dict:
             "clipped_actions": 0, "error": error}
 
 
-# What the summary reads from each episode record (results.summarize), so a resumed one must hold.
-RECORD_FIELDS = ("n_correct", "n_objects", "wall_time_s", "sim_time_s", "objects")
-
-
-def _previous_records(jsonl: Path, policy: str, wanted: set[tuple[str, int]]) -> dict:
-    """--resume: the newest record of each wanted (setting, seed) in an existing episodes.jsonl."""
-    from divla_drake.results import is_manifest_line
-
-    found: dict[tuple[str, int], dict] = {}
-    if not jsonl.exists():
-        return found
-    skipped = 0
-    for number, line in enumerate(jsonl.read_text().splitlines(), 1):
-        try:
-            rec = json.loads(line)
-            if is_manifest_line(rec):
-                continue
-            key = (rec["setting"], int(rec["seed"]))
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
-            skipped += 1  # e.g. the half-written last line of a killed run
-            continue
-        if key not in wanted:
-            continue
-        if rec.get("policy") != str(policy):
-            raise UsageError(f"--resume: {jsonl} holds episodes of policy {rec.get('policy')!r}, not "
-                             f"{str(policy)!r}; pass the same --policy or another --out")
-        missing = [k for k in RECORD_FIELDS if k not in rec]
-        if rec.get("error") is None and missing:  # a kept record is summed up as it is
-            raise UsageError(f"--resume: {jsonl} line {number} ({rec['setting']} seed {rec['seed']}) lacks "
-                             f"the field(s) {missing} of an episode record; delete that line to run the "
-                             f"episode again, or pass another --out")
-        found[key] = rec
-    if skipped:
-        print(f"warning: --resume ignored {skipped} unreadable line(s) of {jsonl}", file=sys.stderr)
-    return found
-
-
 def _check_policy_server(remote, scenario, n_action_steps: int | None) -> int:
     """Asks a policy server for its metadata; returns the n_action_steps to use."""
     from divla_drake.systems.remote_policy import RemotePolicyError
@@ -168,7 +133,8 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
         n_action_steps: int | None = None, progress: bool = True, quiet: bool = False,
         ray: bool | str = False, resume: bool = False, visual: str = "none", camera_shift: bool = False,
         task_id: int | None = None, intervene: str | None = None,
-        episode_timeout: float = DEFAULT_EPISODE_TIMEOUT_S, overwrite: bool = False) -> dict:
+        episode_timeout: float = DEFAULT_EPISODE_TIMEOUT_S, overwrite: bool = False,
+        meshcat=False) -> dict:
     """Evaluates `policy` on `episodes` seeded episodes of each selected setting.
 
     Episode i of a setting uses seed `seed + i`; its result does not depend on `workers` or `ray`.
@@ -195,6 +161,8 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
             (sorting, paper §4.4); each record's "intervention" holds the outcome.
         episode_timeout: wall-clock seconds after which an episode ends with an EpisodeTimeout
             error record (a worker stuck in native code is killed a little later).
+        meshcat: True (a new Meshcat server) or a pydrake Meshcat: draw each episode there live
+            and publish its recording; needs workers=1 and no Ray.
 
     Returns:
         The summary dict (also written to out/summary.json), with "rows" per setting and
@@ -204,6 +172,7 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
                                           seed=seed, n_action_steps=n_action_steps)
     if not 0 < episode_timeout < float("inf"):
         raise UsageError(f"--episode-timeout must be a positive number of seconds, got {episode_timeout}")
+    meshcat = None if meshcat is None or meshcat is False else live_meshcat(meshcat, workers=workers, ray=ray)
     if policy is None:
         policy = default_policy(task)
     from divla_drake.policies.resolve import resolve_policy
@@ -229,7 +198,7 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
     if continuing:
         check_same_run(jsonl, manifest)
     jobs = _plan_jobs(base, settings, episodes, seed, policy, out / "mcap" if record else None,
-                      (n_action_steps, intervene, episode_timeout))
+                      (n_action_steps, intervene, episode_timeout, meshcat))
 
     t0 = time.perf_counter()
     records, jobs = _resume(jsonl, policy, jobs) if continuing else ([], jobs)
@@ -262,7 +231,7 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
 def _plan_jobs(base, settings, episodes: int, seed: int, policy, mcap_dir: Path | None,
                options: tuple) -> list:
     """One job per (setting, seed): scenario, seed, policy, MCAP path (or None), then options
-    (n_action_steps, intervene, episode_timeout)."""
+    (n_action_steps, intervene, episode_timeout, meshcat)."""
     if mcap_dir is not None:
         mcap_dir.mkdir(exist_ok=True)
     def mcap(s: str, i: int) -> Path | None:
@@ -334,7 +303,9 @@ def _settings(task: str, all_settings: tuple, setting: str, task_id: int | None)
 def _resume(jsonl: Path, policy, jobs: list) -> tuple[list, list]:
     """--resume: the records to keep from episodes.jsonl (those without an error), and the jobs
     still to run."""
-    found = _previous_records(jsonl, policy, {(j[0].setting, j[1]) for j in jobs})
+    from divla_drake.results import previous_records
+
+    found = previous_records(jsonl, policy, {(j[0].setting, j[1]) for j in jobs})
     previous = {k: r for k, r in found.items() if r.get("error") is None}
     jobs = [j for j in jobs if (j[0].setting, j[1]) not in previous]
     if jsonl.exists() and jsonl.stat().st_size and not jsonl.read_bytes().endswith(b"\n"):
@@ -457,6 +428,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "is refused)")
     p.add_argument("--out", default="out/eval", help="output directory")
     p.add_argument("--record", action="store_true", help="write one MCAP file per episode")
+    p.add_argument("--meshcat", action="store_true",
+                   help="draw the episodes live in Meshcat (a local server; prints its URL); --workers 1")
     p.add_argument("--scenario-file", default=None, help="YAML file of named scenarios")
     p.add_argument("--scenario", default=None, help="scenario name in the file (default: the task's)")
     p.add_argument("--n-action-steps", type=int, default=None,
@@ -482,7 +455,10 @@ def main(argv: list[str] | None = None) -> int:
             scenario_name=args.scenario, n_action_steps=args.n_action_steps,
             progress=not args.no_progress, ray=args.ray, resume=args.resume, visual=args.visual,
             camera_shift=args.camera_shift, task_id=args.task_id, intervene=args.intervene,
-            episode_timeout=args.episode_timeout, overwrite=args.overwrite)
+            episode_timeout=args.episode_timeout, overwrite=args.overwrite, meshcat=args.meshcat)
+        if args.meshcat and sys.stdin.isatty():
+            with contextlib.suppress(EOFError):  # Ctrl-D quits as Enter does
+                input("Meshcat keeps the last episode (its Animations menu replays it); Enter quits. ")
     except (UsageError, ScenarioError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -9,6 +9,7 @@ import json
 import math
 import platform
 import subprocess
+import sys
 from collections import OrderedDict
 from pathlib import Path
 from typing import Iterable
@@ -302,6 +303,41 @@ def read_manifest(jsonl: Path) -> dict | None:
         return None
     manifest = record[MANIFEST_KEY] if is_manifest_line(record) else None
     return manifest if isinstance(manifest, dict) else None
+
+
+# What the summary reads from each episode record (results.summarize), so a resumed one must hold.
+RECORD_FIELDS = ("n_correct", "n_objects", "wall_time_s", "sim_time_s", "objects")
+
+
+def previous_records(jsonl: Path, policy: str, wanted: set[tuple[str, int]]) -> dict:
+    """--resume: the newest record of each wanted (setting, seed) in an existing episodes.jsonl."""
+    found: dict[tuple[str, int], dict] = {}
+    if not jsonl.exists():
+        return found
+    skipped = 0
+    for number, line in enumerate(jsonl.read_text().splitlines(), 1):
+        try:
+            rec = json.loads(line)
+            if is_manifest_line(rec):
+                continue
+            key = (rec["setting"], int(rec["seed"]))
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            skipped += 1  # e.g. the half-written last line of a killed run
+            continue
+        if key not in wanted:
+            continue
+        if rec.get("policy") != str(policy):
+            raise UsageError(f"--resume: {jsonl} holds episodes of policy {rec.get('policy')!r}, not "
+                             f"{str(policy)!r}; pass the same --policy or another --out")
+        missing = [k for k in RECORD_FIELDS if k not in rec]
+        if rec.get("error") is None and missing:  # a kept record is summed up as it is
+            raise UsageError(f"--resume: {jsonl} line {number} ({rec['setting']} seed {rec['seed']}) lacks "
+                             f"the field(s) {missing} of an episode record; delete that line to run the "
+                             f"episode again, or pass another --out")
+        found[key] = rec
+    if skipped:
+        print(f"warning: --resume ignored {skipped} unreadable line(s) of {jsonl}", file=sys.stderr)
+    return found
 
 
 def read_episodes(jsonl: Path) -> list[dict]:

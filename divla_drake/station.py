@@ -103,6 +103,7 @@ class Station:
     # The robot rig (divla_drake/robots/rig.py) and its interpolators, one per arm.
     rig: object = dataclasses.field(default_factory=PandaRig)
     interpolators: list = dataclasses.field(default_factory=list)
+    visualizer: object | None = None  # the MeshcatVisualizer, when built with a meshcat
 
     @property
     def robot_instances(self) -> tuple:
@@ -144,7 +145,8 @@ def layout_instruction(scenario: StationScenario, layout) -> str:
 
 
 def make_station(scenario: StationScenario, layout, policy="expert", *, record: bool = False,
-                 n_action_steps: int | None = None, intervene: str | None = None) -> Station:
+                 n_action_steps: int | None = None, intervene: str | None = None,
+                 meshcat=None) -> Station:
     """Builds the evaluation diagram of any task for one episode layout.
 
     Args:
@@ -154,6 +156,7 @@ def make_station(scenario: StationScenario, layout, policy="expert", *, record: 
         record: add an McapRecorder (call `recorder.open(path)` before simulating).
         n_action_steps: rows of each chunk executed per query (default: the checkpoint's, else 8).
         intervene: "swap" adds the reserve objects of the swap intervention (sorting only).
+        meshcat: a pydrake Meshcat to draw the scene graph's illustration geometry in, live.
     """
     builder = DiagramBuilder()
     plant, scene_graph, rig, scene, variant, reserve = _add_plant(builder, scenario, layout, intervene)
@@ -183,14 +186,19 @@ def make_station(scenario: StationScenario, layout, policy="expert", *, record: 
 
     recorder = None
     if record:
-        recorder = _add_recorder(builder, plant, bodies, list(layout.objects) + [p for _, p in reserve],
+        recorder = _add_recorder(builder, plant, scene_graph, bodies, list(layout.objects) + [p for _, p in reserve],
                                  cameras, rig, ports, policy_system, instruction, scenario)
+    visualizer = None
+    if meshcat is not None:
+        from pydrake.geometry import MeshcatVisualizer
+
+        visualizer = MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat)
     _export_ports(builder, plant, cameras, ports, policy_system, monitor)
     diagram = builder.Build()
     diagram.set_name(f"{scenario.task}_station")
     return Station(diagram, plant, scene_graph, rig.instances[0], ports.interpolators[0], policy_system,
                    monitor, recorder, layout, scenario, bodies, scene, variant, reserve, rig,
-                   list(ports.interpolators))
+                   list(ports.interpolators), visualizer)
 
 
 def _add_plant(builder, scenario: StationScenario, layout, intervene: str | None):
@@ -272,15 +280,18 @@ def _object_pose_selector() -> np.ndarray:
     return M
 
 
-def _add_recorder(builder, plant, bodies, placed, cameras, rig, ports, policy_system, instruction,
-                  scenario):
+def _add_recorder(builder, plant, scene_graph, bodies, placed, cameras, rig, ports, policy_system,
+                  instruction, scenario):
+    from divla_drake.foxglove_scene import recorder_scene
     from divla_drake.systems.mcap_recorder import McapRecorder
 
     names = [p.body_name for p in placed]
     recorder = builder.AddNamedSystem("recorder", McapRecorder(
         camera_names=list(cameras), joint_names=rig.joint_names, action_dim=rig.action_dim,
         object_names=names,
-        image_period=1.0 / scenario.cameras[0].rate_hz))
+        image_period=1.0 / scenario.cameras[0].rate_hz,
+        **recorder_scene(plant, scene_graph, scenario.cameras, list(zip(bodies, names)))))
+    builder.Connect(plant.get_body_poses_output_port(), recorder.GetInputPort("body_poses"))
     for name, sensor in cameras.items():
         builder.Connect(sensor.color_image_output_port(), recorder.GetInputPort(f"{name}_image"))
     builder.Connect(ports.joint_state, recorder.GetInputPort("joint_state"))

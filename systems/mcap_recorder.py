@@ -3,20 +3,27 @@
 from __future__ import annotations
 
 import json
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import cv2
 import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 from foxglove_schemas_protobuf.Log_pb2 import Log
+from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from mcap.decoder import DecoderFactory
 from mcap.reader import make_reader
 from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 from mcap_protobuf.schema import register_schema
 from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
 from pydrake.systems.framework import Context, LeafSystem
 from pydrake.systems.sensors import ImageRgb8U, ImageRgba8U
 
@@ -28,6 +35,9 @@ REASONING_TOPIC = "/reasoning"  # foxglove.Log, one message per change.
 INSTRUCTION_TOPIC = "/instruction"  # JSON {"instruction": str}, once per change.
 OBJECT_POSES_TOPIC = "/objects/poses"  # foxglove.FrameTransforms, world -> object.
 OUTCOMES_TOPIC = "/episode/outcomes"  # JSON object, at close().
+TF_TOPIC = "/tf"  # foxglove.FrameTransforms: robot links, fixtures and cameras, to their parents.
+SCENE_TOPIC = "/scene"  # foxglove.SceneUpdate, once at open(): geometry locked to the TF frames.
+WORLD_FRAME = "world"
 _JSON_SCHEMAS = {
     ACTION_TOPIC: ("divla_drake.Action", {"type": "object", "properties": {
         "action": {"type": "array", "items": {"type": "number"}}}}),
@@ -41,6 +51,44 @@ def image_topic(camera: str) -> str:
     return f"/camera/{camera}/image"  # foxglove.CompressedImage, JPEG.
 
 
+def calibration_topic(camera: str) -> str:
+    return f"/camera/{camera}/calibration"  # foxglove.CameraCalibration, with each image.
+
+
+@dataclass(frozen=True)
+class TfFrame:
+    """A frame of the /tf tree: rigidly attached to a plant body, published relative to its parent.
+
+    Its world pose is X_WB(body_index) * X_BF (body_index None: the world); /tf carries
+    X_parent^-1 * X_WF, so Foxglove shows the kinematic tree, not a star around the world.
+    """
+
+    name: str
+    parent: str  # "world" or another TfFrame's name.
+    body_index: int | None
+    X_BF: RigidTransform = field(default_factory=RigidTransform)
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """A pinhole camera (pixels), as written on its calibration topic; frame = the camera's name."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+
+def log_time_offset_ns(reader) -> int:
+    """The ns added to sim time to get a message's log time (0 in files recorded before it)."""
+    for record in reader.iter_metadata():
+        if record.name == "recorder" and "log_time_offset_ns" in record.metadata:
+            return int(json.loads(record.metadata["log_time_offset_ns"]))
+    return 0
+
+
 class _Episode:
     """One open MCAP file and its writing bookkeeping (what was last written, and when).
 
@@ -48,18 +96,25 @@ class _Episode:
     by open(), and publish events (the only place it changes) cannot write State anyway.
     """
 
-    def __init__(self, path: str, recorder: McapRecorder):
-        self.path = path
+    def __init__(self, path: str, recorder: McapRecorder, offset_ns: int):
+        self.path, self.offset_ns = path, offset_ns
         self.file = open(path, "wb")
         self.writer = Writer(self.file)
         self.writer.start(profile="", library="divla_drake McapRecorder")
         # Every channel is registered up front, so all topics exist even if never written.
         self.channels: dict[str, int] = {}
         schema_ids = {cls: register_schema(self.writer, cls)
-                      for cls in (CompressedImage, JointStates, Log, FrameTransforms)}
+                      for cls in (CompressedImage, JointStates, Log, FrameTransforms,
+                                  CameraCalibration, SceneUpdate)}
         protobuf_topics = {image_topic(cam): CompressedImage for cam in recorder.camera_names}
         protobuf_topics.update({JOINT_STATE_TOPIC: JointStates, DESIRED_STATE_TOPIC: JointStates,
                                 REASONING_TOPIC: Log, OBJECT_POSES_TOPIC: FrameTransforms})
+        if recorder.frames:
+            protobuf_topics[TF_TOPIC] = FrameTransforms
+        if recorder.scene:
+            protobuf_topics[SCENE_TOPIC] = SceneUpdate
+        protobuf_topics.update({calibration_topic(cam): CameraCalibration
+                                for cam in recorder.calibrations})
         for topic, cls in protobuf_topics.items():
             self.channels[topic] = self.writer.register_channel(
                 topic, "protobuf", schema_ids[cls])
@@ -69,7 +124,11 @@ class _Episode:
             self.channels[topic] = self.writer.register_channel(topic, "json", schema_id)
         self.last_reasoning: str | None = None
         self.last_instruction: str | None = None
-        self.last_time_ns = 0
+        self.last_time_ns = offset_ns
+
+    def stamp(self, context: Context) -> int:
+        """The log time of ``context``'s sim time: the real clock at open() plus sim time."""
+        return self.offset_ns + round(context.get_time() * 1e9)
 
     def write(self, topic: str, message: Any, t_ns: int) -> None:
         data = (json.dumps(message).encode() if isinstance(message, dict)
@@ -93,19 +152,27 @@ class McapRecorder(LeafSystem):
         - reasoning
         - instruction
         - object_poses
+        - body_poses (only with ``frames``)
 
     Images (``image_type``, ImageRgba8U as RgbdSensor's color_image gives) are written every
     ``image_period`` as JPEG; ``joint_state`` and ``desired_state`` (2 x len(joint_names):
     positions then velocities), ``action`` (action_dim) and the strings ``reasoning`` and
     ``instruction`` every ``state_period``, the strings only when they change;
     ``object_poses`` (7 x len(object_names): xyz then quaternion wxyz) every ``image_period``.
-    Times are simulated time in ns. Nothing is evaluated or written unless :meth:`open` was
-    called, so a closed recorder costs one Python call per event.
+    With them, what Foxglove's 3D panel draws: ``frames`` on /tf (from ``body_poses``, the
+    plant's), ``calibrations`` on one topic per camera (both every ``image_period``) and ``scene``
+    (SceneEntity messages locked to those frames) once on /scene at open().
+    Log times are the real clock: the wall time of open() (metadata "recorder",
+    ``log_time_offset_ns``) plus sim time in ns; :func:`read_episode` subtracts it again.
+    Nothing is evaluated or written unless :meth:`open` was called, so a closed recorder costs
+    one Python call per event.
     """
 
     def __init__(self, *, camera_names: list[str], joint_names: list[str], action_dim: int,
                  object_names: list[str], image_period: float = 0.1, state_period: float = 0.01,
-                 jpeg_quality: int = 90, image_type: type = ImageRgba8U):
+                 jpeg_quality: int = 90, image_type: type = ImageRgba8U,
+                 frames: Sequence[TfFrame] = (), calibrations: dict | None = None,
+                 scene: Sequence[SceneEntity] = ()):
         """Declares the input ports and the two periodic publish events.
 
         Args:
@@ -117,6 +184,9 @@ class McapRecorder(LeafSystem):
             state_period: Seconds between state, action and text samples.
             jpeg_quality: OpenCV JPEG quality, 1-100.
             image_type: ImageRgba8U or ImageRgb8U, the image ports' value type.
+            frames: The /tf frames; each parent chain must end at "world".
+            calibrations: {camera: CameraIntrinsics}, the cameras whose calibration is written.
+            scene: The entities of the /scene message (their frame_id: a frame above).
         """
         super().__init__()
         if image_type not in (ImageRgba8U, ImageRgb8U):
@@ -126,6 +196,12 @@ class McapRecorder(LeafSystem):
                              f"{state_period=} > 0")
         self.camera_names, self.joint_names = list(camera_names), list(joint_names)
         self.object_names = list(object_names)
+        self.frames, self.scene = list(frames), list(scene)
+        self.calibrations = dict(calibrations or {})
+        _check_tree(self.frames, self.object_names)
+        unknown = sorted(set(self.calibrations) - set(self.camera_names))
+        if unknown:
+            raise ValueError(f"calibrations for {unknown}, which are not cameras {self.camera_names}")
         self._jpeg_params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
         self._to_bgr = cv2.COLOR_RGBA2BGR if image_type is ImageRgba8U else cv2.COLOR_RGB2BGR
         self._image_ports = [
@@ -140,6 +216,8 @@ class McapRecorder(LeafSystem):
             "instruction", AbstractValue.Make(""))
         self._object_poses_port = self.DeclareVectorInputPort(
             "object_poses", 7 * len(self.object_names))
+        self._body_poses_port = (self.DeclareAbstractInputPort(
+            "body_poses", AbstractValue.Make([RigidTransform()])) if self.frames else None)
         self.DeclarePeriodicPublishEvent(image_period, 0.0, self._PublishImages)
         self.DeclarePeriodicPublishEvent(state_period, 0.0, self._PublishState)
         self._episode: _Episode | None = None
@@ -152,13 +230,25 @@ class McapRecorder(LeafSystem):
     def is_open(self) -> bool:
         return self._episode is not None
 
-    def open(self, path) -> None:
-        """Starts recording into a new MCAP file at ``path`` (overwritten)."""
+    def open(self, path, *, start_time_ns: int | None = None) -> None:
+        """Starts recording into a new MCAP file at ``path`` (overwritten).
+
+        Args:
+            start_time_ns: The real-clock time (ns since 1970) of sim time 0; None: now.
+        """
         if self._episode is not None:
             raise RuntimeError(f"McapRecorder is already recording {self._episode.path}; "
                                "call close() first.")
-        self._episode = _Episode(str(path), self)
-        self._episode.writer.add_metadata("recorder", _json_values(self._recorder_info))
+        offset_ns = time.time_ns() if start_time_ns is None else int(start_time_ns)
+        episode = self._episode = _Episode(str(path), self, offset_ns)
+        episode.writer.add_metadata("recorder", _json_values(
+            {**self._recorder_info, "log_time_offset_ns": offset_ns}))
+        if self.scene:
+            update = SceneUpdate()
+            for entity in self.scene:
+                update.entities.add().CopyFrom(entity)
+                update.entities[-1].timestamp.FromNanoseconds(offset_ns)
+            episode.write(SCENE_TOPIC, update, offset_ns)
 
     def close(self, outcomes: dict | None = None, metadata: dict | None = None) -> str:
         """Finishes the episode file and returns its path.
@@ -189,7 +279,7 @@ class McapRecorder(LeafSystem):
         episode = self._episode
         if episode is None:  # Checked before any input is evaluated.
             return
-        t_ns = round(context.get_time() * 1e9)
+        t_ns = episode.stamp(context)
         for cam, port in zip(self.camera_names, self._image_ports, strict=True):
             pixels = port.Eval(context).data
             ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(pixels, self._to_bgr), self._jpeg_params)
@@ -207,12 +297,31 @@ class McapRecorder(LeafSystem):
             rotation = transform.rotation  # foxglove is xyzw; Drake is wxyz.
             rotation.w, rotation.x, rotation.y, rotation.z = pose[3:]
         episode.write(OBJECT_POSES_TOPIC, message, t_ns)
+        for cam, intrinsics in self.calibrations.items():
+            episode.write(calibration_topic(cam), _calibration(cam, intrinsics, t_ns), t_ns)
+        if self.frames:
+            episode.write(TF_TOPIC, self._frame_transforms(context, t_ns), t_ns)
+
+    def _frame_transforms(self, context: Context, t_ns: int) -> FrameTransforms:
+        X_WB = self._body_poses_port.Eval(context)
+        X_W = {WORLD_FRAME: RigidTransform()}
+        for frame in self.frames:
+            X_W[frame.name] = (frame.X_BF if frame.body_index is None
+                               else X_WB[frame.body_index] @ frame.X_BF)
+        message = FrameTransforms()
+        for frame in self.frames:
+            X_PF = X_W[frame.parent].inverse() @ X_W[frame.name]
+            transform = message.transforms.add(parent_frame_id=frame.parent,
+                                               child_frame_id=frame.name)
+            transform.timestamp.FromNanoseconds(t_ns)
+            _set_pose(transform.translation, transform.rotation, X_PF)
+        return message
 
     def _PublishState(self, context: Context) -> None:
         episode = self._episode
         if episode is None:
             return
-        t_ns, nq = round(context.get_time() * 1e9), len(self.joint_names)
+        t_ns, nq = episode.stamp(context), len(self.joint_names)
         for topic, port in [(JOINT_STATE_TOPIC, self._joint_state_port),
                             (DESIRED_STATE_TOPIC, self._desired_state_port)]:
             x = port.Eval(context)
@@ -232,6 +341,41 @@ class McapRecorder(LeafSystem):
         if instruction != episode.last_instruction:
             episode.write(INSTRUCTION_TOPIC, {"instruction": instruction}, t_ns)
             episode.last_instruction = instruction
+
+
+def _check_tree(frames: list[TfFrame], object_names: list[str]) -> None:
+    """Every frame's parent chain must reach the world, through frames of this list."""
+    parents = {f.name: f.parent for f in frames}
+    if len(parents) != len(frames) or set(parents) & {WORLD_FRAME, *object_names}:
+        raise ValueError(f"TF frame names must be unique and differ from 'world' and the objects "
+                         f"{object_names}; got {[f.name for f in frames]}")
+    for frame in frames:
+        seen, name = {frame.name}, frame.parent
+        while name != WORLD_FRAME:
+            if name not in parents:
+                raise ValueError(f"TF frame {frame.name!r}: its parent chain reaches {name!r}, "
+                                 f"which is neither 'world' nor another frame; give it a parent")
+            if name in seen:
+                raise ValueError(f"TF frame {frame.name!r}: its parent chain is a cycle {sorted(seen)}")
+            seen.add(name)
+            name = parents[name]
+
+
+def _set_pose(translation, rotation, X: RigidTransform) -> None:
+    translation.x, translation.y, translation.z = X.translation()
+    q = X.rotation().ToQuaternion()  # foxglove is xyzw; Drake is wxyz.
+    rotation.w, rotation.x, rotation.y, rotation.z = q.w(), q.x(), q.y(), q.z()
+
+
+def _calibration(camera: str, k: CameraIntrinsics, t_ns: int) -> CameraCalibration:
+    """The ROS-style pinhole calibration of an undistorted camera (R identity, P = [K | 0])."""
+    message = CameraCalibration(
+        frame_id=camera, width=k.width, height=k.height, distortion_model="plumb_bob",
+        D=[0.0] * 5, K=[k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0],
+        R=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        P=[k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0])
+    message.timestamp.FromNanoseconds(t_ns)
+    return message
 
 
 def _json_values(data: dict) -> dict[str, str]:
@@ -279,9 +423,11 @@ def _collect(reader, *, images: bool = True) -> dict:
     raw = {"images": {}, "joint_state": [], "desired_state": [], "action": [], "reasoning": [],
            "object_poses": [], "instruction": None, "outcomes": None}
     state_keys = {JOINT_STATE_TOPIC: "joint_state", DESIRED_STATE_TOPIC: "desired_state"}
+    offset_ns = log_time_offset_ns(reader)
     for _, channel, message, decoded in reader.iter_decoded_messages(log_time_order=True):
-        t, topic = message.log_time * 1e-9, channel.topic
-        if topic.startswith("/camera/"):
+        # Integer ns before the float: the same t as a file recorded on the sim clock.
+        t, topic = (message.log_time - offset_ns) * 1e-9, channel.topic
+        if topic.startswith("/camera/") and topic.endswith("/image"):
             if not images:
                 raw["images"].setdefault(decoded.frame_id, []).append((t, None))
                 continue

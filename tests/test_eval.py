@@ -120,6 +120,7 @@ def test_eval_files_parallel_determinism_and_recording(tmp_path):
     (["sorting", "--episodes", "0"], "--episodes must be a positive"),
     (["sorting", "--out", "/proc/no_such_dir/out"], "cannot be written"),
     (["sorting", "--policy", "/no/such/checkpoint"], "does not exist"),
+    (["sorting", "--meshcat", "--workers", "2"], "--meshcat shows the episodes run in this process"),
 ])
 def test_bad_input_is_one_line_and_exit_2(argv, message, capsys, tmp_path):
     if "--out" not in argv:

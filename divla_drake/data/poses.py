@@ -15,15 +15,16 @@ def read_object_poses(path: Path, *, rotations: bool = False):
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory
 
-    from divla_drake.systems.mcap_recorder import OBJECT_POSES_TOPIC
+    from divla_drake.systems.mcap_recorder import OBJECT_POSES_TOPIC, log_time_offset_ns
 
     t, names, xyz, quat = [], None, [], []
     try:
         with open(path, "rb") as f:
             reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            offset_ns = log_time_offset_ns(reader)  # sim time, as read_episode gives it
             for _, _, message, decoded in reader.iter_decoded_messages(topics=[OBJECT_POSES_TOPIC]):
                 names = names or [tf.child_frame_id for tf in decoded.transforms]
-                t.append(message.log_time * 1e-9)
+                t.append((message.log_time - offset_ns) * 1e-9)
                 xyz.append([[tf.translation.x, tf.translation.y, tf.translation.z]
                             for tf in decoded.transforms])
                 quat.append([[tf.rotation.w, tf.rotation.x, tf.rotation.y, tf.rotation.z]

@@ -47,11 +47,11 @@ def make_recorder(image_type=ImageRgba8U):
     return recorder, context, reasoning
 
 
-def record_episode(path, image_type=ImageRgba8U):
+def record_episode(path, image_type=ImageRgba8U, start_time_ns=None):
     """1 s episode; the reasoning changes once, after 0.5 s."""
     recorder, context, reasoning = make_recorder(image_type)
     simulator = Simulator(recorder, context)
-    recorder.open(path)
+    recorder.open(path, start_time_ns=start_time_ns)
     simulator.AdvanceTo(0.5)
     reasoning.GetMutableData().set_value("grasp the red box")
     simulator.AdvanceTo(1.0)
@@ -115,6 +115,22 @@ def test_read_episode_round_trips(episode_path):
     assert episode["outcomes"] == {"success": True, "sorted": ["red_box"], "time": 0.93}
     assert episode["metadata"]["episode"] == {"scenario": "sort_two", "seed": 7}
     assert episode["metadata"]["recorder"]["camera_names"] == CAMERAS
+
+
+def test_log_times_are_the_real_clock_and_reading_gives_sim_time(tmp_path):
+    """Foxglove shows the date of the run; every reader still gets the sim time it got before."""
+    start = 1_766_000_000_123_456_789
+    path = record_episode(str(tmp_path / "clock.mcap"), start_time_ns=start)
+    with open(path, "rb") as f:
+        log_times = [m.log_time for _, _, m in make_reader(f).iter_messages()]
+    assert min(log_times) == start and max(log_times) == start + 10**9
+    on_sim_clock = read_episode(record_episode(str(tmp_path / "sim.mcap"), start_time_ns=0))
+    episode = read_episode(path)
+    assert episode["metadata"]["recorder"]["log_time_offset_ns"] == start
+    for key in ("joint_state", "action", "object_poses"):
+        np.testing.assert_array_equal(episode[key]["t"], on_sim_clock[key]["t"])
+    np.testing.assert_array_equal(episode["images"]["front"]["t"], on_sim_clock["images"]["front"]["t"])
+    assert episode["reasoning"] == on_sim_clock["reasoning"]
 
 
 def test_rgb_images(tmp_path):
