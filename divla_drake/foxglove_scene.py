@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+from foxglove_schemas_protobuf.TriangleListPrimitive_pb2 import TriangleListPrimitive
 from pydrake.geometry import Box, Capsule, Convex, Cylinder, Ellipsoid, Mesh, Role, Sphere
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.tree import BodyIndex
@@ -137,14 +138,10 @@ def _add_shape(entity: SceneEntity, shape, X_FG: RigidTransform, rgba) -> None:
         source = shape.source()
         if not source.is_path():
             return  # an in-memory mesh: no file to read (none in this project's scenes)
-        for vertices, faces, part_rgba in _mesh_parts(str(source.path())):
+        for part in _mesh_triangles(str(source.path()), tuple(shape.scale3()), rgba):
             triangles = entity.triangles.add()
+            triangles.CopyFrom(part)
             _set_pose(triangles.pose, X_FG)
-            _set_color(triangles.color, rgba or part_rgba or DEFAULT_RGBA)
-            for x, y, z in vertices * np.asarray(shape.scale3()):
-                point = triangles.points.add()
-                point.x, point.y, point.z = float(x), float(y), float(z)
-            triangles.indices.extend(faces.ravel().tolist())
     # HalfSpace and the like: infinite, nothing a 3D panel could frame; none in these scenes.
 
 
@@ -166,9 +163,24 @@ def _set_color(color, rgba) -> None:
 
 
 @functools.lru_cache(maxsize=512)
+def _mesh_triangles(path: str, scale: tuple, rgba) -> tuple[TriangleListPrimitive, ...]:
+    """The triangle lists of a mesh file, one per part; cached, since filling 20k points into
+    protobuf messages one by one takes most of a second and every episode embeds them again."""
+    out = []
+    for vertices, faces, part_rgba in _mesh_parts(path):
+        triangles = TriangleListPrimitive()
+        _set_color(triangles.color, rgba or part_rgba or DEFAULT_RGBA)
+        for x, y, z in vertices * np.asarray(scale):
+            point = triangles.points.add()
+            point.x, point.y, point.z = float(x), float(y), float(z)
+        triangles.indices.extend(faces.ravel().tolist())
+        out.append(triangles)
+    return tuple(out)
+
+
+@functools.lru_cache(maxsize=512)
 def _mesh_parts(path: str) -> tuple:
-    """(vertices (N, 3) in Drake's mesh frame, faces (M, 3), rgba or None) per part of a mesh
-    file; cached, since every recorded episode embeds the same robot meshes again."""
+    """(vertices (N, 3) in Drake's mesh frame, faces (M, 3), rgba or None) per part of a mesh file."""
     import trimesh
 
     scene = trimesh.load(path, force="scene", process=False)
