@@ -92,8 +92,11 @@ def test_every_link_and_camera_is_in_a_tree_rooted_at_world(recorded):
         np.testing.assert_allclose(X.GetAsMatrix4(), expected.GetAsMatrix4(), atol=1e-9)
     for spec in station.scenario.cameras:
         X_WP = X_W0[0] if spec.parent == "world" else X_W0[int(plant.GetBodyByName(spec.parent).index())]
-        np.testing.assert_allclose(world_pose(tree, spec.name).GetAsMatrix4(),
-                                   (X_WP @ camera_pose(spec)).GetAsMatrix4(), atol=1e-9)
+        X_WC = world_pose(tree, spec.name)
+        np.testing.assert_allclose(X_WC.GetAsMatrix4(), (X_WP @ camera_pose(spec)).GetAsMatrix4(), atol=1e-9)
+        if spec.parent == "world":  # the optical frame Foxglove projects with: +z looks at the target
+            view = np.subtract(spec.look_at, spec.xyz)
+            np.testing.assert_allclose(X_WC.rotation().matrix()[:, 2], view / np.linalg.norm(view), atol=1e-9)
     # Images name their camera's frame, so Foxglove can project them into the scene.
     assert {m.frame_id for m in by_topic["/camera/front/image"]} == {"front"}
 
