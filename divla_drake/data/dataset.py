@@ -148,6 +148,16 @@ def episode_arrays(episode: dict, camera_names: Sequence[str]) -> dict:
             "start": int(moved[0]) if moved.size else 0}
 
 
+def label_start(t: np.ndarray, start: int, entry: dict) -> int:
+    """The first tick whose labels are the expert's: ``start`` (the settle period's end), or the
+    handover of a recovery episode (its index line's ``expert_from_s``), whichever is later."""
+    if entry.get("expert_from_s") is None:
+        return int(start)
+    # A recovery episode (collect --recovery-from): the learner's ticks before the handover
+    # carry its own actions and reasoning, not the expert's.
+    return max(int(start), int(np.searchsorted(t, float(entry["expert_from_s"]) - 1e-6)))
+
+
 def _raw_jpegs(path: Path, camera_names: Sequence[str]) -> dict[str, list[bytes]]:
     """The recorded JPEG bytes per camera, in time order, without decoding them."""
     from mcap.reader import make_reader
@@ -352,12 +362,7 @@ class EpisodeDataset(Dataset):
             with np.load(meta_path) as meta:
                 self.episodes.append({key: meta[key] for key in meta.files} | {"file": entry["file"]})
         for ep, entry in zip(self.episodes, self.entries):
-            ep["start"], ep["instruction"] = int(ep["start"]), str(ep["instruction"])
-            if entry.get("expert_from_s") is not None:
-                # A recovery episode (collect --recovery-from): the learner's ticks before the
-                # handover carry its own actions and reasoning, not the expert's; train on the rest.
-                handover = int(np.searchsorted(ep["t"], float(entry["expert_from_s"]) - 1e-6))
-                ep["start"] = max(ep["start"], handover)
+            ep["start"], ep["instruction"] = label_start(ep["t"], ep["start"], entry), str(ep["instruction"])
             ep["subtask_end"] = subtask_ends(ep["reasoning"])
         pairs = [(e, k) for e, ep in enumerate(self.episodes) for k in range(ep["start"], len(ep["t"]))]
         if not pairs:
