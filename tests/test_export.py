@@ -27,7 +27,7 @@ def _at(times, values, t):
 
 @pytest.fixture(scope="module")
 def recorded(expert_dir):
-    return read_episode(expert_dir / f"seen_seed{ONE_OBJECT_SEED}.mcap")
+    return read_episode(expert_dir / f"seen_seed{ONE_OBJECT_SEED}.mcap") | {"data_dir": expert_dir}
 
 
 @pytest.fixture(scope="module", params=["video", "image"])
@@ -138,7 +138,7 @@ def test_images_are_the_recorded_frames(exported, recorded):
         got = np.stack([np.frombuffer(f, np.uint8).reshape(224, 224, 3) for f in reader])
         assert got.shape == source.shape  # one video frame per data row
         err = np.abs(got.astype(np.int16) - source).mean(axis=(1, 2, 3))
-        # AV1 at CRF 30 is lossy (measured: 1.8 to 2.1 grey levels per pixel, on average).
+        # AV1 at CRF 30 is lossy (measured: about 2 grey levels per pixel on average, 2.6 at worst).
         assert err.max() < 4.0, err.max()
         # The video is aligned with the rows: shifted by a frame either way, it fits worse.
         for shift in (1, -1):
@@ -146,19 +146,23 @@ def test_images_are_the_recorded_frames(exported, recorded):
             assert err[1:-1].mean() < other, (shift, err[1:-1].mean(), other)
 
 
-def test_lerobot_loads_the_export(exported, recorded):
+def test_lerobot_loads_the_export(exported, recorded, tmp_path):
     lerobot_dataset = pytest.importorskip(
         "lerobot.datasets.lerobot_dataset",
-        reason="lerobot is not installable beside this project (Python >= 3.12, torch < 2.12, numpy < 2.3)")
-    mode, out, info = exported
+        reason="lerobot is not installable beside this project (docs/training.md: Python >= 3.12, torch < 2.12, "
+               "numpy < 2.3, opencv < 4.13)")
+    mode, _, _ = exported
+    out = tmp_path / "plain"  # without language_persistent, which readers before 0.6 do not know
+    export.run("lerobot", data=str(recorded["data_dir"]), out=str(out), images=mode, progress=False, quiet=True)
     ds = lerobot_dataset.LeRobotDataset("local/divla_export", root=out)
     rows = _frames(out)
-    assert len(ds) == len(rows)
+    assert len(ds) == len(rows) and ds.fps == FPS
     for k in (0, len(rows) // 2, len(rows) - 1):
         item = ds[k]
         np.testing.assert_array_equal(item["action"].numpy(), rows[k]["action"])
         np.testing.assert_array_equal(item["observation.state"].numpy(), rows[k]["observation.state"])
         assert item["task"] == recorded["instruction"] and item["reasoning"] == rows[k]["reasoning"]
+        assert tuple(item["observation.images.front"].shape) == (3, 224, 224)
 
 
 @pytest.mark.parametrize("small_files", [False, True])
@@ -177,9 +181,12 @@ def test_episodes_are_concatenated_or_rolled_into_new_files(expert_dir, tmp_path
     if small_files:
         monkeypatch.setattr(lerobot, "DATA_FILE_MB", 1e-6)
         monkeypatch.setattr(lerobot, "VIDEO_FILE_MB", 1e-6)
+    (tmp_path / "out").mkdir()  # an empty --out is taken
     info = export.run("lerobot", data=str(data), out=str(tmp_path / "out"), progress=False, quiet=True)
     out, n = tmp_path / "out", info["total_frames"] // 2
     assert (info["total_episodes"], info["total_tasks"]) == (2, 1)
+    assert "reasoning" in info["features"] and "language_persistent" not in info["features"]  # opt-in
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data", "out"]  # no work folder left
     episodes = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
     assert [(e["dataset_from_index"], e["dataset_to_index"]) for e in episodes] == [(0, n), (n, 2 * n)]
     assert [e["source/seed"] for e in episodes] == [1, 2]
