@@ -1,11 +1,12 @@
 """`export lerobot`: a real recorded episode as a LeRobotDataset v3.0, read back per the format's
 written spec (meta/info.json, tasks, episodes, data parquet, videos) and checked against the MCAP.
 
-The `lerobot` package cannot be installed beside this project (it needs Python >= 3.12, torch <
-2.12 and numpy < 2.3; docs/training.md), so its loader runs only where it is importable.
+The `lerobot` package cannot be installed beside this project (docs/training.md says why), so its
+loader runs only where it is importable, or in the interpreter that $DIVLA_LEROBOT_PYTHON names.
 """
 
 import json
+import os
 
 import cv2
 import numpy as np
@@ -146,23 +147,59 @@ def test_images_are_the_recorded_frames(exported, recorded):
             assert err[1:-1].mean() < other, (shift, err[1:-1].mean(), other)
 
 
+# Loads a dataset with LeRobot's own LeRobotDataset (lerobot, or its standalone copy lerobot-dataset,
+# imported as ledataset) and saves every item's arrays and strings: run by the interpreter under test.
+LOADER = """
+import sys
+import numpy as np
+try:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+except ImportError:
+    from ledataset.datasets.lerobot_dataset import LeRobotDataset
+ds = LeRobotDataset("local/divla_export", root=sys.argv[1])
+items = [ds[k] for k in range(len(ds))]
+arrays = {key: np.stack([item[key].numpy() for item in items]) for key in items[0]
+          if key.startswith("observation") or key in ("action", "timestamp", "index")}
+np.savez(sys.argv[2], fps=ds.fps, task=[item["task"] for item in items],
+         reasoning=[item["reasoning"] for item in items], **arrays)
+"""
+
+
+def _lerobot_python() -> str:
+    """An interpreter that has lerobot: this one, or $DIVLA_LEROBOT_PYTHON (a separate environment)."""
+    import importlib.util
+    import sys
+
+    if importlib.util.find_spec("lerobot") is not None:
+        return sys.executable
+    if os.environ.get("DIVLA_LEROBOT_PYTHON"):
+        return os.environ["DIVLA_LEROBOT_PYTHON"]
+    pytest.skip("lerobot cannot be installed beside this project (docs/training.md: Python >= 3.12, torch < 2.12, "
+                "numpy < 2.3, opencv < 4.13); set DIVLA_LEROBOT_PYTHON to a Python that has lerobot or "
+                "lerobot-dataset to run this test")
+
+
 def test_lerobot_loads_the_export(exported, recorded, tmp_path):
-    lerobot_dataset = pytest.importorskip(
-        "lerobot.datasets.lerobot_dataset",
-        reason="lerobot is not installable beside this project (docs/training.md: Python >= 3.12, torch < 2.12, "
-               "numpy < 2.3, opencv < 4.13)")
+    import subprocess
+
+    python = _lerobot_python()
     mode, _, _ = exported
     out = tmp_path / "plain"  # without language_persistent, which readers before 0.6 do not know
     export.run("lerobot", data=str(recorded["data_dir"]), out=str(out), images=mode, progress=False, quiet=True)
-    ds = lerobot_dataset.LeRobotDataset("local/divla_export", root=out)
+    subprocess.run([python, "-c", LOADER, str(out), str(tmp_path / "items.npz")], check=True,
+                   env={**os.environ, "HF_HUB_OFFLINE": "1"}, timeout=300)
+    got = np.load(tmp_path / "items.npz")
     rows = _frames(out)
-    assert len(ds) == len(rows) and ds.fps == FPS
-    for k in (0, len(rows) // 2, len(rows) - 1):
-        item = ds[k]
-        np.testing.assert_array_equal(item["action"].numpy(), rows[k]["action"])
-        np.testing.assert_array_equal(item["observation.state"].numpy(), rows[k]["observation.state"])
-        assert item["task"] == recorded["instruction"] and item["reasoning"] == rows[k]["reasoning"]
-        assert tuple(item["observation.images.front"].shape) == (3, 224, 224)
+    assert int(got["fps"]) == FPS and len(got["index"]) == len(rows)
+    np.testing.assert_array_equal(got["action"], [row["action"] for row in rows])
+    np.testing.assert_array_equal(got["observation.state"], [row["observation.state"] for row in rows])
+    assert list(got["reasoning"]) == [row["reasoning"] for row in rows]
+    assert set(got["task"]) == {recorded["instruction"]}
+    for cam in CAMERAS:  # (N, 3, H, W) floats in [0, 1], against the recording
+        frames = np.round(got[f"observation.images.{cam}"] * 255).transpose(0, 2, 3, 1)
+        source = recorded["images"][cam]["frames"][6:6 + len(rows)]
+        err = np.abs(frames - source).mean(axis=(1, 2, 3))
+        assert err.max() == 0 if mode == "image" else err.max() < 4.0, (cam, err.max())
 
 
 @pytest.mark.parametrize("small_files", [False, True])
