@@ -241,6 +241,22 @@ def test_episodes_are_concatenated_or_rolled_into_new_files(expert_dir, tmp_path
     assert len(videos) == (2 if small_files else 1)
 
 
+def test_a_corrupt_later_episode_leaves_no_dataset(expert_dir, tmp_path, capsys):
+    # The first episode exports, the second is cut short: exit 2 naming it, and no half dataset.
+    data = tmp_path / "data"
+    data.mkdir()
+    line = json.loads((expert_dir / "index.jsonl").read_text().splitlines()[0])
+    good = (expert_dir / line["file"]).read_bytes()
+    (data / "seen_seed1.mcap").write_bytes(good)
+    (data / "seen_seed2.mcap").write_bytes(good[: len(good) // 2])
+    (data / "index.jsonl").write_text("".join(json.dumps({**line, "seed": seed, "file": f"seen_seed{seed}.mcap"})
+                                              + "\n" for seed in (1, 2)))
+    assert export.main(["lerobot", "--data", str(data), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "seen_seed2.mcap cannot be exported" in err and "re-collect" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data"]
+
+
 def _collect_dir(tmp_path, *, mcap: bytes | None):
     data = tmp_path / "data"
     data.mkdir()
