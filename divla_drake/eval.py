@@ -9,7 +9,9 @@ replaced with --overwrite; without either it is refused.
 Episodes run serially, in --workers processes, or as Ray tasks (--ray, on a local instance or a
 cluster); all three give the same per-episode results for the same seeds. --resume reruns only
 the episodes missing from (or failed in) an existing episodes.jsonl. `--policy ws://HOST:PORT`
-queries a policy server (`python -m divla_drake.serve`) instead of loading the network here.
+queries a policy server (`python -m divla_drake.serve`) instead of loading the network here;
+`--policy openpi://HOST:PORT` one that speaks openpi's protocol (`serve --protocol openpi`, or
+openpi's own server).
 
 An episode that cannot run gets a record with "error" set and its objects marked "not_run",
 and the evaluation goes on: whatever it raised (SystemExit from a failed Drake check too; only
@@ -152,14 +154,16 @@ def _check_policy_server(remote, scenario, n_action_steps: int | None) -> int:
     from divla_drake.systems.remote_policy import RemotePolicyError
 
     try:
-        meta = remote.metadata
+        served, steps = list(remote.camera_names), remote.n_action_steps
+        # A localizer pipeline's calibration: sent (ws://), or checked against the station's (openpi://).
+        remote.use_cameras(scenario.cameras)
     except RemotePolicyError as e:
         raise UsageError(str(e)) from None
     cameras = [c.name for c in scenario.cameras]
-    if list(meta["camera_names"]) != cameras:
+    if served and served != cameras:  # an openpi server need not name its cameras
         raise UsageError(f"the scenario's cameras {cameras} do not match the served policy's "
-                         f"{list(meta['camera_names'])}; use a scenario with those cameras, in that order")
-    return n_action_steps or int(meta["n_action_steps"])
+                         f"{served}; use a scenario with those cameras, in that order")
+    return n_action_steps or steps
 
 
 def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all", episodes: int = 10,
@@ -176,8 +180,9 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
     "all".
 
     Args:
-        policy: "expert", a checkpoint directory, or "ws://HOST:PORT[?timeout_s=N]" (a policy
-            server; its n_action_steps is the default of `n_action_steps`); None: the task's
+        policy: "expert", a checkpoint directory, "ws://HOST:PORT[?timeout_s=N]" (a policy
+            server; its n_action_steps is the default of `n_action_steps`), or
+            "openpi://HOST:PORT[?timeout_s=N&n_action_steps=K]" (an openpi-style one); None: the task's
             default (`default_policy`: the shipped DiVLA-tiny over object tokens for sorting, else
             the expert).
         workers: processes (or, with `ray=True`, the local Ray instance's CPUs; 1 means all).
@@ -215,7 +220,7 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
         base = base.with_camera_shift()
     if visual != "none":
         base = base.with_visual(visual)
-    if str(policy).startswith(("ws://", "wss://")):
+    if str(policy).startswith(("ws://", "wss://", "openpi://")):
         n_action_steps = _check_policy_server(policy_obj, base, n_action_steps)
     out = Path(out)
     check_out_dir(out)
@@ -438,7 +443,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="default: the shipped DiVLA-tiny (object tokens behind the localizer) for sorting, "
                         "the end-to-end DiVLA-tiny for vqa, the expert otherwise; "
                         "'expert', a DiVLA checkpoint directory, or ws://HOST:PORT[?timeout_s=N], a "
-                        "`python -m divla_drake.serve` policy server (timeout_s: per reply, default 30)")
+                        "`python -m divla_drake.serve` policy server (timeout_s: per reply, default 30), or "
+                        "openpi://HOST:PORT[?timeout_s=N&n_action_steps=K], an openpi-style policy server")
     p.add_argument("--setting", default="all",
                    help="a setting of the task, several comma-separated (seen,mixed), or 'all'")
     p.add_argument("--episodes", type=int, default=10, help="episodes per setting")

@@ -246,7 +246,7 @@ def checkpoint_paths(policy) -> list[Path]:
     """The directories a --policy value loads: its checkpoint (with a pipeline's parts) and a
     `?localizer=LOC`; none for the expert, a policy server or an object."""
     spec = str(policy)
-    if not isinstance(policy, (str, Path)) or spec == "expert" or spec.startswith(("ws://", "wss://")):
+    if not isinstance(policy, (str, Path)) or spec == "expert" or spec.startswith(("ws://", "wss://", "openpi://")):
         return []
     paths = [Path(spec)]
     if "?" in spec and not Path(spec).exists():

@@ -1,17 +1,25 @@
-"""Policy server: `python -m divla_drake.serve --policy PATH --port 8000`.
+"""Policy server: `python -m divla_drake.serve --policy SPEC --port 8000 [--protocol openpi]`.
 
-Serves a DiVLA checkpoint's, or a pixel DiVLA pipeline's (``{"policy", "encoder"}``, such as the
-sorting default `divla_drake/checkpoints/divla_tiny`), `infer(obs) -> {"reasoning", "actions"}`
-over a websocket, so the
-simulation (`python -m divla_drake.eval sorting --policy ws://HOST:8000`) and the network can
-run on different machines, e.g. the policy on a GPU host. The wire protocol and its msgpack /
-numpy codec live in `divla_drake.systems.remote_policy`, beside the client.
+Serves any policy `eval --policy` runs from observations alone (a DiVLA checkpoint; a pipeline
+directory: the pixel DiVLA behind its encoder, such as the sorting default
+`divla_drake/checkpoints/divla_tiny`, or a slot policy behind its localizer; ``CKPT?encoder=ENC``,
+``CKPT?localizer=LOC``) over a websocket, so the simulation and the network can run on different
+machines, e.g. the policy on a GPU host. Two protocols:
 
-Every connection gets its own `DiVLAPolicy` over the one loaded model, so its `reset(seed)`
-and reasoning cache belong to that client alone: episodes stay deterministic however many
-clients share the server. Inference runs on one worker thread (queries are serialised, as the
-model's CPU threads are a shared resource), off the event loop so pings keep being answered.
-Each reply carries "server_time_ms", the time `infer` took on the server.
+* ``divla_drake`` (the default): `eval --policy ws://HOST:8000`; the protocol and its codec are in
+  `divla_drake.systems.remote_policy`, beside the client. It has reset and camera-calibration
+  messages, so a localizer pipeline triangulates with the station's cameras (--camera-shift too).
+* ``openpi``: openpi's websocket policy protocol (`divla_drake.systems.openpi_protocol`), for
+  `openpi_client.WebsocketClientPolicy` and `eval --policy openpi://HOST:8000`.
+
+The scripted expert and a slot policy over true object poses are refused: they read the
+simulator's state, which no observation carries.
+
+Every connection gets its own policy state over the one loaded model, so its `reset(seed)` and
+reasoning cache belong to that client alone: episodes stay deterministic however many clients
+share the server. Inference runs on one worker thread (queries are serialised, as the model's
+CPU threads are a shared resource), off the event loop so pings keep being answered. Each reply
+carries the time `infer` took on the server ("server_time_ms"; openpi: "server_timing").
 """
 
 from __future__ import annotations
@@ -26,16 +34,21 @@ import argparse
 import asyncio
 import concurrent.futures
 import contextlib
+import dataclasses
 import logging
 import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from divla_drake.systems.remote_policy import MAX_MESSAGE_BYTES, packb, unpackb
 
 log = logging.getLogger(__name__)
+PROTOCOLS = ("divla_drake", "openpi")
+# Websocket close codes (RFC 6455): a peer speaking another protocol; a request the server failed.
+CLOSE_POLICY_VIOLATION, CLOSE_INTERNAL_ERROR = 1008, 1011
 
 
 def _one_line(e: BaseException) -> str:
@@ -51,12 +64,19 @@ class PolicyServer:
         metadata: sent to each client on connect (camera_names, n_action_steps, ...).
         host: interface to listen on ("0.0.0.0" for every interface).
         port: TCP port; 0 picks a free one (see `port` once started).
+        protocol: "divla_drake" (systems/remote_policy.py) or "openpi" (systems/openpi_protocol.py).
     """
 
     def __init__(self, make_policy: Callable[[], object], metadata: dict, *, host: str = "127.0.0.1",
-                 port: int = 8000):
-        self._make_policy = make_policy
+                 port: int = 8000, protocol: str = "divla_drake"):
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"protocol {protocol!r} is not one of {PROTOCOLS}")
+        self._make_policy, self.protocol = make_policy, protocol
         self.metadata = dict(metadata)
+        if protocol == "openpi":
+            from divla_drake.systems.openpi_protocol import observation_keys
+
+            self.metadata["observation_keys"] = observation_keys(self.metadata["camera_names"])
         self.host = host
         self.port = int(port)
         # One inference thread: queries from several clients run one after another.
@@ -65,43 +85,16 @@ class PolicyServer:
         self._stop: asyncio.Future | None = None
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, *, device: str = "cpu", host: str = "127.0.0.1",
-                        port: int = 8000) -> PolicyServer:
-        """Loads a checkpoint directory once; connections share its model. A pixel pipeline
-        directory (:meth:`from_pipeline`) is served too."""
-        from divla_drake.policies.resolve import PIPELINE_FILE
+    def from_spec(cls, spec: str | Path, *, device: str = "cpu", host: str = "127.0.0.1", port: int = 8000,
+                  protocol: str = "divla_drake") -> PolicyServer:
+        """Loads what `eval --policy SPEC` would run, once; connections share its networks, each with
+        episode state of its own. SPEC is a DiVLA checkpoint, a pipeline directory (the pixel DiVLA
+        behind its encoder, or a slot policy behind its localizer) or ``CKPT?encoder=ENC`` /
+        ``CKPT?localizer=LOC``; a policy that reads the simulator's true state is refused (`Unservable`)."""
+        make_policy, metadata = servable(str(spec), device=device)
+        return cls(make_policy, metadata, host=host, port=port, protocol=protocol)
 
-        if (Path(path) / PIPELINE_FILE).is_file():
-            return cls.from_pipeline(path, host=host, port=port)
-        from divla_drake.models.divla.checkpoint import load_checkpoint
-        from divla_drake.models.divla.policy import DiVLAPolicy
-
-        model = load_checkpoint(path, device=device)
-        probe = DiVLAPolicy(model)  # validates the normalisation statistics now, not per client
-        metadata = {"camera_names": list(probe.camera_names), "image_size": probe.image_size,
-                    "n_action_steps": probe.n_action_steps, "action_dim": probe.action_dim,
-                    "state_dim": probe.state_dim, "horizon": probe.horizon,
-                    "embodiment": probe.embodiment, "checkpoint": str(path)}
-        return cls(lambda: DiVLAPolicy(model), metadata, host=host, port=port)
-
-    @classmethod
-    def from_pipeline(cls, path: str | Path, *, host: str = "127.0.0.1", port: int = 8000) -> PolicyServer:
-        """A pixel DiVLA pipeline (its frozen encoder, then the policy over the image tokens): it
-        needs nothing but what the wire carries (the views, the joint state, the instruction).
-        Connections share the networks; each gets its own episode state (:meth:`PixelPolicy.fork`),
-        so its generator and reasoning belong to that client alone."""
-        from divla_drake.policies.pixel import PixelPolicy
-        from divla_drake.policies.resolve import resolve_policy
-
-        probe = resolve_policy(str(path))
-        if not isinstance(probe, PixelPolicy):
-            raise ValueError(f"{path} is not a pixel DiVLA pipeline")
-        config = probe.policy.model.config
-        metadata = {"camera_names": list(probe.encoder.camera_names),
-                    "image_size": int(probe.encoder.cameras[0].width), "n_action_steps": probe.n_action_steps,
-                    "horizon": int(config.decoder.horizon), "embodiment": config.embodiment.name,
-                    "checkpoint": str(path)}  # its actions are joint targets whatever space it predicts in
-        return cls(probe.fork, metadata, host=host, port=port)
+    from_checkpoint = from_spec  # the name of the checkpoint-only days
 
     # -- per connection ---------------------------------------------------------------------------
     def _timed_infer(self, policy, obs: dict) -> dict:
@@ -109,7 +102,16 @@ class PolicyServer:
         result = policy.infer(obs)
         return {**result, "server_time_ms": 1e3 * (time.perf_counter() - t0)}
 
-    async def _answer(self, policy, data: bytes) -> dict:
+    def _use_cameras(self, policy, specs) -> bool:
+        from divla_drake.scenario import CameraSpec
+
+        if not hasattr(policy, "use_cameras"):
+            return False
+        policy.use_cameras([CameraSpec(**dict(c)) for c in specs])
+        return True
+
+    async def _answer(self, policy, data: bytes) -> dict | str:
+        """The reply to one request: a message, or a text frame that ends the connection."""
         loop = asyncio.get_running_loop()
         try:
             message = unpackb(data)
@@ -122,7 +124,14 @@ class PolicyServer:
                 result = await loop.run_in_executor(self._executor, self._timed_infer, policy,
                                                      message["obs"])
                 return {"type": "infer", **result}
-            return {"type": "error", "error": f"unknown message type {kind!r}; expected reset or infer"}
+            if kind == "cameras":
+                used = await loop.run_in_executor(self._executor, self._use_cameras, policy, message["cameras"])
+                return {"type": "cameras", "used": used}
+            if isinstance(message, dict) and kind is None:
+                # An openpi client's observation: it raises the text of a text frame as the error.
+                return ("this server speaks divla_drake's own policy protocol; an openpi client "
+                        "(openpi_client.WebsocketClientPolicy) needs python -m divla_drake.serve --protocol openpi")
+            return {"type": "error", "error": f"unknown message type {kind!r}; expected reset, cameras or infer"}
         except Exception as e:  # noqa: BLE001 - a bad request fails that request, not the server
             return {"type": "error", "error": _one_line(e)}
 
@@ -133,12 +142,72 @@ class PolicyServer:
         log.info("client %s connected", peer)
         policy = self._make_policy()
         try:
+            if self.protocol == "openpi":
+                await self._handle_openpi(ws, policy)
+                return
             await ws.send(packb({"type": "metadata", **self.metadata}))
             async for data in ws:
-                await ws.send(packb(await self._answer(policy, data)))
+                reply = await self._answer(policy, data)
+                if isinstance(reply, str):
+                    await ws.send(reply)
+                    await ws.close(CLOSE_POLICY_VIOLATION, "wrong protocol; see the previous frame")
+                    break
+                await ws.send(packb(reply))
         except ConnectionClosed:
             pass  # the client went away mid-reply; its policy state goes with it
-        log.info("client %s disconnected", peer)
+        finally:
+            log.info("client %s disconnected", peer)
+
+    def _openpi_step(self, policy, state: dict, data) -> dict:
+        """One openpi observation -> its reply (on the inference thread)."""
+        from divla_drake.systems import openpi_protocol as openpi
+
+        if not isinstance(data, bytes):
+            raise openpi.ObservationError("got a text frame; an openpi observation is a msgpack-numpy binary frame")
+        try:
+            message = openpi.unpackb(data)
+        except Exception as e:  # noqa: BLE001 - msgpack's errors, a bad array header: the client's fault
+            raise openpi.ObservationError(f"the frame is not openpi msgpack-numpy ({_one_line(e)})") from None
+        obs, seed = openpi.from_openpi(message, camera_names=self.metadata["camera_names"],
+                                       image_size=self.metadata.get("image_size"),
+                                       state_dim=self.metadata.get("state_dim"))
+        if seed is not None and seed != state.get("seed"):
+            policy.reset(seed)
+            state["seed"] = seed
+        t0 = time.monotonic()
+        result = dict(policy.infer(obs))
+        result["server_timing"] = {"infer_ms": 1e3 * (time.monotonic() - t0)}
+        return result
+
+    async def _handle_openpi(self, ws, policy) -> None:
+        """openpi's `WebsocketPolicyServer` loop: metadata, then observation -> actions; an error is
+        its text frame, and the connection closes (code 1011), as openpi's server does."""
+        from divla_drake.systems import openpi_protocol as openpi
+
+        loop = asyncio.get_running_loop()
+        await loop.run_in_executor(self._executor, policy.reset, 0)  # a connection is one episode stream
+        await ws.send(openpi.packb(self.metadata))
+        state, prev_total_ms = {}, None
+        async for data in ws:
+            t0 = time.monotonic()
+            try:
+                reply = await loop.run_in_executor(self._executor, self._openpi_step, policy, state, data)
+            except openpi.ObservationError as e:
+                await self._openpi_fail(ws, f"ObservationError: {e}")
+                return
+            except Exception:  # noqa: BLE001 - reported to the client as openpi's server does
+                await self._openpi_fail(ws, traceback.format_exc())
+                return
+            if prev_total_ms is not None:
+                reply["server_timing"]["prev_total_ms"] = prev_total_ms
+            await ws.send(openpi.packb(reply))
+            prev_total_ms = 1e3 * (time.monotonic() - t0)
+
+    @staticmethod
+    async def _openpi_fail(ws, text: str) -> None:
+        log.warning("openpi request failed: %s", text.strip().splitlines()[-1])
+        await ws.send(text)
+        await ws.close(CLOSE_INTERNAL_ERROR, "Internal server error. Traceback included in previous frame.")
 
     # -- lifecycle --------------------------------------------------------------------------------
     async def serve(self, ready: Callable[[str], None] | None = None) -> None:
@@ -191,43 +260,87 @@ class PolicyServer:
             thread.join(timeout=10)
 
 
+class Unservable(ValueError):
+    """A --policy value that a policy server cannot serve (the message says why and what to run)."""
+
+
+def unservable_reason(spec: str) -> str | None:
+    """Why ``spec`` names no policy a server can serve, when that shows without loading it."""
+    if spec == "expert":
+        return ("the scripted expert cannot be served: it reads the simulator's true state (object poses, "
+                "its plan), which no observation carries; run it in process: python -m divla_drake.eval "
+                "sorting --policy expert")
+    if spec.startswith(("ws://", "wss://", "openpi://")):
+        return f"{spec!r} is a policy server already; serve a checkpoint or pipeline directory"
+    return None
+
+
+def _privileged_reason(spec: str) -> str:
+    return (f"{spec!r} is a slot policy over the objects' true poses (obs['object_poses'], read from the "
+            f"simulator), which no observation carries; serve it behind its localizer (a pipeline directory "
+            f"such as divla_drake/checkpoints/localizer_slot_policy, or {spec}?localizer=LOC), or run it in "
+            f"process: python -m divla_drake.eval sorting --policy {spec}")
+
+
+def servable(spec: str, *, device: str = "cpu") -> tuple[Callable[[], object], dict]:
+    """(a factory of one policy per connection, the metadata sent on connect) for a --policy value.
+
+    The factory's policies share the loaded networks; each has its own episode state (generator,
+    reasoning cache, a localizer's tracks and calibration). A localizer pipeline triangulates with
+    the camera calibration in its metadata's "camera_calibration" (its training cameras) until a
+    client sends the station's (systems/remote_policy.RemotePolicy.use_cameras)."""
+    from divla_drake.policies.adapters import is_divla_policy, observes_object_poses
+    from divla_drake.policies.localized import LocalizedPolicy
+    from divla_drake.policies.pixel import PixelPolicy
+    from divla_drake.policies.resolve import resolve_policy
+
+    reason = unservable_reason(spec)
+    if reason:
+        raise Unservable(reason)
+    probe = resolve_policy(spec)
+    if is_divla_policy(probe):
+        from divla_drake.models.divla.checkpoint import load_checkpoint
+        from divla_drake.models.divla.policy import DiVLAPolicy
+
+        model = probe.model if device == "cpu" else load_checkpoint(spec, device=device)
+        probe = DiVLAPolicy(model)  # validates the normalisation statistics now, not per client
+        metadata = {"camera_names": list(probe.camera_names), "image_size": probe.image_size,
+                    "n_action_steps": probe.n_action_steps, "action_dim": probe.action_dim,
+                    "state_dim": probe.state_dim, "horizon": probe.horizon,
+                    "embodiment": probe.embodiment, "checkpoint": spec}
+        return (lambda: DiVLAPolicy(model)), metadata
+    if isinstance(probe, (PixelPolicy, LocalizedPolicy)):
+        config = probe.policy.model.config
+        # Its actions are joint targets whatever space it predicts in.
+        metadata = {"n_action_steps": probe.n_action_steps, "horizon": int(config.decoder.horizon),
+                    "embodiment": config.embodiment.name, "checkpoint": spec}
+        if isinstance(probe, PixelPolicy):
+            cameras = probe.encoder.cameras
+        else:
+            cameras = probe.localizer.cameras
+            metadata["camera_calibration"] = [dataclasses.asdict(c) for c in cameras]
+        metadata.update(camera_names=[c.name for c in cameras], image_size=int(cameras[0].width))
+        return probe.fork, metadata
+    if observes_object_poses(probe):
+        raise Unservable(_privileged_reason(spec))
+    raise Unservable(f"{spec!r} loads a {type(probe).__name__}, which serve does not know how to serve")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m divla_drake.serve", description=__doc__.splitlines()[0])
-    p.add_argument("--policy", required=True, help="DiVLA checkpoint directory, or a pixel DiVLA pipeline directory")
+    p.add_argument("--policy", required=True,
+                   help="what eval --policy takes: a DiVLA checkpoint directory, a pipeline directory (pixel "
+                        "DiVLA + encoder, or slot policy + localizer), CKPT?encoder=ENC or CKPT?localizer=LOC")
+    p.add_argument("--protocol", default="divla_drake", choices=PROTOCOLS,
+                   help="divla_drake (default; eval --policy ws://HOST:PORT) or openpi (openpi's websocket "
+                        "protocol: openpi_client.WebsocketClientPolicy, eval --policy openpi://HOST:PORT)")
     p.add_argument("--host", default="127.0.0.1",
                    help="interface to listen on (default 127.0.0.1; 0.0.0.0 serves other machines)")
     p.add_argument("--port", type=int, default=8000, help="TCP port (0: any free port)")
-    p.add_argument("--device", default="cpu", help="torch device of the model (cpu, cuda, ...)")
+    p.add_argument("--device", default="cpu", help="torch device of a DiVLA checkpoint's model (cpu, cuda, ...)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's); match the client's for bit-identical runs")
     return p
-
-
-def _unservable(path: Path) -> str | None:
-    """Why ``path`` is a policy directory that serve cannot serve (it serves DiVLA checkpoints and
-    pixel DiVLA pipelines), or None."""
-    import json
-
-    from divla_drake.models.baselines.checkpoint import is_privileged_checkpoint
-    from divla_drake.policies.resolve import PIPELINE_FILE
-
-    if (path / PIPELINE_FILE).is_file():
-        try:
-            behind_localizer = "localizer" in json.loads((path / PIPELINE_FILE).read_text())
-        except (ValueError, TypeError):
-            behind_localizer = False  # a damaged pipeline.json: loading it names the problem
-        if not behind_localizer:
-            return None
-        return (f"{str(path)!r} is a localizer pipeline ({PIPELINE_FILE}: a slot policy behind a camera "
-                f"localizer, which triangulates with the station's camera calibration, and the wire does "
-                f"not carry it), which serve cannot serve; serve takes a DiVLA checkpoint or a pixel "
-                f"DiVLA pipeline ({{\"policy\", \"encoder\"}}). Run it in process instead: "
-                f"python -m divla_drake.eval sorting --policy {path}")
-    if is_privileged_checkpoint(path):
-        return (f"{str(path)!r} is a slot-policy (privileged) checkpoint, which serve cannot serve yet; "
-                f"serve takes a DiVLA checkpoint directory. Run it in process instead: "
-                f"python -m divla_drake.eval sorting --policy {path}")
-    return None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -238,13 +351,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads is not None and args.threads < 1:
         print(f"error: --threads must be >= 1, got {args.threads}", file=sys.stderr)
         return 2
-    if not Path(args.policy).is_dir():
-        print(f"error: policy checkpoint {args.policy!r} does not exist; pass the directory of a "
-              f"checkpoint to --policy", file=sys.stderr)
+    reason = unservable_reason(args.policy)
+    if reason:
+        print(f"error: {reason}", file=sys.stderr)
         return 2
-    unservable = _unservable(Path(args.policy))
-    if unservable:
-        print(f"error: {unservable}", file=sys.stderr)
+    path = args.policy if Path(args.policy).exists() else args.policy.split("?", 1)[0]
+    if not Path(path).is_dir():
+        print(f"error: policy checkpoint {path!r} does not exist; pass the directory of a "
+              f"checkpoint to --policy", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     import torch
@@ -252,8 +366,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     try:
-        server = PolicyServer.from_checkpoint(args.policy, device=args.device, host=args.host,
-                                              port=args.port)
+        server = PolicyServer.from_spec(args.policy, device=args.device, host=args.host, port=args.port,
+                                        protocol=args.protocol)
+    except Unservable as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     except (ValueError, KeyError, FileNotFoundError, RuntimeError) as e:
         # A CheckpointError names the file and the fix already; others need their type to make sense.
         reason = (" ".join(str(e).split()) if type(e).__name__ in ("CheckpointError", "PolicyLoadError")
@@ -264,7 +381,8 @@ def main(argv: list[str] | None = None) -> int:
     def ready(url: str) -> None:
         # Flushed: a parent process (a test, a launcher) reads the port from this line.
         where = " (all interfaces)" if args.host in ("0.0.0.0", "") else ""
-        print(f"serving {args.policy} on {url}{where} ({torch.get_num_threads()} torch threads)", flush=True)
+        print(f"serving {args.policy} on {url}{where}, {args.protocol} protocol "
+              f"({torch.get_num_threads()} torch threads)", flush=True)
 
     try:
         asyncio.run(server.serve(ready))

@@ -9,6 +9,9 @@ Wire protocol (one websocket per client; msgpack frames, numpy arrays as ext typ
 * on connect the server sends ``{"type": "metadata", "camera_names", "image_size",
   "n_action_steps", "action_dim", "state_dim", "horizon", "checkpoint"}``;
 * ``{"type": "reset", "seed": int}`` -> ``{"type": "reset", "seed": int}``;
+* ``{"type": "cameras", "cameras": [CameraSpec fields]}`` -> ``{"type": "cameras", "used": bool}``:
+  the station's calibration, sent only to a server whose metadata has "camera_calibration"
+  (a localizer pipeline triangulates with it);
 * ``{"type": "infer", "obs": {...}}`` -> ``{"type": "infer", "reasoning", "actions",
   "nan_count", "reasoning_regenerated", "query_index", "server_time_ms"}``;
 * a request the server cannot serve -> ``{"type": "error", "error": "one line"}``.
@@ -26,6 +29,7 @@ This module imports neither pydrake nor torch: the server imports its codec too.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import time
@@ -158,16 +162,17 @@ class RemotePolicy:
         return cls(url, timeout_s=timeout)
 
     # -- connection -------------------------------------------------------------------------------
-    def _gone(self, what: str, *, connection_lost: bool = False) -> RemotePolicyError:
-        return RemotePolicyError(f"policy server {self.url} {what}; is `python -m divla_drake.serve` "
-                                 f"running?", connection_lost=connection_lost)
+    # What the one-line errors of a lost or silent server ask.
+    hint = "is `python -m divla_drake.serve` running?"
 
-    def _connect(self) -> None:
+    def _gone(self, what: str, *, connection_lost: bool = False) -> RemotePolicyError:
+        return RemotePolicyError(f"policy server {self.url} {what}; {self.hint}", connection_lost=connection_lost)
+
+    def _open(self, deadline: float):
+        """A websocket to the server, retried until ``deadline`` (time.monotonic())."""
         from websockets.exceptions import InvalidURI
         from websockets.sync.client import connect
 
-        self.close()
-        deadline = time.monotonic() + self.timeout_s
         while True:
             try:
                 # proxy=None: a loopback or cluster server must not go through $HTTP_PROXY.
@@ -187,6 +192,12 @@ class RemotePolicy:
                 if time.monotonic() + 0.2 >= deadline:
                     raise self._gone(f"did not answer within {self.timeout_s:g} s") from None
                 time.sleep(0.2)
+        return ws
+
+    def _connect(self) -> None:
+        self.close()
+        deadline = time.monotonic() + self.timeout_s
+        ws = self._open(deadline)
         try:
             metadata = self._expect(ws, "metadata", deadline - time.monotonic())
         except RemotePolicyError:
@@ -229,12 +240,12 @@ class RemotePolicy:
                                     f"message (a map); is it a divla_drake.serve server?")
         return message
 
-    def _expect(self, ws, kind: str, timeout: float) -> dict:
-        """Receives one message of type `kind` (an "error" reply raises with the server's words)."""
+    def _recv(self, ws, timeout: float):
+        """One frame from the server, within ``timeout`` s, or a RemotePolicyError saying what happened."""
         from websockets.exceptions import ConnectionClosed
 
         try:
-            data = ws.recv(timeout=max(timeout, 0.01))
+            return ws.recv(timeout=max(timeout, 0.01))
         except TimeoutError:
             raise self._gone(f"did not answer within {self.timeout_s:g} s") from None
         except ConnectionClosed as e:
@@ -242,9 +253,17 @@ class RemotePolicy:
         except Exception as e:  # noqa: BLE001 - websockets' internals on a peer's garbage: the peer's fault
             raise self._gone(f"broke the connection ({type(e).__name__}: {' '.join(str(e).split())[:120]})",
                              connection_lost=True) from None
-        message = self._decode(data)
+
+    def _expect(self, ws, kind: str, timeout: float) -> dict:
+        """Receives one message of type `kind` (an "error" reply raises with the server's words)."""
+        message = self._decode(self._recv(ws, timeout))
         if message.get("type") == "error":
             raise RemotePolicyError(f"policy server {self.url} refused the request: {message.get('error')}")
+        if kind == "metadata" and "type" not in message:
+            # openpi's WebsocketPolicyServer sends its bare metadata map on connect.
+            raise RemotePolicyError(f"policy server {self.url} sent metadata without a type: it speaks openpi's "
+                                    f"policy protocol, not divla_drake's; pass --policy "
+                                    f"openpi://{self.url.split('://', 1)[1]} instead")
         if message.get("type") != kind:
             raise RemotePolicyError(f"policy server {self.url} sent a {message.get('type')!r} message, "
                                     f"expected {kind!r}; is it a divla_drake.serve server?")
@@ -310,6 +329,15 @@ class RemotePolicy:
             # A server restarted since the last episode: an episode start may reconnect.
             self._connect()
             self._request({"type": "reset", "seed": int(seed)}, "reset")
+
+    def use_cameras(self, cameras) -> None:
+        """Gives the station's camera specs (divla_drake.episode does, after each `reset`) to a
+        server whose policy triangulates with them (a localizer pipeline, whose metadata carries
+        the "camera_calibration" it uses until told otherwise); other servers need none."""
+        if "camera_calibration" not in self.metadata:
+            return
+        specs = [dataclasses.asdict(c) if dataclasses.is_dataclass(c) else dict(c) for c in cameras]
+        self._request({"type": "cameras", "cameras": specs}, "cameras")
 
     def infer(self, obs: dict) -> dict:
         """One policy query on the server.

@@ -8,6 +8,7 @@ views and the joint state) and tells how far a perception stage good to a few mi
 
 from __future__ import annotations
 
+import copy
 from collections import Counter
 
 import numpy as np
@@ -42,6 +43,12 @@ class LocalizedPolicy:
     @property
     def n_action_steps(self) -> int:
         return self.policy.n_action_steps
+
+    def fork(self) -> LocalizedPolicy:
+        """The same networks with episode state of its own (a policy server gives each connection
+        one): the tracks, the slot policy's generator, and the calibration `use_cameras` sets."""
+        # A shallow copy of the localizer: use_cameras and each query rebind its per-query fields.
+        return LocalizedPolicy(self.policy.fork(), copy.copy(self.localizer), track=self.track)
 
     def reset(self, seed: int) -> None:
         self.policy.reset(seed)

@@ -135,7 +135,8 @@ def resolve_policy(spec: str):
 
     'expert' stays a string (the diagram builds the expert); 'ws://HOST:PORT[?timeout_s=N]'
     becomes a `RemotePolicy` client of `python -m divla_drake.serve` (it connects on first
-    use); a path loads a DiVLA checkpoint (or a privileged-policy one, divla_drake/privileged.py,
+    use), 'openpi://HOST:PORT[?timeout_s=N&n_action_steps=K]' an `OpenPIPolicy` client of an
+    openpi-style server (`serve --protocol openpi`, or openpi's own); a path loads a DiVLA checkpoint (or a privileged-policy one, divla_drake/privileged.py,
     which takes ``PATH?position_noise=SIGMA&yaw_noise=SIGMA``: a perception error of SIGMA m per
     axis, and of SIGMA rad about the vertical, fixed per object and episode, on the object poses it
     sees; or ``PATH?localizer=LOC``: the poses estimated from the camera views by the localizer
@@ -148,9 +149,12 @@ def resolve_policy(spec: str):
     spec = str(spec)
     if spec == "expert":
         return "expert"
-    if spec.startswith(("ws://", "wss://")):
+    if spec.startswith(("ws://", "wss://", "openpi://")):
         try:
-            from divla_drake.systems.remote_policy import shared_client
+            if spec.startswith("openpi://"):
+                from divla_drake.systems.openpi_protocol import shared_client
+            else:
+                from divla_drake.systems.remote_policy import shared_client
 
             return shared_client(spec)
         except (ValueError, ImportError) as e:

@@ -202,15 +202,15 @@ def test_eval_on_a_slot_policy_with_a_cut_localizer_option(slot_ckpt, pipeline, 
 
 
 # --- serve ----------------------------------------------------------------------------------------
-def test_serve_says_a_pipeline_cannot_be_served(pipeline, tmp_path):
-    line = check("serve", ["--policy", pipeline, "--port", "0"], pipeline, "pipeline", "cannot serve",
-                 "divla_drake.eval", cwd=tmp_path)
-    assert "re-save" not in line
+def test_serve_on_a_pipeline_with_a_cut_localizer(pipeline, tmp_path):
+    # A localizer pipeline is served (the client sends the station's calibration); a damaged one is not.
+    cut(pipeline / "localizer" / "localizer.pt")
+    check("serve", ["--policy", pipeline, "--port", "0"], pipeline, "localizer", "damaged", cwd=tmp_path)
 
 
-def test_serve_says_a_slot_policy_cannot_be_served(slot_ckpt, tmp_path):
-    check("serve", ["--policy", slot_ckpt, "--port", "0"], slot_ckpt, "slot-policy", "cannot serve",
-          cwd=tmp_path)
+def test_serve_says_a_slot_policy_over_true_poses_cannot_be_served(slot_ckpt, tmp_path):
+    check("serve", ["--policy", slot_ckpt, "--port", "0"], slot_ckpt, "slot policy", "true poses",
+          "?localizer=LOC", cwd=tmp_path)
 
 
 @pytest.mark.parametrize("name", ["weights_cut", "weights_header_corrupt", "normalization_cut", "empty_dir",
