@@ -10,6 +10,7 @@ this project's codec, so a codec that drifts from openpi's fails here.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import threading
 from contextlib import contextmanager
 
@@ -293,3 +294,115 @@ def test_serve_refuses_what_no_observation_can_drive(spec, words, capsys):
     assert serve.main(["--policy", spec, "--port", "0"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and words in err
+
+
+class TriangulatingPolicy(SeededPolicy):
+    """A policy that, like the localizer pipeline, triangulates with the station's cameras."""
+
+    made: list = []
+
+    def __init__(self):
+        super().__init__()
+        self.cameras = None
+        TriangulatingPolicy.made.append(self)
+
+    def use_cameras(self, cameras) -> None:
+        self.cameras = list(cameras)
+
+
+def test_the_station_calibration_reaches_a_triangulating_policy_or_is_checked():
+    from divla_drake.scenario import load_scenario
+
+    scenario = load_scenario("sorting")
+    trained = [dataclasses.asdict(c) for c in scenario.cameras]
+    shifted = scenario.with_camera_shift().cameras
+    assert shifted != scenario.cameras
+    TriangulatingPolicy.made.clear()
+    server = serve.PolicyServer(TriangulatingPolicy, {**META, "camera_calibration": trained}, port=0)
+    with server.running() as url, remote.RemotePolicy(url, timeout_s=10) as client:
+        client.reset(0)
+        client.use_cameras(shifted)  # as divla_drake.episode does after each reset
+        assert TriangulatingPolicy.made[-1].cameras == list(shifted)
+    # openpi's protocol cannot carry it: the client refuses a station whose cameras differ.
+    server = serve.PolicyServer(TriangulatingPolicy, {**META, "camera_calibration": trained}, port=0,
+                                protocol="openpi")
+    with server.running() as url:
+        client = openpi.OpenPIPolicy.from_spec(f"openpi://{url[len('ws://'):]}?timeout_s=10")
+        client.use_cameras(scenario.cameras)  # the calibration it serves with: fine
+        with pytest.raises(remote.RemotePolicyError, match="cannot send it; pass --policy ws://"):
+            client.use_cameras(shifted)
+        client.close()
+
+
+def render_views(scenario, seed: int) -> dict:
+    """The scenario's camera images of a sorting layout, the robot at home, no simulation."""
+    from divla_drake.station import make_station
+    from divla_drake.tasks import get_task
+
+    station = make_station(scenario, get_task("sorting").sample_layout(scenario, seed), "expert")
+    context = station.diagram.CreateDefaultContext()
+    station.initialize(context)
+    return {c.name: np.array(station.diagram.GetOutputPort(f"{c.name}_image").Eval(context).data)[..., :3]
+            for c in scenario.cameras}
+
+
+@pytest.mark.slow
+def test_a_localizer_pipeline_is_served_with_the_station_calibration():
+    from divla_drake.policies.resolve import resolve_policy
+    from divla_drake.scenario import load_scenario
+    from divla_drake.station import home_action
+
+    pipeline = "divla_drake/checkpoints/localizer_slot_policy"
+    scenario = load_scenario("sorting").replace(setting="seen")
+    shifted = scenario.with_camera_shift()
+    make_policy, metadata = serve.servable(pipeline)
+    assert metadata["camera_calibration"] == [dataclasses.asdict(c) for c in scenario.cameras]
+    served_policies = []
+    server = serve.PolicyServer(lambda: served_policies.append(make_policy()) or served_policies[-1], metadata,
+                                port=0)
+    q = home_action()
+    obs = {"images": render_views(shifted, 1), "state": q, "joint_state": np.r_[q, np.zeros_like(q)],
+           "instruction": "sort the objects"}
+    local, wrong = resolve_policy(pipeline).fork(), resolve_policy(pipeline).fork()
+    local.use_cameras(shifted.cameras)  # the views' own calibration; `wrong` keeps the trained one
+    with server.running() as url, remote.RemotePolicy(url, timeout_s=60) as client:
+        client.reset(3)
+        client.use_cameras(shifted.cameras)
+        for policy in (local, wrong):
+            policy.reset(3)
+        for _ in range(2):
+            got, expected = client.infer(obs), local.infer(obs)
+            wrong.infer(obs)
+            np.testing.assert_array_equal(got["actions"], expected["actions"])
+            assert got["reasoning"] == expected["reasoning"]
+            seen = served_policies[-1].last_poses
+            assert seen and sorted(seen) == sorted(local.last_poses)
+            for name, X in seen.items():
+                np.testing.assert_array_equal(X, local.last_poses[name])
+                # Without the station's calibration the same views triangulate elsewhere.
+                assert np.linalg.norm(X[:3, 3] - wrong.last_poses[name][:3, 3]) > 0.05
+        small = [dataclasses.replace(c, width=64, height=64) for c in scenario.cameras]
+        with pytest.raises(remote.RemotePolicyError, match="refused the request: .*the localizer was trained at 224x224"):
+            client.use_cameras(small)
+
+
+@pytest.mark.slow
+def test_an_episode_through_openpi_equals_the_in_process_one(tmp_path):
+    from divla_drake.episode import run_episode
+    from divla_drake.models.divla.testing import make_untrained_checkpoint
+    from divla_drake.scenario import load_scenario
+
+    checkpoint = make_untrained_checkpoint(tmp_path / "ckpt")
+    short = tmp_path / "short.yaml"
+    short.write_text("sorting:\n  time_limit_base: 1.0\n  time_limit_per_object: 1.0\n")
+    scenario = load_scenario("sorting", filename=short).replace(setting="seen")
+    reference = run_episode(scenario, 1, str(checkpoint))
+    assert reference["error"] is None and reference["policy_queries"] >= 2
+    server = serve.PolicyServer.from_spec(checkpoint, port=0, protocol="openpi")
+    with server.running() as url:
+        got = run_episode(scenario, 1, f"openpi://{url[len('ws://'):]}?timeout_s=60")
+
+    def key(ep):
+        return (ep["seed"], ep["objects"], ep["reasoning_trace"], ep["sim_time_s"], ep["policy_queries"])
+
+    assert got["error"] is None and key(got) == key(reference)
