@@ -9,9 +9,7 @@ replaced with --overwrite; without either it is refused.
 Episodes run serially, in --workers processes, or as Ray tasks (--ray, on a local instance or a
 cluster); all three give the same per-episode results for the same seeds. --resume reruns only
 the episodes missing from (or failed in) an existing episodes.jsonl. `--policy ws://HOST:PORT`
-queries a policy server (`python -m divla_drake.serve`) instead of loading the network here;
-`--policy openpi://HOST:PORT` one that speaks openpi's protocol (`serve --protocol openpi`, or
-openpi's own server).
+(`openpi://HOST:PORT`: openpi's protocol) queries a policy server instead of loading the network.
 
 An episode that cannot run gets a record with "error" set and its objects marked "not_run",
 and the evaluation goes on: whatever it raised (SystemExit from a failed Drake check too; only
@@ -150,12 +148,12 @@ def _previous_records(jsonl: Path, policy: str, wanted: set[tuple[str, int]]) ->
 
 
 def _check_policy_server(remote, scenario, n_action_steps: int | None) -> int:
-    """Asks a policy server for its metadata; returns the n_action_steps to use."""
+    """Asks a policy server for its metadata, gives it the station's camera calibration (ws://; an
+    openpi:// one checks it); returns the n_action_steps to use."""
     from divla_drake.systems.remote_policy import RemotePolicyError
 
     try:
         served, steps = list(remote.camera_names), remote.n_action_steps
-        # A localizer pipeline's calibration: sent (ws://), or checked against the station's (openpi://).
         remote.use_cameras(scenario.cameras)
     except RemotePolicyError as e:
         raise UsageError(str(e)) from None
@@ -180,11 +178,9 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
     "all".
 
     Args:
-        policy: "expert", a checkpoint directory, "ws://HOST:PORT[?timeout_s=N]" (a policy
-            server; its n_action_steps is the default of `n_action_steps`), or
-            "openpi://HOST:PORT[?timeout_s=N&n_action_steps=K]" (an openpi-style one); None: the task's
-            default (`default_policy`: the shipped DiVLA-tiny over object tokens for sorting, else
-            the expert).
+        policy: "expert", a checkpoint directory, "ws://HOST:PORT[?timeout_s=N]" or "openpi://..."
+            (a policy server; its n_action_steps is the default of `n_action_steps`); None: the
+            task's default (`default_policy`: the pixel DiVLA for sorting, else the expert).
         workers: processes (or, with `ray=True`, the local Ray instance's CPUs; 1 means all).
         ray: False; True for a local Ray instance; or a cluster address for `ray.init`.
         resume: keep the episodes already in out/episodes.jsonl without an error and run only
@@ -440,11 +436,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-shift", action="store_true",
                    help="move the cameras to the scenario's shifted_cameras (view-shift experiment)")
     p.add_argument("--policy", default=None,
-                   help="default: the shipped DiVLA-tiny (object tokens behind the localizer) for sorting, "
-                        "the end-to-end DiVLA-tiny for vqa, the expert otherwise; "
-                        "'expert', a DiVLA checkpoint directory, or ws://HOST:PORT[?timeout_s=N], a "
-                        "`python -m divla_drake.serve` policy server (timeout_s: per reply, default 30), or "
-                        "openpi://HOST:PORT[?timeout_s=N&n_action_steps=K], an openpi-style policy server")
+                   help="default: the task's (the pixel DiVLA for sorting and vqa, else the expert); 'expert', "
+                        "a checkpoint or pipeline directory, ws://HOST:PORT[?timeout_s=N] (`python -m "
+                        "divla_drake.serve`; timeout_s per reply, default 30) or openpi://HOST:PORT[?...]")
     p.add_argument("--setting", default="all",
                    help="a setting of the task, several comma-separated (seen,mixed), or 'all'")
     p.add_argument("--episodes", type=int, default=10, help="episodes per setting")
