@@ -357,6 +357,9 @@ def test_a_localizer_pipeline_is_served_with_the_station_calibration():
     shifted = scenario.with_camera_shift()
     make_policy, metadata = serve.servable(pipeline)
     assert metadata["camera_calibration"] == [dataclasses.asdict(c) for c in scenario.cameras]
+    # The same pair named as eval names it, CKPT?localizer=LOC, is served the same way.
+    spec = f"{pipeline}/policy?localizer={pipeline}/localizer"
+    assert serve.servable(spec)[1] == {**metadata, "checkpoint": spec}
     served_policies = []
     server = serve.PolicyServer(lambda: served_policies.append(make_policy()) or served_policies[-1], metadata,
                                 port=0)
