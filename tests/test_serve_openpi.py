@@ -1,16 +1,21 @@
 """openpi's websocket policy protocol, both ways, on loopback (issue #39).
 
-`openpi-client` is not on PyPI, and it pins numpy<2 beside this project's numpy 2, so it cannot
-be installed here. The openpi side of each test is a fixture written from openpi's wire format
-(packages/openpi-client/src/openpi_client/msgpack_numpy.py, websocket_client_policy.py and
+`openpi-client` (PyPI 0.1.2) pins numpy<2, which cannot live beside this project's numpy 2, so it
+is no extra of this project. The openpi side of most tests is a fixture written from openpi's wire
+format (packages/openpi-client/src/openpi_client/msgpack_numpy.py, websocket_client_policy.py and
 src/openpi/serving/websocket_policy_server.py): its own msgpack encoding with bytes keys, not
-this project's codec, so a codec that drifts from openpi's fails here.
+this project's codec, so a codec that drifts from openpi's fails here. The last two run the real
+package from a Python of its own, when DIVLA_OPENPI_PYTHON names one (docs/evaluation.md).
 """
 
 from __future__ import annotations
 
 import asyncio
 import dataclasses
+import json
+import os
+import select
+import subprocess
 import threading
 from contextlib import contextmanager
 
@@ -409,3 +414,106 @@ def test_an_episode_through_openpi_equals_the_in_process_one(tmp_path):
         return (ep["seed"], ep["objects"], ep["reasoning_trace"], ep["sim_time_s"], ep["policy_queries"])
 
     assert got["error"] is None and key(got) == key(reference)
+
+
+# -- the real openpi-client, from a Python of its own (it pins numpy<2) -----------------------------
+OPENPI_PYTHON = os.environ.get("DIVLA_OPENPI_PYTHON")
+needs_openpi_client = pytest.mark.skipif(
+    not OPENPI_PYTHON, reason="set DIVLA_OPENPI_PYTHON to a Python with openpi-client installed: it pins "
+                              "numpy<2, so it needs a venv of its own (docs/evaluation.md)")
+# The client side: openpi_client.WebsocketClientPolicy on the observations in argv[2].
+REAL_CLIENT = r"""
+import json, sys
+import numpy as np
+from openpi_client import websocket_client_policy
+url, obs_file, out = sys.argv[1:4]
+stored = np.load(obs_file)
+policy = websocket_client_policy.WebsocketClientPolicy(host=url)
+result = {"metadata": policy.get_server_metadata(), "replies": []}
+for k in range(int(stored["n"])):
+    obs = {key.split("|")[1]: stored[key] for key in stored.files if key.startswith(f"{k}|")}
+    obs["prompt"], obs["episode_seed"] = "sort the objects", 7
+    reply = policy.infer(obs)
+    result["replies"].append({"actions": reply["actions"].tolist(), "dtype": reply["actions"].dtype.str,
+                              "reasoning": reply["reasoning"], "infer_ms": reply["server_timing"]["infer_ms"]})
+try:
+    policy.infer({"prompt": "no images"})
+except RuntimeError as e:
+    result["error"] = str(e)
+json.dump(result, open(out, "w"))
+"""
+# The server side: openpi's WebsocketPolicyServer loop over openpi_client.msgpack_numpy.
+REAL_CODEC_SERVER = r"""
+import asyncio, sys
+import numpy as np
+from openpi_client import msgpack_numpy
+from websockets.asyncio.server import serve
+
+async def handler(ws):
+    await ws.send(msgpack_numpy.packb({"camera_names": ["front", "side", "wrist"], "n_action_steps": 4}))
+    async for data in ws:
+        obs = msgpack_numpy.unpackb(data)
+        if obs["prompt"] == "fail":
+            await ws.send("Traceback (most recent call last):\nValueError: boom")
+            await ws.close(1011, "Internal server error. Traceback included in previous frame.")
+            return
+        images = sum(float(obs[f"observation/{c}_image"].mean()) for c in ("front", "side", "wrist"))
+        actions = np.tile(obs["observation/state"] + images / 1e3, (10, 1)).astype(np.float32)
+        await ws.send(msgpack_numpy.packb({"actions": actions, "server_timing": {"infer_ms": 1.0}}))
+
+async def main():
+    async with serve(handler, "127.0.0.1", 0, compression=None, max_size=None) as server:
+        print(server.sockets[0].getsockname()[1], flush=True)
+        await asyncio.sleep(120)
+
+asyncio.run(main())
+"""
+
+
+def _no_proxy_env() -> dict:
+    env = {k: v for k, v in os.environ.items() if "proxy" not in k.lower()}
+    return {**env, "PYTHONNOUSERSITE": "1"}
+
+
+@needs_openpi_client
+def test_the_real_openpi_client_drives_serve_protocol_openpi(tmp_path):
+    observations = [openpi.to_openpi(observation(k)) for k in range(3)]
+    np.savez(tmp_path / "obs.npz", n=len(observations),
+             **{f"{k}|{key}": v for k, obs in enumerate(observations) for key, v in obs.items() if key != "prompt"})
+    (tmp_path / "client.py").write_text(REAL_CLIENT)
+    with served("openpi") as url:
+        subprocess.run([OPENPI_PYTHON, str(tmp_path / "client.py"), url, str(tmp_path / "obs.npz"),
+                        str(tmp_path / "out.json")], check=True, timeout=60, env=_no_proxy_env())
+    result = json.loads((tmp_path / "out.json").read_text())
+    assert result["metadata"]["camera_names"] == CAMERAS and result["metadata"]["n_action_steps"] == 3
+    local = SeededPolicy()
+    local.reset(7)
+    for k, reply in enumerate(result["replies"]):
+        expected = local.infer({**observation(k), "instruction": "sort the objects"})
+        assert reply["dtype"] == "<f4" and reply["reasoning"] == expected["reasoning"]
+        np.testing.assert_array_equal(np.asarray(reply["actions"], np.float32), expected["actions"])
+    assert "Error in inference server" in result["error"] and "observation lacks" in result["error"]
+
+
+@needs_openpi_client
+def test_openpi_url_client_against_a_server_on_openpi_clients_codec(tmp_path):
+    (tmp_path / "server.py").write_text(REAL_CODEC_SERVER)
+    proc = subprocess.Popen([OPENPI_PYTHON, str(tmp_path / "server.py")], stdout=subprocess.PIPE, text=True,
+                            env=_no_proxy_env())
+    try:
+        assert select.select([proc.stdout], [], [], 30)[0], "the openpi-codec server did not start"
+        port = int(proc.stdout.readline())
+        client = openpi.OpenPIPolicy.from_spec(f"openpi://127.0.0.1:{port}?timeout_s=20")
+        assert client.n_action_steps == 4 and client.camera_names == tuple(CAMERAS)
+        client.reset(0)
+        for k in range(2):
+            obs = observation(k)
+            reply = client.infer(obs)
+            assert reply["actions"].dtype == np.float32 and reply["reasoning"] == ""
+            np.testing.assert_array_equal(reply["actions"], fixture_actions(openpi.to_openpi(obs)))
+        with pytest.raises(remote.RemotePolicyError, match="failed the request: ValueError: boom"):
+            client.infer({**observation(0), "instruction": "fail"})
+        client.close()
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
