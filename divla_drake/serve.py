@@ -216,8 +216,8 @@ class PolicyServer:
 
         self._loop = asyncio.get_running_loop()
         self._stop = self._loop.create_future()
-        async with serve(self._handle, self.host, self.port, compression=None,
-                         max_size=MAX_MESSAGE_BYTES) as server:
+        async with serve(self._handle, self.host, self.port, compression=None, max_size=MAX_MESSAGE_BYTES,
+                         process_request=_health_check) as server:
             self.port = server.sockets[0].getsockname()[1]
             if ready is not None:
                 ready(self.url)
@@ -258,6 +258,13 @@ class PolicyServer:
         finally:
             self.stop()
             thread.join(timeout=10)
+
+
+def _health_check(connection, request):
+    """GET /healthz is answered "OK" over plain HTTP, as openpi's server does (for load balancers)."""
+    import http
+
+    return connection.respond(http.HTTPStatus.OK, "OK\n") if request.path == "/healthz" else None
 
 
 class Unservable(ValueError):

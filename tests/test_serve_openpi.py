@@ -207,6 +207,10 @@ def test_openpi_client_fixture_drives_serve_protocol_openpi():
         client = FixtureClient(url)
         assert client.metadata["camera_names"] == CAMERAS and client.metadata["n_action_steps"] == 3
         assert client.metadata["observation_keys"] == openpi.observation_keys(CAMERAS)
+        import urllib.request
+
+        opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))  # loopback, never a proxy
+        assert opener.open(f"http://{url[len('ws://'):]}/healthz", timeout=10).read() == b"OK\n"
         local = SeededPolicy()
         local.reset(7)
         for k in range(3):
