@@ -9,7 +9,7 @@ replaced with --overwrite; without either it is refused.
 Episodes run serially, in --workers processes, or as Ray tasks (--ray, on a local instance or a
 cluster); all three give the same per-episode results for the same seeds. --resume reruns only
 the episodes missing from (or failed in) an existing episodes.jsonl. `--policy ws://HOST:PORT`
-queries a policy server (`python -m divla_drake.serve`) instead of loading the network here.
+(`openpi://HOST:PORT`: openpi's protocol) queries a policy server instead of loading the network.
 
 An episode that cannot run gets a record with "error" set and its objects marked "not_run",
 and the evaluation goes on: whatever it raised (SystemExit from a failed Drake check too; only
@@ -113,18 +113,20 @@ def failed_record(job: tuple, error: str) -> dict:
 
 
 def _check_policy_server(remote, scenario, n_action_steps: int | None) -> int:
-    """Asks a policy server for its metadata; returns the n_action_steps to use."""
+    """Asks a policy server for its metadata, gives it the station's camera calibration (ws://; an
+    openpi:// one checks it); returns the n_action_steps to use."""
     from divla_drake.systems.remote_policy import RemotePolicyError
 
     try:
-        meta = remote.metadata
+        served, steps = list(remote.camera_names), remote.n_action_steps
+        remote.use_cameras(scenario.cameras)
     except RemotePolicyError as e:
         raise UsageError(str(e)) from None
     cameras = [c.name for c in scenario.cameras]
-    if list(meta["camera_names"]) != cameras:
+    if served and served != cameras:  # an openpi server need not name its cameras
         raise UsageError(f"the scenario's cameras {cameras} do not match the served policy's "
-                         f"{list(meta['camera_names'])}; use a scenario with those cameras, in that order")
-    return n_action_steps or int(meta["n_action_steps"])
+                         f"{served}; use a scenario with those cameras, in that order")
+    return n_action_steps or steps
 
 
 def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all", episodes: int = 10,
@@ -142,10 +144,9 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
     "all".
 
     Args:
-        policy: "expert", a checkpoint directory, or "ws://HOST:PORT[?timeout_s=N]" (a policy
-            server; its n_action_steps is the default of `n_action_steps`); None: the task's
-            default (`default_policy`: the shipped DiVLA-tiny over object tokens for sorting, else
-            the expert).
+        policy: "expert", a checkpoint directory, "ws://HOST:PORT[?timeout_s=N]" or "openpi://..."
+            (a policy server; its n_action_steps is the default of `n_action_steps`); None: the
+            task's default (`default_policy`: the pixel DiVLA for sorting, else the expert).
         workers: processes (or, with `ray=True`, the local Ray instance's CPUs; 1 means all).
         ray: False; True for a local Ray instance; or a cluster address for `ray.init`.
         resume: keep the episodes already in out/episodes.jsonl without an error and run only
@@ -184,7 +185,7 @@ def run(task: str = "sorting", *, policy: str | None = None, setting: str = "all
         base = base.with_camera_shift()
     if visual != "none":
         base = base.with_visual(visual)
-    if str(policy).startswith(("ws://", "wss://")):
+    if str(policy).startswith(("ws://", "wss://", "openpi://")):
         n_action_steps = _check_policy_server(policy_obj, base, n_action_steps)
     out = Path(out)
     check_out_dir(out)
@@ -406,10 +407,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-shift", action="store_true",
                    help="move the cameras to the scenario's shifted_cameras (view-shift experiment)")
     p.add_argument("--policy", default=None,
-                   help="default: the shipped DiVLA-tiny (object tokens behind the localizer) for sorting, "
-                        "the end-to-end DiVLA-tiny for vqa, the expert otherwise; "
-                        "'expert', a DiVLA checkpoint directory, or ws://HOST:PORT[?timeout_s=N], a "
-                        "`python -m divla_drake.serve` policy server (timeout_s: per reply, default 30)")
+                   help="default: the task's (the pixel DiVLA for sorting and vqa, else the expert); 'expert', "
+                        "a checkpoint or pipeline directory, ws://HOST:PORT[?timeout_s=N] (`python -m "
+                        "divla_drake.serve`; timeout_s per reply, default 30) or openpi://HOST:PORT[?...]")
     p.add_argument("--setting", default="all",
                    help="a setting of the task, several comma-separated (seen,mixed), or 'all'")
     p.add_argument("--episodes", type=int, default=10, help="episodes per setting")
