@@ -27,6 +27,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
+from cli_checks import assert_exit_2
 
 from divla_drake.results import read_episodes
 
@@ -188,16 +189,6 @@ def run_eval(cmd) -> tuple[subprocess.CompletedProcess, float]:
     t0 = time.monotonic()
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=TIMEOUT_S)
     return proc, time.monotonic() - t0
-
-
-def assert_exit_2(proc: subprocess.CompletedProcess, *words: str) -> str:
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
-    assert proc.returncode == 2, (proc.returncode, proc.stderr[-3000:])
-    assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr[-3000:]
-    for word in words:
-        assert word in lines[0], (word, lines[0])
-    return lines[0]
 
 
 def assert_run_went_on(proc: subprocess.CompletedProcess, out: Path, episodes: int) -> list[dict]:

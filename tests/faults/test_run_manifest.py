@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from cli_checks import assert_exit_2
 
 from divla_drake.results import (
     checkpoint_hash,
@@ -71,14 +72,9 @@ def eval_cli(out: Path, *args, scenario_file: Path | None = None, policy: str = 
 
 
 def assert_refused(proc: subprocess.CompletedProcess, out: Path, before: dict, *words: str) -> str:
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
-    assert proc.returncode == 2, (proc.returncode, proc.stderr[-3000:])
-    assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr[-3000:]
-    for word in words:
-        assert word in lines[0], (word, lines[0])
+    line = assert_exit_2(proc, *words)
     assert tree_hashes(out) == before, "a refused run changed --out"
-    return lines[0]
+    return line
 
 
 # -- an --out that holds results, without --resume ---------------------------------------------------
