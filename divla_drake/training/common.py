@@ -17,6 +17,8 @@ from divla_drake.cli import UsageError
 LOG_FILE = "train_log.csv"
 PLOT_FILE = "loss.png"
 LOG_FIELDS = ("step", "loss", "diffusion_loss", "ntp_loss", "lr", "wall_time")
+# accelerate's mixed-precision modes (training/parallel.py).
+MIXED_PRECISION = ("no", "fp16", "bf16")
 
 
 def ema_decay(step: int, power: float, max_decay: float = 0.9999) -> float:
@@ -184,19 +186,22 @@ def changed_options(saved: dict, given: dict, added_later: dict, ignore=()) -> l
 class TrainLog:
     """A run's ``train_log.csv`` and progress bar. Each step adds [loss, diffusion_loss, ntp_loss,
     lr] to a window; every ``log_every`` steps and at ``end`` the window's means become a row.
-    ``wall`` counts training seconds (pause() leaves checkpoint writes out)."""
+    ``wall`` counts training seconds (pause() leaves checkpoint writes out). ``write=False`` (the
+    other processes of a data-parallel run) keeps the windows but writes no file and shows no bar."""
 
     def __init__(self, out: Path, step: int, end: int, log_every: int, *, total: int, desc: str,
-                 progress: bool, wall: float = 0.0):
+                 progress: bool, wall: float = 0.0, write: bool = True):
         from tqdm import tqdm
 
         self.path, self.end, self.log_every, self.wall = out / LOG_FILE, end, log_every, wall
-        kept = read_log(self.path, step)  # drop rows logged after the checkpoint we resume from
-        with self.path.open("w", newline="") as f:
-            csv.DictWriter(f, LOG_FIELDS).writeheader()
-            csv.DictWriter(f, LOG_FIELDS).writerows(kept)
+        self.write = write
+        if write:
+            kept = read_log(self.path, step)  # drop rows logged after the checkpoint we resume from
+            with self.path.open("w", newline="") as f:
+                csv.DictWriter(f, LOG_FIELDS).writeheader()
+                csv.DictWriter(f, LOG_FIELDS).writerows(kept)
         self.window: list[list[float]] = []
-        self.bar = tqdm(total=total, initial=step, desc=desc, unit="step", disable=not progress,
+        self.bar = tqdm(total=total, initial=step, desc=desc, unit="step", disable=not (progress and write),
                         file=sys.stderr)
         self.pause()
 
@@ -213,12 +218,13 @@ class TrainLog:
         if step % self.log_every and step != self.end:
             return None
         window, self.window = self.window, []
-        log_window(self.path, step, window, self.wall)
+        if self.write:
+            log_window(self.path, step, window, self.wall)
         return window
 
     def close(self, step: int) -> None:
         """Writes the steps since the last row (an interrupted run) and closes the bar."""
         self.bar.close()
-        if self.window:
+        if self.window and self.write:
             log_window(self.path, step, self.window, self.wall)
             self.window = []

@@ -20,6 +20,12 @@ checkpoint files it holds:
 
 Checkpoints are written every ``--ckpt-every`` steps, at the end, at ``--stop-at`` and on Ctrl-C.
 
+Several processes (``accelerate launch -m divla_drake.train ...``, or ``torchrun``) train one model
+data-parallel through ``accelerate.Accelerator`` (divla_drake/training/parallel.py): ``--batch-size``
+is the global batch, split over the processes and ``--grad-accum`` micro-steps; the result equals
+one process's with the same batch and accumulation up to float rounding; only the main process
+writes the directory. ``--mixed-precision bf16|fp16`` autocasts the loss's forward pass.
+
 Fast adaptation (paper §3.1, §4.7): ``--init CKPT --embodiment bimanual`` starts from a trained
 checkpoint instead of fresh weights, gives the named embodiment a freshly initialised head and
 keeps every other weight (models/divla/adaptation.py: new words join the vocabulary, the camera slots
@@ -54,7 +60,6 @@ from divla_drake.training.common import (
     changed_options,
     cosine_schedule,
     ema_update,
-    optimizer_step,
     plot_losses,
     read_log,
     save_state,
@@ -87,6 +92,9 @@ class RunState:
     noise_gen: object
     step: int = 0
     wall: float = 0.0
+    accelerator: object = None  # the run's accelerate.Accelerator
+    module: object = None  # parallel.LossForward(model), prepared (DDP across processes)
+    prepared_optimizer: object = None  # the optimizer as accelerate wraps it (accumulation, fp16)
 
 
 def _comparable(config: dict) -> dict:
@@ -232,15 +240,17 @@ def check_resume(saved: dict, options: dict, cfg, out: Path) -> None:
                          + (f" (it used {was})" if was else "") + "; pass the same values")
 
 
-def build(c: TrainConfig, p: Prepared):
+def build(c: TrainConfig, p: Prepared, accelerator):
     """The model step: the model (seeded), its statistics, optimizer, schedule and EMA copy, and
-    the state a --resume continues. Returns the RunState and the --vision-init record (or None)."""
+    the state a --resume continues, prepared by ``accelerator``. Returns the RunState and the
+    --vision-init record (or None)."""
     import torch
 
     from divla_drake.models.common.normalization import Normalizer
     from divla_drake.models.divla.modeling import build_model
+    from divla_drake.training.parallel import LossForward, run_device
 
-    device = torch.device(c.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    device = run_device(accelerator, c.device)
     torch.manual_seed(c.seed)
     random.seed(c.seed)
     np.random.seed(c.seed)
@@ -281,6 +291,12 @@ def build(c: TrainConfig, p: Prepared):
         np.random.set_state(saved["rng"]["numpy"])
         random.setstate(saved["rng"]["python"])
         state.noise_gen.set_state(saved["rng"]["noise"])
+    # Placed above already; every process starts from the same seeded weights.
+    state.module, state.prepared_optimizer = accelerator.prepare(
+        LossForward(state.model), state.optimizer, device_placement=[False, False])
+    if saved is not None and saved.get("scaler") is not None and accelerator.scaler is not None:
+        accelerator.scaler.load_state_dict(saved["scaler"])
+    state.accelerator = accelerator
     return state, vision_record
 
 
@@ -300,6 +316,7 @@ def save(out: Path, run: RunState, options: dict, fingerprint: dict, meta: dict)
         "tokenizer_words": getattr(run.model.tokenizer, "itos", None),
         "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
                 "python": random.getstate(), "noise": run.noise_gen.get_state()},
+        "scaler": run.accelerator.scaler.state_dict() if run.accelerator.scaler is not None else None,
     })
     plot_losses(out / LOG_FILE, out / PLOT_FILE)
 
@@ -310,9 +327,13 @@ def train_loop(c: TrainConfig, p: Prepared, run: RunState, checkpoint) -> bool:
     import torch
 
     from divla_drake.data.dataset import Collate, StreamSampler
+    from divla_drake.training.parallel import ShardedBatches, any_process, global_mean, optimizer_step, shard_of
 
-    cfg, device = p.model_config, run.noise_gen.device
-    sampler = StreamSampler(len(p.dataset), c.batch_size, seed=c.seed, start=run.step * c.batch_size)
+    cfg, device, acc = p.model_config, run.noise_gen.device, run.accelerator
+    shard = shard_of(acc)
+    sampler = ShardedBatches(StreamSampler(len(p.dataset), c.batch_size, seed=c.seed,
+                                           start=run.step * c.batch_size),
+                             rank=shard.rank, world=shard.world, grad_accum=c.grad_accum)
     loader = torch.utils.data.DataLoader(p.dataset, batch_sampler=sampler, num_workers=c.num_workers,
                                          collate_fn=Collate(run.model.tokenizer, cfg.max_text_len, p.emb.name),
                                          persistent_workers=c.num_workers > 0)
@@ -320,21 +341,28 @@ def train_loop(c: TrainConfig, p: Prepared, run: RunState, checkpoint) -> bool:
     run.model.train()
     # wall_time counts data loading and steps, not checkpoint writes.
     log = TrainLog(Path(c.out), run.step, end, c.log_every, total=end, desc=f"train {cfg.name}",
-                   progress=c.progress, wall=run.wall)
+                   progress=c.progress, wall=run.wall, write=acc.is_main_process)
     stop = StopOnInterrupt()
+    micro = []  # this optimizer step's [loss, diffusion_loss, ntp_loss] per micro-step
     try:
         for batch in loader:
-            if run.step >= end or stop.requested:
+            if not micro and (run.step >= end or any_process(acc, stop.requested)):
                 break
             batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
-            losses = run.model.compute_loss(batch, generator=run.noise_gen,
-                                            diffusion_repeats=c.diffusion_repeats)
             lr_now = run.optimizer.param_groups[0]["lr"]
-            optimizer_step(run.model, run.optimizer, run.scheduler, losses["loss"], c.grad_clip)
+            with acc.accumulate(run.module):
+                losses = run.module(batch, generator=run.noise_gen, diffusion_repeats=c.diffusion_repeats,
+                                    shard=shard)
+                stepped = optimizer_step(acc, run.model, run.prepared_optimizer, run.scheduler,
+                                         losses["loss"], c.grad_clip)
+            micro.append(global_mean(acc, torch.stack(
+                [losses[k].detach().float() for k in ("loss", "diffusion_loss", "ntp_loss")])))
+            if not stepped:
+                continue
+            values, micro = (micro[0] if len(micro) == 1 else np.mean(micro, axis=0).tolist()), []
             run.step += 1
             ema_update(run.ema_model, run.model, run.step, c.ema_power)
-            window = log.add(run.step, [losses[k].item() for k in ("loss", "diffusion_loss", "ntp_loss")]
-                             + [lr_now])
+            window = log.add(run.step, values + [lr_now])
             run.wall = log.wall
             if window is not None:
                 log.bar.set_postfix_str(f"loss {window[-1][0]:.4f} diff {window[-1][1]:.4f} "
@@ -342,7 +370,8 @@ def train_loop(c: TrainConfig, p: Prepared, run: RunState, checkpoint) -> bool:
                                         + (f" subgoal {losses['subgoal_loss'].item():.4f}"
                                            if cfg.subgoal_weight > 0 else ""))
             if run.step % c.ckpt_every == 0 and run.step != end:
-                checkpoint()
+                if acc.is_main_process:
+                    checkpoint()
                 log.pause()
     finally:
         stop.restore()
@@ -364,8 +393,14 @@ def run(spec: TrainConfig | str | Path, /, **options) -> dict:
     c = spec if isinstance(spec, TrainConfig) else TrainConfig(data=spec, **options)
     if isinstance(spec, TrainConfig) and options:
         raise TypeError(f"run(TrainConfig) takes no other options, got {sorted(options)}")
-    p = prepare(c)
-    state, vision_record = build(c, p)
+    from divla_drake.training.parallel import check_batch, make_accelerator
+
+    accelerator = make_accelerator(mixed_precision=c.mixed_precision, grad_accum=c.grad_accum,
+                                   device=c.device)
+    check_batch(c.batch_size, accelerator.num_processes, c.grad_accum)
+    with accelerator.main_process_first():  # the main process builds the frame cache, the others read it
+        p = prepare(c)
+    state, vision_record = build(c, p, accelerator)
     out, cfg, dataset = Path(c.out), p.model_config, p.dataset
     fingerprint = dataset.fingerprint()
     meta = {"config_name": cfg.name, "data": str(c.data), "n_episodes": len(dataset.episodes),
@@ -375,13 +410,16 @@ def run(spec: TrainConfig | str | Path, /, **options) -> dict:
             **({"vision_init": vision_record} if vision_record is not None else {})}
     start_step, wall_start = state.step, state.wall
     interrupted = train_loop(c, p, state, lambda: save(out, state, p.options, fingerprint, meta))
-    if interrupted:
-        print(f"\ninterrupted: saving step {state.step}; continue with --resume", file=sys.stderr)
-    save(out, state, p.options, fingerprint, meta)
-    return _summary(c, p, state.step, state.step - start_step, state.wall - wall_start)
+    if accelerator.is_main_process:
+        if interrupted:
+            print(f"\ninterrupted: saving step {state.step}; continue with --resume", file=sys.stderr)
+        save(out, state, p.options, fingerprint, meta)
+    accelerator.wait_for_everyone()  # the others return once the checkpoint is complete
+    return _summary(c, p, state.step, state.step - start_step, state.wall - wall_start,
+                    quiet=c.quiet or not accelerator.is_main_process)
 
 
-def _summary(c: TrainConfig, p: Prepared, step: int, ran: int, seconds: float) -> dict:
+def _summary(c: TrainConfig, p: Prepared, step: int, ran: int, seconds: float, quiet: bool) -> dict:
     out, dataset = Path(c.out), p.dataset
     log_path = out / LOG_FILE
     rows = read_log(log_path, step)
@@ -389,7 +427,7 @@ def _summary(c: TrainConfig, p: Prepared, step: int, ran: int, seconds: float) -
                "n_episodes": len(dataset.episodes), "first": rows[0] if rows else None,
                "last": rows[-1] if rows else None,
                "s_per_step": round(seconds / ran, 4) if ran else None}
-    if not c.quiet:
+    if not quiet:
         last = summary["last"]
         print(f"trained {p.model_config.name} to step {step}/{c.steps} on {len(dataset)} samples from "
               f"{len(dataset.episodes)} episodes"

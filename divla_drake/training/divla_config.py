@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 
 from divla_drake.cli import UsageError
 from divla_drake.data.dataset import CACHE_FORMATS
-from divla_drake.training.common import check_at_least_one
+from divla_drake.training.common import MIXED_PRECISION, check_at_least_one
 
 if TYPE_CHECKING:
     from divla_drake.models.divla.configuration import DiVLAConfig
@@ -26,9 +26,10 @@ NORM_MODES = ("min_max", "mean_std")
 # the option existed was trained with. A saved run's "embodiment" is missing too: such runs
 # trained the config's first embodiment from scratch (divla.check_resume fills it in).
 ADDED_LATER = {"init": None, "diffusion_repeats": 1, "keep_head": False, "vision_init": None,
-               "freeze_vision": False}
-# Saved options a resumed run may change: both cache formats give the same pixels.
-MAY_CHANGE = ("cache",)
+               "freeze_vision": False, "grad_accum": 1, "mixed_precision": "no"}
+# Saved options a resumed run may change: both cache formats give the same pixels; a run may move
+# to a machine with another precision (e.g. bf16 on GPUs, fp32 on a CPU).
+MAY_CHANGE = ("cache", "mixed_precision")
 
 
 @dataclasses.dataclass
@@ -41,7 +42,9 @@ class TrainConfig:
     out: str | Path  # checkpoint directory (EMA weights + training state)
     config: str | DiVLAConfig = "tiny"  # model config name (models/divla/configuration.py CONFIGS), or a DiVLAConfig
     resume: bool = False  # continue the run in ``out`` exactly
-    batch_size: int = 16
+    batch_size: int = 16  # the global batch of one optimizer step (all processes, all micro-steps)
+    grad_accum: int = 1  # micro-steps per optimizer step (each batch_size / (processes * grad_accum))
+    mixed_precision: str = "no"  # accelerate's autocast: "no", "fp16" (GPU) or "bf16"
     lr: float = 1e-4  # peak learning rate (Diffusion Policy's 1e-4)
     weight_decay: float = 1e-6
     warmup_steps: int | None = None  # None: min(500, steps / 20)
@@ -75,7 +78,7 @@ class TrainConfig:
     quiet: bool = False  # no closing summary line
 
     def __post_init__(self):
-        check_at_least_one(self, ("steps", "batch_size", "ckpt_every", "log_every", "threads"))
+        check_at_least_one(self, ("steps", "batch_size", "grad_accum", "ckpt_every", "log_every", "threads"))
         if not self.lr > 0:
             raise UsageError(f"--lr must be > 0, got {self.lr}")
         if self.diffusion_repeats < 1:
@@ -83,6 +86,7 @@ class TrainConfig:
         if self.stop_at is not None and not 0 < self.stop_at <= self.steps:
             raise UsageError(f"--stop-at must be in [1, --steps={self.steps}], got {self.stop_at}")
         for flag, name, allowed in (("cache", "cache", CACHE_FORMATS),
+                                    ("mixed-precision", "mixed_precision", MIXED_PRECISION),
                                     ("prediction-type", "prediction_type", PREDICTION_TYPES),
                                     ("denoiser", "denoiser", DENOISERS),
                                     ("action-norm", "action_norm", NORM_MODES),
@@ -142,7 +146,8 @@ class TrainConfig:
                 "augment": self.augment, "cache": self.cache, "init": _resolved(self.init),
                 "embodiment": embodiment, "diffusion_repeats": self.diffusion_repeats,
                 "keep_head": self.keep_head, "vision_init": _resolved(self.vision_init),
-                "freeze_vision": self.freeze_vision}
+                "freeze_vision": self.freeze_vision, "grad_accum": self.grad_accum,
+                "mixed_precision": self.mixed_precision}
 
 
 def _resolved(path) -> str | None:

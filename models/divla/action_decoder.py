@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..common.data_parallel import WHOLE, Shard
 from .configuration import DecoderConfig, EmbodimentConfig
 from .mlp_denoiser import ConditionalMLPDenoiser
 from .reasoning_injection import ReasoningInjection
@@ -136,6 +137,7 @@ class ActionDecoder(nn.Module):
         state: torch.Tensor,
         reasoning: torch.Tensor | None,
         embodiment: str,
+        shard: Shard = WHOLE,
     ) -> tuple[torch.Tensor, list | None]:
         """Everything that does not depend on the diffusion step, computed once per chunk.
 
@@ -144,6 +146,8 @@ class ActionDecoder(nn.Module):
             state: (B, S) normalized robot state.
             reasoning: (B, d) reasoning embedding, or None (injection off or absent).
             embodiment: which adapters to use.
+            shard: this process's part of a data-parallel batch (state dropout is drawn for
+                the global batch; models/common/data_parallel.py).
 
         Returns:
             ``(global_cond, film)``: (B, cond_dim + state_embed_dim) and the per-block FiLM list
@@ -155,7 +159,8 @@ class ActionDecoder(nn.Module):
         if p >= 1.0:
             state_embed = torch.zeros_like(state_embed)
         elif p > 0.0 and self.training:
-            keep = torch.rand(state_embed.shape[0], 1, device=state_embed.device) >= p
+            draw = torch.rand(shard.rows(state_embed.shape[0]), 1, device=state_embed.device)
+            keep = shard.local(draw) >= p
             state_embed = state_embed * keep.to(state_embed.dtype)
         global_cond = torch.cat([cond, state_embed], dim=-1)
         film = None
@@ -183,18 +188,19 @@ class ActionDecoder(nn.Module):
         state: torch.Tensor,
         reasoning: torch.Tensor | None,
         embodiment: str,
+        shard: Shard = WHOLE,
     ) -> torch.Tensor:
         """Predicts the noise (epsilon) or clean chunk for a noisy action chunk.
 
         Args:
             noisy: (B, H, D) noisy normalized actions.
             timestep: (B,) long diffusion steps.
-            cond, state, reasoning, embodiment: as in :meth:`condition`.
+            cond, state, reasoning, embodiment, shard: as in :meth:`condition`.
 
         Returns:
             (B, H, D).
         """
-        global_cond, film = self.condition(cond, state, reasoning, embodiment)
+        global_cond, film = self.condition(cond, state, reasoning, embodiment, shard)
         return self.denoise(noisy, timestep, global_cond, film, embodiment)
 
     def loss(
@@ -207,6 +213,7 @@ class ActionDecoder(nn.Module):
         embodiment: str,
         generator: torch.Generator | None = None,
         repeats: int = 1,
+        shard: Shard = WHOLE,
     ) -> torch.Tensor:
         """Masked denoising loss L_diff.
 
@@ -219,6 +226,9 @@ class ActionDecoder(nn.Module):
             repeats: noise draws (and timesteps) per sample, as MAR's diffusion batch multiplier:
                 the same expectation with less variance, for the price of the U-Net alone (the
                 condition, i.e. the VLM pass, is computed once).
+            shard: this process's part of a data-parallel batch: noise and timesteps are drawn
+                for the global batch and the padded mean is taken over it
+                (models/common/data_parallel.py).
 
         Returns:
             Scalar MSE averaged over unpadded (step, dim) entries (0 if all are padded).
@@ -227,17 +237,20 @@ class ActionDecoder(nn.Module):
             rep = lambda x: None if x is None else x.repeat_interleave(repeats, 0)  # noqa: E731
             actions, is_pad, cond, state, reasoning = map(rep, (actions, is_pad, cond, state, reasoning))
         b = actions.shape[0]
-        noise = torch.randn(actions.shape, generator=generator, device=actions.device)
-        t = torch.randint(
-            0, self.cfg.num_train_timesteps, (b,), generator=generator, device=actions.device
-        )
+        rows = shard.rows(b)
+        noise = shard.local(torch.randn((rows, *actions.shape[1:]), generator=generator, device=actions.device))
+        t = shard.local(torch.randint(
+            0, self.cfg.num_train_timesteps, (rows,), generator=generator, device=actions.device
+        ))
         noisy = self.train_scheduler.add_noise(actions.float(), noise, t)
-        pred = self.predict(noisy, t, cond, state, reasoning, embodiment)
+        pred = self.predict(noisy, t, cond, state, reasoning, embodiment, shard)
         target = noise if self.cfg.prediction_type == "epsilon" else actions.float()
         err = F.mse_loss(pred.float(), target, reduction="none")  # (B, H, D)
         if is_pad is None:
             return err.mean()
         valid = (~is_pad.bool()).to(err.dtype)[:, :, None]
+        if shard.world > 1:
+            return shard.mean((err * valid).sum(), valid.sum() * err.shape[-1])
         return (err * valid).sum() / (valid.sum() * err.shape[-1]).clamp(min=1.0)
 
     @torch.no_grad()

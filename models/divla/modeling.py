@@ -38,6 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..common.data_parallel import WHOLE, Shard
 from ..common.normalization import Normalizer
 from ..common.tokenizer import IGNORE_INDEX, HFTokenizer, TextTokenizer, WordTokenizer, collate_text
 from .action_decoder import ActionDecoder
@@ -236,7 +237,7 @@ class DiVLA(nn.Module):
     # ------------------------------------------------------------------ training
     def compute_loss(
         self, batch: dict[str, Any], generator: torch.Generator | None = None,
-        diffusion_repeats: int = 1,
+        diffusion_repeats: int = 1, shard: Shard = WHOLE,
     ) -> dict[str, torch.Tensor]:
         """Training loss ``L = L_diff + alpha * L_ntp`` (paper §3.2), plus
         ``subgoal_weight * L_subgoal`` when the config asks for it (not in the paper).
@@ -245,6 +246,10 @@ class DiVLA(nn.Module):
             batch: see the module docstring for keys and shapes.
             generator: RNG for diffusion noise and timesteps (None: global RNG).
             diffusion_repeats: noise draws per sample for L_diff (ActionDecoder.loss).
+            shard: this process's part of a data-parallel batch: per-sample noise is drawn for
+                the global batch and token means are taken over it
+                (models/common/data_parallel.py). The returned losses are this process's
+                share; their mean over the processes is the global batch's loss.
 
         Returns:
             dict of scalars: ``loss`` (to backprop), ``diffusion_loss``, ``ntp_loss`` (0 without an
@@ -274,7 +279,12 @@ class DiVLA(nn.Module):
             if labels is not None:
                 logits = out.logits[:, :-1].float()
                 target = labels[:, 1:]
-                if bool((target != IGNORE_INDEX).any()):
+                if shard.world > 1:  # every process joins the count's all-reduce
+                    ntp = shard.mean(F.cross_entropy(logits.reshape(-1, logits.shape[-1]),
+                                                     target.reshape(-1), ignore_index=IGNORE_INDEX,
+                                                     reduction="sum"),
+                                     (target != IGNORE_INDEX).sum())
+                elif bool((target != IGNORE_INDEX).any()):
                     ntp = F.cross_entropy(
                         logits.reshape(-1, logits.shape[-1]),
                         target.reshape(-1),
@@ -288,7 +298,7 @@ class DiVLA(nn.Module):
             cond = self._dp_condition(images, ids, prompt)
         diff = self.decoder.loss(
             actions, batch.get("action_is_pad"), cond, state, reasoning, emb, generator,
-            diffusion_repeats,
+            diffusion_repeats, shard,
         )
         loss = diff + cfg.ntp_weight * ntp
         subgoal = actions.new_zeros(())

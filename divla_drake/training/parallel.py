@@ -1,0 +1,137 @@
+"""Data-parallel training through ``accelerate.Accelerator``: what the trainers share.
+
+``python -m divla_drake.train ...`` runs as one process; ``accelerate launch -m divla_drake.train
+...`` or ``torchrun --nproc-per-node N -m divla_drake.train ...`` runs N copies that train one
+model together (docs/training.md, "Several processes"). The contract:
+
+* ``--batch-size`` is the global batch of one optimizer step, over all processes and
+  ``--grad-accum`` micro-steps. Every process walks the same seeded sample stream and takes its
+  own contiguous part of each micro-step (``ShardedBatches``), so no two processes load the same
+  sample and the samples trained on do not depend on the process count.
+* Per-sample randomness is drawn for the whole micro-step and sliced (models/common/data_parallel.py),
+  and the gradients are averaged (DDP): N processes give the weights one process gives with the
+  same ``--batch-size`` and ``--grad-accum``, up to float rounding. ``--grad-accum`` itself
+  changes the noise stream and averages micro-step means, so it is a saved option.
+* Every process holds the same weights, EMA and generator states after each step; only the main
+  process writes the log, plots and checkpoints.
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+
+from divla_drake.cli import UsageError
+from divla_drake.training.common import MIXED_PRECISION
+
+
+def make_accelerator(*, mixed_precision: str, grad_accum: int, device: str | None):
+    """The Accelerator of a run; UsageError for settings this machine cannot run.
+
+    ``device`` "cpu" forces the CPU (gloo between processes); otherwise accelerate picks this
+    process's GPU (or the CPU when there is none)."""
+    from accelerate import Accelerator, DistributedDataParallelKwargs
+    from accelerate.state import AcceleratorState, GradientState
+
+    if mixed_precision not in MIXED_PRECISION:
+        raise UsageError(f"--mixed-precision must be one of {', '.join(MIXED_PRECISION)}, "
+                         f"got {mixed_precision!r}")
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        # A second run in one process (tests, notebooks) may change the device, precision or
+        # accumulation, which accelerate keeps in process-wide singletons.
+        AcceleratorState._reset_state(reset_partial_state=True)
+        GradientState._reset_state()
+    try:
+        # find_unused_parameters: the heads of the embodiments not trained get no gradient.
+        return Accelerator(mixed_precision=mixed_precision, gradient_accumulation_steps=grad_accum,
+                           cpu=device == "cpu", step_scheduler_with_optimizer=False,
+                           kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)])
+    except ValueError as e:
+        raise UsageError(f"--mixed-precision {mixed_precision}: {e}") from None
+
+
+def run_device(accelerator, device: str | None) -> torch.device:
+    """The device this process trains on: --device in a single process, else accelerate's."""
+    if device is None or device == "cpu" or accelerator.num_processes == 1:
+        return torch.device(device) if device is not None else accelerator.device
+    raise UsageError(f"--device {device} with {accelerator.num_processes} processes: each process "
+                     f"trains on its own GPU (accelerate's); drop --device, or pass --device cpu")
+
+
+def shard_of(accelerator):
+    """This process's Shard of each micro-step (models/common/data_parallel.py)."""
+    from divla_drake.models.common.data_parallel import Shard
+
+    return Shard(accelerator.process_index, accelerator.num_processes)
+
+
+def check_batch(batch_size: int, processes: int, grad_accum: int) -> int:
+    """The per-process micro-batch of a global ``batch_size``; UsageError when it does not split."""
+    if batch_size % (processes * grad_accum):
+        raise UsageError(f"--batch-size {batch_size} is the global batch; it must split evenly into "
+                         f"{processes} process(es) x --grad-accum {grad_accum} micro-batches")
+    return batch_size // (processes * grad_accum)
+
+
+class ShardedBatches(torch.utils.data.Sampler):
+    """This process's micro-batches of a global batch sampler: micro-step a of process r takes
+    rows ``[(a W + r) m, (a W + r + 1) m)`` of each global batch, m = G / (W A)."""
+
+    def __init__(self, batches, *, rank: int, world: int, grad_accum: int):
+        self.batches, self.rank, self.world, self.grad_accum = batches, rank, world, grad_accum
+
+    def __iter__(self):
+        for batch in self.batches:
+            m = len(batch) // (self.world * self.grad_accum)
+            for a in range(self.grad_accum):
+                first = (a * self.world + self.rank) * m
+                yield batch[first:first + m]
+
+
+class LossForward(torch.nn.Module):
+    """``model.compute_loss`` as ``forward``: DDP averages gradients (and accelerate autocasts)
+    only through the wrapped module's forward."""
+
+    def __init__(self, model: torch.nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch: dict, **kwargs) -> dict:
+        return self.model.compute_loss(batch, **kwargs)
+
+
+def any_process(accelerator, flag: bool) -> bool:
+    """Whether ``flag`` holds on any process (a Ctrl-C seen by one stops all at the same step)."""
+    if accelerator.num_processes == 1:
+        return flag
+    t = torch.tensor([float(flag)], device=accelerator.device)
+    return bool(accelerator.reduce(t, "sum").item() > 0)
+
+
+def global_mean(accelerator, values: torch.Tensor) -> list[float]:
+    """The mean over the processes of each process's losses: the global batch's losses, since
+    each process's share is scaled so that they average to it (Shard.mean)."""
+    values = values.detach().float()
+    if accelerator.num_processes > 1:
+        values = accelerator.reduce(values, "mean")
+    return values.tolist()
+
+
+def optimizer_step(accelerator, module, optimizer, scheduler, loss, grad_clip: float) -> bool:
+    """One micro-step inside ``accelerator.accumulate``: backward, and at the last micro-step
+    clip, step and zero the gradients. Returns whether the optimizer stepped.
+
+    The same numbers as common.optimizer_step in one process: the clip is torch's on the unscaled
+    gradients. The schedule steps with every step, also one fp16's loss scaler skipped for
+    overflowing, so the learning rate stays a function of the step."""
+    accelerator.backward(loss)
+    if not accelerator.sync_gradients:
+        return False
+    if grad_clip > 0:
+        accelerator.unscale_gradients()
+        torch.nn.utils.clip_grad_norm_(module.parameters(), grad_clip)
+    optimizer.step()
+    scheduler.step()
+    optimizer.zero_grad(set_to_none=True)
+    return True
