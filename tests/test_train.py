@@ -61,10 +61,11 @@ def test_train_logs_and_exports_a_loadable_ema_checkpoint(expert_dir, tmp_path):
 
 @pytest.mark.slow
 def test_resume_is_exact(expert_dir, tmp_path):
-    _train(expert_dir, tmp_path / "straight", steps=6)
-    _train(expert_dir, tmp_path / "resumed", steps=6, stop_at=3)
+    # State dropout draws from the global RNG, which a resumed run must restore exactly.
+    _train(expert_dir, tmp_path / "straight", steps=6, state_dropout=0.3)
+    _train(expert_dir, tmp_path / "resumed", steps=6, stop_at=3, state_dropout=0.3)
     assert torch.load(tmp_path / "resumed" / divla.STATE_FILE, weights_only=False)["step"] == 3
-    _train(expert_dir, tmp_path / "resumed", steps=6, resume=True)
+    _train(expert_dir, tmp_path / "resumed", steps=6, resume=True, state_dropout=0.3)
     a, b = (torch.load(tmp_path / d / divla.STATE_FILE, weights_only=False) for d in ("straight", "resumed"))
     assert b["step"] == 6
     for key in ("model", "ema"):
@@ -74,7 +75,7 @@ def test_resume_is_exact(expert_dir, tmp_path):
     assert strip[0] == strip[1] and len(strip[0]) == 7
 
     with pytest.raises(train.UsageError, match="batch_size"):
-        _train(expert_dir, tmp_path / "resumed", steps=6, resume=True, batch_size=2)
+        _train(expert_dir, tmp_path / "resumed", steps=6, resume=True, batch_size=2, state_dropout=0.3)
 
 
 @pytest.mark.slow

@@ -344,8 +344,13 @@ def train_loop(c: TrainConfig, p: Prepared, run: RunState, checkpoint) -> bool:
                    progress=c.progress, wall=run.wall, write=acc.is_main_process)
     stop = StopOnInterrupt()
     micro = []  # this optimizer step's [loss, diffusion_loss, ntp_loss] per micro-step
+    batches = iter(loader)
+    if p.saved is not None:
+        # The iterator drew its base seed from the global RNG, which a fresh run did before its
+        # first step; a resumed run draws state dropout on from where the saved run stood.
+        torch.set_rng_state(p.saved["rng"]["torch"])
     try:
-        for batch in loader:
+        for batch in batches:
             if not micro and (run.step >= end or any_process(acc, stop.requested)):
                 break
             batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
