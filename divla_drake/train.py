@@ -40,9 +40,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grad-accum", type=int, default=1, metavar="N",
                    help="micro-steps per optimizer step: each process takes batch-size / (processes x N) "
                         "samples at a time")
-    p.add_argument("--mixed-precision", default="no", choices=MIXED_PRECISION,
+    p.add_argument("--mixed-precision", default=None, choices=MIXED_PRECISION,
                    help="accelerate's autocast of the forward pass: bf16 or fp16 (GPU; fp16 with a loss "
-                        "scaler); bf16 also runs on a CPU (docs/training.md)")
+                        "scaler); bf16 also runs on a CPU (docs/training.md). Default: what `accelerate "
+                        "launch --mixed_precision` or its config says, else no")
     p.add_argument("--lr", type=float, default=1e-4, help="peak learning rate (Diffusion Policy's 1e-4)")
     p.add_argument("--weight-decay", type=float, default=1e-6)
     p.add_argument("--warmup-steps", type=int, default=None, help="default: min(500, steps / 20)")

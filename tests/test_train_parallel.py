@@ -4,7 +4,6 @@ weights of 1 process on the same global batch, and only the main process writes.
 Run as a script, this file is one process of the 2-process run (launched by torch.distributed.run).
 """
 
-import json
 import os
 import subprocess
 import sys

@@ -327,7 +327,13 @@ def train_loop(c: TrainConfig, p: Prepared, run: RunState, checkpoint) -> bool:
     import torch
 
     from divla_drake.data.dataset import Collate, StreamSampler
-    from divla_drake.training.parallel import ShardedBatches, any_process, global_mean, optimizer_step, shard_of
+    from divla_drake.training.parallel import (
+        ShardedBatches,
+        any_process,
+        global_mean,
+        optimizer_step,
+        shard_of,
+    )
 
     cfg, device, acc = p.model_config, run.noise_gen.device, run.accelerator
     shard = shard_of(acc)
@@ -411,6 +417,8 @@ def run(spec: TrainConfig | str | Path, /, **options) -> dict:
     meta = {"config_name": cfg.name, "data": str(c.data), "n_episodes": len(dataset.episodes),
             "n_samples": len(dataset), "batch_size": c.batch_size, "steps": c.steps, "lr": c.lr,
             "seed": c.seed, "ema_power": c.ema_power, "embodiment": p.emb.name,
+            "grad_accum": c.grad_accum, "processes": accelerator.num_processes,
+            "mixed_precision": accelerator.mixed_precision,
             **({"init": p.options["init"]} if c.init is not None else {}),
             **({"vision_init": vision_record} if vision_record is not None else {})}
     start_step, wall_start = state.step, state.wall

@@ -26,7 +26,7 @@ NORM_MODES = ("min_max", "mean_std")
 # the option existed was trained with. A saved run's "embodiment" is missing too: such runs
 # trained the config's first embodiment from scratch (divla.check_resume fills it in).
 ADDED_LATER = {"init": None, "diffusion_repeats": 1, "keep_head": False, "vision_init": None,
-               "freeze_vision": False, "grad_accum": 1, "mixed_precision": "no"}
+               "freeze_vision": False, "grad_accum": 1, "mixed_precision": None}
 # Saved options a resumed run may change: both cache formats give the same pixels; a run may move
 # to a machine with another precision (e.g. bf16 on GPUs, fp32 on a CPU).
 MAY_CHANGE = ("cache", "mixed_precision")
@@ -44,7 +44,7 @@ class TrainConfig:
     resume: bool = False  # continue the run in ``out`` exactly
     batch_size: int = 16  # the global batch of one optimizer step (all processes, all micro-steps)
     grad_accum: int = 1  # micro-steps per optimizer step (each batch_size / (processes * grad_accum))
-    mixed_precision: str = "no"  # accelerate's autocast: "no", "fp16" (GPU) or "bf16"
+    mixed_precision: str | None = None  # "no", "fp16" (GPU), "bf16"; None: accelerate's (launch flag)
     lr: float = 1e-4  # peak learning rate (Diffusion Policy's 1e-4)
     weight_decay: float = 1e-6
     warmup_steps: int | None = None  # None: min(500, steps / 20)

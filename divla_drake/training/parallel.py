@@ -29,12 +29,13 @@ from divla_drake.training.common import MIXED_PRECISION
 def make_accelerator(*, mixed_precision: str, grad_accum: int, device: str | None):
     """The Accelerator of a run; UsageError for settings this machine cannot run.
 
-    ``device`` "cpu" forces the CPU (gloo between processes); otherwise accelerate picks this
-    process's GPU (or the CPU when there is none)."""
+    ``mixed_precision`` None leaves it to accelerate (``accelerate launch --mixed_precision`` or
+    its config file; "no" otherwise). ``device`` "cpu" forces the CPU (gloo between processes);
+    otherwise accelerate picks this process's GPU (or the CPU when there is none)."""
     from accelerate import Accelerator, DistributedDataParallelKwargs
     from accelerate.state import AcceleratorState, GradientState
 
-    if mixed_precision not in MIXED_PRECISION:
+    if mixed_precision is not None and mixed_precision not in MIXED_PRECISION:
         raise UsageError(f"--mixed-precision must be one of {', '.join(MIXED_PRECISION)}, "
                          f"got {mixed_precision!r}")
     if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
@@ -44,11 +45,16 @@ def make_accelerator(*, mixed_precision: str, grad_accum: int, device: str | Non
         GradientState._reset_state()
     try:
         # find_unused_parameters: the heads of the embodiments not trained get no gradient.
-        return Accelerator(mixed_precision=mixed_precision, gradient_accumulation_steps=grad_accum,
+        accelerator = Accelerator(mixed_precision=mixed_precision, gradient_accumulation_steps=grad_accum,
                            cpu=device == "cpu", step_scheduler_with_optimizer=False,
                            kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)])
     except ValueError as e:
         raise UsageError(f"--mixed-precision {mixed_precision}: {e}") from None
+    if accelerator.mixed_precision == "fp16" and accelerator.device.type == "cpu":
+        # accelerate would train in float32 without a word: there is no fp16 autocast on a CPU.
+        raise UsageError("--mixed-precision fp16 needs a GPU (CUDA autocast and a loss scaler); on a "
+                         "CPU pass bf16 or no")
+    return accelerator
 
 
 def run_device(accelerator, device: str | None) -> torch.device:
