@@ -15,7 +15,7 @@ def check_out_dir(out: Path) -> None:
     """Creates `out` and proves it writable, or raises UsageError naming it."""
     try:
         out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write_test"
+        probe = out / f".write_test.{os.getpid()}"  # per process: data-parallel ranks probe at once
         probe.write_text("")
         probe.unlink()
     except OSError as e:

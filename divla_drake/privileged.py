@@ -27,6 +27,7 @@ import sys
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from divla_drake.cli import UsageError
+from divla_drake.training.common import MIXED_PRECISION
 from divla_drake.training.slot_policy import ENCODERS, SlotPolicyTrainConfig, run
 
 
@@ -37,7 +38,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, required=True)
     p.add_argument("--resume", action="store_true", help="continue the run in --out exactly")
     p.add_argument("--stop-at", type=int, default=None, help="end this call at that step (resume later)")
-    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--batch-size", type=int, default=256,
+                   help="the global batch of one step, over all processes and --grad-accum micro-steps")
+    p.add_argument("--grad-accum", type=int, default=1, metavar="N", help="micro-steps per optimizer step")
+    p.add_argument("--mixed-precision", default=None, choices=MIXED_PRECISION,
+                   help="accelerate's autocast (docs/training.md); default: accelerate launch's, else no")
+    p.add_argument("--device", default=None,
+                   help="torch device (default: accelerate's: this process's GPU, else the CPU)")
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--warmup-steps", type=int, default=200)
     p.add_argument("--hidden-dim", type=int, default=256)
@@ -91,6 +98,7 @@ def main(argv: list[str] | None = None, parser: argparse.ArgumentParser | None =
     try:
         run(SlotPolicyTrainConfig(
             args.data, steps=args.steps, out=args.out, resume=args.resume, batch_size=args.batch_size,
+            grad_accum=args.grad_accum, mixed_precision=args.mixed_precision, device=args.device,
             lr=args.lr, warmup_steps=args.warmup_steps, hidden_dim=args.hidden_dim, seed=args.seed,
             action_norm=args.action_norm, per_step_norm=args.per_step_norm, velocity=args.velocity,
             slot_order=args.slot_order, action_space=args.action_space, denoiser=args.denoiser,

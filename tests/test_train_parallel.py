@@ -1,5 +1,6 @@
 """Data-parallel training (divla_drake/training/parallel.py): 2 CPU processes over gloo give the
-weights of 1 process on the same global batch, and only the main process writes.
+weights of 1 process on the same global batch, and only the main process writes; for the image
+DiVLA (`train`) and the slot trainer (`privileged`, here the object-token DiVLA).
 
 Run as a script, this file is one process of the 2-process run (launched by torch.distributed.run).
 """
@@ -14,7 +15,7 @@ import torch
 
 from divla_drake.cli import UsageError
 from divla_drake.models.divla.testing import micro_config
-from divla_drake.training import divla
+from divla_drake.training import divla, slot_policy
 
 # Per-sample randomness on (state dropout, two noise draws per sample, the subgoal head): each must
 # be drawn for the global batch for the processes to match one process.
@@ -22,6 +23,9 @@ from divla_drake.training import divla
 OPTIONS = dict(steps=3, log_every=1, lr=1e-3, state_dropout=0.3, diffusion_repeats=2, subgoal_weight=0.5)
 # One run without accumulation; one with --grad-accum 2 that stops at step 2 and is resumed.
 RUNS = {"plain": dict(batch_size=4), "accum": dict(batch_size=8, grad_accum=2)}
+# The object-token DiVLA (its L_ntp's token mean over both processes) with --grad-accum 2.
+SLOT = dict(steps=3, batch_size=8, grad_accum=2, encoder="lm", lr=1e-3, log_every=1, hidden_dim=32,
+            threads=1)
 ATOL = 1e-5  # float32 reductions in another order, through 3 Adam steps; measured: < 1e-6
 
 
@@ -30,20 +34,27 @@ def _train(data, out, **kw):
                      **{**OPTIONS, **kw})
 
 
+def _train_slots(data, out, **kw):
+    return slot_policy.run(data, out=out, device="cpu", progress=False, **{**SLOT, **kw})
+
+
 def _worker(data: str, root: str) -> None:
-    """One process of the launched run: both RUNS, recording which process saves."""
+    """One process of the launched run: both RUNS and SLOT, recording which process saves."""
     torch.set_num_threads(1)
-    save, rank = divla.save, os.environ["RANK"]
+    rank = os.environ["RANK"]
 
-    def recorded(out, *args, **kwargs):
-        with (Path(root) / f"saves_rank{rank}.txt").open("a") as f:
-            f.write(f"{Path(out).name}\n")
-        save(out, *args, **kwargs)
+    def recorded(save):
+        def call(out, *args, **kwargs):
+            with (Path(root) / f"saves_rank{rank}.txt").open("a") as f:
+                f.write(f"{Path(out).name}\n")
+            save(out, *args, **kwargs)
+        return call
 
-    divla.save = recorded
+    divla.save, slot_policy.save = recorded(divla.save), recorded(slot_policy.save)
     _train(data, Path(root) / "plain", **RUNS["plain"])
     _train(data, Path(root) / "accum", **RUNS["accum"], stop_at=2)
     _train(data, Path(root) / "accum", **RUNS["accum"], resume=True)
+    _train_slots(data, Path(root) / "slot")
 
 
 def _weights(out):
@@ -58,15 +69,17 @@ def test_two_processes_train_the_weights_of_one_on_the_same_global_batch(expert_
          __file__, str(expert_dir), str(tmp_path)],
         env=env, capture_output=True, text=True, timeout=300)
     assert launched.returncode == 0, launched.stderr[-3000:]
-    # Only the main process wrote: its two saves of `plain` (none before the end: ckpt_every), and
-    # `accum` at the stop and at the end; the other process none.
-    assert (tmp_path / "saves_rank0.txt").read_text().split() == ["plain", "accum", "accum"]
+    # Only the main process wrote: `plain` at the end (ckpt_every is 1000), `accum` at the stop and
+    # at the end, `slot` at the end; the other process none.
+    assert (tmp_path / "saves_rank0.txt").read_text().split() == ["plain", "accum", "accum", "slot"]
     assert not (tmp_path / "saves_rank1.txt").exists()
 
     ones = {}
-    for name, kw in RUNS.items():
+    _train_slots(expert_dir, tmp_path / "one_slot")
+    for name, kw in [*RUNS.items(), ("slot", None)]:
         one = ones[name] = tmp_path / f"one_{name}"
-        _train(expert_dir, one, **kw)
+        if kw is not None:
+            _train(expert_dir, one, **kw)
         a, b = _weights(one), _weights(tmp_path / name)
         assert a["step"] == b["step"] == 3
         for key in ("model", "ema"):
@@ -80,15 +93,20 @@ def test_two_processes_train_the_weights_of_one_on_the_same_global_batch(expert_
                 [float(v) for v in r2.split(",")[1:5]], rel=1e-4)
     # Another batch moves the weights far more than the tolerance: a tolerance any run met would
     # test nothing.
-    a, b = (_weights(ones[name])["model"] for name in RUNS)
+    a, b = (_weights(ones[name])["model"] for name in ("plain", "accum"))
     assert max((a[k] - b[k]).abs().max().item() for k in a) > 20 * ATOL
 
 
 def test_the_global_batch_must_split_into_processes_and_micro_steps(tmp_path):
     with pytest.raises(UsageError, match="--batch-size 6 is the global batch.*--grad-accum 4"):
         _train(tmp_path, tmp_path / "out", batch_size=6, grad_accum=4)
+    with pytest.raises(UsageError, match="--batch-size 6 is the global batch"):
+        _train_slots(tmp_path, tmp_path / "out", batch_size=6, grad_accum=4)
     with pytest.raises(UsageError, match="--mixed-precision"):
         _train(tmp_path, tmp_path / "out", mixed_precision="fp8")
+    # accelerate would train in float32 without a word.
+    with pytest.raises(UsageError, match="fp16 needs a GPU"):
+        _train(tmp_path, tmp_path / "out", mixed_precision="fp16")
 
 
 if __name__ == "__main__":

@@ -248,9 +248,9 @@ def build(c: TrainConfig, p: Prepared, accelerator):
 
     from divla_drake.models.common.normalization import Normalizer
     from divla_drake.models.divla.modeling import build_model
-    from divla_drake.training.parallel import LossForward, run_device
+    from divla_drake.training import parallel
 
-    device = run_device(accelerator, c.device)
+    device = parallel.run_device(accelerator, c.device)
     torch.manual_seed(c.seed)
     random.seed(c.seed)
     np.random.seed(c.seed)
@@ -292,10 +292,7 @@ def build(c: TrainConfig, p: Prepared, accelerator):
         random.setstate(saved["rng"]["python"])
         state.noise_gen.set_state(saved["rng"]["noise"])
     # Placed above already; every process starts from the same seeded weights.
-    state.module, state.prepared_optimizer = accelerator.prepare(
-        LossForward(state.model), state.optimizer, device_placement=[False, False])
-    if saved is not None and saved.get("scaler") is not None and accelerator.scaler is not None:
-        accelerator.scaler.load_state_dict(saved["scaler"])
+    state.module, state.prepared_optimizer = parallel.prepare(accelerator, state.model, state.optimizer, saved)
     state.accelerator = accelerator
     return state, vision_record
 
@@ -306,6 +303,7 @@ def save(out: Path, run: RunState, options: dict, fingerprint: dict, meta: dict)
     import torch
 
     from divla_drake.models.divla.checkpoint import save_checkpoint
+    from divla_drake.training.parallel import scaler_state
 
     save_checkpoint(run.ema_model, out, metadata={"step": run.step, "weights": "ema", **meta})
     save_state(out / STATE_FILE, {
@@ -316,7 +314,7 @@ def save(out: Path, run: RunState, options: dict, fingerprint: dict, meta: dict)
         "tokenizer_words": getattr(run.model.tokenizer, "itos", None),
         "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
                 "python": random.getstate(), "noise": run.noise_gen.get_state()},
-        "scaler": run.accelerator.scaler.state_dict() if run.accelerator.scaler is not None else None,
+        "scaler": scaler_state(run.accelerator),
     })
     plot_losses(out / LOG_FILE, out / PLOT_FILE)
 
@@ -404,11 +402,10 @@ def run(spec: TrainConfig | str | Path, /, **options) -> dict:
     c = spec if isinstance(spec, TrainConfig) else TrainConfig(data=spec, **options)
     if isinstance(spec, TrainConfig) and options:
         raise TypeError(f"run(TrainConfig) takes no other options, got {sorted(options)}")
-    from divla_drake.training.parallel import check_batch, make_accelerator
+    from divla_drake.training.parallel import start
 
-    accelerator = make_accelerator(mixed_precision=c.mixed_precision, grad_accum=c.grad_accum,
-                                   device=c.device)
-    check_batch(c.batch_size, accelerator.num_processes, c.grad_accum)
+    accelerator = start(mixed_precision=c.mixed_precision, grad_accum=c.grad_accum, device=c.device,
+                        batch_size=c.batch_size)
     with accelerator.main_process_first():  # the main process builds the frame cache, the others read it
         p = prepare(c)
     state, vision_record = build(c, p, accelerator)

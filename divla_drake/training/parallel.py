@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
 import torch
 
 from divla_drake.cli import UsageError
@@ -55,6 +56,26 @@ def make_accelerator(*, mixed_precision: str, grad_accum: int, device: str | Non
         raise UsageError("--mixed-precision fp16 needs a GPU (CUDA autocast and a loss scaler); on a "
                          "CPU pass bf16 or no")
     return accelerator
+
+
+def start(*, mixed_precision: str | None, grad_accum: int, device: str | None, batch_size: int):
+    """make_accelerator, and the check that ``batch_size`` splits over its processes."""
+    accelerator = make_accelerator(mixed_precision=mixed_precision, grad_accum=grad_accum, device=device)
+    check_batch(batch_size, accelerator.num_processes, grad_accum)
+    return accelerator
+
+
+def prepare(accelerator, model, optimizer, saved: dict | None):
+    """``(LossForward(model), optimizer)`` prepared by accelerate (both already on their device),
+    and the fp16 loss scaler's state restored from a resumed run's ``saved["scaler"]``."""
+    if saved is not None and saved.get("scaler") is not None and accelerator.scaler is not None:
+        accelerator.scaler.load_state_dict(saved["scaler"])
+    return accelerator.prepare(LossForward(model), optimizer, device_placement=[False, False])
+
+
+def scaler_state(accelerator) -> dict | None:
+    """What train_state.pt keeps of the fp16 loss scaler (None without one)."""
+    return accelerator.scaler.state_dict() if accelerator.scaler is not None else None
 
 
 def run_device(accelerator, device: str | None) -> torch.device:
@@ -141,3 +162,23 @@ def optimizer_step(accelerator, module, optimizer, scheduler, loss, grad_clip: f
     scheduler.step()
     optimizer.zero_grad(set_to_none=True)
     return True
+
+
+def train_step(accelerator, module, optimizer, scheduler, rows, batch_of, *, shard, grad_accum: int,
+               grad_clip: float, **loss_kwargs) -> list[float]:
+    """One optimizer step of a trainer that draws its global batch as sample ``rows`` (B,): this
+    process's micro-batches (``ShardedBatches``' split) through ``batch_of(rows) -> batch`` and
+    ``module(batch, shard=shard, **loss_kwargs)``. Returns the global batch's [loss,
+    diffusion_loss, ntp_loss] (a bare loss tensor counts as L_diff)."""
+    m = len(rows) // (shard.world * grad_accum)
+    micro = []
+    for a in range(grad_accum):
+        first = (a * shard.world + shard.rank) * m
+        batch = batch_of(rows[first:first + m])
+        with accelerator.accumulate(module):
+            out = module(batch, shard=shard, **loss_kwargs)
+            parts = [out["loss"], out["diffusion_loss"], out["ntp_loss"]] if isinstance(out, dict) \
+                else [out, out, torch.zeros_like(out)]
+            optimizer_step(accelerator, module, optimizer, scheduler, parts[0], grad_clip)
+        micro.append(global_mean(accelerator, torch.stack([p.detach().float() for p in parts])))
+    return micro[0] if len(micro) == 1 else np.mean(micro, axis=0).tolist()

@@ -35,7 +35,6 @@ from divla_drake.training.common import (
     check_at_least_one,
     cosine_schedule,
     ema_update,
-    optimizer_step,
     plot_losses,
     save_state,
 )
@@ -53,7 +52,10 @@ class SlotPolicyTrainConfig:
     steps: int  # total optimizer steps (sets the LR schedule)
     out: str | Path  # checkpoint directory
     resume: bool = False  # continue the run in ``out`` exactly
-    batch_size: int = 256
+    batch_size: int = 256  # the global batch of one optimizer step (all processes, all micro-steps)
+    grad_accum: int = 1  # micro-steps per optimizer step
+    mixed_precision: str | None = None  # "no", "fp16" (GPU), "bf16"; None: accelerate's (launch flag)
+    device: str | None = None  # None: accelerate's (this process's GPU, else the CPU)
     lr: float = 1e-4
     warmup_steps: int = 200
     weight_decay: float = 1e-6
@@ -102,7 +104,7 @@ class SlotPolicyTrainConfig:
             raise UsageError(f"--token-fourier must be >= 0, got {self.token_fourier}")
         if self.encoder == "lm" and self.slot_order != "nearest":
             raise UsageError("--encoder lm reads one token per slot: it needs --slot-order nearest")
-        check_at_least_one(self, ("steps", "batch_size", "ckpt_every", "log_every", "threads"))
+        check_at_least_one(self, ("steps", "batch_size", "grad_accum", "ckpt_every", "log_every", "threads"))
         if not self.lr > 0:
             raise UsageError(f"--lr must be > 0, got lr={self.lr!r}")
 
@@ -118,7 +120,7 @@ class SlotPolicyTrainConfig:
                 "reasoning_injection": self.reasoning_injection, "slot_skip": self.slot_skip,
                 "init": None if self.init is None else str(Path(self.init).resolve()),
                 "tokens": None if self.tokens is None else str(Path(self.tokens).resolve()),
-                "token_fourier": self.token_fourier}
+                "token_fourier": self.token_fourier, "grad_accum": self.grad_accum}
 
 
 def added_later() -> dict:
@@ -132,7 +134,7 @@ def added_later() -> dict:
     legacy = {k: ADDED_LATER[(PrivilegedConfig, k)] for k in ("slot_order", "action_space")}
     legacy["denoiser"] = ADDED_LATER[(DecoderConfig, "denoiser")]
     legacy.update(hide_sorted=False, encoder="mlp", reasoning_injection=True, slot_skip=False, init=None,
-                  tokens=None, token_fourier=0)
+                  tokens=None, token_fourier=0, grad_accum=1)
     return legacy
 
 
@@ -142,11 +144,13 @@ class SlotRun:
 
     model: object
     ema: object
-    optimizer: object
+    optimizer: object  # as accelerate wraps it (parallel.prepare); its state_dict is the optimizer's
     scheduler: object
     text: dict | None  # encoder "lm": each distinct (instruction, reasoning) pair tokenized once
     step: int = 0
     wall: float = 0.0
+    accelerator: object = None  # the run's accelerate.Accelerator (training/parallel.py)
+    module: object = None  # parallel.LossForward(model), prepared (DDP across processes)
 
 
 def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool = True,
@@ -364,14 +368,18 @@ def build_model(config, arrays: dict):
     return model, ema, text
 
 
-def build(c: SlotPolicyTrainConfig, config, arrays: dict, saved: dict | None) -> SlotRun:
-    """The model step: the seeded model, optimizer and schedule, from --init or the saved state."""
+def build(c: SlotPolicyTrainConfig, config, arrays: dict, saved: dict | None, accelerator) -> SlotRun:
+    """The model step: the seeded model, optimizer and schedule (--init or saved state), prepared."""
     import torch
 
+    from divla_drake.training import parallel
+
+    device = parallel.run_device(accelerator, c.device)
     torch.manual_seed(c.seed)
     model, ema, text = build_model(config, arrays)
+    model.to(device), ema.to(device)
     optimizer = adamw(model.parameters(), lr=c.lr, weight_decay=c.weight_decay)
-    run = SlotRun(model, ema, optimizer, cosine_schedule(optimizer, c.warmup_steps, c.steps), text)
+    run = SlotRun(model, ema, optimizer, cosine_schedule(optimizer, c.warmup_steps, c.steps), text, accelerator=accelerator)
     if saved is None and c.init is not None:
         _load_init(model, ema, c.init)
     if saved is not None:
@@ -380,6 +388,7 @@ def build(c: SlotPolicyTrainConfig, config, arrays: dict, saved: dict | None) ->
         optimizer.load_state_dict(saved["optimizer"])
         run.scheduler.load_state_dict(saved["scheduler"])
         run.step, run.wall = saved["step"], saved["wall_time"]
+    run.module, run.optimizer = parallel.prepare(accelerator, model, optimizer, saved)
     return run
 
 
@@ -387,6 +396,7 @@ def save(out: Path, run: SlotRun, config, arrays: dict, options: dict) -> None:
     """The save step: the EMA checkpoint, then the training state (atomically, last)."""
     from divla_drake.models.baselines.checkpoint import save_privileged
     from divla_drake.models.common.config_io import config_to_dict
+    from divla_drake.training.parallel import scaler_state
 
     meta = {"data": options["data"], "samples": len(arrays["obs"]), "identities": arrays["identities"]}
     save_privileged(run.ema, out, metadata={"step": run.step, "weights": "ema",
@@ -394,7 +404,8 @@ def save(out: Path, run: SlotRun, config, arrays: dict, options: dict) -> None:
     save_state(out / STATE_FILE, {
         "step": run.step, "wall_time": run.wall, "options": options, "config": config_to_dict(config),
         "fingerprint": arrays["fingerprint"], "model": run.model.state_dict(), "ema": run.ema.state_dict(),
-        "optimizer": run.optimizer.state_dict(), "scheduler": run.scheduler.state_dict()})
+        "optimizer": run.optimizer.state_dict(), "scheduler": run.scheduler.state_dict(),
+        "scaler": scaler_state(run.accelerator)})
 
 
 def train_loop(c: SlotPolicyTrainConfig, run: SlotRun, arrays: dict, checkpoint) -> None:
@@ -403,31 +414,29 @@ def train_loop(c: SlotPolicyTrainConfig, run: SlotRun, arrays: dict, checkpoint)
     import torch
 
     from divla_drake.policies.slot_policy import trim_left_pad
+    from divla_drake.training.parallel import shard_of, train_step
 
-    tensors = {k: torch.from_numpy(np.ascontiguousarray(arrays[k]))
-               for k in ("obs", "state", "actions", "action_is_pad")}
-    n, text, model = len(tensors["obs"]), run.text, run.model
+    tensors = {k: torch.from_numpy(np.ascontiguousarray(arrays[k])) for k in ("obs", "state", "actions", "action_is_pad")}
+    n, text, model, acc, device = len(tensors["obs"]), run.text, run.model, run.accelerator, next(run.model.parameters()).device
+
+    def batch_of(rows):
+        batch = {k: v[rows] for k, v in tensors.items()}
+        if text is not None:
+            batch.update(trim_left_pad({k: text[k][text["row"][rows]] for k in ("input_ids", "attention_mask", "labels")}))
+        return {k: v.to(device) for k, v in batch.items()}
+
     model.train()
     end = c.steps if c.stop_at is None else min(c.stop_at, c.steps)
     log = TrainLog(Path(c.out), run.step, end, c.log_every, total=c.steps, desc="privileged",
-                   progress=c.progress, wall=run.wall)
+                   progress=c.progress, wall=run.wall, write=acc.is_main_process)
     while run.step < end:
         gen = torch.Generator().manual_seed(c.seed * 1_000_003 + run.step)
-        idx = torch.randint(0, n, (c.batch_size,), generator=gen)
-        batch = {k: v[idx] for k, v in tensors.items()}
-        if text is not None:
-            r = text["row"][idx]
-            batch.update(trim_left_pad({k: text[k][r] for k in ("input_ids", "attention_mask", "labels")}))
-        out_loss = model.compute_loss(batch, generator=gen)
-        if isinstance(out_loss, dict):
-            loss, diff, ntp = out_loss["loss"], out_loss["diffusion_loss"].item(), out_loss["ntp_loss"].item()
-        else:
-            loss = out_loss
-            diff, ntp = loss.item(), 0.0
-        value = loss.item()
+        idx = torch.randint(0, n, (c.batch_size,), generator=gen)  # the global batch; on a CPU the noise follows
+        noise = gen if device.type == "cpu" else torch.Generator(device).manual_seed(c.seed * 1_000_003 + run.step)
+        value, diff, ntp = train_step(acc, run.module, run.optimizer, run.scheduler, idx, batch_of, shard=shard_of(acc),
+                                      grad_accum=c.grad_accum, grad_clip=1.0, generator=noise)
         if not math.isfinite(value):
             raise RuntimeError(f"the loss is {value} at step {run.step}; lower --lr")
-        optimizer_step(model, run.optimizer, run.scheduler, loss, grad_clip=1.0)
         run.step += 1
         ema_update(run.ema, model, run.step, c.ema_power)  # slot policies have no buffers
         window = log.add(run.step, [value, diff, ntp, run.scheduler.get_last_lr()[0]])
@@ -435,7 +444,7 @@ def train_loop(c: SlotPolicyTrainConfig, run: SlotRun, arrays: dict, checkpoint)
         if window is not None:
             log.bar.set_postfix(L_diff=f"{np.mean([w[1] for w in window]):.4f}",
                                 **({"L_ntp": f"{np.mean([w[2] for w in window]):.4f}"} if text is not None else {}))
-        if run.step % c.ckpt_every == 0 or run.step == end:
+        if (run.step % c.ckpt_every == 0 or run.step == end) and acc.is_main_process:
             checkpoint()
             log.pause()  # wall_time counts the steps, not the checkpoint writes
     log.close(run.step)
@@ -460,13 +469,19 @@ def run(spec: SlotPolicyTrainConfig | str | Path, /, **options) -> Path:
     c = spec if isinstance(spec, SlotPolicyTrainConfig) else SlotPolicyTrainConfig(data=spec, **options)
     if isinstance(spec, SlotPolicyTrainConfig) and options:
         raise TypeError(f"run(SlotPolicyTrainConfig) takes no other options, got {sorted(options)}")
-    saved, saved_options, config, arrays = prepare(c)
-    state = build(c, config, arrays, saved)
+    from divla_drake.training.parallel import start
+
+    accelerator = start(mixed_precision=c.mixed_precision, grad_accum=c.grad_accum, device=c.device, batch_size=c.batch_size)
+    with accelerator.main_process_first():
+        saved, saved_options, config, arrays = prepare(c)
+    state = build(c, config, arrays, saved, accelerator)
     out = Path(c.out)
     train_loop(c, state, arrays, lambda: save(out, state, config, arrays, saved_options))
-    plot_losses(out / LOG_FILE, out / PLOT_FILE)
-    print(f"privileged policy: {state.step} steps, {len(arrays['obs'])} samples, "
-          f"{len(arrays['identities'])} identities; checkpoint {out}; log {out / LOG_FILE}")
+    if accelerator.is_main_process:
+        plot_losses(out / LOG_FILE, out / PLOT_FILE)
+        print(f"privileged policy: {state.step} steps, {len(arrays['obs'])} samples, "
+              f"{len(arrays['identities'])} identities; checkpoint {out}; log {out / LOG_FILE}")
+    accelerator.wait_for_everyone()
     return out
 
 

@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..common.config_io import ConfigError
+from ..common.data_parallel import WHOLE, Shard
 from ..common.tokenizer import IGNORE_INDEX, TextTokenizer, collate_text
 from ..divla.action_decoder import ActionDecoder
 from ..divla.lm import Block, init_weights
@@ -128,10 +129,12 @@ class ObjectDiVLA(SlotPolicy):
         return self.slot_mlp(order_slots(obs, len(self.config.identities), self.config.max_objects))
 
     # ------------------------------------------------------------------ training
-    def compute_loss(self, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    def compute_loss(self, batch: dict, generator: torch.Generator | None = None,
+                     shard: Shard = WHOLE) -> dict[str, torch.Tensor]:
         """L = L_diff + ntp_weight * L_ntp on ``obs``, ``state``, ``actions``, ``action_is_pad`` as the
         privileged policy's, plus ``input_ids``, ``attention_mask``, ``labels`` from
-        :func:`models.common.tokenizer.collate_text` (left padded, ending with eos)."""
+        :func:`models.common.tokenizer.collate_text` (left padded, ending with eos). ``shard``:
+        this process's part of a data-parallel batch (models/common/data_parallel.py)."""
         obs, state = batch["obs"].float(), batch["state"].float()
         self._check(obs, state)
         ids, mask, labels = batch["input_ids"], batch["attention_mask"], batch["labels"]
@@ -142,11 +145,18 @@ class ObjectDiVLA(SlotPolicy):
         h, start, end = self._run(obs, state_n, ids, mask, with_actions=True)
         logits = self.lm_head(h[:, start:end - 1]).float()
         target = labels[:, 1:]
-        ntp = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), target.reshape(-1), ignore_index=IGNORE_INDEX) \
-            if bool((target != IGNORE_INDEX).any()) else logits.new_zeros(())
+        if shard.world > 1:  # every process joins the count's all-reduce
+            ntp = shard.mean(F.cross_entropy(logits.reshape(-1, logits.shape[-1]), target.reshape(-1),
+                                             ignore_index=IGNORE_INDEX, reduction="sum"),
+                             (target != IGNORE_INDEX).sum())
+        else:
+            ntp = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), target.reshape(-1),
+                                  ignore_index=IGNORE_INDEX) \
+                if bool((target != IGNORE_INDEX).any()) else logits.new_zeros(())
         cond, reasoning = self._condition(h, end, obs)
         actions = self._norm_actions(self._to_frame(batch["actions"], state))
-        diff = self.decoder.loss(actions, batch.get("action_is_pad"), cond, state_n, reasoning, self._emb, generator)
+        diff = self.decoder.loss(actions, batch.get("action_is_pad"), cond, state_n, reasoning, self._emb, generator,
+                                 shard=shard)
         return {"loss": diff + self.config.lm.ntp_weight * ntp, "diffusion_loss": diff, "ntp_loss": ntp}
 
     # ------------------------------------------------------------------ inference

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import torch
 
+from ..common.data_parallel import WHOLE, Shard
 from ..divla.action_decoder import ActionDecoder
 from .slot_config import PrivilegedConfig
 from .slot_policy import SlotPolicy, slot_encoder
@@ -41,16 +42,18 @@ class SlotDiffusionPolicy(SlotPolicy):
             obs = expand_image_tokens(obs, self.config.image_tokens, self.config.token_fourier)
         return self.encoder(obs)
 
-    def compute_loss(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
+    def compute_loss(self, batch: dict, generator: torch.Generator | None = None,
+                     shard: Shard = WHOLE) -> torch.Tensor:
         """L_diff on a batch of ``obs`` (B, F), raw ``state`` (B, S), raw ``actions`` (B, H, D)
-        and ``action_is_pad`` (B, H)."""
+        and ``action_is_pad`` (B, H); ``shard``: this process's part of a data-parallel batch
+        (models/common/data_parallel.py)."""
         obs, state = batch["obs"].float(), batch["state"].float()
         self._check(obs, state)
         actions = self._norm_actions(self._to_frame(batch["actions"], state))
         cond = self.encode(obs)
         return self.decoder.loss(actions, batch.get("action_is_pad"), cond,
                                  self.normalizer.normalize(state, self._emb, "state"), None, self._emb,
-                                 generator)
+                                 generator, shard=shard)
 
     @torch.no_grad()
     def predict_action_chunk(self, obs: torch.Tensor, state: torch.Tensor,
