@@ -84,7 +84,7 @@ class SlotPolicy(nn.Module):
     def _offset(self, state: torch.Tensor) -> torch.Tensor:
         """What a relative chunk is relative to: the state, (B, 1, D); with tool-pose rows, not in
         the gripper width (:func:`relative_mask`)."""
-        return state.float()[:, None, :] * torch.from_numpy(relative_mask(self.config))
+        return state.float()[:, None, :] * torch.from_numpy(relative_mask(self.config)).to(state.device)
 
     def _raw_actions(self, x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """The decoder's normalized (B, H, D) chunk -> raw chunks, given the raw (B, S) state."""
