@@ -331,6 +331,35 @@ def token_cache_path(data_dir: str | Path, encoder_dir: str | Path) -> Path:
     return Path(data_dir) / TOKEN_DIR / f"{encoder_hash(encoder_dir)}.npz"
 
 
+def load_token_cache(data: str | Path, encoder: str | Path) -> dict:
+    """The encoder's cached image tokens of ``data`` (python -m divla_drake.encoder cache):
+    ``tokens`` (N, V, K, D), ``files`` and ``ticks`` (N,) and the encoder's ``categories``."""
+    from divla_drake.perception.category_encoder import EncoderLoadError, FrozenEncoder
+
+    try:
+        enc = FrozenEncoder.load(encoder)
+    except EncoderLoadError as e:
+        raise UsageError(f"--tokens: {e}") from None
+    path = token_cache_path(data, encoder)
+    if not path.is_file():
+        raise UsageError(f"--tokens {encoder}: {data} has no cache of its tokens ({path}); run python -m "
+                         f"divla_drake.encoder cache --encoder {encoder} --data {data}")
+    with np.load(path) as z:
+        return {"tokens": z["tokens"].astype(np.float32), "files": z["files"], "ticks": z["ticks"],
+                "fingerprint": str(z["fingerprint"]), "categories": list(enc.categories)}
+
+
+def token_rows(tokens: dict, ep: dict, data) -> tuple[np.ndarray, np.ndarray]:
+    """The ticks of episode ``ep`` that the cache holds (from its settle on) and their tokens."""
+    rows = np.flatnonzero(tokens["files"] == ep["file"])
+    if not len(rows):
+        raise UsageError(f"the token cache of {data} lacks {ep['file']}: re-run python -m divla_drake.encoder "
+                         f"cache after collecting into it")
+    ks = tokens["ticks"][rows]
+    keep = ks >= ep["start"]
+    return ks[keep], tokens["tokens"][rows[keep]]
+
+
 def cache_tokens(encoder_dir, data_dir, *, stride: int = 2, threads: int = 1, batch: int = 16,
                  progress: bool = True) -> Path:
     """Writes the frozen encoder's tokens of every ``stride``-th tick of ``data_dir`` (module

@@ -162,7 +162,7 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
     statistics) with its fingerprint. ``velocity_scale``: "data" (each joint's velocity std), given
     scales, or None (no velocity in obs); the scales used are returned as ``velocity_scale``.
 
-    ``tokens`` (:func:`load_token_cache`): obs are the cached image tokens of the ticks it holds
+    ``tokens`` (training/category_encoder.py :func:`load_token_cache`): obs are the cached image tokens of the ticks it holds
     (and only those ticks are samples), the identities the encoder's categories."""
 
     from divla_drake.data.dataset import NO_IMAGES, EpisodeDataset, chunk_ticks, recorded_cameras
@@ -192,6 +192,7 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
     obs, state, actions, pad, velocity, instruction, reasoning = [], [], [], [], [], [], []
     where = []  # (episode, tick) of each sample
     from divla_drake.models.baselines.tcp import tcp_vector
+    from divla_drake.training.category_encoder import token_rows
 
     tcp = action_space == "tcp"
     for e, (ep, (names, xyz, R, vel)) in enumerate(zip(ds.episodes, poses)):
@@ -224,36 +225,6 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
             "image_tokens": None if tokens is None else tuple(tokens["tokens"].shape[1:])}
 
 
-def load_token_cache(data: str | Path, encoder: str | Path) -> dict:
-    """The encoder's cached image tokens of ``data`` (python -m divla_drake.encoder cache):
-    ``tokens`` (N, V, K, D), ``files`` and ``ticks`` (N,) and the encoder's ``categories``."""
-    from divla_drake.perception.category_encoder import EncoderLoadError, FrozenEncoder
-    from divla_drake.training.category_encoder import token_cache_path
-
-    try:
-        enc = FrozenEncoder.load(encoder)
-    except EncoderLoadError as e:
-        raise UsageError(f"--tokens: {e}") from None
-    path = token_cache_path(data, encoder)
-    if not path.is_file():
-        raise UsageError(f"--tokens {encoder}: {data} has no cache of its tokens ({path}); run python -m "
-                         f"divla_drake.encoder cache --encoder {encoder} --data {data}")
-    with np.load(path) as z:
-        return {"tokens": z["tokens"].astype(np.float32), "files": z["files"], "ticks": z["ticks"],
-                "fingerprint": str(z["fingerprint"]), "categories": list(enc.categories)}
-
-
-def token_rows(tokens: dict, ep: dict, data) -> tuple[np.ndarray, np.ndarray]:
-    """The ticks of episode ``ep`` that the cache holds (from its settle on) and their tokens."""
-    rows = np.flatnonzero(tokens["files"] == ep["file"])
-    if not len(rows):
-        raise UsageError(f"the token cache of {data} lacks {ep['file']}: re-run python -m divla_drake.encoder "
-                         f"cache after collecting into it")
-    ks = tokens["ticks"][rows]
-    keep = ks >= ep["start"]
-    return ks[keep], tokens["tokens"][rows[keep]]
-
-
 def prepare(c: SlotPolicyTrainConfig):
     """The data step: --out checked, the saved state of a --resume (its options checked), the
     arrays and the model config (the saved one on --resume, else model_config's)."""
@@ -282,6 +253,8 @@ def prepare(c: SlotPolicyTrainConfig):
 
         config = from_dict(PrivilegedConfig, saved["config"], "")
     absent_region = None
+    from divla_drake.training.category_encoder import load_token_cache
+
     tokens = None if c.tokens is None else load_token_cache(c.data, c.tokens)
     if config is None:
         from divla_drake.policies.slot_policy import sorted_region
