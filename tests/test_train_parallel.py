@@ -26,7 +26,11 @@ RUNS = {"plain": dict(batch_size=4), "accum": dict(batch_size=8, grad_accum=2)}
 # The object-token DiVLA (its L_ntp's token mean over both processes) with --grad-accum 2.
 SLOT = dict(steps=3, batch_size=8, grad_accum=2, encoder="lm", lr=1e-3, log_every=1, hidden_dim=32,
             threads=1)
-ATOL = 1e-5  # float32 reductions in another order, through 3 Adam steps; measured: < 1e-6
+# Float32 sums in another order, through 3 Adam steps. Adam scales each weight's step by its own
+# gradient's size, so a weight whose gradient is nearly 0 can move by a fair part of lr on rounding
+# alone (measured: 22 of 176732 weights past 1e-6, the largest 1.04e-5 at lr 1e-3); the mean over
+# all weights stays at rounding level (measured 9.5e-10).
+MAX_DIFF, MEAN_DIFF = 1e-4, 1e-8
 
 
 def _train(data, out, **kw):
@@ -61,6 +65,11 @@ def _weights(out):
     return torch.load(out / divla.STATE_FILE, weights_only=False)
 
 
+def _diff(a: dict, b: dict) -> torch.Tensor:
+    """|a - b| over every weight of two state dicts, flattened."""
+    return torch.cat([(a[k].float() - b[k].float()).abs().flatten() for k in a])
+
+
 @pytest.mark.slow
 def test_two_processes_train_the_weights_of_one_on_the_same_global_batch(expert_dir, tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -83,8 +92,9 @@ def test_two_processes_train_the_weights_of_one_on_the_same_global_batch(expert_
         a, b = _weights(one), _weights(tmp_path / name)
         assert a["step"] == b["step"] == 3
         for key in ("model", "ema"):
-            moved = max((a[key][k].float() - b[key][k].float()).abs().max().item() for k in a[key])
-            assert moved < ATOL, f"{name} {key}: 2 processes differ from 1 by {moved}"
+            diff = _diff(a[key], b[key])
+            assert diff.max() < MAX_DIFF and diff.mean() < MEAN_DIFF, \
+                f"{name} {key}: 2 processes differ from 1 by {diff.max()} at most, {diff.mean()} on average"
         rows = [(p / "train_log.csv").read_text().splitlines() for p in (one, tmp_path / name)]
         assert len(rows[1]) == 4  # the header and one row per step, written once
         for r1, r2 in zip(rows[0][1:], rows[1][1:]):  # step, losses, lr; wall_time differs
@@ -93,8 +103,8 @@ def test_two_processes_train_the_weights_of_one_on_the_same_global_batch(expert_
                 [float(v) for v in r2.split(",")[1:5]], rel=1e-4)
     # Another batch moves the weights far more than the tolerance: a tolerance any run met would
     # test nothing.
-    a, b = (_weights(ones[name])["model"] for name in ("plain", "accum"))
-    assert max((a[k] - b[k]).abs().max().item() for k in a) > 20 * ATOL
+    other = _diff(*(_weights(ones[name])["model"] for name in ("plain", "accum")))
+    assert other.max() > 10 * MAX_DIFF and other.mean() > 100 * MEAN_DIFF
 
 
 def test_the_global_batch_must_split_into_processes_and_micro_steps(tmp_path):

@@ -2,11 +2,11 @@
 
 ``python -m divla_drake.train ...`` runs as one process; ``accelerate launch -m divla_drake.train
 ...`` or ``torchrun --nproc-per-node N -m divla_drake.train ...`` runs N copies that train one
-model together (docs/training.md, "Several processes"). The contract:
+model together (docs/training.md, "Several processes and mixed precision"). The contract:
 
 * ``--batch-size`` is the global batch of one optimizer step, over all processes and
   ``--grad-accum`` micro-steps. Every process walks the same seeded sample stream and takes its
-  own contiguous part of each micro-step (``ShardedBatches``), so no two processes load the same
+  own contiguous part of each micro-step (``ShardedBatches``, ``train_step``), so no two processes load the same
   sample and the samples trained on do not depend on the process count.
 * Per-sample randomness is drawn for the whole micro-step and sliced (models/common/data_parallel.py),
   and the gradients are averaged (DDP): N processes give the weights one process gives with the
@@ -27,7 +27,7 @@ from divla_drake.cli import UsageError
 from divla_drake.training.common import MIXED_PRECISION
 
 
-def make_accelerator(*, mixed_precision: str, grad_accum: int, device: str | None):
+def make_accelerator(*, mixed_precision: str | None, grad_accum: int, device: str | None):
     """The Accelerator of a run; UsageError for settings this machine cannot run.
 
     ``mixed_precision`` None leaves it to accelerate (``accelerate launch --mixed_precision`` or
@@ -41,14 +41,15 @@ def make_accelerator(*, mixed_precision: str, grad_accum: int, device: str | Non
                          f"got {mixed_precision!r}")
     if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
         # A second run in one process (tests, notebooks) may change the device, precision or
-        # accumulation, which accelerate keeps in process-wide singletons.
+        # accumulation, which accelerate keeps in process-wide singletons (its own tests reset
+        # them the same way; there is no public call).
         AcceleratorState._reset_state(reset_partial_state=True)
         GradientState._reset_state()
     try:
         # find_unused_parameters: the heads of the embodiments not trained get no gradient.
         accelerator = Accelerator(mixed_precision=mixed_precision, gradient_accumulation_steps=grad_accum,
-                           cpu=device == "cpu", step_scheduler_with_optimizer=False,
-                           kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)])
+                                  cpu=device == "cpu", step_scheduler_with_optimizer=False,
+                                  kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)])
     except ValueError as e:
         raise UsageError(f"--mixed-precision {mixed_precision}: {e}") from None
     if accelerator.mixed_precision == "fp16" and accelerator.device.type == "cpu":
