@@ -266,8 +266,9 @@ def test_with_ray_a_system_exit_and_a_hang_are_error_records(tmp_path, short_sce
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     try:
         exits = _run(tmp_path, "exit", _Hold("exit"), short_scenario, ray=True)
-        # 30 s: the good episode (and a Ray worker's start) must fit in it on a loaded 2-core machine.
-        hangs = _run(tmp_path, "hang", _Hold("sleep"), short_scenario, ray=True, episode_timeout=30)
+        # 60 s: the good episode (and a Ray worker's start) must fit in it on a loaded 2-core machine
+        # (30 s was too short for it beside two trainings and two evaluations: 35 min CI rehearsal).
+        hangs = _run(tmp_path, "hang", _Hold("sleep"), short_scenario, ray=True, episode_timeout=60)
     finally:
         ray.cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
         ray.shutdown()
