@@ -27,7 +27,7 @@ import sys
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from divla_drake.cli import UsageError
-from divla_drake.training.common import MIXED_PRECISION
+from divla_drake.training.common import add_batch_options
 from divla_drake.training.slot_policy import ENCODERS, SlotPolicyTrainConfig, run
 
 
@@ -38,11 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, required=True)
     p.add_argument("--resume", action="store_true", help="continue the run in --out exactly")
     p.add_argument("--stop-at", type=int, default=None, help="end this call at that step (resume later)")
-    p.add_argument("--batch-size", type=int, default=256,
-                   help="the global batch of one step, over all processes and --grad-accum micro-steps")
-    p.add_argument("--grad-accum", type=int, default=1, metavar="N", help="micro-steps per optimizer step")
-    p.add_argument("--mixed-precision", default=None, choices=MIXED_PRECISION,
-                   help="accelerate's autocast (docs/training.md); default: accelerate launch's, else no")
+    add_batch_options(p, batch_size=256)
     p.add_argument("--device", default=None,
                    help="torch device (default: accelerate's: this process's GPU, else the CPU)")
     p.add_argument("--lr", type=float, default=1e-4)

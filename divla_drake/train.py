@@ -15,7 +15,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from divla_drake.cli import UsageError
 from divla_drake.data.dataset import CACHE_FORMATS
-from divla_drake.training.common import MIXED_PRECISION
+from divla_drake.training.common import add_batch_options
 from divla_drake.training.divla import run
 from divla_drake.training.divla_config import (
     ACTION_FRAMES,
@@ -34,16 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, required=True, help="total optimizer steps (sets the LR schedule)")
     p.add_argument("--out", required=True, help="checkpoint directory (EMA weights + training state)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out exactly")
-    p.add_argument("--batch-size", type=int, default=16,
-                   help="the global batch of one optimizer step, over all processes and --grad-accum "
-                        "micro-steps")
-    p.add_argument("--grad-accum", type=int, default=1, metavar="N",
-                   help="micro-steps per optimizer step: each process takes batch-size / (processes x N) "
-                        "samples at a time")
-    p.add_argument("--mixed-precision", default=None, choices=MIXED_PRECISION,
-                   help="accelerate's autocast of the forward pass: bf16 or fp16 (GPU; fp16 with a loss "
-                        "scaler); bf16 also runs on a CPU (docs/training.md). Default: what `accelerate "
-                        "launch --mixed_precision` or its config says, else no")
+    add_batch_options(p, batch_size=16)
     p.add_argument("--lr", type=float, default=1e-4, help="peak learning rate (Diffusion Policy's 1e-4)")
     p.add_argument("--weight-decay", type=float, default=1e-6)
     p.add_argument("--warmup-steps", type=int, default=None, help="default: min(500, steps / 20)")

@@ -74,8 +74,7 @@ def _instrument(policy, stages: _Stages):
                                (model, "_generate", "reasoning"),
                                (getattr(model, "backbone", None), "generate", "reasoning"),
                                (getattr(model, "decoder", None), "sample", "denoising")):
-        if owner is not None and callable(getattr(owner, name, None)) and (owner, name) not in \
-                [(o, n) for o, n, _ in patches]:
+        if owner is not None and callable(getattr(owner, name, None)):
             patches.append((owner, name, owner.__dict__.get(name)))
             setattr(owner, name, stages.wrap(stage, getattr(owner, name)))
     try:

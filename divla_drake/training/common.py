@@ -21,6 +21,20 @@ LOG_FIELDS = ("step", "loss", "diffusion_loss", "ntp_loss", "lr", "wall_time")
 MIXED_PRECISION = ("no", "fp16", "bf16")
 
 
+def add_batch_options(p, batch_size: int) -> None:
+    """--batch-size, --grad-accum and --mixed-precision, the options every accelerate-run trainer takes."""
+    p.add_argument("--batch-size", type=int, default=batch_size,
+                   help="the global batch of one optimizer step, over all processes and --grad-accum "
+                        "micro-steps")
+    p.add_argument("--grad-accum", type=int, default=1, metavar="N",
+                   help="micro-steps per optimizer step: each process takes batch-size / (processes x N) "
+                        "samples at a time")
+    p.add_argument("--mixed-precision", default=None, choices=MIXED_PRECISION,
+                   help="accelerate's autocast of the forward pass: bf16 or fp16 (GPU; fp16 with a loss "
+                        "scaler); bf16 also runs on a CPU (docs/training.md). Default: what `accelerate "
+                        "launch --mixed_precision` or its config says, else no")
+
+
 def ema_decay(step: int, power: float, max_decay: float = 0.9999) -> float:
     """Diffusion Policy's EMA warmup: 1 - (1 + step)^-power, so early weights fade out quickly."""
     return 0.0 if step <= 0 else min(max_decay, 1.0 - (1.0 + step) ** -power)
