@@ -304,10 +304,10 @@ def test_divla_over_object_tokens_trains_on_the_subtask_phrases_resumes_exactly_
     # hold=K: a new phrase takes over only after K queries in a row produced it.
     held = slot_runtime.PrivilegedPolicy.from_checkpoint(tmp_path / "whole", hold=3)
     phrases = iter([[5], [6], [6], [6], [5]])
-    held.model.generate_reasoning = lambda *a, **k: [next(phrases)]
+    held.model._generate = lambda *a, **k: ([next(phrases)], None)  # what each query generates
     given = []
-    predict = held.model.predict
-    held.model.predict = lambda *a, reasoning=None, **k: given.append(reasoning[0]) or predict(*a, reasoning=reasoning, **k)
+    choose = held._held  # the phrase each query acts on
+    held._held = lambda ids: [given.append(choose(ids)[0]) or given[-1]]
     obs = {"state": arrays["state"][0].astype(float), "joint_state": np.zeros(16), "object_poses": {"x_0": X},
            "instruction": str(arrays["instruction"][0])}
     for _ in range(5):

@@ -22,7 +22,10 @@ class FrozenEncoder:
     """A frozen :class:`CategoryEncoder` with its categories, colours and view order."""
 
     def __init__(self, net, *, categories, colours, cameras, meta=None, path=None):
+        from divla_drake.models.perception.localizer import inference_copy
+
         self.net = net.eval().requires_grad_(False)
+        self._fast = inference_copy(self.net)  # what a query runs: the same tokens, ~1.5x faster
         self.path = None if path is None else Path(path)  # the directory it was loaded from
         self.categories, self.colours = list(categories), list(colours)
         self.cameras, self.meta = list(cameras), dict(meta or {})
@@ -79,4 +82,4 @@ class FrozenEncoder:
                                    [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
             views[name] = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]
         x = torch.from_numpy(np.ascontiguousarray(self.views(views)))[None]
-        return self.net.tokens(x)[0].numpy().astype(np.float32)
+        return self._fast.tokens(x)[0].numpy().astype(np.float32)

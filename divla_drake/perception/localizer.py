@@ -37,6 +37,7 @@ class Localizer:
         if ROTATIONS.get(rotation) != net.rot_dim:
             raise ValueError(f"rotation labels {rotation!r} need {ROTATIONS.get(rotation)} features; the net has {net.rot_dim}")
         self.net, self.identities, self.cameras = net.eval(), list(identities), list(cameras)
+        self._fast = None  # net's folded, channels-last copy for inference, made at the first predict
         self.rotation = rotation
         # Of world_poses' last estimates: their views' summed weights, and which views they used.
         self.confidence: dict[str, float] = {}
@@ -93,8 +94,12 @@ class Localizer:
         x = torch.from_numpy(np.ascontiguousarray(views))
         if x.shape[-1] == 3:
             x = x.permute(0, 1, 4, 2, 3)
+        if self._fast is None:
+            from divla_drake.models.perception.localizer import inference_copy
+
+            self._fast = inference_copy(self.net)
         with torch.no_grad():
-            return {k: v.numpy().astype(float) for k, v in self.net(x).items()}
+            return {k: v.numpy().astype(float) for k, v in self._fast(x).items()}
 
     def world_poses(self, out: dict, q: np.ndarray, b: int = 0) -> dict[str, np.ndarray]:
         """Sample ``b`` of :meth:`predict`'s output, the arm at ``q`` (7 joints, or 8 with the

@@ -177,6 +177,16 @@ class PrivilegedPolicy:
             return None
         return np.asarray(obs["joint_state"], float)[len(state):2 * len(state)]
 
+    def _held(self, generated: list[list[int]]) -> list[list[int]]:
+        """Phrase hysteresis: a new phrase replaces the held one after ``hold`` queries in a row."""
+        new = tuple(generated[0])
+        seen, count = self._pending
+        count = count + 1 if new == seen else 1
+        self._pending = (new, count)
+        if self._phrase is None or count >= self.hold:
+            self._phrase = new
+        return [list(self._phrase)]
+
     def act(self, vec: np.ndarray, obs: dict) -> dict:
         """The reasoning and the joint-target chunk for the flat observation ``vec`` (object slots
         or image tokens, then velocities) and the query's state and instruction."""
@@ -193,16 +203,8 @@ class PrivilegedPolicy:
         reasoning = ""
         if cfg.lm is not None:  # DiVLA over object tokens: it reasons, then acts
             instruction = [str(obs.get("instruction", ""))]
-            given = None
-            if self.hold > 1:
-                new = tuple(self.model.generate_reasoning(obs_t, state_t, instruction)[0])
-                seen, count = self._pending
-                count = count + 1 if new == seen else 1
-                self._pending = (new, count)
-                if self._phrase is None or count >= self.hold:
-                    self._phrase = new
-                given = [list(self._phrase)]
-            out = self.model.predict(obs_t, state_t, instruction, generator=self._gen, reasoning=given)
+            out = self.model.predict(obs_t, state_t, instruction, generator=self._gen,
+                                     reasoning=self._held if self.hold > 1 else None)
             chunk, reasoning = out["actions"][0].numpy(), out["reasoning"][0]
         else:
             chunk = self.model.predict_action_chunk(obs_t, state_t, generator=self._gen)[0].numpy()

@@ -17,13 +17,15 @@ frame and per-embodiment head are those of the privileged policy (the same Actio
 departure from the paper, whose decoder sees the scene only through the action tokens).
 
 Positions are counted over the real tokens only, so left padding inside the sequence does not move
-them. Generation is greedy and recomputes the (short) sequence per token: a few dozen tokens
-through a 3-layer, 96-wide LM cost less than the cache bookkeeping.
+them. Generation is greedy over a KV cache: the prefix and prompt run once, then one token per
+step, and the eos and action tokens extend the same cache (issue #38; ``use_cache=False`` keeps
+the full re-run per token as the reference the tests compare it with).
 """
 
 from __future__ import annotations
 
 import copy
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -38,6 +40,16 @@ from ..divla.modeling import ActionTokenProjection
 from .slot_config import PrivilegedConfig
 from .slot_policy import SlotPolicy, slot_encoder
 from .slots import OBJECT_FEATURES, order_slots
+
+
+@dataclass
+class _Cache:
+    """The LM's keys and values so far: per layer (k, v) (B, h, S, hd), which of the S keys are
+    real tokens (B, S) bool, and each row's next position (B,) (positions count real tokens)."""
+
+    past: list
+    keep: torch.Tensor
+    next_pos: torch.Tensor
 
 
 class ObjectDiVLA(SlotPolicy):
@@ -116,6 +128,27 @@ class ObjectDiVLA(SlotPolicy):
             x, _ = block(x, allowed, None)
         return self.ln_f(x), p, p + ids.shape[1]
 
+    def _extend(self, x: torch.Tensor, keep: torch.Tensor, cache: _Cache) -> torch.Tensor:
+        """Final hidden states (B, T, d) of new input embeddings ``x`` (``keep`` (B, T) bool: the
+        real ones) after the cached tokens, with the same positions and mask as :meth:`_run`;
+        the cache grows by them."""
+        t = keep.shape[1]
+        pos = (cache.next_pos[:, None] + keep.long().cumsum(1) - 1).clamp(min=0)
+        if int(pos.max()) >= self.config.lm.max_positions:
+            raise ValueError(f"sequence position {int(pos.max())} exceeds lm.max_positions="
+                             f"{self.config.lm.max_positions}")
+        x = x + self.pos_emb(pos)
+        keys = torch.cat([cache.keep, keep], 1)
+        s = keys.shape[1]
+        q_idx = torch.arange(s - t, s, device=x.device)[:, None]
+        k_idx = torch.arange(s, device=x.device)[None, :]
+        # As in _run: causal over real keys, and every query sees itself (a pad row: no NaN).
+        allowed = (((k_idx <= q_idx)[None] & keys[:, None, :]) | (k_idx == q_idx)[None])[:, None]
+        for i, block in enumerate(self.blocks):
+            x, cache.past[i] = block(x, allowed, cache.past[i])
+        cache.keep, cache.next_pos = keys, cache.next_pos + keep.sum(1)
+        return self.ln_f(x)
+
     def _condition(self, h: torch.Tensor, text_end: int,
                    obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         cond = self.projection(h[:, text_end:].float()).flatten(1)
@@ -161,48 +194,94 @@ class ObjectDiVLA(SlotPolicy):
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
-    def generate_reasoning(self, obs: torch.Tensor, state: torch.Tensor, instructions: list[str]) -> list[list[int]]:
+    def generate_reasoning(self, obs: torch.Tensor, state: torch.Tensor, instructions: list[str],
+                           use_cache: bool = True) -> list[list[int]]:
         """Greedy reasoning ids (without eos) per row for raw (B, S) states, at most
         lm.max_reasoning_tokens and what fits lm.max_text_len."""
-        return self._generate(obs.float(), self.normalizer.normalize(state.float(), self._emb, "state"),
-                              instructions)
+        state_n = self.normalizer.normalize(state.float(), self._emb, "state")
+        return self._generate(obs.float(), state_n, instructions, use_cache)[0]
 
-    def _generate(self, obs, state_n, instructions) -> list[list[int]]:
+    def _generate(self, obs, state_n, instructions, use_cache: bool = True):
+        """``(ids, cache)``: greedy reasoning ids per row and, with ``use_cache``, the KV cache of
+        the prefix, prompt and fed reasoning, plus each row's last token not yet fed (or None),
+        for :meth:`_finish`. Without the cache the whole sequence re-runs per token (reference)."""
         lm, eos = self.config.lm, self.tokenizer.eos_id
         # Room for reasoning per row: the text cap less the prompt and the eos to come.
         room = [lm.max_text_len - len(self.tokenizer.encode_prompt(i)) - 1 for i in instructions]
         out: list[list[int]] = [[] for _ in instructions]
         done = [r <= 0 for r in room]
+        pending: list[int | None] = [None] * len(instructions)
+        cache = None
+        if use_cache and not all(done):
+            text = collate_text(self.tokenizer, instructions, None, max_len=lm.max_text_len, add_eos=False)
+            prefix = self._prefix(obs, state_n)
+            b, p = prefix.shape[:2]
+            keep = torch.cat([torch.ones(b, p, dtype=torch.bool, device=obs.device),
+                              text["attention_mask"].bool().to(obs.device)], 1)
+            cache = _Cache([None] * len(self.blocks), keep[:, :0], torch.zeros(b, dtype=torch.long,
+                                                                                device=obs.device))
+            h = self._extend(torch.cat([prefix, self.tok_emb(text["input_ids"].to(obs.device))], 1), keep, cache)
         for _ in range(lm.max_reasoning_tokens):
             if all(done):
                 break
-            text = collate_text(self.tokenizer, instructions, out, max_len=lm.max_text_len, add_eos=False)
-            h, _, end = self._run(obs, state_n, text["input_ids"], text["attention_mask"], with_actions=False)
-            for i, tok in enumerate(self.lm_head(h[:, end - 1]).argmax(-1).tolist()):
+            if cache is None:
+                text = collate_text(self.tokenizer, instructions, out, max_len=lm.max_text_len, add_eos=False)
+                h, _, end = self._run(obs, state_n, text["input_ids"], text["attention_mask"], with_actions=False)
+                h = h[:, :end]
+            elif any(t is not None for t in pending):  # feed last step's tokens (masked pad where none)
+                feed = torch.tensor([[self.tokenizer.pad_id if t is None else t] for t in pending],
+                                    device=obs.device)
+                keep = torch.tensor([[t is not None] for t in pending], device=obs.device)
+                h = self._extend(self.tok_emb(feed), keep, cache)
+                pending = [None] * len(pending)
+            for i, tok in enumerate(self.lm_head(h[:, -1]).argmax(-1).tolist()):
                 if done[i]:
                     continue
                 if tok == eos:
                     done[i] = True
                 else:
                     out[i].append(int(tok))
+                    pending[i] = int(tok)
                     done[i] = len(out[i]) >= room[i]
-        return out
+        return out, (None if cache is None else (cache, pending))
+
+    def _finish(self, obs, state_n, instructions, ids, cached) -> tuple[torch.Tensor, int]:
+        """Hidden states ending with [eos][action tokens] and where the action tokens start: from
+        the generation's cache (its unfed tokens, the eos, the action tokens), else one full pass."""
+        if cached is None:
+            text = collate_text(self.tokenizer, instructions, ids, max_len=self.config.lm.max_text_len, add_eos=True)
+            h, _, end = self._run(obs, state_n, text["input_ids"], text["attention_mask"], with_actions=True)
+            return h, end
+        cache, pending = cached
+        b, k, dev = obs.shape[0], self.config.lm.num_action_tokens, obs.device
+        last = torch.tensor([[self.tokenizer.pad_id if t is None else t, self.tokenizer.eos_id] for t in pending],
+                            device=dev)
+        keep = torch.cat([torch.tensor([[t is not None] for t in pending], device=dev),
+                          torch.ones(b, 1 + k, dtype=torch.bool, device=dev)], 1)
+        h = self._extend(torch.cat([self.tok_emb(last), self.action_tokens.expand(b, -1, -1)], 1), keep, cache)
+        return h, 2
 
     @torch.no_grad()
     def predict(self, obs: torch.Tensor, state: torch.Tensor, instructions: list[str],
-                generator: torch.Generator | None = None, reasoning: list | None = None) -> dict:
-        """Reasoning (generated, or the given ids/texts) and raw (B, H, D) action chunks."""
+                generator: torch.Generator | None = None, reasoning=None, use_cache: bool = True) -> dict:
+        """Reasoning and raw (B, H, D) action chunks. ``reasoning``: None generates it; a list gives
+        the ids/texts per row; a function maps the generated ids to those to act on (a policy's
+        phrase hysteresis), which keeps the cache when it returns them unchanged.
+        ``use_cache=False``: the cache-free reference path (the same outputs within float error)."""
         obs, state = obs.float(), state.float()
         self._check(obs, state)
         if len(instructions) != obs.shape[0]:
             raise ValueError(f"{len(instructions)} instructions for a batch of {obs.shape[0]}")
         state_n = self.normalizer.normalize(state, self._emb, "state")
-        if reasoning is None:
-            ids = self._generate(obs, state_n, instructions)
+        if reasoning is None or callable(reasoning):
+            ids, cached = self._generate(obs, state_n, instructions, use_cache)
+            if reasoning is not None:
+                chosen = [list(r) for r in reasoning(ids)]
+                ids, cached = chosen, (cached if chosen == ids else None)
         else:
-            ids = [self.tokenizer.encode_reasoning(r) if isinstance(r, str) else list(r) for r in reasoning]
-        text = collate_text(self.tokenizer, instructions, ids, max_len=self.config.lm.max_text_len, add_eos=True)
-        h, _, end = self._run(obs, state_n, text["input_ids"], text["attention_mask"], with_actions=True)
+            ids, cached = [self.tokenizer.encode_reasoning(r) if isinstance(r, str) else list(r)
+                           for r in reasoning], None
+        h, end = self._finish(obs, state_n, instructions, ids, cached)
         cond, emb = self._condition(h, end, obs)
         x = self.decoder.sample(cond, state_n, emb, self._emb, generator)
         return {"actions": self._raw_actions(x, state), "reasoning_ids": ids,

@@ -31,7 +31,7 @@ from ..common.data_parallel import WHOLE, Shard
 from .configuration import DecoderConfig, EmbodimentConfig
 from .mlp_denoiser import ConditionalMLPDenoiser
 from .reasoning_injection import ReasoningInjection
-from .unet1d import ConditionalUnet1D
+from .unet1d import ConditionalUnet1D, block_embeddings
 
 
 class EmbodimentIO(nn.Module):
@@ -175,10 +175,12 @@ class ActionDecoder(nn.Module):
         global_cond: torch.Tensor,
         film: list | None,
         embodiment: str,
+        embeds: list | None = None,
     ) -> torch.Tensor:
-        """U-Net prediction in the embodiment's action space: (B, H, D) -> (B, H, D)."""
+        """U-Net prediction in the embodiment's action space: (B, H, D) -> (B, H, D); ``embeds``:
+        this step's precomputed block condition embeddings (unet1d.block_embeddings)."""
         io = self._io(embodiment)
-        return io.action_out(self.unet(io.action_in(noisy), timestep, global_cond, film))
+        return io.action_out(self.unet(io.action_in(noisy), timestep, global_cond, film, embeds))
 
     def predict(
         self,
@@ -288,8 +290,10 @@ class ActionDecoder(nn.Module):
         if sched.num_inference_steps != steps:
             sched.set_timesteps(steps)
         global_cond, film = self.condition(cond, state, reasoning, embodiment)
-        for t in sched.timesteps:
-            tt = torch.full((shape[0],), int(t), dtype=torch.long, device=cond.device)
-            out = self.denoise(x, tt, global_cond, film, embodiment)
+        # The blocks' step conditions do not depend on the sample: all steps' at once.
+        embeds = block_embeddings(self.unet, sched.timesteps.to(device=cond.device, dtype=torch.long),
+                                  global_cond)
+        for t, e in zip(sched.timesteps, embeds, strict=True):
+            out = self.denoise(x, None, global_cond, film, embodiment, e)
             x = sched.step(out.float(), int(t), x, generator=generator).prev_sample.float()
         return x

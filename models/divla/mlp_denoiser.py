@@ -32,10 +32,11 @@ class ConditionalResidualMLPBlock(nn.Module):
         self.cond_predict_scale = cond_predict_scale
         self.cond_encoder = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * width if cond_predict_scale else width))
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor, film: Film | None = None) -> torch.Tensor:
-        """x: (B, width), cond: (B, cond_dim); film as in ConditionalResidualBlock1D."""
+    def forward(self, x: torch.Tensor, cond: torch.Tensor | None, film: Film | None = None,
+                embed: torch.Tensor | None = None) -> torch.Tensor:
+        """x: (B, width), cond: (B, cond_dim); film and embed as in ConditionalResidualBlock1D."""
         h = self.fc1(self.norm(x))
-        embed = self.cond_encoder(cond)
+        embed = self.cond_encoder(cond) if embed is None else embed
         if self.cond_predict_scale:
             scale, bias = embed.chunk(2, dim=-1)
             h = scale * h + bias
@@ -82,13 +83,16 @@ class ConditionalMLPDenoiser(nn.Module):
         timestep: torch.Tensor,
         global_cond: torch.Tensor,
         film: Sequence[Film] | None = None,
+        embeds: Sequence[torch.Tensor] | None = None,
     ) -> torch.Tensor:
+        """As ConditionalUnet1D.forward (embeds: this step's block_embeddings)."""
         b, t_len, c = sample.shape
         if (t_len, c) != (self.horizon, self.input_dim):
             raise ValueError(f"sample must be (B, {self.horizon}, {self.input_dim}), got {tuple(sample.shape)}")
-        cond = step_condition(self.diffusion_step_encoder, timestep, global_cond)
+        cond = None if embeds is not None else step_condition(self.diffusion_step_encoder, timestep, global_cond)
         x = self.input(sample.reshape(b, -1))
         films = list(film) if film is not None else [None] * len(self.blocks)
-        for block, f in zip(self.blocks, films, strict=True):
-            x = block(x, cond, f)
+        given = list(embeds) if embeds is not None else [None] * len(self.blocks)
+        for block, f, e in zip(self.blocks, films, given, strict=True):
+            x = block(x, cond, f, e)
         return self.output(x).reshape(b, t_len, c)

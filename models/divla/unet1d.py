@@ -38,6 +38,17 @@ def diffusion_step_encoder(dim: int) -> nn.Sequential:
     return nn.Sequential(SinusoidalPosEmb(dim), nn.Linear(dim, dim * 4), nn.Mish(), nn.Linear(dim * 4, dim))
 
 
+def block_embeddings(denoiser: nn.Module, timesteps: torch.Tensor, global_cond: torch.Tensor) -> list[list]:
+    """Per step of ``timesteps`` (N,), every residual block's condition embedding (B, C), in
+    ``residual_blocks()`` order: what a block computes from (step, global condition) at each
+    DDIM step, here in one batched product per block for the whole loop (the weights are read
+    once, not N times: issue #38). ``forward(..., embeds=...)`` takes one step's list."""
+    n, b = timesteps.shape[0], global_cond.shape[0]
+    cond = step_condition(denoiser.diffusion_step_encoder, timesteps.repeat_interleave(b), global_cond.repeat(n, 1))
+    per_block = [blk.cond_encoder(cond).reshape(n, b, -1) for blk in denoiser.residual_blocks()]
+    return [[e[i] for e in per_block] for i in range(n)]
+
+
 def step_condition(encoder: nn.Module, timestep, global_cond: torch.Tensor) -> torch.Tensor:
     """(B, dsed + global_cond_dim): the encoded step (a scalar is broadcast to the batch) and the
     global condition, which every residual block is FiLM-conditioned on."""
@@ -88,21 +99,23 @@ class ConditionalResidualBlock1D(nn.Module):
         self.residual_conv = nn.Conv1d(in_ch, out_ch, 1) if in_ch != out_ch else nn.Identity()
 
     def forward(
-        self, x: torch.Tensor, cond: torch.Tensor, film: Film | None = None
+        self, x: torch.Tensor, cond: torch.Tensor | None, film: Film | None = None,
+        embed: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Applies the block.
 
         Args:
             x: (B, in_ch, T).
-            cond: (B, cond_dim) global condition.
+            cond: (B, cond_dim) global condition (unused when ``embed`` is given).
             film: optional extra (scale, shift), each (B, out_ch), applied to the output as
                 ``out * (1 + scale) + shift`` (identity when both are zero).
+            embed: ``cond_encoder(cond)`` (B, cond_channels), computed ahead (block_embeddings).
 
         Returns:
             (B, out_ch, T).
         """
         out = self.blocks[0](x)
-        embed = self.cond_encoder(cond)[:, :, None]  # (B, cond_channels, 1)
+        embed = (self.cond_encoder(cond) if embed is None else embed)[:, :, None]  # (B, cond_channels, 1)
         if self.cond_predict_scale:
             scale, bias = embed.chunk(2, dim=1)
             out = scale * out + bias
@@ -171,6 +184,7 @@ class ConditionalUnet1D(nn.Module):
         timestep: torch.Tensor,
         global_cond: torch.Tensor,
         film: Sequence[Film] | None = None,
+        embeds: Sequence[torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """Predicts the noise (or the clean sample) for a noisy chunk.
 
@@ -179,26 +193,30 @@ class ConditionalUnet1D(nn.Module):
             timestep: (B,) or scalar diffusion step.
             global_cond: (B, global_cond_dim) observation condition.
             film: optional per-residual-block (scale, shift), in :meth:`residual_blocks` order.
+            embeds: this step's :func:`block_embeddings` (then timestep and global_cond are
+                not read again).
 
         Returns:
             (B, T, input_dim).
         """
         x = sample.transpose(1, 2)  # (B, C, T)
-        cond = step_condition(self.diffusion_step_encoder, timestep, global_cond)
+        cond = None if embeds is not None else step_condition(self.diffusion_step_encoder, timestep, global_cond)
         films = iter(film) if film is not None else None
+        given = iter(embeds) if embeds is not None else None
 
-        def nxt():
-            return next(films) if films is not None else None
+        def res(block, x):
+            return block(x, cond, next(films) if films is not None else None,
+                         next(given) if given is not None else None)
 
         skips = []
         for res1, res2, down in self.down_modules:
-            x = res2(res1(x, cond, nxt()), cond, nxt())
+            x = res(res2, res(res1, x))
             skips.append(x)
             x = down(x)
         for block in self.mid_modules:
-            x = block(x, cond, nxt())
+            x = res(block, x)
         for res1, res2, up in self.up_modules:
             x = torch.cat([x, skips.pop()], dim=1)
-            x = res2(res1(x, cond, nxt()), cond, nxt())
+            x = res(res2, res(res1, x))
             x = up(x)
         return self.final_conv(x).transpose(1, 2)

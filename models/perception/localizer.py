@@ -16,6 +16,8 @@ weights. Pure torch: no simulator needed to train or test it.
 
 from __future__ import annotations
 
+import copy
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -67,6 +69,21 @@ class ConvPyramid(nn.Module):
         y = F.interpolate(y, size=f1.shape[-2:], mode="nearest") + self.lat1(f1)
         y = F.interpolate(y, size=f0.shape[-2:], mode="nearest") + self.lat0(f0)
         return self.fuse(y), f3
+
+
+def inference_copy(net: nn.Module) -> nn.Module:
+    """A frozen copy of a conv net for CPU inference: every Conv2d-BatchNorm2d pair of a block
+    folded into one conv, the weights channels-last (oneDNN's faster layout on a CPU). The same
+    outputs up to float rounding (~3e-6 on the pixel DiVLA's tokens), ~1.5x faster on this
+    2-core machine (issue #38); ``net`` itself keeps its batch norms (training, state dicts)."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    out = copy.deepcopy(net).eval().requires_grad_(False)
+    for seq in [m for m in out.modules() if isinstance(m, nn.Sequential)]:
+        for i in range(len(seq) - 1):
+            if isinstance(seq[i], nn.Conv2d) and isinstance(seq[i + 1], nn.BatchNorm2d):
+                seq[i], seq[i + 1] = fuse_conv_bn_eval(seq[i], seq[i + 1]), nn.Identity()
+    return out.to(memory_format=torch.channels_last)
 
 
 class HeatmapLocalizer(ConvPyramid):

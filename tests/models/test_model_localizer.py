@@ -61,3 +61,24 @@ def test_it_learns_where_each_square_is_below_its_grid_and_when_one_is_missing()
     assert err_px.median() < 1.5, err_px.median()  # the grid cell is 4 px
     assert ((out["visible"] > 0.5) == seen).float().mean() > 0.95
     assert (out["rot"][seen] - rot[seen]).abs().mean() < 0.1
+
+
+def test_the_inference_copy_folds_the_batch_norms_and_gives_the_same_outputs():
+    from divla_drake.models.perception.category_encoder import CategoryEncoder
+    from divla_drake.models.perception.localizer import inference_copy
+
+    torch.manual_seed(0)
+    images = torch.randint(0, 256, (2, 3, 3, 64, 64), dtype=torch.uint8)
+    for net in (HeatmapLocalizer(2, 3, width=8), CategoryEncoder(4, 3, 3, width=8, feat_dim=4, tokens_per_view=3)):
+        net.train()
+        for _ in range(3):  # running statistics far from the initial (0, 1)
+            net(images)
+        net.eval()
+        fast = inference_copy(net)
+        assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.modules())
+        assert any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())  # the original keeps them
+        with torch.no_grad():
+            ref, out = net(images), fast(images)
+        for k in ref:
+            torch.testing.assert_close(out[k], ref[k], rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(fast.tokens(images), net.tokens(images), rtol=1e-4, atol=1e-4)

@@ -102,3 +102,27 @@ def test_denoiser_config_validation_and_legacy_default():
         del data["decoder"][key]
     # A checkpoint from before the option was trained with the U-Net.
     assert config_from_dict(data).decoder.denoiser == "unet"
+
+
+@pytest.mark.parametrize("denoiser", ["mlp", "unet"])
+def test_ddim_with_all_steps_conditions_at_once_is_the_step_by_step_loop(denoiser):
+    """sample() computes every block's step condition for the whole DDIM loop in one product
+    (issue #38); the loop that recomputes it per step is the reference."""
+    torch.manual_seed(0)
+    cfg = DecoderConfig(denoiser=denoiser, horizon=8, latent_action_dim=8, down_dims=(16, 32), mlp_width=32,
+                        mlp_depth=2, diffusion_step_embed_dim=8, state_embed_dim=4, injection_hidden_dim=8)
+    emb = EmbodimentConfig("arm", action_dim=3, state_dim=5)
+    dec = ActionDecoder(cfg, 6, 7, (emb,)).eval()
+    cond, state, reasoning = torch.randn(2, 6), torch.randn(2, 5), torch.randn(2, 7)
+    noise = torch.randn(2, 8, 3)
+    fast = dec.sample(cond, state, reasoning, "arm", noise=noise)
+    x = noise.clone()
+    global_cond, film = dec.condition(cond, state, reasoning, "arm")
+    with torch.no_grad():
+        for t in dec.infer_scheduler.timesteps:
+            out = dec.denoise(x, torch.full((2,), int(t)), global_cond, film, "arm")
+            x = dec.infer_scheduler.step(out, int(t), x).prev_sample
+    # Float rounding only: a batched product's last bits, which the epsilon DDIM step amplifies
+    # (it divides by sqrt(alpha_cumprod), ~0.05 at the first step).
+    torch.testing.assert_close(fast, x, rtol=1e-4, atol=1e-4)
+    assert not torch.allclose(fast, dec.sample(cond.flip(0), state, reasoning, "arm", noise=noise), atol=1e-3)

@@ -157,3 +157,38 @@ def test_diffusion_policy_over_the_same_image_tokens_has_no_language_model():
     assert net.predict_action_chunk(obs, torch.rand(2, 8), torch.Generator().manual_seed(0)).shape == (2, 8, 8)
     with pytest.raises(ValueError, match="3 views x 2 image tokens x 11"):
         net.predict_action_chunk(obs[:, 1:], torch.rand(2, 8))
+
+
+def test_the_kv_cache_gives_the_full_rerun_s_reasoning_and_chunk():
+    """Cached generation (prefix and prompt once, a token per step, then eos and action tokens on
+    the same cache) against the cache-free reference: rows of different prompt lengths, stopping
+    by eos at different steps or at the cap."""
+    model = _pixel_model(injection=True, skip=True).eval()
+    instructions = [INSTRUCTION, "Sort all items", INSTRUCTION]
+    b = _batch(model, 3)
+    state = b["state"]
+    obs = b["obs"]
+    obs[2] += 0.5  # a third scene
+    first = model.generate_reasoning(obs, state, instructions, use_cache=False)
+    assert {len(r) for r in first} == {model.config.lm.max_reasoning_tokens}  # all stop at the cap
+    assert model.generate_reasoning(obs, state, instructions) == first
+    # An eos wherever the row-0 phrase's third token would win: rows stop at different steps.
+    with torch.no_grad():
+        model.lm_head.weight[model.tokenizer.eos_id] = 2 * model.lm_head.weight[first[0][2]]
+    ref = model.generate_reasoning(obs, state, instructions, use_cache=False)
+    lengths = {len(r) for r in ref}
+    assert len(lengths) > 1 and min(lengths) < model.config.lm.max_reasoning_tokens, ref
+    assert model.generate_reasoning(obs, state, instructions) == ref
+    fast = model.predict(obs, state, instructions, generator=torch.Generator().manual_seed(0))
+    slow = model.predict(obs, state, instructions, generator=torch.Generator().manual_seed(0), use_cache=False)
+    assert fast["reasoning_ids"] == slow["reasoning_ids"] == ref
+    torch.testing.assert_close(fast["actions"], slow["actions"], rtol=1e-5, atol=1e-5)
+    # A phrase chosen from the generated one (a policy's hysteresis) acts like a given phrase.
+    held = model.predict(obs, state, instructions, generator=torch.Generator().manual_seed(0),
+                         reasoning=lambda ids: [ids[0]] * 3)
+    given = model.predict(obs, state, instructions, generator=torch.Generator().manual_seed(0),
+                          reasoning=[ref[0]] * 3)
+    torch.testing.assert_close(held["actions"], given["actions"], rtol=1e-5, atol=1e-5)
+    same = model.predict(obs, state, instructions, generator=torch.Generator().manual_seed(0),
+                         reasoning=lambda ids: ids)
+    torch.testing.assert_close(same["actions"], slow["actions"], rtol=1e-5, atol=1e-5)
