@@ -98,7 +98,7 @@ def test_throughput_serial_and_two_workers(name, tmp_path, capsys):
 
 def test_all_runs_every_benchmark_with_every_option(monkeypatch, tmp_path, capsys):
     calls = []
-    for name in ("sim", "render", "policy", "decoder", "eval", "collect"):
+    for name in ("sim", "render", "policy", "decoder", "eval", "collect", "contact"):
         b = bench.BENCHMARKS[name]
 
         def fake(args, name=name):
@@ -108,7 +108,7 @@ def test_all_runs_every_benchmark_with_every_option(monkeypatch, tmp_path, capsy
         monkeypatch.setitem(bench.BENCHMARKS, name, bench.Benchmark(b.help, b.configure, fake))
     data, _ = _run(["all", "--episodes", "2", "--frames", "4", "--queries", "5", "--batch-size", "6"],
                    tmp_path, capsys)
-    assert calls == ["sim", "render", "policy", "decoder", "eval", "collect"]
+    assert calls == ["sim", "render", "policy", "decoder", "eval", "collect", "contact"]
     assert data["results"]["eval"]["args"] == [2, 4, 5, 6]
 
 
@@ -116,3 +116,68 @@ def test_bad_repeats_is_exit_2(capsys):
     assert bench.main(["sim", "--repeats", "0"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--repeats must be >= 1" in err
+
+
+@pytest.mark.slow
+def test_contact_times_a_cluttered_expert_episode(tmp_path, capsys):
+    data, out = _run(["contact"], tmp_path, capsys)
+    (row,) = data["rows"]
+    assert row["objects"] >= 6 and row["rtf"] == pytest.approx(row["sim_s"] / row["wall_s"])
+    assert data["median_rtf"] == row["rtf"] and "RTF" in out
+
+
+def test_rss_growth_is_each_worker_s_slope_over_its_episodes():
+    from divla_drake.bench.throughput import rss_growth
+
+    recs = [{"seed": s, "worker_pid": 1 + s % 2, "worker_rss_mb": 500 + 10 * (s // 2) * (1 + s % 2)} for s in range(6)]
+    assert sorted(rss_growth(recs)) == pytest.approx([10.0, 20.0])
+    assert rss_growth([{"seed": 0, "worker_pid": 1, "worker_rss_mb": 5.0}]) == []  # one episode: no slope
+
+
+def _summary():
+    machine = {"date": "2026-12-23 22:00 UTC", "cpu": "cpu", "cores": 2, "drake": "1.51.1", "torch": "2.13.0"}
+    return {"benchmark": "all", "machine": machine, "results": {
+        "sim": {"rows": [{"overhead": 1.234, "project_rtf": 2.0, "bare_rtf": 2.5},
+                         {"overhead": 1.1, "project_rtf": 1.0, "bare_rtf": 1.1}]},
+        "render": {"rows": [{"camera": "front", "median_ms": 5.0}, {"camera": "all 3 (one tick)", "median_ms": 17.25}]},
+        "policy": {"rows": [{"config": "tiny", "mode": "reasoning (12 tok)", "median_ms": 120.0, "actions_per_s": 66.7}],
+                   "policies": [{"policy": "divla_tiny", "kind": "PixelPolicy", "median_ms": 70.0,
+                                 "actions_per_s": 114.0}]},
+        "eval": {"rows": [{"workers": 1, "episodes_per_min": 8.0, "episodes": 4, "rss_mb_per_episode": 3.0},
+                          {"workers": 2, "episodes_per_min": 12.5, "episodes": 4, "rss_mb_per_episode": 14.5}]},
+        "contact": {"median_rtf": 0.7, "placed": 10, "objects": 11, "episodes": 2}}}
+
+
+def test_the_readme_table_is_made_from_a_bench_all_summary(tmp_path, capsys):
+    path = tmp_path / "bench.json"
+    summary = _summary()
+    path.write_text(json.dumps(summary))
+    readme = tmp_path / "README.md"
+    readme.write_text("# x\n\n<!-- bench-table:start -->\nold\n<!-- bench-table:end -->\n\ntail\n")
+    assert bench.main(["table", str(path), "--readme", str(readme)]) == 0
+    text = readme.read_text()
+    assert "old" not in text and text.startswith("# x") and text.endswith("tail\n")
+    for cell in ("1.23x (RTF 2.00 vs bare 2.50)", "17.2 ms", "120.0 ms (67 actions/s)", "70.0 ms (114 actions/s)",
+                 "0.70 (10 of 11 placed, 2 episodes)", "12.5 episodes/min", "+14.5 MiB per episode"):
+        assert cell in text, cell
+    assert bench.main(["table", str(path), "--readme", str(readme)]) == 0
+    assert readme.read_text() == text  # regenerating from the same file changes nothing
+    del summary["results"]["contact"]
+    path.write_text(json.dumps(summary))
+    assert bench.main(["table", str(path)]) == 0
+    assert "| cluttered sorting, expert, real-time factor | not in bench.json |" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("content,message", [(None, "does not exist"), ("{", "not a readable"),
+                                             ('{"benchmark": "sim", "machine": {}, "results": {}}', "bench all")])
+def test_a_bad_table_source_or_readme_is_exit_2(content, message, tmp_path, capsys):
+    path = tmp_path / "bench.json"
+    if content is not None:
+        path.write_text(content)
+    assert bench.main(["table", str(path)]) == 2
+    assert message in capsys.readouterr().err
+    path.write_text(json.dumps(_summary()))
+    readme = tmp_path / "README.md"
+    readme.write_text("no markers\n")
+    assert bench.main(["table", str(path), "--readme", str(readme)]) == 2
+    assert "bench-table:start" in capsys.readouterr().err and readme.read_text() == "no markers\n"

@@ -1,4 +1,4 @@
-"""Benchmarks: ``python -m divla_drake.bench [sim|render|policy|decoder|eval|collect|all] [--json FILE]``.
+"""Benchmarks: ``python -m divla_drake.bench [sim|render|policy|decoder|eval|collect|contact|all] [--json FILE]``.
 
 Each benchmark is an entry of :data:`BENCHMARKS`: a function that adds its options to an argparse
 sub-parser and a function ``run(args) -> dict`` that prints a table and returns a JSON-ready
@@ -36,7 +36,13 @@ on setting "seen", seeds 0.., serially and with ``--workers 2`` (pool start-up i
 
 ``collect``: collection throughput. Collection means expert episodes recorded to MCAP; there is
 no separate collect command, so this is ``eval --record`` with the expert (three 224 px cameras
-JPEG-encoded at 10 Hz, joint states at 100 Hz), serially and with ``--workers 2``.
+JPEG-encoded at 10 Hz, joint states at 100 Hz), serially and with ``--workers 2``; eval and
+collect also give each worker's resident-memory growth per episode (``worker_rss_mb`` slope).
+
+``contact``: the expert's per-episode real-time factor in cluttered sorting (bench/contact.py).
+
+``table FILE``: issue #38's speed table from a ``bench all --json FILE`` summary, printed and,
+with ``--readme``, written between the README's bench-table markers (bench/table.py).
 """
 
 import os

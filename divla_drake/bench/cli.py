@@ -10,6 +10,7 @@ from typing import Any
 
 import divla_drake.bench
 from divla_drake.bench.common import Benchmark, machine
+from divla_drake.bench.contact import configure_contact, run_contact
 from divla_drake.bench.policy import configure_decoder, configure_policy, run_decoder, run_policy
 from divla_drake.bench.simulation import configure_scene, run_render, run_sim
 from divla_drake.bench.throughput import configure_throughput, run_collect, run_eval
@@ -17,7 +18,7 @@ from divla_drake.bench.throughput import configure_throughput, run_collect, run_
 
 def run_all(args: argparse.Namespace) -> dict[str, Any]:
     results = {}
-    for name in ("sim", "render", "policy", "decoder", "eval", "collect"):
+    for name in ("sim", "render", "policy", "decoder", "eval", "collect", "contact"):
         results[name] = BENCHMARKS[name].run(args)
         print()
     return {"benchmark": "all", "machine": machine(), "results": results}
@@ -31,6 +32,7 @@ BENCHMARKS: dict[str, Benchmark] = {
                          run_decoder),
     "eval": Benchmark("evaluation throughput, serial and 2 workers", configure_throughput, run_eval),
     "collect": Benchmark("collection (eval --record) throughput", configure_throughput, run_collect),
+    "contact": Benchmark("cluttered sorting real-time factor (contact-heavy)", configure_contact, run_contact),
 }
 BENCHMARKS["all"] = Benchmark("every benchmark above", lambda p: None, run_all)
 
@@ -53,7 +55,13 @@ def main(argv: list[str] | None = None) -> int:
                        help="runs per figure, reported as the median (3; --quick: 1)")
         p.add_argument("--json", type=Path, default=None, help="also write the summary here")
         p.add_argument("--no-progress", action="store_true")
+    table = sub.add_parser("table", help="issue #38's speed table from a `bench all --json FILE` run")
+    table.add_argument("file", type=Path, help="the JSON that `bench all --json FILE` wrote")
+    table.add_argument("--readme", type=Path, default=None,
+                       help="also replace the table between the bench-table markers of this file")
     args = parser.parse_args(argv)
+    if args.name == "table":
+        return _table(args)
     for name in ("repeats", "episodes", "frames", "queries", "batch_size"):
         value = getattr(args, name, None)
         if value is not None and value < 1:
@@ -78,3 +86,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {args.json}")
     return 0
 
+
+
+def _table(args: argparse.Namespace) -> int:
+    from divla_drake.bench.table import run_table
+    from divla_drake.cli import UsageError
+
+    try:
+        print(run_table(args.file, args.readme))
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.readme is not None:
+        print(f"wrote the table into {args.readme}")
+    return 0

@@ -38,12 +38,15 @@ def machine() -> dict[str, Any]:
             "cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(),
             "python": platform.python_version(), "drake": version("drake"), "torch": torch.__version__,
             "threads": torch.get_num_threads(),
+            # Other work on a shared machine slows every figure: the 1-minute load when it started.
+            "load_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
             "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None}
 
 
 def print_table(rows: list[dict[str, Any]], header: str, cols: list[tuple[str, str, str]]) -> None:
     """Prints rows under `header`; cols are (title, key, format)."""
-    table = [[c[0] for c in cols]] + [[fmt.format(r[key]) for _, key, fmt in cols] for r in rows]
+    table = [[c[0] for c in cols]] + [["-" if r.get(key) is None else fmt.format(r[key]) for _, key, fmt in cols]
+                                      for r in rows]
     widths = [max(len(row[i]) for row in table) for i in range(len(cols))]
     print(header)
     for j, row in enumerate(table):

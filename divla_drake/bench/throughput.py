@@ -34,7 +34,7 @@ def _throughput(args: argparse.Namespace, *, record: bool) -> list[dict[str, Any
             scenario_file = Path(tmp) / "quick.yaml"
             scenario_file.write_text(_QUICK_SCENARIO)
         for workers in (1, 2):
-            walls, sim_s, mib = [], [], []
+            walls, sim_s, mib, growth = [], [], [], []
             for r in tqdm(range(repeats), desc=f"{figure}, {workers} worker(s)", leave=False,
                           disable=args.no_progress):
                 out = Path(tmp) / f"w{workers}_r{r}"
@@ -44,19 +44,34 @@ def _throughput(args: argparse.Namespace, *, record: bool) -> list[dict[str, Any
                                         progress=False, quiet=True)
                 walls.append(time.perf_counter() - t0)
                 sim_s.append(sum(e["sim_time_s"] for e in result["episodes"]) / episodes)
+                growth += rss_growth(result["episodes"])
                 if record:
                     size = sum(f.stat().st_size for f in (out / "mcap").glob("*.mcap"))
                     mib.append(size / 2**20 / episodes)
             rows.append({"figure": figure, "workers": workers, "episodes": episodes, "repeats": repeats,
                          "wall_s": statistics.median(walls), "sim_s_per_episode": statistics.median(sim_s),
                          "episodes_per_min": statistics.median(60 * episodes / w for w in walls),
-                         "mib_per_episode": statistics.median(mib) if mib else None, "wall_s_runs": walls})
+                         "mib_per_episode": statistics.median(mib) if mib else None, "wall_s_runs": walls,
+                         "rss_mb_per_episode": statistics.median(growth) if growth else None})
     return rows
+
+
+def rss_growth(records: list[dict]) -> list[float]:
+    """Per worker process, its resident memory's growth per episode (MiB): the least-squares slope
+    of ``worker_rss_mb`` over the episodes it ran, in the order it ran them (seed order)."""
+    import numpy as np
+
+    by_pid: dict[int, list[float]] = {}
+    for r in sorted(records, key=lambda r: r["seed"]):
+        if r.get("worker_rss_mb") is not None:
+            by_pid.setdefault(r["worker_pid"], []).append(r["worker_rss_mb"])
+    return [float(np.polyfit(np.arange(len(v)), v, 1)[0]) for v in by_pid.values() if len(v) >= 2]
 
 
 _THROUGHPUT_COLUMNS = [("figure", "figure", "{}"), ("workers", "workers", "{}"),
                        ("episodes", "episodes", "{}"), ("sim s/ep", "sim_s_per_episode", "{:.1f}"),
-                       ("wall s", "wall_s", "{:.1f}"), ("episodes/min", "episodes_per_min", "{:.1f}")]
+                       ("wall s", "wall_s", "{:.1f}"), ("episodes/min", "episodes_per_min", "{:.1f}"),
+                       ("RSS MiB/ep", "rss_mb_per_episode", "{:+.1f}")]
 
 
 def run_eval(args: argparse.Namespace) -> dict[str, Any]:
