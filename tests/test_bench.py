@@ -22,10 +22,39 @@ def test_sim_reports_rtf_and_overhead_against_bare_drake(tmp_path, capsys):
     rows = data["rows"]
     assert [r["scene"] for r in rows] == ["no cameras", "3 cameras @ 10 Hz"]
     for r in rows:
-        assert r["bare_rtf"] > 0 and r["project_rtf"] > 0
-        # The overhead is the same run's project wall time over bare Drake's, not a mix of runs.
-        assert r["overhead"] == pytest.approx(r["project_wall_s"][0] / r["bare_wall_s"][0])
-    assert "overhead" in out and "bare RTF" in out and data["machine"]["cores"] >= 1
+        assert r["bare_rtf"] > 0 and r["replay_rtf"] > 0 and r["project_rtf"] > 0
+        # The overhead is the same run's project wall time over bare Drake's replay, not a mix of runs.
+        assert r["overhead"] == pytest.approx(r["project_wall_s"][0] / r["replay_wall_s"][0])
+        assert r["overhead_vs_still"] == pytest.approx(r["project_wall_s"][0] / r["bare_wall_s"][0])
+    assert "overhead" in out and "replay RTF" in out and data["machine"]["cores"] >= 1
+
+
+@pytest.mark.slow
+def test_the_bare_replay_moves_the_plant_exactly_as_the_project_run():
+    """The overhead's denominator: bare Drake driven by the recorded desired states gives the same
+    plant trajectory bit for bit, so the time difference is the project's own systems."""
+    import argparse
+
+    import numpy as np
+    from pydrake.systems.analysis import Simulator
+
+    from divla_drake.bench import simulation
+
+    scenario, layout = simulation._scene(argparse.Namespace(scene_seed=0))
+    commands = simulation._record_commands(scenario, layout, 1.0)
+    assert commands[1].shape == (len(commands[0]), 18) and np.ptp(commands[1][:, :7], axis=0).max() > 0.05
+
+    def positions(build, **kw):
+        diagram, initialize = build(scenario, layout, cameras=False, **kw)
+        sim = Simulator(diagram)
+        initialize(sim.get_mutable_context())
+        sim.Initialize()
+        sim.AdvanceTo(1.0)
+        plant = next(s for s in diagram.GetSystems() if type(s).__name__.startswith("MultibodyPlant"))
+        return plant.GetPositions(plant.GetMyContextFromRoot(sim.get_context()))
+
+    np.testing.assert_array_equal(positions(simulation._bare_diagram, commands=commands),
+                                  positions(simulation._project_diagram))
 
 
 def test_render_reports_each_camera_and_the_tick(tmp_path, capsys):
@@ -137,8 +166,8 @@ def test_rss_growth_is_each_worker_s_slope_over_its_episodes():
 def _summary():
     machine = {"date": "2026-12-23 22:00 UTC", "cpu": "cpu", "cores": 2, "drake": "1.51.1", "torch": "2.13.0"}
     return {"benchmark": "all", "machine": machine, "results": {
-        "sim": {"rows": [{"overhead": 1.234, "project_rtf": 2.0, "bare_rtf": 2.5},
-                         {"overhead": 1.1, "project_rtf": 1.0, "bare_rtf": 1.1}]},
+        "sim": {"rows": [{"overhead": 1.234, "project_rtf": 2.0, "replay_rtf": 2.5},
+                         {"overhead": 1.1, "project_rtf": 1.0, "replay_rtf": 1.1}]},
         "render": {"rows": [{"camera": "front", "median_ms": 5.0}, {"camera": "all 3 (one tick)", "median_ms": 17.25}]},
         "policy": {"rows": [{"config": "tiny", "mode": "reasoning (12 tok)", "median_ms": 120.0, "actions_per_s": 66.7}],
                    "policies": [{"policy": "divla_tiny", "kind": "PixelPolicy", "median_ms": 70.0,
@@ -157,7 +186,7 @@ def test_the_readme_table_is_made_from_a_bench_all_summary(tmp_path, capsys):
     assert bench.main(["table", str(path), "--readme", str(readme)]) == 0
     text = readme.read_text()
     assert "old" not in text and text.startswith("# x") and text.endswith("tail\n")
-    for cell in ("1.23x (RTF 2.00 vs bare 2.50)", "17.2 ms", "120.0 ms (67 actions/s)", "70.0 ms (114 actions/s)",
+    for cell in ("1.23x (RTF 2.00 vs bare Drake replaying its commands 2.50)", "17.2 ms", "120.0 ms (67 actions/s)", "70.0 ms (114 actions/s)",
                  "0.70 (10 of 11 placed, 2 episodes)", "12.5 episodes/min", "+14.5 MiB per episode"):
         assert cell in text, cell
     assert bench.main(["table", str(path), "--readme", str(readme)]) == 0

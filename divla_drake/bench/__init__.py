@@ -8,15 +8,17 @@ figure is the median of ``--repeats`` runs (default 3), because the machine is s
 
 ``sim``: real-time factor (simulated s / wall s) of the sorting scene (setting "seen", layout
 ``--scene-seed``, the scripted expert sorting it), with no cameras and with its three cameras
-rendered at their 10 Hz. Each is measured in the same run as a *bare* Drake diagram: the same
-plant, contact settings, renderer and cameras, built with the same builders, but the robot held
-by a ConstantVectorSource instead of the project's interpolator, policy and monitor. "overhead"
-is project wall time / bare wall time for the same simulated time (median of the per-repeat
-ratios): what the project's own systems cost. Both loops advance in 0.1 s steps and, with
-cameras, evaluate every image port at each step: in an episode the recorder or the policy pulls
-the images, here the loop does, so both diagrams render exactly the same frames. The bare robot
-holds its home pose while the project's expert moves and grasps, so the ratio also holds the
-extra contact work of a working robot, not only the cost of the Python systems.
+rendered at their 10 Hz. Each is measured in the same run as two *bare* Drake diagrams: the same
+plant, contact settings, renderer and cameras, built with the same builders, without the
+project's interpolator, policy and monitor. One replays, through a C++ TrajectorySource, the
+plant's desired-state input recorded at every physics step of an untimed project run, so its
+robot moves and grasps exactly as the project's does (the same plant state bit for bit; a
+test checks it); the other holds the robot still. "overhead" is project wall time / replay
+wall time for the same simulated time (median of the per-repeat ratios): what the project's own
+systems cost; "vs still" is the older ratio, which also holds the contact work of a working
+robot. The loops advance in 0.1 s steps and, with cameras, evaluate every image port at each
+step: in an episode the recorder or the policy pulls the images, here the loop does, so every
+diagram renders exactly the same frames.
 
 ``render``: time of one frame per camera (and of the three together, one 10 Hz tick), in the bare
 diagram; the first frame (VTK start-up) is reported apart.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import statistics
 import time
 from typing import Any
@@ -21,8 +22,10 @@ def _scene(args: argparse.Namespace):
     return scenario, sample_layout(scenario, args.scene_seed)
 
 
-def _bare_diagram(scenario, layout, *, cameras: bool):
-    """Drake alone: the station's plant, contact settings, renderer and cameras, robot held still.
+def _bare_diagram(scenario, layout, *, cameras: bool, commands=None):
+    """Drake alone: the station's plant, contact settings, renderer and cameras, the robot held
+    still or, with ``commands`` ((T,) times, (T, 18) values from :func:`_record_commands`),
+    driven by a C++ TrajectorySource replaying the plant's desired-state input of a project run.
 
     Returns:
         (diagram, initialize(context)); the diagram exports "{camera}_image" like the station.
@@ -51,7 +54,13 @@ def _bare_diagram(scenario, layout, *, cameras: bool):
     for spec in scenario.cameras if cameras else []:
         sensor = add_camera(builder, plant, scene_graph, spec)
         builder.ExportOutput(sensor.color_image_output_port(), f"{spec.name}_image")
-    hold = builder.AddSystem(ConstantVectorSource(panda_robot.desired_state(panda_robot.Q_HOME, 0.08)))
+    if commands is None:
+        hold = builder.AddSystem(ConstantVectorSource(panda_robot.desired_state(panda_robot.Q_HOME, 0.08)))
+    else:
+        from pydrake.systems.primitives import TrajectorySource
+        from pydrake.trajectories import PiecewisePolynomial
+
+        hold = builder.AddSystem(TrajectorySource(PiecewisePolynomial.FirstOrderHold(commands[0], commands[1].T)))
     builder.Connect(hold.get_output_port(), plant.get_desired_state_input_port(panda))
     diagram = builder.Build()
 
@@ -70,6 +79,30 @@ def _project_diagram(scenario, layout, *, cameras: bool):
 
     station = make_sorting_diagram(scenario if cameras else scenario.replace(cameras=[]), layout, "expert")
     return station.diagram, station.initialize
+
+
+def _record_commands(scenario, layout, duration: float):
+    """The plant's desired-state input at every physics step of a project run (expert, no
+    cameras): ``(times (T,), values (T, 18))``, so a bare diagram can replay the same motion and
+    contact, and the time difference is the project's own systems (untimed recording pass)."""
+    from pydrake.systems.analysis import Simulator
+
+    from divla_drake.station import make_sorting_diagram
+
+    station = make_sorting_diagram(scenario.replace(cameras=[]), layout, "expert")
+    simulator = Simulator(station.diagram)
+    context = simulator.get_mutable_context()
+    station.initialize(context)
+    simulator.Initialize()
+    port = station.plant.get_desired_state_input_port(station.panda)
+    plant_ctx = station.plant.GetMyContextFromRoot(context)
+    h = scenario.physics.time_step
+    times, values = [], []
+    for k in range(round(duration / h) + 2):
+        simulator.AdvanceTo(k * h)  # the value the plant's update at t = k h reads
+        times.append(k * h)
+        values.append(np.array(port.Eval(plant_ctx)))
+    return np.array(times), np.array(values)
 
 
 def _advance(diagram, initialize, *, duration: float, cameras: list[str], period: float,
@@ -116,29 +149,35 @@ def run_sim(args: argparse.Namespace) -> dict[str, Any]:
     configs = [("no cameras", []),
                (f"{len(scenario.cameras)} cameras @ {scenario.cameras[0].rate_hz:g} Hz",
                 [c.name for c in scenario.cameras])]
+    commands = _record_commands(scenario, layout, duration)
+    replay = functools.partial(_bare_diagram, commands=commands)
     rows = []
-    bar = tqdm(total=2 * len(configs) * repeats, desc="sim", leave=False, disable=args.no_progress)
+    bar = tqdm(total=3 * len(configs) * repeats, desc="sim", leave=False, disable=args.no_progress)
     for label, cameras in configs:
-        bare, project = [], []
+        bare, replayed, project = [], [], []
         for _ in range(repeats):
-            # Interleaved, so the two diagrams of one repeat see the same machine load.
-            for walls, build in ((bare, _bare_diagram), (project, _project_diagram)):
+            # Interleaved, so the diagrams of one repeat see the same machine load.
+            for walls, build in ((bare, _bare_diagram), (replayed, replay), (project, _project_diagram)):
                 diagram, initialize = build(scenario, layout, cameras=bool(cameras))
                 walls.append(_advance(diagram, initialize, duration=duration, cameras=cameras,
                                       period=period)[0])
                 bar.update(1)
         rows.append({"scene": label, "objects": len(layout.objects), "sim_s": duration, "repeats": repeats,
                      "bare_rtf": duration / statistics.median(bare),
+                     "replay_rtf": duration / statistics.median(replayed),
                      "project_rtf": duration / statistics.median(project),
-                     "overhead": statistics.median(p / b for p, b in zip(project, bare)),
-                     "bare_wall_s": bare, "project_wall_s": project})
+                     "overhead": statistics.median(p / b for p, b in zip(project, replayed)),
+                     "overhead_vs_still": statistics.median(p / b for p, b in zip(project, bare)),
+                     "bare_wall_s": bare, "replay_wall_s": replayed, "project_wall_s": project})
     bar.close()
     print_table(rows, f"simulation real-time factor: sorting scene 'seen' seed {args.scene_seed}, SAP "
                        f"{scenario.physics.time_step * 1e3:g} ms, median of {repeats}; overhead = project "
-                       f"wall / bare Drake wall",
+                       f"wall / the wall of bare Drake replaying the project run's commands (same motion and "
+                       f"contact); vs still: against bare Drake holding the robot still",
                  [("scene", "scene", "{}"), ("objects", "objects", "{}"), ("sim s", "sim_s", "{:g}"),
-                  ("bare RTF", "bare_rtf", "{:.2f}"), ("project RTF", "project_rtf", "{:.2f}"),
-                  ("overhead", "overhead", "{:.2f}x")])
+                  ("still RTF", "bare_rtf", "{:.2f}"), ("replay RTF", "replay_rtf", "{:.2f}"),
+                  ("project RTF", "project_rtf", "{:.2f}"), ("overhead", "overhead", "{:.2f}x"),
+                  ("vs still", "overhead_vs_still", "{:.2f}x")])
     return {"benchmark": "sim", "machine": machine(), "rows": rows}
 
 

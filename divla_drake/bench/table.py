@@ -21,7 +21,10 @@ def _row(rows: list[dict], **match) -> dict | None:
 
 def _sim(res, i):
     rows = res.get("sim", {}).get("rows", [])
-    return None if len(rows) <= i else f"{rows[i]['overhead']:.2f}x (RTF {rows[i]['project_rtf']:.2f} vs bare {rows[i]['bare_rtf']:.2f})"
+    if len(rows) <= i:
+        return None
+    r = rows[i]
+    return f"{r['overhead']:.2f}x (RTF {r['project_rtf']:.2f} vs bare Drake replaying its commands {r['replay_rtf']:.2f})"
 
 
 def _render(res):
