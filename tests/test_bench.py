@@ -127,7 +127,7 @@ def test_throughput_serial_and_two_workers(name, tmp_path, capsys):
 
 def test_all_runs_every_benchmark_with_every_option(monkeypatch, tmp_path, capsys):
     calls = []
-    for name in ("sim", "render", "policy", "decoder", "eval", "collect", "contact"):
+    for name in ("sim", "render", "policy", "decoder", "eval", "collect", "contact", "scaling"):
         b = bench.BENCHMARKS[name]
 
         def fake(args, name=name):
@@ -137,7 +137,7 @@ def test_all_runs_every_benchmark_with_every_option(monkeypatch, tmp_path, capsy
         monkeypatch.setitem(bench.BENCHMARKS, name, bench.Benchmark(b.help, b.configure, fake))
     data, _ = _run(["all", "--episodes", "2", "--frames", "4", "--queries", "5", "--batch-size", "6"],
                    tmp_path, capsys)
-    assert calls == ["sim", "render", "policy", "decoder", "eval", "collect", "contact"]
+    assert calls == ["sim", "render", "policy", "decoder", "eval", "collect", "contact", "scaling"]
     assert data["results"]["eval"]["args"] == [2, 4, 5, 6]
 
 
@@ -148,6 +148,20 @@ def test_bad_repeats_is_exit_2(capsys):
 
 
 @pytest.mark.slow
+@pytest.mark.slow
+def test_scaling_runs_one_and_two_processes_and_a_two_node_ray_cluster(tmp_path, capsys):
+    pytest.importorskip("ray", reason="Ray is an optional extra: pip install 'divla_drake[ray]'")
+    data, out = _run(["scaling", "--scaling-episodes", "2"], tmp_path, capsys)
+    rows = {r["how"]: r for r in data["rows"]}
+    assert list(rows) == ["1 process", "2 processes", "Ray, 2 local nodes"]
+    assert rows["1 process"]["efficiency"] == pytest.approx(1.0)
+    one = rows["1 process"]["episodes_per_min"]
+    for r in rows.values():
+        assert r["episodes_per_min"] > 0 and r["efficiency"] == pytest.approx(r["episodes_per_min"] / (r["workers"] * one))
+    assert data["task_round_trip_ms"] > 0 and data["records_per_s"] > 0 and 0 < data["record_kib"] < 1000
+    assert data["checkpoint_mib"] > 1 and "efficiency" in out
+
+
 def test_contact_times_a_cluttered_expert_episode(tmp_path, capsys):
     data, out = _run(["contact"], tmp_path, capsys)
     (row,) = data["rows"]
@@ -174,7 +188,11 @@ def _summary():
                                  "actions_per_s": 114.0}]},
         "eval": {"rows": [{"workers": 1, "episodes_per_min": 8.0, "episodes": 4, "rss_mb_per_episode": 3.0},
                           {"workers": 2, "episodes_per_min": 12.5, "episodes": 4, "rss_mb_per_episode": 14.5}]},
-        "contact": {"median_rtf": 0.7, "placed": 10, "objects": 11, "episodes": 2}}}
+        "contact": {"median_rtf": 0.7, "placed": 10, "objects": 11, "episodes": 2},
+        "scaling": {"rows": [{"how": "1 process", "workers": 1, "episodes": 6, "episodes_per_min": 8.0,
+                              "efficiency": 1.0},
+                             {"how": "Ray, 2 local nodes", "workers": 2, "episodes": 6, "episodes_per_min": 12.0,
+                              "efficiency": 0.75}]}}}
 
 
 def test_the_readme_table_is_made_from_a_bench_all_summary(tmp_path, capsys):
@@ -187,7 +205,8 @@ def test_the_readme_table_is_made_from_a_bench_all_summary(tmp_path, capsys):
     text = readme.read_text()
     assert "old" not in text and text.startswith("# x") and text.endswith("tail\n")
     for cell in ("1.23x (RTF 2.00 vs bare Drake replaying its commands 2.50)", "17.2 ms", "120.0 ms (67 actions/s)", "70.0 ms (114 actions/s)",
-                 "0.70 (10 of 11 placed, 2 episodes)", "12.5 episodes/min", "+14.5 MiB per episode"):
+                 "0.70 (10 of 11 placed, 2 episodes)", "12.5 episodes/min", "+14.5 MiB per episode",
+                 "| Ray, 2 local nodes | 2 | 12.0 | 75% |"):
         assert cell in text, cell
     assert bench.main(["table", str(path), "--readme", str(readme)]) == 0
     assert readme.read_text() == text  # regenerating from the same file changes nothing

@@ -1,4 +1,4 @@
-"""Benchmarks: ``python -m divla_drake.bench [sim|render|policy|decoder|eval|collect|contact|all] [--json FILE]``.
+"""Benchmarks: ``python -m divla_drake.bench [sim|render|policy|...|contact|scaling|all] [--json FILE]``.
 
 Each benchmark is an entry of :data:`BENCHMARKS`: a function that adds its options to an argparse
 sub-parser and a function ``run(args) -> dict`` that prints a table and returns a JSON-ready
@@ -42,6 +42,10 @@ JPEG-encoded at 10 Hz, joint states at 100 Hz), serially and with ``--workers 2`
 collect also give each worker's resident-memory growth per episode (``worker_rss_mb`` slope).
 
 ``contact``: the expert's per-episode real-time factor in cluttered sorting (bench/contact.py).
+
+``scaling``: expert episodes per minute on 1 and 2 processes and on a local 2-node Ray cluster
+(two raylets on loopback), with the efficiency against linear, and the driver- and task-side
+figures of docs/experiments/scaling.md's plan (bench/scaling.py).
 
 ``table FILE``: issue #38's speed table from a ``bench all --json FILE`` summary, printed and,
 with ``--readme``, written between the README's bench-table markers (bench/table.py).

@@ -12,13 +12,14 @@ import divla_drake.bench
 from divla_drake.bench.common import Benchmark, machine
 from divla_drake.bench.contact import configure_contact, run_contact
 from divla_drake.bench.policy import configure_decoder, configure_policy, run_decoder, run_policy
+from divla_drake.bench.scaling import configure_scaling, run_scaling
 from divla_drake.bench.simulation import configure_scene, run_render, run_sim
 from divla_drake.bench.throughput import configure_throughput, run_collect, run_eval
 
 
 def run_all(args: argparse.Namespace) -> dict[str, Any]:
     results = {}
-    for name in ("sim", "render", "policy", "decoder", "eval", "collect", "contact"):
+    for name in ("sim", "render", "policy", "decoder", "eval", "collect", "contact", "scaling"):
         results[name] = BENCHMARKS[name].run(args)
         print()
     return {"benchmark": "all", "machine": machine(), "results": results}
@@ -33,6 +34,8 @@ BENCHMARKS: dict[str, Benchmark] = {
     "eval": Benchmark("evaluation throughput, serial and 2 workers", configure_throughput, run_eval),
     "collect": Benchmark("collection (eval --record) throughput", configure_throughput, run_collect),
     "contact": Benchmark("cluttered sorting real-time factor (contact-heavy)", configure_contact, run_contact),
+    "scaling": Benchmark("episodes per minute on 1 and 2 processes and a local 2-node Ray cluster",
+                         configure_scaling, run_scaling),
 }
 BENCHMARKS["all"] = Benchmark("every benchmark above", lambda p: None, run_all)
 

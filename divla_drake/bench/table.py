@@ -86,6 +86,13 @@ def render_table(summary: dict[str, Any], source: str) -> str:
              "| figure | measured | goal (issue #38) |", "| --- | --- | --- |"]
     for name, read, goal in FIGURES:
         lines.append(f"| {name} | {read(res) or f'not in {Path(source).name}'} | {goal} |")
+    scaling = res.get("scaling")
+    if scaling:
+        lines += ["", f"Scaling (expert, `seen`, {scaling['rows'][0]['episodes']} episodes a run, start-up included; "
+                      f"efficiency against N x the 1-process rate):", "",
+                  "| how | N | episodes/min | efficiency |", "| --- | --- | --- | --- |"]
+        lines += [f"| {r['how']} | {r['workers']} | {r['episodes_per_min']:.1f} | {r['efficiency']:.0%} |"
+                  for r in scaling["rows"]]
     return "\n".join(lines)
 
 
