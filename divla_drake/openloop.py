@@ -241,6 +241,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--swap-views", action="store_true",
                    help="also predict each frame with another episode's views (its nearest-state "
                         "frame): does the prediction follow the views?")
+    p.add_argument("--mode", choices=("approach", "home"), default=None,
+                   help="a policy over image tokens (pixel DiVLA, DP over tokens): score its grabbing "
+                        "frames mid-approach or at the home pose (divla_drake/openloop_tokens.py)")
+    p.add_argument("--zero-velocity", action="store_true",
+                   help="with --mode: zero the observation's joint velocities (the copycat check)")
     p.add_argument("--out", default=None, help="also write the summary to this JSON file")
     return p
 
@@ -252,6 +257,19 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError:
         print(f"error: --steps must be comma-separated integers, got {args.steps!r}", file=sys.stderr)
         return 2
+    if args.mode is not None or args.zero_velocity:
+        from divla_drake.openloop_tokens import format_tokens, run_tokens
+
+        try:
+            if args.mode is None:
+                raise UsageError("--zero-velocity goes with --mode approach|home")
+            print(format_tokens(run_tokens(args.policy, args.data, mode=args.mode, samples=args.samples,
+                                           seed=args.seed, teacher_forced=args.teacher_forced,
+                                           zero_velocity=args.zero_velocity, out=args.out)))
+        except UsageError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        return 0
     try:
         run(args.policy, args.data, samples=args.samples, seed=args.seed, steps=steps,
             teacher_forced=args.teacher_forced, at_tick=args.at_tick, swap_views=args.swap_views,

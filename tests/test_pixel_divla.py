@@ -222,3 +222,33 @@ def test_token_fourier_features_resolve_a_token_coordinate_and_reach_both_paths(
     assert (model._prefix(moved, state) - model._prefix(obs, state)).abs().max() > 1e-3
     with pytest.raises(ConfigError, match="token_fourier"):
         PrivilegedConfig(**{**base, "image_tokens": None}, token_fourier=2)
+
+
+def test_openloop_scores_a_pixel_pipeline_on_its_cached_tokens(expert_dir, tmp_path, capsys):
+    import shutil
+
+    from divla_drake import openloop
+    from divla_drake.training.category_encoder import cache_tokens
+
+    data = tmp_path / "data"
+    shutil.copytree(expert_dir, data)
+    _pipeline(tmp_path)
+    cache_tokens(tmp_path / "encoder", data, stride=1, threads=1)
+    summaries = {}
+    for mode, extra in (("home", []), ("approach", ["--zero-velocity"]), ("approach", ["--teacher-forced"])):
+        out = tmp_path / f"{mode}{''.join(extra)}.json"
+        assert openloop.main(["--policy", str(tmp_path), "--data", str(data), "--mode", mode, "--samples", "6",
+                              "--out", str(out), *extra]) == 0
+        s = summaries[(mode, *extra)] = json.loads(out.read_text())
+        assert 1 <= s["samples"] <= 6 and s["hold_still_err_cm"] > 0 and s["chunk_end_err_cm"] >= 0
+        assert -1 <= s["cos_median"] <= 1
+    assert 0 <= summaries[("home",)]["reasoning_exact"] <= 1
+    assert summaries[("approach", "--zero-velocity")]["zero_velocity"] is True
+    tf = summaries[("approach", "--teacher-forced")]
+    assert tf["teacher_forced"] is True and tf["reasoning_exact"] is None
+    assert "open loop (home, table plane)" in capsys.readouterr().out
+    # A policy that does not read image tokens, and --zero-velocity without a mode, are named.
+    assert openloop.main(["--policy", "expert", "--data", str(data), "--mode", "home"]) == 2
+    assert openloop.main(["--policy", str(tmp_path), "--data", str(data), "--zero-velocity"]) == 2
+    err = capsys.readouterr().err
+    assert "--policy expert is the scripted expert: drop --mode" in err and "--zero-velocity goes with --mode" in err
