@@ -13,6 +13,7 @@ from importlib import resources
 from pathlib import Path
 
 from divla_drake.errors import ScenarioError, nearest  # noqa: F401 - re-exported
+from divla_drake.scene.camera_meshes import RenderSpec
 from divla_drake.scenario_checks import check_area_fits, check_keys, check_numbers, check_range
 
 SORTING_SETTINGS: tuple[str, ...] = ("seen", "mixed", "cluttered_seen", "cluttered_mixed")
@@ -173,6 +174,8 @@ class StationScenario:
     shifted_cameras: list[CameraSpec] = field(default_factory=list)
     # Visual-generalization variant (paper §4.2): none, distractors, background or lighting.
     visual: VisualSpec = field(default_factory=VisualSpec)
+    # What the cameras draw (divla_drake/scene/camera_meshes.py): merged meshes, or Drake's parts.
+    render: RenderSpec = field(default_factory=RenderSpec)
     # Time during which objects settle before the policy acts, s.
     settle_time: float = 0.6
     # Episode time limit: base + per_object * number of goal objects, simulated seconds.
@@ -211,6 +214,7 @@ class StationScenario:
             raise ScenarioError(f"{self.aloha_base_x=} must be within [0.2, 0.6] m")
         self.physics.validate()
         self.visual.validate()
+        self.render.validate()
         for c in list(self.cameras) + list(self.shifted_cameras):
             c.validate()
         names = [c.name for c in self.cameras]

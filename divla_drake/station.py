@@ -40,6 +40,7 @@ from divla_drake.perception.camera import camera_pose
 from divla_drake.policies.adapters import make_policy_system
 from divla_drake.robots.rig import PandaRig, make_rig
 from divla_drake.scenario import CameraSpec, StationScenario
+from divla_drake.scene.camera_meshes import merge_camera_meshes
 from divla_drake.scene.layout import initial_pose
 from divla_drake.systems.policy_system import PolicyAdapterBase
 from divla_drake.systems.ruckig_interpolator import RuckigInterpolator
@@ -228,6 +229,7 @@ def _add_plant(builder, scenario: StationScenario, layout, intervene: str | None
         reserve = add_swap_reserve(plant, scenario)
     elif intervene is not None:
         raise ValueError(f"unknown intervention {intervene!r}; the one there is: swap")
+    merge_camera_meshes(plant, scene_graph, scenario.render)
     plant.Finalize()
     if variant is not None:
         from divla_drake.visual import render_engine_params

@@ -33,6 +33,7 @@ def _bare_diagram(scenario, layout, *, cameras: bool):
     from pydrake.systems.primitives import ConstantVectorSource
 
     from divla_drake.robots import panda as panda_robot
+    from divla_drake.scene.camera_meshes import merge_camera_meshes
     from divla_drake.scene.layout import add_object, initial_pose
     from divla_drake.sorting_scene import add_table_and_box
     from divla_drake.station import RENDERER, add_camera
@@ -45,6 +46,7 @@ def _bare_diagram(scenario, layout, *, cameras: bool):
     panda = panda_robot.add_panda(plant)
     add_table_and_box(plant, scenario)
     bodies = [add_object(plant, placed, scenario) for placed in layout.objects]
+    merge_camera_meshes(plant, scene_graph, scenario.render)  # The station's cameras draw these.
     plant.Finalize()
     # Registered even without cameras, as the station does: the renderer alone costs per step.
     scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams()))
