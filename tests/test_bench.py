@@ -34,7 +34,11 @@ def test_render_reports_each_camera_and_the_tick(tmp_path, capsys):
     assert [r["camera"] for r in cams] == ["front", "side", "wrist"]
     assert all(r["frames"] == 3 and r["median_ms"] > 0 for r in cams)
     assert tick["median_ms"] >= max(r["median_ms"] for r in cams)
-    assert data["first_frame_ms"] > 0 and "one tick" in out
+    # Side by side: Drake's own parts and the merged camera meshes, in the same run.
+    for r in data["rows"]:
+        assert r["parts_ms"] > 0 and r["merged_cpu_ms"] > 0 and r["median_ms"] == r["merged_ms"]
+        assert r["speedup"] == pytest.approx(r["parts_ms"] / r["merged_ms"])
+    assert data["first_frame_ms"] > 0 and "one tick" in out and "parts ms" in out
 
 
 @pytest.mark.slow

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -75,8 +76,12 @@ def _project_diagram(scenario, layout, *, cameras: bool):
 
 
 def _advance(diagram, initialize, *, duration: float, cameras: list[str], period: float,
-             frame_ms: dict[str, list[float]] | None = None) -> tuple[float, float]:
+             frame_ms: dict[str, list[float]] | None = None,
+             frame_cpu_ms: dict[str, list[float]] | None = None) -> tuple[float, float]:
     """Simulates `duration` s in `period` steps, evaluating every camera's image after each.
+
+    frame_ms / frame_cpu_ms, when given, get each frame's wall / process CPU time (all threads:
+    Mesa's rasterizer threads included), per camera.
 
     Returns:
         (wall seconds of the loop, wall seconds of the untimed first frame of every camera).
@@ -96,10 +101,12 @@ def _advance(diagram, initialize, *, duration: float, cameras: list[str], period
     for k in range(1, max(1, round(duration / period)) + 1):
         simulator.AdvanceTo(k * period)
         for name, port in ports.items():
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.process_time()
             port.Eval(context)
             if frame_ms is not None:
                 frame_ms[name].append(1e3 * (time.perf_counter() - t1))
+            if frame_cpu_ms is not None:
+                frame_cpu_ms[name].append(1e3 * (time.process_time() - c1))
     return time.perf_counter() - t0, startup
 
 
@@ -145,27 +152,44 @@ def run_sim(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def run_render(args: argparse.Namespace) -> dict[str, Any]:
+    """Frame times of the bare diagram as Drake tessellates its parts and with the merged camera
+    meshes the station draws (divla_drake/scene/camera_meshes.py), interleaved per repeat."""
+    from divla_drake.scene.camera_meshes import RenderSpec
+
     scenario, layout = _scene(args)
     frames, repeats = args.frames or (5 if args.quick else 30), repeat_count(args)
     period = 1.0 / scenario.cameras[0].rate_hz
     names = [c.name for c in scenario.cameras]
-    frame_ms: dict[str, list[float]] = {n: [] for n in names}
+    kinds = {"parts": replace(scenario.render, merge_meshes=False), "merged": replace(scenario.render, merge_meshes=True)}
+    wall = {k: {n: [] for n in names} for k in kinds}
+    cpu = {k: {n: [] for n in names} for k in kinds}
     startups = []
     for _ in tqdm(range(repeats), desc="render", leave=False, disable=args.no_progress):
-        diagram, initialize = _bare_diagram(scenario, layout, cameras=True)
-        startups.append(_advance(diagram, initialize, duration=frames * period, cameras=names,
-                                 period=period, frame_ms=frame_ms)[1])
-    rows = [{"camera": c.name, "size": f"{c.width}x{c.height}", "frames": len(frame_ms[c.name]),
-             "median_ms": statistics.median(frame_ms[c.name]),
-             "p90_ms": float(np.percentile(frame_ms[c.name], 90))} for c in scenario.cameras]
-    ticks = [sum(t) for t in zip(*frame_ms.values())]
-    rows.append({"camera": f"all {len(names)} (one tick)", "size": "", "frames": len(ticks),
-                 "median_ms": statistics.median(ticks), "p90_ms": float(np.percentile(ticks, 90))})
-    first_ms = 1e3 * statistics.median(startups)
-    print_table(rows, f"render time per frame (RenderEngineVtk, RGB), bare diagram, {repeats} x {frames} "
-                       f"frames; first frame (VTK start-up, all cameras) {first_ms:.0f} ms",
-                 [("camera", "camera", "{}"), ("size", "size", "{}"), ("frames", "frames", "{}"),
-                  ("median ms", "median_ms", "{:.1f}"), ("p90 ms", "p90_ms", "{:.1f}")])
-    return {"benchmark": "render", "machine": machine(), "rows": rows,
-            "first_frame_ms": first_ms}
+        for kind, spec in kinds.items():  # Interleaved: both see the same machine load.
+            diagram, initialize = _bare_diagram(scenario.replace(render=spec), layout, cameras=True)
+            startups.append(_advance(diagram, initialize, duration=frames * period, cameras=names,
+                                     period=period, frame_ms=wall[kind], frame_cpu_ms=cpu[kind])[1])
 
+    def row(camera, size, per_frame):  # per_frame(kind, table) -> that kind's frame times
+        med = {f"{k}_{unit}": statistics.median(per_frame(k, t))
+               for k in kinds for unit, t in (("ms", wall), ("cpu_ms", cpu))}
+        merged = per_frame("merged", wall)
+        return {"camera": camera, "size": size, "frames": len(merged), **med,
+                "median_ms": med["merged_ms"], "p90_ms": float(np.percentile(merged, 90)),
+                "speedup": med["parts_ms"] / med["merged_ms"]}
+
+    rows = [row(c.name, f"{c.width}x{c.height}", lambda k, t, n=c.name: t[k][n]) for c in scenario.cameras]
+    rows.append(row(f"all {len(names)} (one tick)", "",
+                    lambda k, t: [sum(frame) for frame in zip(*t[k].values())]))
+    first_ms = 1e3 * statistics.median(startups)
+    spec = kinds["merged"]
+    print_table(rows, f"render time per frame (RenderEngineVtk, RGB), bare diagram, {repeats} x {frames} frames "
+                       f"each way, median; parts = Drake's own shapes, merged = one mesh per body and colour "
+                       f"(max chord error {spec.max_chord_error * 1e3:g} mm), as the station draws; cpu = process "
+                       f"CPU time; first frame (VTK start-up, all cameras) {first_ms:.0f} ms",
+                 [("camera", "camera", "{}"), ("size", "size", "{}"), ("frames", "frames", "{}"),
+                  ("parts ms", "parts_ms", "{:.1f}"), ("merged ms", "merged_ms", "{:.1f}"),
+                  ("speed-up", "speedup", "{:.2f}x"), ("parts cpu ms", "parts_cpu_ms", "{:.1f}"),
+                  ("merged cpu ms", "merged_cpu_ms", "{:.1f}"), ("merged p90 ms", "p90_ms", "{:.1f}")])
+    return {"benchmark": "render", "machine": machine(), "rows": rows, "first_frame_ms": first_ms,
+            "render": {"max_chord_error": spec.max_chord_error}}
