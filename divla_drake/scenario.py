@@ -13,8 +13,8 @@ from importlib import resources
 from pathlib import Path
 
 from divla_drake.errors import ScenarioError, nearest  # noqa: F401 - re-exported
-from divla_drake.scene.camera_meshes import RenderSpec
 from divla_drake.scenario_checks import check_area_fits, check_keys, check_numbers, check_range
+from divla_drake.scene.camera_meshes import RenderSpec
 
 SORTING_SETTINGS: tuple[str, ...] = ("seen", "mixed", "cluttered_seen", "cluttered_mixed")
 # The robots a station can hold (divla_drake/robots/rig.py: RIGS).

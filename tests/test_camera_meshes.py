@@ -14,7 +14,12 @@ from pydrake.multibody.tree import SpatialInertia
 from pydrake.systems.framework import DiagramBuilder
 
 from divla_drake.scenario import ScenarioError, load_scenario
-from divla_drake.scene.camera_meshes import RenderSpec, merge_camera_meshes, segments_for, tessellate
+from divla_drake.scene.camera_meshes import (
+    RenderSpec,
+    merge_camera_meshes,
+    segments_for,
+    tessellate,
+)
 from divla_drake.scene.visual_geometry import register_visual
 from divla_drake.sorting_scene import sample_layout
 from divla_drake.station import make_sorting_diagram

@@ -154,7 +154,6 @@ def run_sim(args: argparse.Namespace) -> dict[str, Any]:
 def run_render(args: argparse.Namespace) -> dict[str, Any]:
     """Frame times of the bare diagram as Drake tessellates its parts and with the merged camera
     meshes the station draws (divla_drake/scene/camera_meshes.py), interleaved per repeat."""
-    from divla_drake.scene.camera_meshes import RenderSpec
 
     scenario, layout = _scene(args)
     frames, repeats = args.frames or (5 if args.quick else 30), repeat_count(args)

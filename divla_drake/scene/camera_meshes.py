@@ -187,7 +187,7 @@ def merge_camera_meshes(plant, scene_graph, spec: RenderSpec | None = None) -> i
         key = (inspector.GetFrameId(gid), tuple(rgba.rgba), None if label is None else int(label))
         groups[key].append(gid)
     removed = 0
-    for (frame, rgba, _), gids in groups.items():
+    for (frame, _, _), gids in groups.items():
         if len(gids) == 1 and type(inspector.GetShape(gids[0])).__name__ == "Box":
             continue  # One box: already one actor of 12 triangles, as Drake draws it.
         verts, normals, tris, n = [], [], [], 0
