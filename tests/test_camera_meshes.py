@@ -133,3 +133,15 @@ def test_frozen_encoder_tokens_do_not_move(both_renders):
         # Measured on seeds 0-2: <= 0.09 px, score <= 0.04, categories and feature <= 0.075.
         assert abs(merged[v, near, 2] - parts[v, k, 2]) < 0.1
         assert np.abs(merged[v, near, 3:] - parts[v, k, 3:]).max() < 0.25
+
+
+def test_scenario_file_turns_merging_off_and_rejects_bad_values(tmp_path):
+    path = tmp_path / "s.yaml"
+    path.write_text("parts:\n  task: sorting\n  render: {merge_meshes: false, max_chord_error: 0.001}\n"
+                    "typo:\n  task: sorting\n  render: {merge_mesh: false}\n"
+                    "coarse:\n  task: sorting\n  render: {max_chord_error: 5.0}\n")
+    assert load_scenario("sorting", filename=path, name="parts").render == RenderSpec(False, 0.001)
+    with pytest.raises(ScenarioError, match="did you mean 'merge_meshes'"):
+        load_scenario("sorting", filename=path, name="typo")
+    with pytest.raises(ScenarioError, match=r"render.max_chord_error must be in \[1e-6, 1e-2\] m, got 5.0"):
+        load_scenario("sorting", filename=path, name="coarse")

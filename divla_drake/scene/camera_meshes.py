@@ -17,8 +17,7 @@ Textured, translucent or mesh geometry is left alone, and so is a body's single 
 encoder's response to it.
 """
 
-from __future__ import annotations
-
+# No `from __future__ import annotations`: yaml_load_typed reads RenderSpec's field types.
 import io
 from collections import defaultdict
 from dataclasses import dataclass
