@@ -1,19 +1,19 @@
 """What the cameras draw: each body's primitive visual parts merged into one mesh per colour.
 
 RenderEngineVtk runs on Mesa's software rasterizer here, where a camera frame costs a fixed
-~4.6 ms at 224 px (clear, FXAA, read-back), ~0.12 ms per visible actor (one per geometry) and
+~4.6 ms at 224 px (clear, FXAA, read-back), ~0.11 ms per visible actor (one per geometry) and
 ~0.9 ms per `Sphere` or `Ellipsoid`, which Drake tessellates at 50 x 50 (~4.9k triangles, more
 than a whole decimated Panda link; docs/stack_facts.md, "Rendering"). A sorting object is 2 to 8
 such parts (a teddy bear: a body, a head, two ears and two 3 mm eyes, all spheres), so the objects,
 box and table cost far more than the robot. :func:`merge_camera_meshes` gives the cameras one
-in-memory OBJ per (body, colour, render label) instead: boxes and cylinders with the triangles,
-normals and shading Drake's own sources give them, round parts with as many segments as
-`RenderSpec.max_chord_error` needs.
+in-memory OBJ per (body, colour, render label) instead: boxes with the 12 triangles and flat
+normals Drake's own box has, round parts (spheres, ellipsoids, cylinders) with as many segments
+as `RenderSpec.max_chord_error` needs, at most Drake's 50.
 
 Only the perception role changes. Collision geometry (physics) and illustration geometry
 (meshcat, Foxglove) stay the parts they were, so an episode's physics is the same either way.
-Textured, translucent or mesh geometry is left alone, and so is a body's single box or cylinder
-(nothing to merge). tests/test_camera_meshes.py bounds the pixel difference and the frozen
+Textured, translucent or mesh geometry is left alone, and so is a body's single box of a colour
+(nothing to merge or save). tests/test_camera_meshes.py bounds the pixel difference and the frozen
 encoder's response to it.
 """
 
