@@ -63,7 +63,11 @@ def test_render_reports_each_camera_and_the_tick(tmp_path, capsys):
     assert [r["camera"] for r in cams] == ["front", "side", "wrist"]
     assert all(r["frames"] == 3 and r["median_ms"] > 0 for r in cams)
     assert tick["median_ms"] >= max(r["median_ms"] for r in cams)
-    assert data["first_frame_ms"] > 0 and "one tick" in out
+    # Side by side: Drake's own parts and the merged camera meshes, in the same run.
+    for r in data["rows"]:
+        assert r["parts_ms"] > 0 and r["merged_cpu_ms"] > 0 and r["median_ms"] == r["merged_ms"]
+        assert r["speedup"] == pytest.approx(r["parts_ms"] / r["merged_ms"])
+    assert data["first_frame_ms"] > 0 and "one tick" in out and "parts ms" in out
 
 
 @pytest.mark.slow
@@ -182,7 +186,7 @@ def _summary():
     return {"benchmark": "all", "machine": machine, "results": {
         "sim": {"rows": [{"overhead": 1.234, "project_rtf": 2.0, "replay_rtf": 2.5},
                          {"overhead": 1.1, "project_rtf": 1.0, "replay_rtf": 1.1}]},
-        "render": {"rows": [{"camera": "front", "median_ms": 5.0}, {"camera": "all 3 (one tick)", "median_ms": 17.25}]},
+        "render": {"rows": [{"camera": "front", "median_ms": 5.0}, {"camera": "all 3 (one tick)", "median_ms": 17.25, "parts_ms": 40.0}]},
         "policy": {"rows": [{"config": "tiny", "mode": "reasoning (12 tok)", "median_ms": 120.0, "actions_per_s": 66.7}],
                    "policies": [{"policy": "divla_tiny", "kind": "PixelPolicy", "median_ms": 70.0,
                                  "actions_per_s": 114.0}]},
@@ -204,7 +208,7 @@ def test_the_readme_table_is_made_from_a_bench_all_summary(tmp_path, capsys):
     assert bench.main(["table", str(path), "--readme", str(readme)]) == 0
     text = readme.read_text()
     assert "old" not in text and text.startswith("# x") and text.endswith("tail\n")
-    for cell in ("1.23x (RTF 2.00 vs bare Drake replaying its commands 2.50)", "17.2 ms", "120.0 ms (67 actions/s)", "70.0 ms (114 actions/s)",
+    for cell in ("1.23x (RTF 2.00 vs bare Drake replaying its commands 2.50)", "17.2 ms (40.0 ms drawing Drake's own primitive parts)", "120.0 ms (67 actions/s)", "70.0 ms (114 actions/s)",
                  "0.70 (10 of 11 placed, 2 episodes)", "12.5 episodes/min", "+14.5 MiB per episode",
                  "| Ray, 2 local nodes | 2 | 12.0 | 75% |"):
         assert cell in text, cell

@@ -29,7 +29,11 @@ def _sim(res, i):
 
 def _render(res):
     rows = res.get("render", {}).get("rows", [])
-    return None if not rows else f"{rows[-1]['median_ms']:.1f} ms"
+    if not rows:
+        return None
+    tick = rows[-1]
+    parts = f" ({tick['parts_ms']:.1f} ms drawing Drake's own primitive parts)" if "parts_ms" in tick else ""
+    return f"{tick['median_ms']:.1f} ms{parts}"
 
 
 def _tiny(res):
