@@ -83,7 +83,7 @@ def render_table(summary: dict[str, Any], source: str) -> str:
                          f"`python -m divla_drake.bench all --json {source}`")
     m, res = summary["machine"], summary["results"]
     load = m.get("load_1min")
-    lines = [f"From `python -m divla_drake.bench all --json {Path(source).name}` ({m['date']}, {m['cpu']}, "
+    lines = [f"From `python -m divla_drake.bench all --json {source}` ({m['date']}, {m['cpu']}, "
              f"{m['cores']} cores, drake {m['drake']}, torch {m['torch']}"
              f"{'' if load is None else f', load {load:.1f} at the start'}); regenerate with "
              f"`python -m divla_drake.bench table FILE --readme README.md`.", "",
