@@ -25,6 +25,9 @@ LOCAL_OBJECT_STORE_BYTES = 256 * 2**20
 INSTALL_HINT = "pip install 'divla_drake[ray]'"
 # How often a task whose worker process died is run again before it is recorded as failed.
 MAX_RETRIES = 1
+# Tasks kept in flight per cluster CPU (docs/experiments/scaling.md): enough that no CPU waits
+# for the driver to submit its next episode.
+IN_FLIGHT_PER_CPU = 2
 
 
 class RayUnavailableError(ImportError):
@@ -102,11 +105,25 @@ def _results(ray, fn, jobs: list, on_error, *, shutdown: bool) -> Iterator[Any]:
         # max_calls: a worker process is replaced after that many episodes, as in eval's pool (pydrake
         # leaks each episode's diagram, episode_pool.RECYCLE_AFTER_JOBS).
         task = ray.remote(num_cpus=1, max_retries=MAX_RETRIES, max_calls=RECYCLE_AFTER_JOBS)(fn)
-        pending = {task.remote(job): job for job in jobs}
+        # A bounded window of tasks in flight, refilled as each finishes: the cluster's queue and
+        # each wait stay the size of the cluster, not of the run (100,000 episodes would otherwise
+        # be 100,000 specs in the GCS and a quadratic number of references copied into waits).
+        window = max(1, IN_FLIGHT_PER_CPU * int(ray.cluster_resources().get("CPU", 1)))
+        queue = iter(jobs)
+        pending = {}
+
+        def refill():
+            for job in queue:
+                pending[task.remote(job)] = job
+                if len(pending) >= window:
+                    return
+
+        refill()
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
             for ref in done:
                 job = pending.pop(ref)
+                refill()
                 try:
                     result = ray.get(ref)
                 except Exception as e:  # noqa: BLE001 - any task failure becomes that job's record

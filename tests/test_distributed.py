@@ -50,6 +50,20 @@ def _square_or_die(job):
 
 @pytest.mark.slow
 @needs_ray
+def test_tasks_go_out_in_a_window_the_size_of_the_cluster(local_ray, monkeypatch):
+    import divla_drake.distributed as distributed
+
+    sizes = []
+    wait = local_ray.wait
+    monkeypatch.setattr(local_ray, "wait", lambda refs, **kw: sizes.append(len(refs)) or wait(refs, **kw))
+    monkeypatch.setattr(distributed, "IN_FLIGHT_PER_CPU", 1)  # 2 CPUs: at most 2 tasks out at a time
+    results = list(ray_imap_unordered(_square_or_die, [1, 3, 4, 5, 6, 7, 8], on_error=lambda job, msg: msg))
+    assert sorted(results) == [1, 9, 16, 25, 36, 49, 64]
+    assert max(sizes) == 2 and len(sizes) == 7
+
+
+@pytest.mark.slow
+@needs_ray
 def test_lost_worker_loses_only_its_own_task(local_ray):
     results = list(ray_imap_unordered(_square_or_die, [1, 2, 3], on_error=lambda job, msg: (job, msg)))
     assert sorted(r for r in results if isinstance(r, int)) == [1, 9]
