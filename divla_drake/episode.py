@@ -150,70 +150,74 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
         policy_obj.use_cameras(scenario.cameras)
     station = make_station(scenario, layout, policy_obj, record=record_path is not None,
                            n_action_steps=n_action_steps, intervene=intervene, meshcat=meshcat)
-    expert_from = None
-    if lead is not None:
-        if not (policy_obj == "expert" and hasattr(station.policy, "lead_with")):
-            raise ValueError(f"a lead policy needs policy='expert' and a task whose expert is a ScriptedExpert "
-                             f"(sorting, multitask); got policy={policy!r}, task {scenario.task!r}")
-        expert_from = _lead_expert(station, lead, seed, handover_s, n_action_steps)
-    swap = None
-    if intervene == "swap":
-        from divla_drake.intervention import SwapIntervention
+    try:
+        expert_from = None
+        if lead is not None:
+            if not (policy_obj == "expert" and hasattr(station.policy, "lead_with")):
+                raise ValueError(f"a lead policy needs policy='expert' and a task whose expert is a ScriptedExpert "
+                                 f"(sorting, multitask); got policy={policy!r}, task {scenario.task!r}")
+            expert_from = _lead_expert(station, lead, seed, handover_s, n_action_steps)
+        swap = None
+        if intervene == "swap":
+            from divla_drake.intervention import SwapIntervention
 
-        swap = SwapIntervention(station)
-    simulator = Simulator(station.diagram)
-    context = simulator.get_mutable_context()
-    station.initialize(context)
-    if station.recorder is not None:
-        station.recorder.open(record_path)
-    simulator.Initialize()
-    monitor_ctx = station.monitor.GetMyContextFromRoot(context)
-    approach = _ClosestApproach(station, context)
-    if meshcat is not None:
-        view = scenario.cameras[0]
-        if view.parent == "world":  # look along the first fixed camera, from twice as far
-            target = np.asarray(view.look_at, float)
-            meshcat.SetCameraPose(target + 2.0 * (np.asarray(view.xyz, float) - target), target)
-        station.visualizer.StartRecording()
-    trace, error = _simulate(simulator, station, monitor_ctx, approach, swap)
-    if meshcat is not None:
-        station.visualizer.StopRecording()
-        station.visualizer.PublishRecording()  # the slider in Meshcat's "Animations" replays the episode
-    outcomes = station.monitor.outcomes(monitor_ctx)
-    state = station.policy.adapter_state(station.policy.GetMyContextFromRoot(context))
-    objects = episode_objects(station.placed_objects, station.monitor.goals, outcomes)
-    for obj, d in zip(objects, approach.closest):
-        obj["closest_tcp_m"] = round(float(d), 4) if np.isfinite(d) else None
-    arrivals = station.monitor.arrival_times(monitor_ctx)
-    placed = getattr(station.placed_objects, "objects", station.placed_objects)
-    grounding = reasoning_grounding(trace, [p.spec.display for p in placed],
-                                    [o.display for o in library()])
-    sim_time = context.get_time()
-    lead_fields = {"lead": str(lead), "expert_from_s": round(expert_from, 4)} if lead is not None else {}
-    if station.recorder is not None:
-        station.recorder.close(outcomes={o["body"]: o["outcome"] for o in objects},
-                               metadata={"seed": str(seed), "setting": scenario.setting, "task": scenario.task,
-                                         "policy": str(policy), "instruction": station.instruction,
-                                         "objects": _object_labels(placed), **lead_fields})
-    return {
-        "seed": int(seed),
-        "task": scenario.task,
-        "setting": scenario.setting,
-        "policy": str(policy),
-        "instruction": station.instruction,
-        "visual": scenario.visual.mode,
-        **score(objects, ordered=station.scene.ordered, arrivals=arrivals),
-        "objects": objects,
-        "arrival_times": arrivals,
-        "scene": station.scene.info,
-        **({"intervention": _swap_result(swap, trace, outcomes, station, context)} if swap is not None else {}),
-        "reasoning_trace": trace,
-        "reasoning_grounding": grounding,
-        "sim_time_s": round(sim_time, 4),
-        "wall_time_s": round(time.perf_counter() - t_wall, 3),
-        **lead_fields,
-        "policy_queries": state.queries,
-        "nan_actions": state.nan_actions,
-        "clipped_actions": state.clipped_actions,
-        "error": error,
-    }
+            swap = SwapIntervention(station)
+        simulator = Simulator(station.diagram)
+        context = simulator.get_mutable_context()
+        station.initialize(context)
+        if station.recorder is not None:
+            station.recorder.open(record_path)
+        simulator.Initialize()
+        monitor_ctx = station.monitor.GetMyContextFromRoot(context)
+        approach = _ClosestApproach(station, context)
+        if meshcat is not None:
+            view = scenario.cameras[0]
+            if view.parent == "world":  # look along the first fixed camera, from twice as far
+                target = np.asarray(view.look_at, float)
+                meshcat.SetCameraPose(target + 2.0 * (np.asarray(view.xyz, float) - target), target)
+            station.visualizer.StartRecording()
+        trace, error = _simulate(simulator, station, monitor_ctx, approach, swap)
+        if meshcat is not None:
+            station.visualizer.StopRecording()
+            station.visualizer.PublishRecording()  # the slider in Meshcat's "Animations" replays the episode
+        outcomes = station.monitor.outcomes(monitor_ctx)
+        state = station.policy.adapter_state(station.policy.GetMyContextFromRoot(context))
+        objects = episode_objects(station.placed_objects, station.monitor.goals, outcomes)
+        for obj, d in zip(objects, approach.closest):
+            obj["closest_tcp_m"] = round(float(d), 4) if np.isfinite(d) else None
+        arrivals = station.monitor.arrival_times(monitor_ctx)
+        placed = getattr(station.placed_objects, "objects", station.placed_objects)
+        grounding = reasoning_grounding(trace, [p.spec.display for p in placed],
+                                        [o.display for o in library()])
+        sim_time = context.get_time()
+        lead_fields = {"lead": str(lead), "expert_from_s": round(expert_from, 4)} if lead is not None else {}
+        if station.recorder is not None:
+            station.recorder.close(outcomes={o["body"]: o["outcome"] for o in objects},
+                                   metadata={"seed": str(seed), "setting": scenario.setting, "task": scenario.task,
+                                             "policy": str(policy), "instruction": station.instruction,
+                                             "objects": _object_labels(placed), **lead_fields})
+        return {
+            "seed": int(seed),
+            "task": scenario.task,
+            "setting": scenario.setting,
+            "policy": str(policy),
+            "instruction": station.instruction,
+            "visual": scenario.visual.mode,
+            **score(objects, ordered=station.scene.ordered, arrivals=arrivals),
+            "objects": objects,
+            "arrival_times": arrivals,
+            "scene": station.scene.info,
+            **({"intervention": _swap_result(swap, trace, outcomes, station, context)} if swap is not None else {}),
+            "reasoning_trace": trace,
+            "reasoning_grounding": grounding,
+            "sim_time_s": round(sim_time, 4),
+            "wall_time_s": round(time.perf_counter() - t_wall, 3),
+            **lead_fields,
+            "policy_queries": state.queries,
+            "nan_actions": state.nan_actions,
+            "clipped_actions": state.clipped_actions,
+            "error": error,
+        }
+    finally:
+        # Without this the station never leaves the process: ~10 MB an episode (systems/lifetime.py).
+        station.release()

@@ -13,9 +13,10 @@ without saying which job was lost; here:
   the in-process `watchdog` cannot interrupt) is killed and replaced, its result
   `on_error(job, message)`.
 
-- a worker that has run `recycle_after` jobs is stopped and replaced by a fresh one: pydrake
-  1.51 never frees a diagram that holds a Python LeafSystem (RobotLocomotion/drake#22515), so
-  each episode's station stays in its process, about 15 MB of it; a recycled worker bounds that.
+- a worker that has run `recycle_after` jobs is stopped and replaced by a fresh one, a safety
+  net only: an episode frees its station (Station.release, systems/lifetime.py), and a worker's
+  memory stays flat over hundreds of episodes (docs/evaluation.md, "Worker memory"); the net
+  bounds a leak in code the project does not control (a user's policy, a new pydrake).
 
 `watchdog(seconds)` is the in-process half: it raises `EpisodeTimeout` in the main thread when
 the time is up (SIGALRM), so a stuck policy ends its own episode with an error record.
@@ -35,9 +36,11 @@ from collections.abc import Callable, Iterable, Iterator
 from multiprocessing.connection import wait
 from typing import Any
 
-# Jobs a worker runs before it is replaced (imap_supervised's recycle_after default): with the
-# ~15 MB each episode's diagram leaks (module docstring), a worker stays within ~300 MB of its start.
-RECYCLE_AFTER_JOBS = 20
+# Jobs a worker runs before it is replaced (imap_supervised's recycle_after default). Episodes
+# free their stations, so this is a safety net (module docstring): a respawn costs a few seconds of
+# imports, 1% of 200 episodes, and 200 episodes of a leak as large as the one fixed (~10 MB each)
+# would still fit in 2 GB.
+RECYCLE_AFTER_JOBS = 200
 
 
 class EpisodeTimeout(Exception):

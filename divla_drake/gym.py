@@ -192,9 +192,12 @@ class DivlaEnv(gymnasium.Env):
         return self._image(self.render_camera)
 
     def close(self) -> None:
-        """Drops the episode's simulator and diagram. pydrake 1.51 keeps ~15 MB of each diagram
-        that holds a Python system (drake#22515), so a process that makes many episodes grows."""
+        """Drops the episode's simulator and diagram, and frees them (Station.release: without it
+        pydrake 1.51 would keep each episode's ~10 MB station in the process)."""
+        station = self.station
         self.station = self._simulator = self._context = self._policy_ctx = self._monitor_ctx = None
+        if station is not None:
+            station.release()
 
     # -- helpers ------------------------------------------------------------------------------------
     def _command(self, action: np.ndarray) -> None:

@@ -42,6 +42,7 @@ from divla_drake.robots.rig import PandaRig, make_rig
 from divla_drake.scenario import CameraSpec, StationScenario
 from divla_drake.scene.camera_meshes import merge_camera_meshes
 from divla_drake.scene.layout import initial_pose
+from divla_drake.systems.lifetime import release_python_systems
 from divla_drake.systems.policy_system import PolicyAdapterBase
 from divla_drake.systems.ruckig_interpolator import RuckigInterpolator
 from divla_drake.systems.task_monitor import TaskMonitor
@@ -134,6 +135,12 @@ class Station:
         for interpolator, part in zip(self.interpolators or [self.interpolator], self.rig.split(q0)):
             interpolator.set_initial_position(interpolator.GetMyMutableContextFromRoot(context), part)
         self.policy.set_initial_action(self.policy.GetMyMutableContextFromRoot(context), q0)
+
+    def release(self) -> int:
+        """Lets the diagram and its Python systems be freed once the episode is over (they are
+        unusable afterwards); without it each episode's station stays in the process, ~10 MB
+        (systems/lifetime.py). Returns how many Python systems it released."""
+        return release_python_systems(self.diagram)
 
 
 # The sorting-era names, kept for notebooks and scripts.

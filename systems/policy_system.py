@@ -18,6 +18,8 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 from pydrake.systems.sensors import ImageRgba8U
 
+from divla_drake.systems.lifetime import weak_method
+
 log = logging.getLogger(__name__)
 
 
@@ -87,9 +89,11 @@ class PolicyAdapterBase(LeafSystem):
         self._adapter_state = self.DeclareAbstractState(AbstractValue.Make(AdapterState()))
         self._action_state = self.DeclareDiscreteState(self._initial_action)
         self.DeclarePeriodicUnrestrictedUpdateEvent(self._period, 0.0, self._on_tick)
-        self.DeclareAbstractOutputPort("reasoning", lambda: AbstractValue.Make(""), self._calc_reasoning,
+        # weak_method: a bound method here would keep the system alive for good (systems/lifetime.py).
+        self.DeclareAbstractOutputPort("reasoning", lambda: AbstractValue.Make(""),
+                                       weak_method(self._calc_reasoning),
                                        prerequisites_of_calc={self.abstract_state_ticket(self._adapter_state)})
-        self.DeclareVectorOutputPort("action", self._action_dim, self._calc_action,
+        self.DeclareVectorOutputPort("action", self._action_dim, weak_method(self._calc_action),
                                      prerequisites_of_calc={self.discrete_state_ticket(self._action_state)})
 
     # -- subclass hook ----------------------------------------------------------------------------

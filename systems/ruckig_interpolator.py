@@ -9,6 +9,8 @@ import numpy as np
 from pydrake.systems.framework import BasicVector, Context, DiscreteValues, LeafSystem
 from ruckig import InputParameter, Result, Ruckig, RuckigError, Trajectory
 
+from divla_drake.systems.lifetime import weak_method
+
 # How far beyond a joint limit a target may lie before it is an error rather than rounding
 # noise from the policy adapter's own clipping; targets inside this band are clipped.
 _LIMIT_TOLERANCE = 1e-6
@@ -135,7 +137,7 @@ class RuckigInterpolator(LeafSystem):
         self._state_index = self.DeclareDiscreteState(self._rest_state(q_rest, 0.0))
         self._target_port = self.DeclareVectorInputPort("target", n)
         self.DeclareVectorOutputPort(
-            "desired_state", 2 * n, self._CalcDesiredState,
+            "desired_state", 2 * n, weak_method(self._CalcDesiredState),
             prerequisites_of_calc={self.time_ticket(), self.xd_ticket()})
         self.DeclarePeriodicDiscreteUpdateEvent(update_period, 0.0, self._Update)
 

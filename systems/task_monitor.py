@@ -15,6 +15,8 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
+from divla_drake.systems.lifetime import weak_method
+
 # Outcomes of goal objects; "wrong_sector" is "rests in a goal region, but not its own".
 OUTCOMES: tuple[str, ...] = ("correct", "wrong_sector", "dropped", "untouched")
 # Outcomes of objects that must stay.
@@ -106,8 +108,8 @@ class TaskMonitor(LeafSystem):
         self._state = self.DeclareDiscreteState(x0)
         self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
         self.DeclareAbstractOutputPort("outcomes", lambda: AbstractValue.Make([""] * n),
-                                       self._calc_outcomes)
-        self.DeclareVectorOutputPort("done", 1, self._calc_done,
+                                       weak_method(self._calc_outcomes))
+        self.DeclareVectorOutputPort("done", 1, weak_method(self._calc_done),
                                      prerequisites_of_calc={self.xd_ticket(), self.time_ticket()})
 
     @property

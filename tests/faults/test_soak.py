@@ -11,10 +11,9 @@ JSON file for the figures it prints (wall time, each worker's RSS at its start a
 
 RSS is each record's `worker_rss_mb` (the worker's VmRSS after the episode). Flat: the median RSS
 of the run's last 40 episodes is within 100 MB of the median of its first 40. It is per run, not
-per worker process: pydrake 1.51 leaks each episode's diagram (~15 MB, RobotLocomotion/drake#22515),
-so a worker's RSS grows episode by episode and episode_pool replaces each worker after
-RECYCLE_AFTER_JOBS episodes; this test proves that bound holds, and reports each worker's RSS at
-its start and end so the leak stays visible.
+per worker process (a killed worker's replacement starts afresh); each episode frees its station
+(Station.release, systems/lifetime.py), so each worker's own RSS, reported at its start and end,
+should stay flat too, and episode_pool's recycling after RECYCLE_AFTER_JOBS is only a safety net.
 """
 
 from __future__ import annotations
@@ -39,8 +38,8 @@ pytestmark = [pytest.mark.soak, pytest.mark.slow]
 
 EPISODES = int(os.environ.get("DIVLA_SOAK_EPISODES", "200"))
 KILLS = 3
-# Episodes at each end of the run whose median RSS is compared: two worker lifetimes (a worker's
-# RSS rises through its life, so a window must hold whole lives), fewer in a shortened soak.
+# Episodes at each end of the run whose median RSS is compared (at most two worker lifetimes),
+# fewer in a shortened soak.
 WINDOW = min(2 * RECYCLE_AFTER_JOBS, max(2, EPISODES // 5))
 DIED = "warning: a worker process died (killed by SIGKILL"
 FLAT_MB = 100.0
