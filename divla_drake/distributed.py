@@ -102,8 +102,8 @@ def _results(ray, fn, jobs: list, on_error, *, shutdown: bool) -> Iterator[Any]:
         # One CPU per task: an episode is single-threaded (eval's worker init pins torch to one
         # thread). max_retries=1: a task whose worker died runs once more (Ray retries system
         # failures only, never an exception the task raised), as in eval's process pool.
-        # max_calls: a worker process is replaced after that many episodes, as in eval's pool (pydrake
-        # leaks each episode's diagram, episode_pool.RECYCLE_AFTER_JOBS).
+        # max_calls: a worker process is replaced after that many episodes, as in eval's pool (a
+        # safety net against leaks, episode_pool.RECYCLE_AFTER_JOBS).
         task = ray.remote(num_cpus=1, max_retries=MAX_RETRIES, max_calls=RECYCLE_AFTER_JOBS)(fn)
         # A bounded window of tasks in flight, refilled as each finishes: the cluster's queue and
         # each wait stay the size of the cluster, not of the run (100,000 episodes would otherwise

@@ -194,7 +194,7 @@ class DivlaEnv(gymnasium.Env):
     def close(self) -> None:
         """Drops the episode's simulator and diagram, and frees them (Station.release: without it
         pydrake 1.51 would keep each episode's ~10 MB station in the process)."""
-        station = self.station
+        station = getattr(self, "station", None)  # None, or unset when close() comes before reset()
         self.station = self._simulator = self._context = self._policy_ctx = self._monitor_ctx = None
         if station is not None:
             station.release()
@@ -224,7 +224,7 @@ class DivlaEnv(gymnasium.Env):
         return obs
 
     def _info(self) -> dict[str, Any]:
-        station = self.station
+        station = getattr(self, "station", None)  # None, or unset when close() comes before reset()
         outcomes = station.monitor.outcomes(self._monitor_ctx)
         objects = episode_objects(station.placed_objects, station.monitor.goals, outcomes)
         arrivals = station.monitor.arrival_times(self._monitor_ctx)

@@ -142,3 +142,25 @@ def test_expert_picks_first_the_object_nearest_the_gripper():
     layout = sample_layout(scenario, 6)
     assert first_phrase("nearest", layout)[0] == "grabbing the silver hex key"
     assert first_phrase("highest", layout)[0] == "grabbing the white knit glove"
+
+
+def test_a_released_station_is_freed_with_its_plant_and_python_systems():
+    """Issue #38: run_episode releases its station; nothing of it may stay in the process."""
+    import gc
+    import weakref
+
+    from pydrake.systems.analysis import Simulator
+
+    from divla_drake.station import make_station
+
+    scenario = load_scenario("sorting").replace(cameras=[])  # the cameras add nothing here but time
+    station = make_station(scenario, sample_layout(scenario, 0))
+    simulator = Simulator(station.diagram)
+    station.initialize(simulator.get_mutable_context())
+    simulator.AdvanceTo(0.01)
+    parts = ("diagram", "plant", "policy", "monitor", "interpolator")
+    refs = {name: weakref.ref(getattr(station, name)) for name in parts}
+    assert station.release() >= 3  # expert, monitor, interpolator at least
+    del station, simulator
+    gc.collect()
+    assert [name for name, ref in refs.items() if ref() is not None] == []
