@@ -211,10 +211,13 @@ def render(scenario, scene: VQAScene) -> dict[str, np.ndarray]:
     from divla_drake.station import make_station
 
     station = make_station(scenario, scene.layout, "expert")
-    context = station.diagram.CreateDefaultContext()
-    station.initialize(context)
-    return {c.name: np.array(station.diagram.GetOutputPort(f"{c.name}_image").Eval(context).data)[..., :3]
-            for c in scenario.cameras}
+    try:
+        context = station.diagram.CreateDefaultContext()
+        station.initialize(context)
+        return {c.name: np.array(station.diagram.GetOutputPort(f"{c.name}_image").Eval(context).data)[..., :3]
+                for c in scenario.cameras}
+    finally:
+        station.release()  # a probe renders hundreds of scenes: free each (systems/lifetime.py)
 
 
 # ----------------------------------------------------------------------------- the probe

@@ -2,11 +2,16 @@
 
 Measured here (tests/systems/test_lifetime.py): the garbage collector never frees an instance of
 a Python subclass of `LeafSystem` that is part of a reference cycle; a plain `LeafSystem()` in
-the same cycle, or a `DiagramBuilder`, is freed. pydrake builds such cycles on purpose and leaves
-them to the collector (its `ref_cycle` call policy, RobotLocomotion/drake#22515): `AddSystem`
-links builder and system, every port a system returns links port and system, every event
-callback is linked to its system (a bound method closes the loop). So each episode's whole
-diagram (plant, scene graph, renderer, meshes: about 10 MB) stayed in the process for good.
+the same cycle, or a `DiagramBuilder`, is freed. The cause is below pydrake's Python code: the
+traversal of such an instance visits its `__dict__` twice (`gc.get_referents` lists the same dict
+twice: CPython 3.11 visits a subclass's managed dict, and pybind11's traverse of the base visits
+it again, pybind/pybind11#4092), which corrupts the collector's count, so it takes the cycle for
+one referenced from outside. (Drake 1.51.1's own `event_gc_test.py` fails 2 of 3 cases here.)
+pydrake builds such cycles on purpose and leaves them to the collector (its `ref_cycle` call
+policy, RobotLocomotion/drake#22515): `AddSystem` links builder and system, every port a system
+returns links port and system, every event callback is linked to its system (a bound method
+closes the loop). So each episode's whole diagram (plant, scene graph, renderer, meshes: 10 MB
+built, ~16 MB after an episode) stayed in the process for good.
 
 Two things break the cycles:
 
