@@ -64,7 +64,9 @@ def test_without_release_the_diagram_outlives_a_full_collection():
     release is merely harmless: see systems/lifetime.py)."""
     refs = _episode(release=False)
     gc.collect()
-    assert refs["diagram"]() is not None and refs["policy"]() is not None
+    assert refs["diagram"]() is not None and refs["policy"]() is not None, (
+        "pydrake now frees diagrams of Python systems by itself: release_python_systems is no longer "
+        "needed (keep it or drop it, and update systems/lifetime.py and this test)")
 
 
 def test_weak_method_calls_through_and_does_not_keep_its_object_alive():
