@@ -37,9 +37,10 @@ from multiprocessing.connection import wait
 from typing import Any
 
 # Jobs a worker runs before it is replaced (imap_supervised's recycle_after default). Episodes
-# free their stations, so this is a safety net (module docstring): a respawn costs a few seconds of
-# imports, 1% of 200 episodes, and 200 episodes of a leak as large as the one fixed (~10 MB each)
-# would still fit in 2 GB.
+# free their stations, so this is a safety net (module docstring): measured, a worker's RSS rose
+# 2-3 MB from its 10th to its 200th expert episode (docs/evaluation.md, "Worker memory"); a
+# respawn costs a few seconds of imports, ~1% of 200 episodes; and 200 episodes of a leak as
+# large as the one fixed (~16 MB each) would still fit in ~3.5 GB.
 RECYCLE_AFTER_JOBS = 200
 
 
