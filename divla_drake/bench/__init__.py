@@ -35,8 +35,8 @@ the MLP's speed-up over the U-Net, both from the same run.
 
 ``eval``: evaluation throughput, episodes per minute of ``divla_drake.eval.run`` with the expert
 on setting "seen", seeds 0.., serially and with ``--workers 2`` (pool start-up included), and the
-workers' memory: RSS after the last episode and the largest growth per episode of any worker
-(issue #38; 0 to +1 MB when each episode frees its station, ~+16 MB when it leaks).
+workers' memory growth per episode (issue #38: about 0 now that each episode frees its station,
+~+16 MiB when it leaked).
 
 ``collect``: collection throughput. Collection means expert episodes recorded to MCAP; there is
 no separate collect command, so this is ``eval --record`` with the expert (three 224 px cameras
