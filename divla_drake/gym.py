@@ -224,7 +224,7 @@ class DivlaEnv(gymnasium.Env):
         return obs
 
     def _info(self) -> dict[str, Any]:
-        station = getattr(self, "station", None)  # None, or unset when close() comes before reset()
+        station = self.station
         outcomes = station.monitor.outcomes(self._monitor_ctx)
         objects = episode_objects(station.placed_objects, station.monitor.goals, outcomes)
         arrivals = station.monitor.arrival_times(self._monitor_ctx)

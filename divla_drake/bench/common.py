@@ -58,3 +58,12 @@ def print_table(rows: list[dict[str, Any]], header: str, cols: list[tuple[str, s
 def repeat_count(args: argparse.Namespace) -> int:
     return args.repeats or (1 if args.quick else 3)
 
+
+def quick_scenario_file(tmp: Path, quick: bool, per_object_s: float = 1.0) -> Path | None:
+    """--quick's scenario override, written into ``tmp``: sorting episodes end, after the settle, 1 s plus
+    ``per_object_s`` per object of simulated time, sorted or not (None without --quick)."""
+    if not quick:
+        return None
+    path = Path(tmp) / "quick.yaml"
+    path.write_text(f"sorting:\n  time_limit_base: 1.0\n  time_limit_per_object: {per_object_s}\n")
+    return path

@@ -13,10 +13,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from divla_drake.bench.common import machine, print_table
-
-# --quick: a cluttered episode ends after 1 + 0.5 s per object of simulated time.
-_QUICK_SCENARIO = "sorting:\n  time_limit_base: 1.0\n  time_limit_per_object: 0.5\n"
+from divla_drake.bench.common import machine, print_table, quick_scenario_file
 
 
 def configure_contact(p: argparse.ArgumentParser) -> None:
@@ -33,10 +30,7 @@ def run_contact(args: argparse.Namespace) -> dict[str, Any]:
 
         raise UsageError(f"--cluttered-episodes must be >= 1, got {episodes}")
     with tempfile.TemporaryDirectory(prefix="divla_bench_contact_") as tmp:
-        scenario_file = None
-        if args.quick:
-            scenario_file = Path(tmp) / "quick.yaml"
-            scenario_file.write_text(_QUICK_SCENARIO)
+        scenario_file = quick_scenario_file(tmp, args.quick, per_object_s=0.5)
         result = divla_eval.run("sorting", policy="expert", setting="cluttered_seen", episodes=episodes, seed=0,
                                 workers=1, out=Path(tmp) / "run", scenario_file=scenario_file, progress=False,
                                 quiet=True)

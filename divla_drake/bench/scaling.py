@@ -22,9 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from divla_drake.bench.common import machine, print_table
-
-_QUICK_SCENARIO = "sorting:\n  time_limit_base: 1.0\n  time_limit_per_object: 1.0\n"
+from divla_drake.bench.common import machine, print_table, quick_scenario_file
 
 
 def configure_scaling(p: argparse.ArgumentParser) -> None:
@@ -86,10 +84,7 @@ def run_scaling(args: argparse.Namespace) -> dict[str, Any]:
     rows, extra = [], {}
     with tempfile.TemporaryDirectory(prefix="divla_bench_scaling_") as tmp_name:
         tmp = Path(tmp_name)
-        scenario_file = None
-        if args.quick:
-            scenario_file = tmp / "quick.yaml"
-            scenario_file.write_text(_QUICK_SCENARIO)
+        scenario_file = quick_scenario_file(tmp, args.quick)
         serial, records = _episodes(tmp / "w1", episodes, scenario_file, workers=1)
         runs = [("1 process", 1, serial), ("2 processes", 2, _episodes(tmp / "w2", episodes, scenario_file,
                                                                       workers=2)[0])]

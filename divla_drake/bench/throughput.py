@@ -11,10 +11,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from divla_drake.bench.common import machine, print_table, repeat_count
-
-# --quick: episodes end after 0.6 + 1 + 1 s per object of simulated time, sorted or not.
-_QUICK_SCENARIO = "sorting:\n  time_limit_base: 1.0\n  time_limit_per_object: 1.0\n"
+from divla_drake.bench.common import machine, print_table, quick_scenario_file, repeat_count
 
 
 def configure_throughput(p: argparse.ArgumentParser) -> None:
@@ -29,10 +26,7 @@ def _throughput(args: argparse.Namespace, *, record: bool) -> list[dict[str, Any
     figure = "collection (eval --record)" if record else "evaluation"
     rows = []
     with tempfile.TemporaryDirectory(prefix="divla_bench_") as tmp:
-        scenario_file = None
-        if args.quick:
-            scenario_file = Path(tmp) / "quick.yaml"
-            scenario_file.write_text(_QUICK_SCENARIO)
+        scenario_file = quick_scenario_file(tmp, args.quick)
         for workers in (1, 2):
             walls, sim_s, mib, growth = [], [], [], []
             for r in tqdm(range(repeats), desc=f"{figure}, {workers} worker(s)", leave=False,

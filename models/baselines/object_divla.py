@@ -25,7 +25,6 @@ the full re-run per token as the reference the tests compare it with).
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -35,21 +34,12 @@ from ..common.config_io import ConfigError
 from ..common.data_parallel import WHOLE, Shard
 from ..common.tokenizer import IGNORE_INDEX, TextTokenizer, collate_text
 from ..divla.action_decoder import ActionDecoder
-from ..divla.lm import Block, init_weights
+from ..divla.backbone import GenerationState
+from ..divla.lm import Block, init_weights, run_causal
 from ..divla.modeling import ActionTokenProjection
 from .slot_config import PrivilegedConfig
 from .slot_policy import SlotPolicy, slot_encoder
 from .slots import OBJECT_FEATURES, order_slots
-
-
-@dataclass
-class _Cache:
-    """The LM's keys and values so far: per layer (k, v) (B, h, S, hd), which of the S keys are
-    real tokens (B, S) bool, and each row's next position (B,) (positions count real tokens)."""
-
-    past: list
-    keep: torch.Tensor
-    next_pos: torch.Tensor
 
 
 class ObjectDiVLA(SlotPolicy):
@@ -128,26 +118,18 @@ class ObjectDiVLA(SlotPolicy):
             x, _ = block(x, allowed, None)
         return self.ln_f(x), p, p + ids.shape[1]
 
-    def _extend(self, x: torch.Tensor, keep: torch.Tensor, cache: _Cache) -> torch.Tensor:
-        """Final hidden states (B, T, d) of new input embeddings ``x`` (``keep`` (B, T) bool: the
-        real ones) after the cached tokens, with the same positions and mask as :meth:`_run`;
-        the cache grows by them."""
-        t = keep.shape[1]
-        pos = (cache.next_pos[:, None] + keep.long().cumsum(1) - 1).clamp(min=0)
-        if int(pos.max()) >= self.config.lm.max_positions:
-            raise ValueError(f"sequence position {int(pos.max())} exceeds lm.max_positions="
-                             f"{self.config.lm.max_positions}")
-        x = x + self.pos_emb(pos)
-        keys = torch.cat([cache.keep, keep], 1)
-        s = keys.shape[1]
-        q_idx = torch.arange(s - t, s, device=x.device)[:, None]
-        k_idx = torch.arange(s, device=x.device)[None, :]
-        # As in _run: causal over real keys, and every query sees itself (a pad row: no NaN).
-        allowed = (((k_idx <= q_idx)[None] & keys[:, None, :]) | (k_idx == q_idx)[None])[:, None]
-        for i, block in enumerate(self.blocks):
-            x, cache.past[i] = block(x, allowed, cache.past[i])
-        cache.keep, cache.next_pos = keys, cache.next_pos + keep.sum(1)
-        return self.ln_f(x)
+    def _extend(self, x: torch.Tensor, keep: torch.Tensor, cache: GenerationState) -> torch.Tensor:
+        """Final hidden states (B, T, d) of new input embeddings ``x`` (``keep`` (B, T): the real
+        ones) after the cached tokens, with the same positions and mask as :meth:`_run`; the
+        cache grows by them."""
+        return run_causal(self.blocks, self.pos_emb, self.ln_f, x, keep, cache, self.config.lm.max_positions,
+                          "lm.max_positions")
+
+    def _fed(self, pending: list[int | None]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, 1) ids of the tokens generated but not yet fed (a pad where a row has none) and
+        (B, 1) which of them are real."""
+        ids = torch.tensor([[self.tokenizer.pad_id if t is None else t] for t in pending])
+        return ids, torch.tensor([[t is not None] for t in pending])
 
     def _condition(self, h: torch.Tensor, text_end: int,
                    obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -218,8 +200,8 @@ class ObjectDiVLA(SlotPolicy):
             b, p = prefix.shape[:2]
             keep = torch.cat([torch.ones(b, p, dtype=torch.bool, device=obs.device),
                               text["attention_mask"].bool().to(obs.device)], 1)
-            cache = _Cache([None] * len(self.blocks), keep[:, :0], torch.zeros(b, dtype=torch.long,
-                                                                                device=obs.device))
+            cache = GenerationState([None] * len(self.blocks), keep[:, :0].long(),
+                                    torch.zeros(b, dtype=torch.long, device=obs.device))
             h = self._extend(torch.cat([prefix, self.tok_emb(text["input_ids"].to(obs.device))], 1), keep, cache)
         for _ in range(lm.max_reasoning_tokens):
             if all(done):
@@ -229,10 +211,8 @@ class ObjectDiVLA(SlotPolicy):
                 h, _, end = self._run(obs, state_n, text["input_ids"], text["attention_mask"], with_actions=False)
                 h = h[:, :end]
             elif any(t is not None for t in pending):  # feed last step's tokens (masked pad where none)
-                feed = torch.tensor([[self.tokenizer.pad_id if t is None else t] for t in pending],
-                                    device=obs.device)
-                keep = torch.tensor([[t is not None] for t in pending], device=obs.device)
-                h = self._extend(self.tok_emb(feed), keep, cache)
+                feed, keep = self._fed(pending)
+                h = self._extend(self.tok_emb(feed.to(obs.device)), keep.to(obs.device), cache)
                 pending = [None] * len(pending)
             for i, tok in enumerate(self.lm_head(h[:, -1]).argmax(-1).tolist()):
                 if done[i]:
@@ -254,10 +234,9 @@ class ObjectDiVLA(SlotPolicy):
             return h, end
         cache, pending = cached
         b, k, dev = obs.shape[0], self.config.lm.num_action_tokens, obs.device
-        last = torch.tensor([[self.tokenizer.pad_id if t is None else t, self.tokenizer.eos_id] for t in pending],
-                            device=dev)
-        keep = torch.cat([torch.tensor([[t is not None] for t in pending], device=dev),
-                          torch.ones(b, 1 + k, dtype=torch.bool, device=dev)], 1)
+        fed, real = self._fed(pending)
+        last = torch.cat([fed, torch.full((b, 1), self.tokenizer.eos_id)], 1).to(dev)
+        keep = torch.cat([real.to(dev), torch.ones(b, 1 + k, dtype=torch.bool, device=dev)], 1)
         h = self._extend(torch.cat([self.tok_emb(last), self.action_tokens.expand(b, -1, -1)], 1), keep, cache)
         return h, 2
 

@@ -103,32 +103,9 @@ class BuiltinBackbone(VLMBackbone):
         Returns:
             (B, T, d) final hidden states.
         """
-        b, t, _ = x.shape
-        mask = mask.long()
-        start = state.next_pos if state is not None else torch.zeros(b, dtype=torch.long)
-        pos = start.to(x.device)[:, None] + mask.cumsum(1) - 1
-        pos = pos.clamp(min=0)  # padding never attends or is attended; any valid index will do.
-        if int(pos.max()) >= self.cfg.lm_max_seq_len:
-            raise ValueError(
-                f"sequence position {int(pos.max())} exceeds {self.cfg.lm_max_seq_len=}; shorten "
-                "the text (max_text_len, max_reasoning_tokens) or raise lm_max_seq_len"
-            )
-        x = x + self.pos_embed(pos)
-        past_mask = state.mask if state is not None else mask[:, :0]
-        key_mask = torch.cat([past_mask, mask], dim=1).bool()  # (B, S)
-        s = key_mask.shape[1]
-        q_idx = torch.arange(s - t, s, device=x.device)[:, None]
-        k_idx = torch.arange(s, device=x.device)[None, :]
-        allowed = (k_idx <= q_idx)[None] & key_mask[:, None, :]
-        # Every query may see itself, so a padding row is never fully masked (SDPA would NaN).
-        allowed = (allowed | (k_idx == q_idx)[None])[:, None]  # (B, 1, T, S)
-        cache: KVCache = state.cache if state is not None else [None] * len(self.blocks)
-        for i, block in enumerate(self.blocks):
-            x, cache[i] = block(x, allowed, cache[i])
-        if state is not None:
-            state.mask = key_mask.long()
-            state.next_pos = start + mask.sum(1)
-        return self.ln_f(x)
+        return run_causal(self.blocks, self.pos_embed, self.ln_f, x, mask, state, self.cfg.lm_max_seq_len,
+                          "self.cfg.lm_max_seq_len", "; shorten the text (max_text_len, max_reasoning_tokens) "
+                          "or raise lm_max_seq_len")
 
     def _sequence(self, images, input_ids, attention_mask, action_embeds):
         vis = self.vision(images)  # (B, Nv, d)
@@ -167,6 +144,40 @@ class BuiltinBackbone(VLMBackbone):
         """Shapes: embeds (B, T, d), mask (B, T) -> hidden (B, T, d), logits (B, T, vocab)."""
         hidden = self._run(embeds, mask, state)
         return hidden, self.lm_head(hidden)
+
+
+def run_causal(blocks, pos_embed: nn.Embedding, ln_f: nn.Module, x: torch.Tensor, mask: torch.Tensor,
+               state: GenerationState | None, max_positions: int, name: str, hint: str = "") -> torch.Tensor:
+    """Final hidden states (B, T, d) of new input embeddings ``x`` through causal ``blocks``, after
+    the keys cached in ``state`` (None: a cache-free pass), which grows by them.
+
+    ``mask`` (B, T): 1 for real tokens. Positions count real tokens only, so padding anywhere in
+    the sequence moves nothing; padding never attends or is attended. A position past
+    ``max_positions`` is a ValueError naming the bound (``name``) and what to do (``hint``).
+    """
+    b, t, _ = x.shape
+    mask = mask.long()
+    start = state.next_pos if state is not None else torch.zeros(b, dtype=torch.long)
+    pos = start.to(x.device)[:, None] + mask.cumsum(1) - 1
+    pos = pos.clamp(min=0)  # padding never attends or is attended; any valid index will do.
+    if int(pos.max()) >= max_positions:
+        raise ValueError(f"sequence position {int(pos.max())} exceeds {name}={max_positions}{hint}")
+    x = x + pos_embed(pos)
+    past_mask = state.mask if state is not None else mask[:, :0]
+    key_mask = torch.cat([past_mask, mask], dim=1).bool()  # (B, S)
+    s = key_mask.shape[1]
+    q_idx = torch.arange(s - t, s, device=x.device)[:, None]
+    k_idx = torch.arange(s, device=x.device)[None, :]
+    allowed = (k_idx <= q_idx)[None] & key_mask[:, None, :]
+    # Every query may see itself, so a padding row is never fully masked (SDPA would NaN).
+    allowed = (allowed | (k_idx == q_idx)[None])[:, None]  # (B, 1, T, S)
+    cache: KVCache = state.cache if state is not None else [None] * len(blocks)
+    for i, block in enumerate(blocks):
+        x, cache[i] = block(x, allowed, cache[i])
+    if state is not None:
+        state.mask = key_mask.long()
+        state.next_pos = start + mask.sum(1)
+    return ln_f(x)
 
 
 def init_weights(module: nn.Module) -> None:
