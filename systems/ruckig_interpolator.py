@@ -191,8 +191,11 @@ class RuckigInterpolator(LeafSystem):
         return np.asarray(p), np.asarray(v), np.asarray(a)
 
     def _CalcDesiredState(self, context: Context, output: BasicVector) -> None:
-        p, v, _ = self._sample(context.get_discrete_state_vector().value(), context.get_time())
-        output.set_value(np.concatenate([p, v]))
+        # Runs at every plant step: Ruckig's lists go straight into the output, with none of
+        # _sample's array conversions (the same floats; ~1/4 of this call's cost).
+        x = context.get_discrete_state_vector().value()
+        p, v, _ = self._trajectory(x).at_time(max(context.get_time() - x[-3], 0.0))
+        output.set_value(p + v)
 
     def _feed_forward_velocity(self, target: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Clips the feed-forward velocity v to v_max and to what can stop before the limit.
