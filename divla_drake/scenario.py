@@ -282,6 +282,10 @@ class SortingScenario(StationScenario):
     # category (divla_drake/scene/variety.py): training data for a category-level encoder.
     # 0 in every evaluation scenario; the unseen instances never appear through it.
     variety: float = 0.0
+    # Stand each object's bottom collision boxes on four small feet (scene.shapes.footed), so it
+    # rests still instead of rocking on one hopping corner point and sinking 8-15 mm; false is
+    # the physics every run before 2026-12-24 used (docs/experiments/contact.md).
+    object_feet: bool = True
 
     TASK = "sorting"
     SETTINGS = SORTING_SETTINGS

@@ -14,7 +14,8 @@ import numpy as np
 from divla_drake.objects import CATEGORIES, CATEGORY_NAMES, library
 from divla_drake.scenario import SORTING_SETTINGS, SortingScenario
 from divla_drake.scene.fixtures import place_apart
-from divla_drake.scene.layout import Layout, PlacedObject
+from divla_drake.scene.layout import Layout, PlacedObject, add_object
+from divla_drake.scene.shapes import footed
 from divla_drake.scene.table import (
     TABLE_TOP_Z,
     add_fixed_box,
@@ -165,6 +166,12 @@ def add_table_and_box(plant, scenario: SortingScenario, variant=None) -> Sorting
     add_fixed_box(plant, "box_divider_x", (s, 0.012, dh), (cx, cy, TABLE_TOP_Z + dh / 2), wall_rgba, props)
     add_fixed_box(plant, "box_divider_y", (0.012, s, dh), (cx, cy, TABLE_TOP_Z + dh / 2), wall_rgba, props)
     return box
+
+
+def add_sorting_objects(plant, layout: Layout, scenario: SortingScenario) -> list:
+    """The layout's objects as free bodies, on feet unless the scenario says otherwise."""
+    return [add_object(plant, placed, scenario, parts=footed(placed.spec.parts) if scenario.object_feet else None)
+            for placed in layout.objects]
 
 
 def category_phrase(category: str) -> str:

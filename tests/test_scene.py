@@ -164,3 +164,55 @@ def test_a_released_station_is_freed_with_its_plant_and_python_systems():
     del station, simulator
     gc.collect()
     assert [name for name, ref in refs.items() if ref() is not None] == []
+
+
+def test_footed_parts_keep_the_look_and_stand_bottom_boxes_on_four_feet():
+    from divla_drake.scene.shapes import FOOT, HIDDEN, LIFT, footed
+
+    for spec in LIBRARY:
+        parts = footed(spec.parts)
+        visual = [p for p in parts if p.rgba != HIDDEN]
+        # Every visible part is still drawn, at its own size and place.
+        assert sorted((p.shape, p.size, p.xyz) for p in visual) == sorted((p.shape, p.size, p.xyz) for p in spec.parts)
+        collide = [p for p in parts if p.collide]
+        lowest = min(p.xyz[2] - p.size[2] / 2 for p in collide)
+        assert lowest == pytest.approx(0.0, abs=1e-9)
+        on_table = [p for p in collide if p.xyz[2] - p.size[2] / 2 < 1e-9]
+        # Only feet touch the table plane: at least four, each FOOT in size.
+        assert len(on_table) >= 4 and all(p.size == (FOOT[0], FOOT[0], FOOT[1]) for p in on_table)
+        raised = [p for p in collide if abs(p.xyz[2] - p.size[2] / 2 - LIFT) < 1e-9]
+        assert len(on_table) == 4 * len(raised), spec.name
+        for box in raised:  # each raised box has its four feet at its own corners
+            feet = [f for f in on_table if abs(f.xyz[0] - box.xyz[0]) < box.size[0] / 2
+                    and abs(f.xyz[1] - box.xyz[1]) < box.size[1] / 2]
+            assert len(feet) >= 4
+    unchanged = footed(LIBRARY[0].parts[:1])  # a visual-only part
+    assert unchanged == LIBRARY[0].parts[:1]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("feet", [True, False])
+def test_sorting_objects_on_feet_rest_still_on_the_table(feet):
+    # Without feet an object's box touches the table in one hopping corner point: it sinks and
+    # keeps rocking. On feet every library object rests at the table plane, still.
+    from pydrake.systems.analysis import Simulator
+
+    from divla_drake.bench.simulation import _bare_diagram
+
+    scenario = load_scenario("sorting").replace(setting="seen", cameras=[], object_feet=feet)
+    layout = sample_layout(scenario, 3)
+    diagram, initialize = _bare_diagram(scenario, layout, cameras=False)
+    plant = diagram.GetSubsystemByName("plant")
+    simulator = Simulator(diagram)
+    initialize(simulator.get_mutable_context())
+    simulator.AdvanceTo(2.0)
+    plant_ctx = plant.GetMyContextFromRoot(simulator.get_context())
+    speeds, sink = [], []
+    for placed in layout.objects:
+        body = plant.GetBodyByName(placed.body_name)
+        speeds.append(np.linalg.norm(plant.EvalBodySpatialVelocityInWorld(plant_ctx, body).get_coeffs()))
+        sink.append(placed.xyz[2] - plant.EvalBodyPoseInWorld(plant_ctx, body).translation()[2])
+    if feet:
+        assert max(speeds) < 0.01 and max(sink) < 0.002, (speeds, sink)
+    else:
+        assert max(speeds) > 0.1 or max(sink) > 0.005, (speeds, sink)

@@ -38,8 +38,8 @@ def _bare_diagram(scenario, layout, *, cameras: bool, commands=None):
 
     from divla_drake.robots import panda as panda_robot
     from divla_drake.scene.camera_meshes import merge_camera_meshes
-    from divla_drake.scene.layout import add_object, initial_pose
-    from divla_drake.sorting_scene import add_table_and_box
+    from divla_drake.scene.layout import initial_pose
+    from divla_drake.sorting_scene import add_sorting_objects, add_table_and_box
     from divla_drake.station import RENDERER, add_camera
 
     builder = DiagramBuilder()
@@ -49,7 +49,7 @@ def _bare_diagram(scenario, layout, *, cameras: bool, commands=None):
                              sap_near_rigid_threshold=physics.sap_near_rigid_threshold), builder)
     panda = panda_robot.add_panda(plant)
     add_table_and_box(plant, scenario)
-    bodies = [add_object(plant, placed, scenario) for placed in layout.objects]
+    bodies = add_sorting_objects(plant, layout, scenario)
     merge_camera_meshes(plant, scene_graph, scenario.render)  # The station's cameras draw these.
     plant.Finalize()
     # Registered even without cameras, as the station does: the renderer alone costs per step.

@@ -5,7 +5,9 @@ sorting: &sorting
   setting: seen
   instruction: Sort all items into corresponding areas
   physics:
-    time_step: 0.002
+    # 5 ms steps (2 ms before 2026-12-24): a cluttered pile costs SAP per step, and the expert
+    # sorts as well (docs/experiments/contact.md). The objects stand on feet (object_feet).
+    time_step: 0.005
     sap_near_rigid_threshold: 0.1
   cameras: &cameras
     - {name: front, parent: world, xyz: [1.0, 0.05, 0.55], look_at: [0.48, -0.05, 0.0]}

@@ -12,7 +12,7 @@ import numpy as np
 
 from divla_drake.objects import ObjectSpec
 from divla_drake.scenario import StationScenario
-from divla_drake.scene.shapes import part_shape
+from divla_drake.scene.shapes import HIDDEN, part_shape
 from divla_drake.scene.table import contact_properties
 
 
@@ -38,8 +38,10 @@ class Layout:
     goals: tuple = ()
 
 
-def add_object(plant, placed: PlacedObject, scenario: StationScenario):
-    """Adds one free rigid body built from the spec's parts. Returns the body."""
+def add_object(plant, placed: PlacedObject, scenario: StationScenario, parts=None):
+    """Adds one free rigid body built from the spec's parts (or `parts`, the same object's
+    geometry as the plant should hold it, e.g. `scene.shapes.footed(spec.parts)`); HIDDEN parts
+    collide without a visual. Returns the body."""
     from pydrake.math import RigidTransform, RollPitchYaw
     from pydrake.multibody.tree import SpatialInertia
 
@@ -51,10 +53,11 @@ def add_object(plant, placed: PlacedObject, scenario: StationScenario):
     inertia = SpatialInertia.SolidBoxWithMass(spec.mass, *ext)
     body = plant.AddRigidBody(placed.body_name, instance, inertia)
     props = contact_properties(scenario)
-    for k, part in enumerate(spec.parts):
+    for k, part in enumerate(spec.parts if parts is None else parts):
         X_BP = RigidTransform(RollPitchYaw(part.rpy), np.asarray(part.xyz, float))
         shape = part_shape(part)
-        plant.RegisterVisualGeometry(body, X_BP, shape, f"{placed.body_name}_v{k}", np.asarray(part.rgba))
+        if part.rgba != HIDDEN:
+            plant.RegisterVisualGeometry(body, X_BP, shape, f"{placed.body_name}_v{k}", np.asarray(part.rgba))
         if part.collide:
             plant.RegisterCollisionGeometry(body, X_BP, shape, f"{placed.body_name}_c{k}", props)
     return body

@@ -42,6 +42,30 @@ def feet(sx, sy, rgba) -> tuple[Part, ...]:
                  for ix in (-1, 1) for iy in (-1, 1))
 
 
+def footed(parts: tuple[Part, ...]) -> tuple[Part, ...]:
+    """The parts with every collision box that stands on the table (bottom at z = 0) raised onto
+    four feet: the box keeps its look (a visual-only copy) and collides as a hidden box from
+    LIFT up, over four hidden feet at its corners. Other parts are unchanged.
+
+    The sorting library's objects are built from such boxes; without feet they touch the table in
+    one corner point that hops, sink 8-15 mm and keep rocking, so a settled pile never rests and
+    SAP keeps solving it (docs/experiments/contact.md).
+    """
+    out: list[Part] = []
+    for p in parts:
+        bottom = p.xyz[2] - p.size[2] / 2 if p.shape == "box" else None
+        if not p.collide or bottom is None or abs(bottom) > 1e-6 or any(p.rpy) or p.size[2] <= 2 * LIFT:
+            out.append(p)
+            continue
+        sx, sy, sz = p.size
+        x, y = p.xyz[0], p.xyz[1]
+        if p.rgba != HIDDEN:
+            out.append(Part("box", p.size, p.xyz, p.rgba, collide=False))
+        out.append(Part("box", (sx, sy, sz - LIFT), (x, y, LIFT + (sz - LIFT) / 2), HIDDEN))
+        out.extend(Part("box", f.size, (x + f.xyz[0], y + f.xyz[1], f.xyz[2]), HIDDEN) for f in feet(sx, sy, HIDDEN))
+    return tuple(out)
+
+
 def solid_parts(size, rgba, *, visible=True) -> tuple[Part, ...]:
     """A collision box standing on its feet, bottom of the feet at z = 0."""
     sx, sy, sz = size

@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 from divla_drake.scenario import SORTING_SETTINGS, SortingScenario
-from divla_drake.scene.layout import add_object
-from divla_drake.sorting_scene import add_table_and_box, category_phrase, sample_layout
+from divla_drake.sorting_scene import (
+    add_sorting_objects,
+    add_table_and_box,
+    category_phrase,
+    sample_layout,
+)
 from divla_drake.tasks.base import Task, TaskScene, layout_goals
 
 CARRY_Z = 0.17  # TCP height above the box while moving to the sector
@@ -13,7 +17,7 @@ RELEASE_Z = 0.12  # TCP height above the table when opening over the sector
 
 def build_scene(plant, scenario: SortingScenario, layout, variant=None) -> TaskScene:
     box = add_table_and_box(plant, scenario, variant)
-    bodies = [add_object(plant, placed, scenario) for placed in layout.objects]
+    bodies = add_sorting_objects(plant, layout, scenario)
 
     def region_at(X_WO):
         return box.sector_at(X_WO.translation())
