@@ -168,9 +168,11 @@ def test_scaling_runs_one_and_two_processes_and_a_two_node_ray_cluster(tmp_path,
 
 def test_contact_times_a_cluttered_expert_episode(tmp_path, capsys):
     data, out = _run(["contact"], tmp_path, capsys)
-    (row,) = data["rows"]
-    assert row["objects"] >= 6 and row["rtf"] == pytest.approx(row["sim_s"] / row["wall_s"])
-    assert data["median_rtf"] == row["rtf"] and "RTF" in out
+    now, before = data["rows"]  # the same episode under today's physics and the one before 2026-12-24
+    assert (now["physics"], before["physics"]) == ("now", "before") and now["seed"] == before["seed"]
+    assert now["objects"] == before["objects"] >= 6 and now["rtf"] == pytest.approx(now["sim_s"] / now["wall_s"])
+    assert data["median_rtf"] == now["rtf"] and data["before_2026_12_24"]["median_rtf"] == before["rtf"]
+    assert "RTF" in out and "before 2026-12-24" in out
 
 
 def test_rss_growth_is_each_worker_s_slope_over_its_episodes():

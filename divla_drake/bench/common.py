@@ -59,11 +59,14 @@ def repeat_count(args: argparse.Namespace) -> int:
     return args.repeats or (1 if args.quick else 3)
 
 
-def quick_scenario_file(tmp: Path, quick: bool, per_object_s: float = 1.0) -> Path | None:
+def quick_scenario_file(tmp: Path, quick: bool, per_object_s: float = 1.0, *, extra: str = "",
+                        name: str = "quick.yaml") -> Path | None:
     """--quick's scenario override, written into ``tmp``: sorting episodes end, after the settle, 1 s plus
-    ``per_object_s`` per object of simulated time, sorted or not (None without --quick)."""
-    if not quick:
+    ``per_object_s`` per object of simulated time, sorted or not; ``extra`` adds indented YAML fields of
+    the sorting scenario. None without --quick and without ``extra``."""
+    if not quick and not extra:
         return None
-    path = Path(tmp) / "quick.yaml"
-    path.write_text(f"sorting:\n  time_limit_base: 1.0\n  time_limit_per_object: {per_object_s}\n")
+    path = Path(tmp) / name
+    limits = f"  time_limit_base: 1.0\n  time_limit_per_object: {per_object_s}\n" if quick else ""
+    path.write_text("sorting:\n" + limits + extra)
     return path

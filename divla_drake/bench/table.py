@@ -48,7 +48,11 @@ def _default(res):
 
 def _contact(res):
     c = res.get("contact")
-    return None if not c else f"{c['median_rtf']:.2f} ({c['placed']} of {c['objects']} placed, {c['episodes']} episodes)"
+    if not c:
+        return None
+    text = f"{c['median_rtf']:.2f} ({c['placed']} of {c['objects']} placed, {c['episodes']} episodes)"
+    b = c.get("before_2026_12_24")
+    return text if not b else text + f"; {b['median_rtf']:.2f} with the physics before 2026-12-24"
 
 
 def _eval(res):
