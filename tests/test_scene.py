@@ -104,9 +104,9 @@ def test_expert_order_follows_the_setting_and_is_checked():
 @pytest.mark.slow
 def test_expert_picks_first_the_object_nearest_the_gripper():
     """From the home pose the "nearest" expert's first phrase names the object whose grasp point
-    is nearest the TCP. "highest" differs on a spread layout: every object rests on the table, so
-    its pick is decided by how far each sinks into the compliant contact (a glove 0.1 mm, a toy
-    car 5 mm), which no camera sees."""
+    is nearest the TCP. "highest" differs on a spread layout: every object stands on the table
+    on its feet, so heights tie (to the millimetre) and its pick falls back to the smallest x.
+    (Before objects had feet, how far each sank into the table decided it, which no camera sees.)"""
     from pydrake.systems.analysis import Simulator
 
     from divla_drake.station import make_station
@@ -138,10 +138,16 @@ def test_expert_picks_first_the_object_nearest_the_gripper():
         assert said == f"grabbing the {layout.objects[int(np.argmin(dist))].spec.display}", seed
         checked += 1
     assert checked >= 3
-    # Seed 6: a silver hex key nearest the gripper, a white knit glove behind it.
-    layout = sample_layout(scenario, 6)
-    assert first_phrase("nearest", layout)[0] == "grabbing the silver hex key"
-    assert first_phrase("highest", layout)[0] == "grabbing the white knit glove"
+    # A layout where the two rules disagree: "highest" takes the object of smallest x.
+    differ = 0
+    for seed in range(12):
+        layout = sample_layout(scenario, seed)
+        nearest, dist = first_phrase("nearest", layout)
+        lowest_x = min(layout.objects, key=lambda p: p.xyz[0]).spec.display
+        if nearest != f"grabbing the {lowest_x}":
+            assert first_phrase("highest", layout)[0] == f"grabbing the {lowest_x}", seed
+            differ += 1
+    assert differ >= 2
 
 
 def test_a_released_station_is_freed_with_its_plant_and_python_systems():
