@@ -18,8 +18,9 @@ import numpy as np
 
 from divla_drake.objects import BY_NAME, CATEGORY_NAMES
 from divla_drake.robots.panda import TCP_FRAME
-from divla_drake.scene.layout import PlacedObject, add_object
+from divla_drake.scene.layout import PlacedObject
 from divla_drake.scene.table import add_fixed_box
+from divla_drake.sorting_scene import add_sorting_object
 
 INTERVENTIONS = ("swap",)
 # Narrow members of two categories: one of them fits the finger gap of every other category
@@ -42,7 +43,7 @@ def add_swap_reserve(plant, scenario) -> list[tuple[object, PlacedObject]]:
     out = []
     for k, name in enumerate(RESERVE):
         placed = PlacedObject(BY_NAME[name], f"reserve_{name}", (0.32 + 0.25 * k, SHELF_Y, 0.001), 0.0)
-        out.append((add_object(plant, placed, scenario), placed))
+        out.append((add_sorting_object(plant, placed, scenario), placed))  # on feet, like the layout's
     return out
 
 

@@ -168,10 +168,14 @@ def add_table_and_box(plant, scenario: SortingScenario, variant=None) -> Sorting
     return box
 
 
+def add_sorting_object(plant, placed: PlacedObject, scenario: SortingScenario):
+    """One sorting object as a free body, on feet unless the scenario says otherwise."""
+    return add_object(plant, placed, scenario, parts=footed(placed.spec.parts) if scenario.object_feet else None)
+
+
 def add_sorting_objects(plant, layout: Layout, scenario: SortingScenario) -> list:
-    """The layout's objects as free bodies, on feet unless the scenario says otherwise."""
-    return [add_object(plant, placed, scenario, parts=footed(placed.spec.parts) if scenario.object_feet else None)
-            for placed in layout.objects]
+    """The layout's objects as free bodies (add_sorting_object)."""
+    return [add_sorting_object(plant, placed, scenario) for placed in layout.objects]
 
 
 def category_phrase(category: str) -> str:
