@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -115,6 +116,15 @@ def _simulate(simulator, station, monitor_ctx, approach: _ClosestApproach, swap)
     return trace, error
 
 
+def _recording_metadata(scenario, seed, policy, instruction, placed) -> dict:
+    """The MCAP "episode" record: what was run, the objects' labels, and which physics ran it
+    (the sorting physics changed on 2026-12-24: docs/experiments/contact.md)."""
+    return {"seed": str(seed), "setting": scenario.setting, "task": scenario.task, "policy": str(policy),
+            "instruction": instruction, "objects": _object_labels(placed),
+            "physics": dataclasses.asdict(scenario.physics),
+            "object_feet": bool(getattr(scenario, "object_feet", False))}
+
+
 def _object_labels(placed) -> list[dict]:
     """What each body is, for training labels: procedural instances are in no library."""
     return [{"body": p.body_name, "category": p.spec.category, "color": p.spec.color,
@@ -193,9 +203,8 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
         lead_fields = {"lead": str(lead), "expert_from_s": round(expert_from, 4)} if lead is not None else {}
         if station.recorder is not None:
             station.recorder.close(outcomes={o["body"]: o["outcome"] for o in objects},
-                                   metadata={"seed": str(seed), "setting": scenario.setting, "task": scenario.task,
-                                             "policy": str(policy), "instruction": station.instruction,
-                                             "objects": _object_labels(placed), **lead_fields})
+                                   metadata=_recording_metadata(scenario, seed, policy, station.instruction, placed)
+                                   | lead_fields)
         return {
             "seed": int(seed),
             "task": scenario.task,

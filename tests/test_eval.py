@@ -95,6 +95,8 @@ def test_eval_files_parallel_determinism_and_recording(tmp_path):
 
     episode = read_episode(out / "mcap" / "seen_seed1.mcap")
     assert set(episode["images"]) == {"front", "side", "wrist"}
+    recorded = episode["metadata"]["episode"]  # which physics recorded the demonstration
+    assert recorded["physics"] == manifest["scenario"]["physics"] and recorded["object_feet"] is True
     sim_time = serial["episodes"][0]["sim_time_s"]
     for cam in episode["images"].values():
         t = np.asarray(cam["t"])
