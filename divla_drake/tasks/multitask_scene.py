@@ -141,7 +141,7 @@ def tilt(X_WO) -> float:
 
 
 def add_multitask_object(plant, placed, scenario, *, true_com: bool = False):
-    """Like divla_drake.scene.layout.add_object, without visuals for HIDDEN parts (scene.shapes).
+    """Like divla_drake.scene.layout.add_object (HIDDEN parts collide without a visual), with its own inertia.
 
     As there, the centre of mass is at the frame origin (the object's base) unless `true_com`:
     a top-down pinch is a free pivot (one contact point per finger pad), so a held object hangs
