@@ -38,10 +38,11 @@ class Layout:
     goals: tuple = ()
 
 
-def add_object(plant, placed: PlacedObject, scenario: StationScenario, parts=None):
+def add_object(plant, placed: PlacedObject, scenario: StationScenario, parts=None, inertia=None):
     """Adds one free rigid body built from the spec's parts (or `parts`, the same object's
     geometry as the plant should hold it, e.g. `scene.shapes.footed(spec.parts)`); HIDDEN parts
-    collide without a visual. Returns the body."""
+    collide without a visual. `inertia` (a SpatialInertia about the body origin) replaces the
+    default box estimate. Returns the body."""
     from pydrake.math import RigidTransform, RollPitchYaw
     from pydrake.multibody.tree import SpatialInertia
 
@@ -49,8 +50,9 @@ def add_object(plant, placed: PlacedObject, scenario: StationScenario, parts=Non
     instance = plant.AddModelInstance(placed.body_name)
     # Inertia of a solid box over the collision parts' bounds, about the body origin: close
     # enough for grasping, and always physically valid.
-    ext = np.array([spec.half_extent * 1.2, spec.half_extent * 0.8, max(spec.height, 0.01)])
-    inertia = SpatialInertia.SolidBoxWithMass(spec.mass, *ext)
+    if inertia is None:
+        ext = np.array([spec.half_extent * 1.2, spec.half_extent * 0.8, max(spec.height, 0.01)])
+        inertia = SpatialInertia.SolidBoxWithMass(spec.mass, *ext)
     body = plant.AddRigidBody(placed.body_name, instance, inertia)
     props = contact_properties(scenario)
     for k, part in enumerate(spec.parts if parts is None else parts):

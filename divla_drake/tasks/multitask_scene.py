@@ -14,7 +14,8 @@ import numpy as np
 
 from divla_drake.objects import ObjectSpec, Part
 from divla_drake.scene.fixtures import add_container
-from divla_drake.scene.shapes import HIDDEN, part_shape, solid_parts
+from divla_drake.scene.layout import add_object
+from divla_drake.scene.shapes import HIDDEN, solid_parts
 from divla_drake.scene.table import TABLE_TOP_Z, add_fixed_box, contact_properties
 
 # -- household objects -------------------------------------------------------------------------
@@ -141,7 +142,7 @@ def tilt(X_WO) -> float:
 
 
 def add_multitask_object(plant, placed, scenario, *, true_com: bool = False):
-    """Like divla_drake.scene.layout.add_object (HIDDEN parts collide without a visual), with its own inertia.
+    """divla_drake.scene.layout.add_object with, for `true_com`, the inertia about the true centre.
 
     As there, the centre of mass is at the frame origin (the object's base) unless `true_com`:
     a top-down pinch is a free pivot (one contact point per finger pad), so a held object hangs
@@ -149,7 +150,6 @@ def add_multitask_object(plant, placed, scenario, *, true_com: bool = False):
     gets its true centre (over the collision boxes' volume) because it must stand on its bottom,
     and a mass on the wall it lay on would topple it.
     """
-    from pydrake.math import RigidTransform, RollPitchYaw
     from pydrake.multibody.tree import RotationalInertia, SpatialInertia
 
     spec = placed.spec
@@ -169,18 +169,8 @@ def add_multitask_object(plant, placed, scenario, *, true_com: bool = False):
             spec.mass, com,
             RotationalInertia(*np.diag(inertia_c), inertia_c[0, 1], inertia_c[0, 2], inertia_c[1, 2]))
     else:
-        ext = np.array([spec.half_extent * 1.2, spec.half_extent * 0.8, max(spec.height, 0.01)])
-        inertia = SpatialInertia.SolidBoxWithMass(spec.mass, *ext)
-    instance = plant.AddModelInstance(placed.body_name)
-    body = plant.AddRigidBody(placed.body_name, instance, inertia)
-    props = contact_properties(scenario)
-    for k, part in enumerate(spec.parts):
-        X_BP = RigidTransform(RollPitchYaw(part.rpy), np.asarray(part.xyz, float))
-        if part.rgba != HIDDEN:
-            plant.RegisterVisualGeometry(body, X_BP, part_shape(part), f"{placed.body_name}_v{k}", np.asarray(part.rgba))
-        if part.collide:
-            plant.RegisterCollisionGeometry(body, X_BP, part_shape(part), f"{placed.body_name}_c{k}", props)
-    return body
+        inertia = None  # add_object's box estimate
+    return add_object(plant, placed, scenario, inertia=inertia)
 
 
 def center_of(X_WO, spec) -> np.ndarray:
