@@ -81,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--token-fourier", type=int, default=0, metavar="BANDS",
                    help="with --tokens: each token's (u, v) also as sin/cos of 2^j pi u, j < BANDS "
                         "(PrivilegedConfig.token_fourier)")
+    p.add_argument("--subgoal-weight", type=float, default=0.0,
+                   help="weight of a training-only head that regresses, from the decoder's condition, the tool "
+                        "pose at the end of the current phrase (not in the paper; 0: none)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ckpt-every", type=int, default=1000)
     p.add_argument("--threads", type=int, default=2)
@@ -100,7 +103,8 @@ def main(argv: list[str] | None = None, parser: argparse.ArgumentParser | None =
             slot_order=args.slot_order, action_space=args.action_space, denoiser=args.denoiser,
             hide_sorted=args.hide_sorted, encoder=args.encoder,
             reasoning_injection=not args.no_reasoning_injection, slot_skip=args.slot_skip, init=args.init,
-            tokens=args.tokens, token_fourier=args.token_fourier, ckpt_every=args.ckpt_every,
+            tokens=args.tokens, token_fourier=args.token_fourier, subgoal_weight=args.subgoal_weight,
+            ckpt_every=args.ckpt_every,
             threads=args.threads, stop_at=args.stop_at))
     except (UsageError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -252,3 +252,45 @@ def test_openloop_scores_a_pixel_pipeline_on_its_cached_tokens(expert_dir, tmp_p
     assert openloop.main(["--policy", str(tmp_path), "--data", str(data), "--zero-velocity"]) == 2
     err = capsys.readouterr().err
     assert "--policy expert is the scripted expert: drop --mode" in err and "--zero-velocity goes with --mode" in err
+
+
+def test_the_subgoal_head_is_built_last_trains_the_lm_and_needs_its_target():
+    from divla_drake.models.common.tokenizer import collate_text
+
+    v, k, d = 2, 3, 5
+    emb = EmbodimentConfig("franka", 10, 10, action_frame="relative")
+    base = dict(identities=tuple(CATEGORIES), image_tokens=(v, k, d), embodiment=emb, action_space="tcp",
+                slot_order="nearest", decoder=DecoderConfig(prediction_type="sample", denoiser="mlp", horizon=8,
+                                                            mlp_width=32, mlp_depth=2),
+                n_action_steps=4, lm=ObjectLMConfig(width=32, layers=1, heads=2, num_action_tokens=2))
+    tok = WordTokenizer.build([INSTRUCTION, "grabbing the red toy car"])
+    models = []
+    for w in (0.0, 1.0):
+        torch.manual_seed(0)
+        m = PixelDiVLA(PrivilegedConfig(**base, subgoal_weight=w), tok)
+        m.set_normalization(action={"min": [-1.0] * 10, "max": [1.0] * 10}, state={"min": [-1.0] * 10, "max": [1.0] * 10})
+        models.append(m)
+    plain, sub = models
+    assert plain.subgoal_head is None and sub.subgoal_head is not None
+    # Every other weight is drawn as without the head (it is built last).
+    own = {n: p for n, p in sub.state_dict().items() if not n.startswith("subgoal_head.")}
+    assert own.keys() == plain.state_dict().keys()
+    assert all(torch.equal(own[n], p) for n, p in plain.state_dict().items())
+    g = torch.Generator().manual_seed(0)
+    batch = {"obs": torch.rand(4, v * k * d, generator=g), "state": torch.rand(4, 10, generator=g) - 0.5,
+             "actions": torch.rand(4, 8, 10, generator=g) - 0.5, "action_is_pad": torch.zeros(4, 8, dtype=torch.bool),
+             **collate_text(tok, [INSTRUCTION] * 4, ["grabbing the red toy car"] * 4, max_len=32, add_eos=True)}
+    out = plain.compute_loss(batch, generator=torch.Generator().manual_seed(1))
+    assert float(out["subgoal_loss"]) == 0.0
+    with pytest.raises(ValueError, match="needs batch\\['subgoal'\\]"):
+        sub.compute_loss(batch)
+    batch["subgoal"] = torch.rand(4, 10, generator=g) - 0.5
+    out = sub.compute_loss(batch, generator=torch.Generator().manual_seed(1))
+    base_loss = plain.compute_loss(batch, generator=torch.Generator().manual_seed(1))["loss"]
+    assert float(out["subgoal_loss"]) > 0
+    torch.testing.assert_close(out["loss"], base_loss + out["subgoal_loss"])
+    # Its gradient reaches the LM's image-token input: it teaches the LM where the grasp is.
+    out["subgoal_loss"].backward()
+    assert sub.slot_in.weight.grad.abs().max() > 0
+    with pytest.raises(ConfigError, match="subgoal_weight"):
+        PrivilegedConfig(**base, subgoal_weight=-1.0)

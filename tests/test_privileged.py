@@ -369,3 +369,34 @@ def test_resume_refuses_a_changed_option_and_reads_runs_saved_before_newer_optio
     torch.save({"options": old}, tmp_path / "o" / slot_policy.STATE_FILE)
     with pytest.raises(privileged.UsageError, match=r"different options .*'slot_order': \('identity', 'nearest'\)"):
         slot_policy.run(c.data, steps=4, out=c.out, resume=True)
+
+
+def test_the_subgoal_head_learns_the_row_at_each_phrases_end_and_adds_its_loss(expert_dir, tmp_path):
+    arrays = slot_policy.build_arrays(expert_dir, 16, progress=False, action_space="tcp")
+    sub, where, reasoning = arrays["subgoal"], arrays["where"], np.array(arrays["reasoning"])
+    assert sub.shape == (len(arrays["obs"]), arrays["actions"].shape[2])
+    ends = np.flatnonzero(np.r_[(reasoning[1:] != reasoning[:-1]) | (where[1:, 0] != where[:-1, 0]), True])
+    assert len(ends) > 1
+    # The last tick of each phrase is its own subgoal (row 0 of its chunk is its action) ...
+    np.testing.assert_array_equal(sub[ends], arrays["actions"][ends, 0])
+    # ... and every tick of the phrase has that same subgoal.
+    starts = np.r_[0, ends[:-1] + 1]
+    for a, b in zip(starts, ends):
+        assert (sub[a:b + 1] == sub[b]).all()
+    kw = dict(encoder="lm", action_space="tcp", denoiser="mlp")
+    _run(expert_dir, tmp_path / "sg", subgoal_weight=1.0, **kw)
+    header, *rows = (tmp_path / "sg" / "train_log.csv").read_text().splitlines()
+    loss, diff, ntp = (float(v) for v in rows[-1].split(",")[1:4])
+    assert loss > diff + 10 * ntp + 1e-4  # + 1.0 L_subgoal
+    weights = load_file(str(tmp_path / "sg" / "model.safetensors"))
+    assert any(k.startswith("subgoal_head.") for k in weights)
+    policy = slot_runtime.PrivilegedPolicy.from_checkpoint(tmp_path / "sg")
+    assert policy.model.config.subgoal_weight == 1.0
+    with pytest.raises(privileged.UsageError, match="different options"):
+        _run(expert_dir, tmp_path / "sg", resume=True, subgoal_weight=0.5, **kw)
+    with pytest.raises(privileged.UsageError, match="--subgoal-weight must be >= 0"):
+        _run(expert_dir, tmp_path / "x", subgoal_weight=-1.0, **kw)
+    # Diffusion Policy (no LM) takes the same head, so the comparison arms can share the recipe.
+    _run(expert_dir, tmp_path / "dp", subgoal_weight=1.0, action_space="tcp", denoiser="mlp")
+    loss, diff, ntp = (float(v) for v in (tmp_path / "dp" / "train_log.csv").read_text().splitlines()[-1].split(",")[1:4])
+    assert ntp == 0 and loss > diff + 1e-4

@@ -80,6 +80,7 @@ class SlotPolicyTrainConfig:
     # views instead of object slots, i.e. train the pixel DiVLA (models/baselines/pixel_divla.py).
     tokens: str | Path | None = None
     token_fourier: int = 0  # with tokens: Fourier bands of each token's (u, v) (PrivilegedConfig)
+    subgoal_weight: float = 0.0  # the training-only subgoal head's weight (PrivilegedConfig; 0: none)
     stop_at: int | None = None  # end this call at that step of the schedule (resume later)
     progress: bool = True  # show the progress bar
 
@@ -107,6 +108,10 @@ class SlotPolicyTrainConfig:
         check_at_least_one(self, ("steps", "batch_size", "grad_accum", "ckpt_every", "log_every", "threads"))
         if not self.lr > 0:
             raise UsageError(f"--lr must be > 0, got lr={self.lr!r}")
+        if not self.subgoal_weight >= 0:
+            raise UsageError(f"--subgoal-weight must be >= 0, got {self.subgoal_weight!r}")
+        if self.subgoal_weight > 0 and self.per_step_norm:
+            raise UsageError("--subgoal-weight has no per-step statistics for its single row: drop --per-step-norm")
 
     def saved_options(self) -> dict:
         """The options train_state.pt and meta.json keep; a resumed run must give the same."""
@@ -120,7 +125,8 @@ class SlotPolicyTrainConfig:
                 "reasoning_injection": self.reasoning_injection, "slot_skip": self.slot_skip,
                 "init": None if self.init is None else str(Path(self.init).resolve()),
                 "tokens": None if self.tokens is None else str(Path(self.tokens).resolve()),
-                "token_fourier": self.token_fourier, "grad_accum": self.grad_accum}
+                "token_fourier": self.token_fourier, "grad_accum": self.grad_accum,
+                "subgoal_weight": self.subgoal_weight}
 
 
 def added_later() -> dict:
@@ -134,7 +140,7 @@ def added_later() -> dict:
     legacy = {k: ADDED_LATER[(PrivilegedConfig, k)] for k in ("slot_order", "action_space")}
     legacy["denoiser"] = ADDED_LATER[(DecoderConfig, "denoiser")]
     legacy.update(hide_sorted=False, encoder="mlp", reasoning_injection=True, slot_skip=False, init=None,
-                  tokens=None, token_fourier=0, grad_accum=1)
+                  tokens=None, token_fourier=0, grad_accum=1, subgoal_weight=0.0)
     return legacy
 
 
@@ -157,7 +163,8 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
                  velocity_scale=None, action_space: str = "joint", absent_region=None,
                  tokens: dict | None = None) -> dict:
     """Every training sample of ``data`` in memory: obs (N, F), state (N, S), actions (N, H, D),
-    action_is_pad (N, H), velocity (N, S), instruction and reasoning (N strings each), the
+    action_is_pad (N, H), subgoal (N, D) (the action row at the end of each sample's phrase),
+    velocity (N, S), instruction and reasoning (N strings each), the
     identities (their slot order), and the EpisodeDataset they come from (its normalization
     statistics) with its fingerprint. ``velocity_scale``: "data" (each joint's velocity std), given
     scales, or None (no velocity in obs); the scales used are returned as ``velocity_scale``.
@@ -189,7 +196,7 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
         v = np.concatenate([vel[ep["start"]:] for ep, (_, _, _, vel) in zip(ds.episodes, poses)])
         velocity_scale = tuple(float(s) for s in np.maximum(v.std(0), 1e-3))
     kin = PandaKinematics()  # the arm's base is the world origin in every station
-    obs, state, actions, pad, velocity, instruction, reasoning = [], [], [], [], [], [], []
+    obs, state, actions, pad, velocity, instruction, reasoning, subgoal = [], [], [], [], [], [], [], []
     where = []  # (episode, tick) of each sample
     from divla_drake.models.baselines.tcp import tcp_vector
     from divla_drake.training.category_encoder import token_rows
@@ -216,9 +223,11 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
         reasoning += [str(r) for r in ep["reasoning"][ks]]
         ep_actions = tcp_rows(kin, ep["actions"]) if tcp else ep["actions"]
         actions.append(ep_actions[chunk_ticks(ks, n, horizon)])
+        subgoal.append(ep_actions[ep["subtask_end"][ks]])
         pad.append(ks[:, None] + np.arange(horizon) >= n)
     state, actions = np.concatenate(state).astype(np.float32), np.concatenate(actions).astype(np.float32)
     return {"obs": np.stack(obs), "state": state, "actions": actions, "action_is_pad": np.concatenate(pad),
+            "subgoal": np.concatenate(subgoal).astype(np.float32),
             "velocity": np.concatenate(velocity), "velocity_scale": velocity_scale,
             "instruction": instruction, "reasoning": reasoning, "where": np.array(where, np.int64).reshape(-1, 2),
             "identities": list(identities), "fingerprint": ds.fingerprint(), "dataset": ds,
@@ -288,7 +297,7 @@ def model_config(c: SlotPolicyTrainConfig, arrays: dict, absent_region):
                             velocity_scale=arrays["velocity_scale"], slot_order=c.slot_order,
                             action_space=c.action_space,
                             absent_region=absent_region, image_tokens=arrays["image_tokens"],
-                            token_fourier=c.token_fourier,
+                            token_fourier=c.token_fourier, subgoal_weight=c.subgoal_weight,
                             lm=ObjectLMConfig(reasoning_injection=c.reasoning_injection, slot_skip=c.slot_skip)
                             if c.encoder == "lm" else None,
                             **({"embodiment": EmbodimentConfig("franka", TCP_DIM, TCP_DIM, action_frame="relative")}
@@ -389,7 +398,8 @@ def train_loop(c: SlotPolicyTrainConfig, run: SlotRun, arrays: dict, checkpoint)
     from divla_drake.policies.slot_policy import trim_left_pad
     from divla_drake.training.parallel import shard_of, train_step
 
-    tensors = {k: torch.from_numpy(np.ascontiguousarray(arrays[k])) for k in ("obs", "state", "actions", "action_is_pad")}
+    keys = ("obs", "state", "actions", "action_is_pad") + (("subgoal",) if c.subgoal_weight > 0 else ())
+    tensors = {k: torch.from_numpy(np.ascontiguousarray(arrays[k])) for k in keys}
     n, text, model, acc, device = len(tensors["obs"]), run.text, run.model, run.accelerator, next(run.model.parameters()).device
 
     def batch_of(rows):

@@ -77,6 +77,13 @@ class ObjectDiVLA(SlotPolicy):
                                      lm.width if lm.reasoning_injection else None, (cfg.embodiment,))
         # Built last, so the other weights draw the same initialisation with or without it.
         self.slot_mlp = slot_encoder(cfg) if lm.slot_skip else None
+        self.subgoal_head = None
+        self._build_last()
+
+    def _build_last(self) -> None:
+        """The training-only subgoal head, built after every other layer (a subclass that adds
+        layers calls this after them), so the rest draw the same initialisation without it."""
+        self.subgoal_head = self._subgoal_head()
 
     # ------------------------------------------------------------------ the LM
     def _prefix(self, obs: torch.Tensor, state_n: torch.Tensor) -> torch.Tensor:
@@ -149,7 +156,9 @@ class ObjectDiVLA(SlotPolicy):
         """L = L_diff + ntp_weight * L_ntp on ``obs``, ``state``, ``actions``, ``action_is_pad`` as the
         privileged policy's, plus ``input_ids``, ``attention_mask``, ``labels`` from
         :func:`models.common.tokenizer.collate_text` (left padded, ending with eos). ``shard``:
-        this process's part of a data-parallel batch (models/common/data_parallel.py)."""
+        this process's part of a data-parallel batch (models/common/data_parallel.py). With a
+        subgoal head (PrivilegedConfig.subgoal_weight; ``subgoal`` (B, D) raw rows in the batch)
+        ``loss`` adds subgoal_weight * ``subgoal_loss``."""
         obs, state = batch["obs"].float(), batch["state"].float()
         self._check(obs, state)
         ids, mask, labels = batch["input_ids"], batch["attention_mask"], batch["labels"]
@@ -172,7 +181,9 @@ class ObjectDiVLA(SlotPolicy):
         actions = self._norm_actions(self._to_frame(batch["actions"], state))
         diff = self.decoder.loss(actions, batch.get("action_is_pad"), cond, state_n, reasoning, self._emb, generator,
                                  shard=shard)
-        return {"loss": diff + self.config.lm.ntp_weight * ntp, "diffusion_loss": diff, "ntp_loss": ntp}
+        sub = self._subgoal_loss(cond, batch, state)
+        return {"loss": diff + self.config.lm.ntp_weight * ntp + self.config.subgoal_weight * sub,
+                "diffusion_loss": diff, "ntp_loss": ntp, "subgoal_loss": sub}
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()

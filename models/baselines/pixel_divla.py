@@ -47,6 +47,10 @@ class PixelDiVLA(ObjectDiVLA):
         self.view_emb = nn.Embedding(v, width)  # which camera a token comes from
         self.slot_in.apply(init_weights)
         self.view_emb.apply(init_weights)
+        super()._build_last()
+
+    def _build_last(self) -> None:  # called by ObjectDiVLA before this class's layers: wait for them
+        pass
 
     def _prefix(self, obs: torch.Tensor, state_n: torch.Tensor) -> torch.Tensor:
         v, k, d = self.config.image_tokens

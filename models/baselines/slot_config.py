@@ -103,6 +103,11 @@ class PrivilegedConfig:
     # coordinate cannot resolve the centimetres a grasp needs (NeRF's and DETR's reason for
     # positional encodings); the pixel DiVLA's first chunk from the home pose missed by ~8 cm.
     token_fourier: int = 0
+    # An auxiliary, training-only head (not in the paper; the image DiVLA's subgoal head): from the
+    # decoder's condition it regresses the tool pose at the end of the current phrase (where the
+    # grasp closes, or where the object is let go), in the action frame and its normalization, with
+    # this weight on its MSE. 0: none. It is never read at run time.
+    subgoal_weight: float = 0.0
 
     def __post_init__(self):
         self.identities = tuple(self.identities)
@@ -127,6 +132,11 @@ class PrivilegedConfig:
         if self.token_fourier < 0 or (self.token_fourier and self.image_tokens is None):
             raise ConfigError(f"token_fourier must be >= 0 and applies to image tokens only, got "
                               f"{self.token_fourier} with image_tokens={self.image_tokens}")
+        if not self.subgoal_weight >= 0:
+            raise ConfigError(f"subgoal_weight must be >= 0, got {self.subgoal_weight}")
+        if self.subgoal_weight > 0 and self.action_norm_per_step:
+            raise ConfigError("action_norm_per_step has no statistics for the subgoal head's single row; "
+                              "set subgoal_weight to 0 or action_norm_per_step to False")
         if self.max_objects < 1:
             raise ConfigError(f"max_objects must be >= 1, got {self.max_objects}")
         if self.velocity_scale is not None:
@@ -170,5 +180,5 @@ class PrivilegedConfig:
 ADDED_LATER.update({(PrivilegedConfig, "slot_order"): "identity", (PrivilegedConfig, "max_objects"): 4,
                      (PrivilegedConfig, "action_space"): "joint", (PrivilegedConfig, "absent_region"): None,
                      (PrivilegedConfig, "lm"): None, (PrivilegedConfig, "image_tokens"): None,
-                     (PrivilegedConfig, "token_fourier"): 0,
+                     (PrivilegedConfig, "token_fourier"): 0, (PrivilegedConfig, "subgoal_weight"): 0.0,
                      (ObjectLMConfig, "state_token"): False, (ObjectLMConfig, "slot_skip"): False})

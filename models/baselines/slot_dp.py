@@ -33,6 +33,7 @@ class SlotDiffusionPolicy(SlotPolicy):
         cfg = self.config
         self.encoder = slot_encoder(cfg)
         self.decoder = ActionDecoder(cfg.decoder, cfg.cond_dim, None, (cfg.embodiment,))
+        self.subgoal_head = self._subgoal_head()
 
     def encode(self, obs: torch.Tensor) -> torch.Tensor:
         """(B, obs_dim) observations -> (B, cond_dim) decoder condition."""
@@ -43,17 +44,24 @@ class SlotDiffusionPolicy(SlotPolicy):
         return self.encoder(obs)
 
     def compute_loss(self, batch: dict, generator: torch.Generator | None = None,
-                     shard: Shard = WHOLE) -> torch.Tensor:
+                     shard: Shard = WHOLE) -> torch.Tensor | dict[str, torch.Tensor]:
         """L_diff on a batch of ``obs`` (B, F), raw ``state`` (B, S), raw ``actions`` (B, H, D)
         and ``action_is_pad`` (B, H); ``shard``: this process's part of a data-parallel batch
-        (models/common/data_parallel.py)."""
+        (models/common/data_parallel.py). With a subgoal head (``subgoal`` (B, D) in the batch)
+        the dict ``loss`` = L_diff + subgoal_weight * L_subgoal, ``diffusion_loss``,
+        ``ntp_loss`` (0), ``subgoal_loss``."""
         obs, state = batch["obs"].float(), batch["state"].float()
         self._check(obs, state)
         actions = self._norm_actions(self._to_frame(batch["actions"], state))
         cond = self.encode(obs)
-        return self.decoder.loss(actions, batch.get("action_is_pad"), cond,
+        diff = self.decoder.loss(actions, batch.get("action_is_pad"), cond,
                                  self.normalizer.normalize(state, self._emb, "state"), None, self._emb,
                                  generator, shard=shard)
+        if self.subgoal_head is None:
+            return diff
+        sub = self._subgoal_loss(cond, batch, state)
+        return {"loss": diff + self.config.subgoal_weight * sub, "diffusion_loss": diff,
+                "ntp_loss": diff.new_zeros(()), "subgoal_loss": sub}
 
     @torch.no_grad()
     def predict_action_chunk(self, obs: torch.Tensor, state: torch.Tensor,

@@ -86,6 +86,25 @@ class SlotPolicy(nn.Module):
         the gripper width (:func:`relative_mask`)."""
         return state.float()[:, None, :] * torch.from_numpy(relative_mask(self.config)).to(state.device)
 
+    def _subgoal_head(self) -> nn.Module | None:
+        """The training-only subgoal head (PrivilegedConfig.subgoal_weight), or None; build it
+        last, so the other weights draw the same initialisation with or without it."""
+        if not self.config.subgoal_weight > 0:
+            return None
+        h, d = self.config.hidden_dim, self.config.embodiment.action_dim
+        return nn.Sequential(nn.Linear(self.config.cond_dim, h), nn.Mish(), nn.Linear(h, d))
+
+    def _subgoal_loss(self, cond: torch.Tensor, batch: dict, state: torch.Tensor) -> torch.Tensor:
+        """MSE of the subgoal head over the condition against ``batch["subgoal"]`` (B, D) raw rows,
+        in the action frame and normalization; 0 without a head."""
+        if self.subgoal_head is None:
+            return cond.new_zeros(())
+        if "subgoal" not in batch:
+            raise ValueError(f"config.subgoal_weight={self.config.subgoal_weight} needs batch['subgoal'] "
+                             f"(B, {self.config.embodiment.action_dim}): the raw row at each phrase's end")
+        target = self._norm_actions(self._to_frame(batch["subgoal"][:, None], state))[:, 0]
+        return torch.nn.functional.mse_loss(self.subgoal_head(cond), target)
+
     def _raw_actions(self, x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """The decoder's normalized (B, H, D) chunk -> raw chunks, given the raw (B, S) state."""
         a = self._norm_actions(x, inverse=True)
