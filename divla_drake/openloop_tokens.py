@@ -13,7 +13,8 @@ recorded phrase) is compared with the expert's recorded chunk of tool poses:
 * ``home``: each episode's first grabbing frames (tick <= 8, the arm at rest at home, where the
   policy must find the object in the views): the same in the table plane (x, y).
 
-Medians, and how often the generated phrase equals the recorded one. docs/experiments/pixel_divla.md
+Medians, and how often the generated phrase equals the recorded one; for a model with a subgoal
+head (``--subgoal-weight``), how far its row is from the recorded row at the phrase's end. docs/experiments/pixel_divla.md
 ("Why it does not sort") reads these figures.
 """
 
@@ -74,7 +75,7 @@ def run_tokens(spec: str, data: str | Path, *, mode: str, samples: int = 150, se
                          + (f"moving > {MIN_TRAVEL_M * 100:.0f} cm)" if mode == "approach" else f"tick <= {HOME_TICKS})"))
     has_lm = getattr(cfg, "lm", None) is not None
     v, k, d = cfg.image_tokens
-    rows, same = [], []
+    rows, same, subgoal = [], [], []
     for i in idx:
         obs = arr["obs"][i:i + 1].copy()
         if zero_velocity:
@@ -87,6 +88,8 @@ def run_tokens(spec: str, data: str | Path, *, mode: str, samples: int = 150, se
             if not teacher_forced:  # a given phrase says nothing of what the model would name
                 same.append(pred["reasoning"][0] == reasoning[i])
             chunk = pred["actions"][0].numpy()
+            if "subgoal" in pred:  # the training-only head's grasp point against the recorded one
+                subgoal.append(np.linalg.norm(pred["subgoal"][0, dims].numpy() - arr["subgoal"][i, dims]))
         else:
             chunk = model.predict_action_chunk(obs_t, state_t, generator=gen)[0].numpy()
         a, e = chunk[:, dims], actions[i][:, dims]
@@ -98,7 +101,8 @@ def run_tokens(spec: str, data: str | Path, *, mode: str, samples: int = 150, se
                "mode": mode, "samples": len(r), "teacher_forced": teacher_forced, "zero_velocity": zero_velocity,
                "chunk_end_err_cm": float(100 * np.median(r[:, 0])), "step8_err_cm": float(100 * np.median(r[:, 1])),
                "hold_still_err_cm": float(100 * np.median(r[:, 2])), "cos_median": float(np.median(r[:, 3])),
-               "reasoning_exact": float(np.mean(same)) if same else None}
+               "reasoning_exact": float(np.mean(same)) if same else None,
+               "subgoal_err_cm": float(100 * np.median(subgoal)) if subgoal else None}
     if out is not None:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps(summary, indent=1))
@@ -111,6 +115,8 @@ def format_tokens(s: dict) -> str:
              f"(medians{', velocities zeroed' if s['zero_velocity'] else ''})",
              f"chunk end from the expert's: {s['chunk_end_err_cm']:.1f} cm (step 8: {s['step8_err_cm']:.1f} cm); "
              f"holding still: {s['hold_still_err_cm']:.1f} cm; cosine of the motions {s['cos_median']:.2f}"]
+    if s.get("subgoal_err_cm") is not None:
+        lines.append(f"the subgoal head's row at the phrase's end from the recorded one: {s['subgoal_err_cm']:.1f} cm")
     if s["teacher_forced"]:
         lines.append("actions on the recorded phrase (teacher-forced)")
     elif s["reasoning_exact"] is not None:

@@ -243,6 +243,7 @@ def test_openloop_scores_a_pixel_pipeline_on_its_cached_tokens(expert_dir, tmp_p
         assert 1 <= s["samples"] <= 6 and s["hold_still_err_cm"] > 0 and s["chunk_end_err_cm"] >= 0
         assert -1 <= s["cos_median"] <= 1
     assert 0 <= summaries[("home",)]["reasoning_exact"] <= 1
+    assert summaries[("home",)]["subgoal_err_cm"] is None  # no subgoal head
     assert summaries[("approach", "--zero-velocity")]["zero_velocity"] is True
     tf = summaries[("approach", "--teacher-forced")]
     assert tf["teacher_forced"] is True and tf["reasoning_exact"] is None
@@ -292,5 +293,10 @@ def test_the_subgoal_head_is_built_last_trains_the_lm_and_needs_its_target():
     # Its gradient reaches the LM's image-token input: it teaches the LM where the grasp is.
     out["subgoal_loss"].backward()
     assert sub.slot_in.weight.grad.abs().max() > 0
+    # At run time its row is only reported (a diagnostic); the model without it reports none.
+    with torch.no_grad():
+        pred = sub.predict(batch["obs"], batch["state"], [INSTRUCTION] * 4, generator=torch.Generator().manual_seed(0))
+    assert pred["subgoal"].shape == (4, 10) and torch.isfinite(pred["subgoal"]).all()
+    assert "subgoal" not in plain.predict(batch["obs"], batch["state"], [INSTRUCTION] * 4)
     with pytest.raises(ConfigError, match="subgoal_weight"):
         PrivilegedConfig(**base, subgoal_weight=-1.0)

@@ -257,7 +257,8 @@ class ObjectDiVLA(SlotPolicy):
         """Reasoning and raw (B, H, D) action chunks. ``reasoning``: None generates it; a list gives
         the ids/texts per row; a function maps the generated ids to those to act on (a policy's
         phrase hysteresis), which keeps the cache when it returns them unchanged.
-        ``use_cache=False``: the cache-free reference path (the same outputs within float error)."""
+        ``use_cache=False``: the cache-free reference path (the same outputs within float error).
+        With a subgoal head, ``subgoal`` (B, D) is its raw row (nothing acts on it)."""
         obs, state = obs.float(), state.float()
         self._check(obs, state)
         if len(instructions) != obs.shape[0]:
@@ -274,8 +275,11 @@ class ObjectDiVLA(SlotPolicy):
         h, end = self._finish(obs, state_n, instructions, ids, cached)
         cond, emb = self._condition(h, end, obs)
         x = self.decoder.sample(cond, state_n, emb, self._emb, generator)
-        return {"actions": self._raw_actions(x, state), "reasoning_ids": ids,
-                "reasoning": [self.tokenizer.decode(r) for r in ids]}
+        out = {"actions": self._raw_actions(x, state), "reasoning_ids": ids,
+               "reasoning": [self.tokenizer.decode(r) for r in ids]}
+        if self.subgoal_head is not None:  # the training-only head's row, for open-loop checks
+            out["subgoal"] = self._raw_subgoal(cond, state)
+        return out
 
     def predict_action_chunk(self, obs, state, generator=None, instructions=None):
         """Raw (B, H, D) chunks, the reasoning generated on the way (needs the instructions)."""

@@ -105,6 +105,11 @@ class SlotPolicy(nn.Module):
         target = self._norm_actions(self._to_frame(batch["subgoal"][:, None], state))[:, 0]
         return torch.nn.functional.mse_loss(self.subgoal_head(cond), target)
 
+    def _raw_subgoal(self, cond: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """The subgoal head's raw (B, D) row for a condition and the raw (B, S) state (a
+        diagnostic: nothing acts on it)."""
+        return self._raw_actions(self.subgoal_head(cond)[:, None], state)[:, 0]
+
     def _raw_actions(self, x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """The decoder's normalized (B, H, D) chunk -> raw chunks, given the raw (B, S) state."""
         a = self._norm_actions(x, inverse=True)
