@@ -300,3 +300,43 @@ def test_the_subgoal_head_is_built_last_trains_the_lm_and_needs_its_target():
     assert "subgoal" not in plain.predict(batch["obs"], batch["state"], [INSTRUCTION] * 4)
     with pytest.raises(ConfigError, match="subgoal_weight"):
         PrivilegedConfig(**base, subgoal_weight=-1.0)
+
+
+def test_the_token_pointer_attends_within_each_view_and_ignores_the_token_order():
+    from divla_drake.models.common.tokenizer import collate_text
+
+    v, k, d = 3, 4, 5
+    emb = EmbodimentConfig("franka", 10, 10, action_frame="relative")
+    lm = dict(width=32, layers=1, heads=2, num_action_tokens=2)
+    base = dict(identities=tuple(CATEGORIES), image_tokens=(v, k, d), embodiment=emb, action_space="tcp",
+                slot_order="nearest", token_fourier=2,
+                decoder=DecoderConfig(prediction_type="sample", denoiser="mlp", horizon=8, mlp_width=32, mlp_depth=2),
+                n_action_steps=4)
+    tok = WordTokenizer.build([INSTRUCTION, "grabbing the red toy car"])
+    torch.manual_seed(0)
+    plain = PixelDiVLA(PrivilegedConfig(**base, lm=ObjectLMConfig(**lm)), tok)
+    torch.manual_seed(0)
+    model = PixelDiVLA(PrivilegedConfig(**base, lm=ObjectLMConfig(**lm, token_pointer=True)), tok)
+    own = {n: p for n, p in model.state_dict().items() if not n.startswith("pointer_")}
+    assert own.keys() == plain.state_dict().keys()
+    assert all(torch.equal(own[n], p) for n, p in plain.state_dict().items())  # built after the rest
+    for m in (plain, model):
+        m.set_normalization(action={"min": [-1.0] * 10, "max": [1.0] * 10}, state={"min": [-1.0] * 10, "max": [1.0] * 10})
+    g = torch.Generator().manual_seed(0)
+    obs, states = torch.rand(2, v * k * d, generator=g), torch.randn(2, 2, 32, generator=g)
+    picked, weights = model.point(states, obs)
+    assert picked.shape == (2, v, d + 8) and weights.shape == (2, v, k)
+    torch.testing.assert_close(weights.sum(-1), torch.ones(2, v))
+    # The attended token of a view is a convex mix of that view's tokens (u stays in its range).
+    u = obs.reshape(2, v, k, d)[..., 0]
+    assert ((picked[..., 0] >= u.min(-1).values - 1e-6) & (picked[..., 0] <= u.max(-1).values + 1e-6)).all()
+    # Reordering the tokens within each view changes nothing the pointer hands on.
+    perm = obs.reshape(2, v, k, d)[:, :, torch.tensor([2, 0, 3, 1])].reshape(2, -1)
+    torch.testing.assert_close(model.point(states, perm)[0], picked)
+    # Its gradient reaches the action tokens: what the LM carries decides where it points.
+    batch = {"obs": obs, "state": torch.zeros(2, 10), "actions": torch.rand(2, 8, 10, generator=g) - 0.5,
+             **collate_text(tok, [INSTRUCTION] * 2, ["grabbing the red toy car"] * 2, max_len=32, add_eos=True)}
+    model.compute_loss(batch, generator=torch.Generator().manual_seed(1))["loss"].backward()
+    assert model.pointer_query.weight.grad.abs().max() > 0 and model.action_tokens.grad.abs().max() > 0
+    with pytest.raises(ConfigError, match="token_pointer attends over image tokens"):
+        PrivilegedConfig(**{**base, "image_tokens": None, "token_fourier": 0}, lm=ObjectLMConfig(**lm, token_pointer=True))

@@ -400,3 +400,9 @@ def test_the_subgoal_head_learns_the_row_at_each_phrases_end_and_adds_its_loss(e
     _run(expert_dir, tmp_path / "dp", subgoal_weight=1.0, action_space="tcp", denoiser="mlp")
     loss, diff, ntp = (float(v) for v in (tmp_path / "dp" / "train_log.csv").read_text().splitlines()[-1].split(",")[1:4])
     assert ntp == 0 and loss > diff + 1e-4
+
+
+def test_the_token_pointer_needs_image_tokens_and_the_lm(tmp_path):
+    for kw in ({"encoder": "lm"}, {"tokens": tmp_path}):
+        with pytest.raises(privileged.UsageError, match="--token-pointer .* needs --tokens and --encoder lm"):
+            slot_policy.SlotPolicyTrainConfig(data=tmp_path, steps=4, out=tmp_path / "o", token_pointer=True, **kw)

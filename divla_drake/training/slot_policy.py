@@ -81,6 +81,7 @@ class SlotPolicyTrainConfig:
     tokens: str | Path | None = None
     token_fourier: int = 0  # with tokens: Fourier bands of each token's (u, v) (PrivilegedConfig)
     subgoal_weight: float = 0.0  # the training-only subgoal head's weight (PrivilegedConfig; 0: none)
+    token_pointer: bool = False  # with tokens and encoder "lm": the pointer skip (ObjectLMConfig)
     stop_at: int | None = None  # end this call at that step of the schedule (resume later)
     progress: bool = True  # show the progress bar
 
@@ -101,6 +102,9 @@ class SlotPolicyTrainConfig:
                              "is hidden from a policy that sees only the views)")
         if self.token_fourier and self.tokens is None:
             raise UsageError("--token-fourier encodes image tokens' coordinates: it needs --tokens")
+        if self.token_pointer and (self.tokens is None or self.encoder != "lm"):
+            raise UsageError("--token-pointer attends over image tokens from the LM's action tokens: it needs "
+                             "--tokens and --encoder lm")
         if self.token_fourier < 0:
             raise UsageError(f"--token-fourier must be >= 0, got {self.token_fourier}")
         if self.encoder == "lm" and self.slot_order != "nearest":
@@ -126,7 +130,7 @@ class SlotPolicyTrainConfig:
                 "init": None if self.init is None else str(Path(self.init).resolve()),
                 "tokens": None if self.tokens is None else str(Path(self.tokens).resolve()),
                 "token_fourier": self.token_fourier, "grad_accum": self.grad_accum,
-                "subgoal_weight": self.subgoal_weight}
+                "subgoal_weight": self.subgoal_weight, "token_pointer": self.token_pointer}
 
 
 def added_later() -> dict:
@@ -140,7 +144,7 @@ def added_later() -> dict:
     legacy = {k: ADDED_LATER[(PrivilegedConfig, k)] for k in ("slot_order", "action_space")}
     legacy["denoiser"] = ADDED_LATER[(DecoderConfig, "denoiser")]
     legacy.update(hide_sorted=False, encoder="mlp", reasoning_injection=True, slot_skip=False, init=None,
-                  tokens=None, token_fourier=0, grad_accum=1, subgoal_weight=0.0)
+                  tokens=None, token_fourier=0, grad_accum=1, subgoal_weight=0.0, token_pointer=False)
     return legacy
 
 
@@ -298,7 +302,8 @@ def model_config(c: SlotPolicyTrainConfig, arrays: dict, absent_region):
                             action_space=c.action_space,
                             absent_region=absent_region, image_tokens=arrays["image_tokens"],
                             token_fourier=c.token_fourier, subgoal_weight=c.subgoal_weight,
-                            lm=ObjectLMConfig(reasoning_injection=c.reasoning_injection, slot_skip=c.slot_skip)
+                            lm=ObjectLMConfig(reasoning_injection=c.reasoning_injection, slot_skip=c.slot_skip,
+                                              token_pointer=c.token_pointer)
                             if c.encoder == "lm" else None,
                             **({"embodiment": EmbodimentConfig("franka", TCP_DIM, TCP_DIM, action_frame="relative")}
                                if c.action_space == "tcp" else {}))

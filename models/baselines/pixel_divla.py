@@ -19,9 +19,13 @@ model with another prefix; it is the paper's model, not a baseline.
 With ``lm.slot_skip`` the decoder's condition also adds an MLP over the flattened image tokens
 (a departure from the paper, whose decoder sees the scene only through the action tokens).
 With ``token_fourier`` each token's (u, v) also enters as Fourier features (both paths).
+With ``lm.token_pointer`` the action tokens' final states attend over each camera's image tokens
+and an MLP over the attended tokens adds to the condition (another departure: a pointer skip).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import nn
@@ -47,6 +51,14 @@ class PixelDiVLA(ObjectDiVLA):
         self.view_emb = nn.Embedding(v, width)  # which camera a token comes from
         self.slot_in.apply(init_weights)
         self.view_emb.apply(init_weights)
+        self.pointer_key = self.pointer_query = self.pointer_mlp = None
+        if self.config.lm.token_pointer:
+            dt, h = d + 4 * self.config.token_fourier, self.config.hidden_dim
+            self.pointer_key = nn.Linear(dt, width)
+            self.pointer_query = nn.Linear(width, v * width)
+            self.pointer_mlp = nn.Sequential(nn.Linear(v * dt, h), nn.LayerNorm(h), nn.Mish(),
+                                             nn.Linear(h, h), nn.LayerNorm(h), nn.Mish(),
+                                             nn.Linear(h, self.config.cond_dim))
         super()._build_last()
 
     def _build_last(self) -> None:  # called by ObjectDiVLA before this class's layers: wait for them
@@ -68,3 +80,22 @@ class PixelDiVLA(ObjectDiVLA):
 
     def _skip(self, obs: torch.Tensor) -> torch.Tensor:
         return self.slot_mlp(expand_image_tokens(obs, self.config.image_tokens, self.config.token_fourier))
+
+    def _condition(self, h: torch.Tensor, text_end: int,
+                   obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        cond, reasoning = super()._condition(h, text_end, obs)
+        if self.pointer_mlp is not None:
+            picked, _ = self.point(h[:, text_end:].float(), obs)
+            cond = cond + self.pointer_mlp(picked.flatten(1))
+        return cond, reasoning
+
+    def point(self, action_states: torch.Tensor, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The pointer (lm.token_pointer): (B, K_a, width) action-token states and (B, obs_dim)
+        observations -> the attended token of each view (B, V, D') and the attention (B, V, K)."""
+        v, k, d = self.config.image_tokens
+        dt, width, b = d + 4 * self.config.token_fourier, self.config.lm.width, obs.shape[0]
+        t = expand_image_tokens(obs, self.config.image_tokens, self.config.token_fourier)[:, :v * k * dt]
+        t = t.reshape(b, v, k, dt)
+        query = self.pointer_query(action_states.mean(1)).reshape(b, v, 1, width)
+        weights = torch.softmax((self.pointer_key(t) * query).sum(-1) / math.sqrt(width), dim=-1)
+        return (weights[..., None] * t).sum(2), weights

@@ -38,6 +38,13 @@ class ObjectLMConfig:
     # objects only through the action tokens): without it the LM-conditioned decoder reached
     # 6-8 cm from the goal object in closed loop where the MLP over the same slots reached 2 cm.
     slot_skip: bool = False
+    # With image tokens: a pointer skip (a departure from the paper, like slot_skip). From the
+    # action tokens' final states the model forms one query per camera, attends over that
+    # camera's image tokens (softmax over its K tokens), and an MLP over the V attended tokens
+    # (with their Fourier features) adds to the decoder's condition. The LM names the object and
+    # the action tokens carry it; the pointer hands the decoder where that object is in each view,
+    # and it does not depend on the order of the tokens within a view.
+    token_pointer: bool = False
 
     def __post_init__(self):
         if self.width % self.heads:
@@ -132,6 +139,8 @@ class PrivilegedConfig:
         if self.token_fourier < 0 or (self.token_fourier and self.image_tokens is None):
             raise ConfigError(f"token_fourier must be >= 0 and applies to image tokens only, got "
                               f"{self.token_fourier} with image_tokens={self.image_tokens}")
+        if self.lm is not None and self.lm.token_pointer and self.image_tokens is None:
+            raise ConfigError("lm.token_pointer attends over image tokens: it needs image_tokens")
         if not self.subgoal_weight >= 0:
             raise ConfigError(f"subgoal_weight must be >= 0, got {self.subgoal_weight}")
         if self.subgoal_weight > 0 and self.action_norm_per_step:
@@ -181,4 +190,5 @@ ADDED_LATER.update({(PrivilegedConfig, "slot_order"): "identity", (PrivilegedCon
                      (PrivilegedConfig, "action_space"): "joint", (PrivilegedConfig, "absent_region"): None,
                      (PrivilegedConfig, "lm"): None, (PrivilegedConfig, "image_tokens"): None,
                      (PrivilegedConfig, "token_fourier"): 0, (PrivilegedConfig, "subgoal_weight"): 0.0,
-                     (ObjectLMConfig, "state_token"): False, (ObjectLMConfig, "slot_skip"): False})
+                     (ObjectLMConfig, "state_token"): False, (ObjectLMConfig, "slot_skip"): False,
+                     (ObjectLMConfig, "token_pointer"): False})
