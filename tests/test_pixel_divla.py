@@ -338,5 +338,11 @@ def test_the_token_pointer_attends_within_each_view_and_ignores_the_token_order(
              **collate_text(tok, [INSTRUCTION] * 2, ["grabbing the red toy car"] * 2, max_len=32, add_eos=True)}
     model.compute_loss(batch, generator=torch.Generator().manual_seed(1))["loss"].backward()
     assert model.pointer_query.weight.grad.abs().max() > 0 and model.action_tokens.grad.abs().max() > 0
+    # At run time the cached generation points from the same action-token states as a full pass.
+    with torch.no_grad():
+        fast, slow = (model.predict(obs, batch["state"], [INSTRUCTION] * 2, generator=torch.Generator().manual_seed(2),
+                                    use_cache=c) for c in (True, False))
+    assert fast["reasoning"] == slow["reasoning"]
+    torch.testing.assert_close(fast["actions"], slow["actions"], atol=1e-4, rtol=0)
     with pytest.raises(ConfigError, match="token_pointer attends over image tokens"):
         PrivilegedConfig(**{**base, "image_tokens": None, "token_fourier": 0}, lm=ObjectLMConfig(**lm, token_pointer=True))
