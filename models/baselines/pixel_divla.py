@@ -35,6 +35,7 @@ from ..common.tokenizer import TextTokenizer
 from ..divla.lm import init_weights
 from .object_divla import ObjectDiVLA
 from .slot_config import PrivilegedConfig
+from .slot_policy import slot_encoder
 from .slots import expand_image_tokens
 
 
@@ -53,12 +54,10 @@ class PixelDiVLA(ObjectDiVLA):
         self.view_emb.apply(init_weights)
         self.pointer_key = self.pointer_query = self.pointer_mlp = None
         if self.config.lm.token_pointer:
-            dt, h = d + 4 * self.config.token_fourier, self.config.hidden_dim
+            dt = d + 4 * self.config.token_fourier
             self.pointer_key = nn.Linear(dt, width)
             self.pointer_query = nn.Linear(width, v * width)
-            self.pointer_mlp = nn.Sequential(nn.Linear(v * dt, h), nn.LayerNorm(h), nn.Mish(),
-                                             nn.Linear(h, h), nn.LayerNorm(h), nn.Mish(),
-                                             nn.Linear(h, self.config.cond_dim))
+            self.pointer_mlp = slot_encoder(self.config, in_dim=v * dt)  # the skip's MLP over V attended tokens
         super()._build_last()
 
     def _build_last(self) -> None:  # called by ObjectDiVLA before this class's layers: wait for them

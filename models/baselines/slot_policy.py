@@ -29,10 +29,11 @@ def relative_mask(config: PrivilegedConfig) -> np.ndarray:
     return mask
 
 
-def slot_encoder(config: PrivilegedConfig) -> nn.Sequential:
-    """The MLP over the ordered slots (and velocities) -> (B, cond_dim) decoder condition."""
+def slot_encoder(config: PrivilegedConfig, in_dim: int | None = None) -> nn.Sequential:
+    """The MLP over the ordered slots (and velocities) -> (B, cond_dim) decoder condition;
+    ``in_dim`` another input width for the same MLP (default: ``config.encoder_dim``)."""
     h = config.hidden_dim
-    return nn.Sequential(nn.Linear(config.encoder_dim, h), nn.LayerNorm(h), nn.Mish(),
+    return nn.Sequential(nn.Linear(config.encoder_dim if in_dim is None else in_dim, h), nn.LayerNorm(h), nn.Mish(),
                          nn.Linear(h, h), nn.LayerNorm(h), nn.Mish(), nn.Linear(h, config.cond_dim))
 
 
