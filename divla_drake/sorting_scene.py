@@ -65,8 +65,11 @@ class SortingBox:
 
         A point above the walls (say, in the gripper over the box) is not in the box.
         """
-        lo, hi = np.reshape(self.interior(z_margin=z_margin), (2, 3))
-        if not np.all((lo <= p_WO[:3]) & (p_WO[:3] <= hi)):
+        # Plain float comparisons (the monitor asks for every object at 20 Hz): the same
+        # answers as array ones, NaN included (every comparison with NaN is False).
+        x_lo, y_lo, z_lo, x_hi, y_hi, z_hi = self.interior(z_margin=z_margin)
+        x, y, z = float(p_WO[0]), float(p_WO[1]), float(p_WO[2])
+        if not (x_lo <= x <= x_hi and y_lo <= y <= y_hi and z_lo <= z <= z_hi):
             return None
         dx, dy = p_WO[0] - self.center[0], p_WO[1] - self.center[1]
         signs = (1 if dx >= 0 else -1, 1 if dy >= 0 else -1)

@@ -38,7 +38,9 @@ class Policy(Protocol):
 
 @dataclass(frozen=True)
 class AdapterState:
-    """Abstract state of a policy adapter (new objects each update, so contexts never alias)."""
+    """Abstract state of a policy adapter, immutable: every update makes a new one (with
+    ``dataclasses.replace``) and nothing edits one in place, so contexts may share it.
+    """
 
     chunk: np.ndarray | None = None  # (H, D) action chunk being played out
     index: int = 0  # next row of chunk to execute
@@ -47,6 +49,12 @@ class AdapterState:
     nan_actions: int = 0  # actions that held NaN/inf and were replaced
     clipped_actions: int = 0  # actions clipped into the joint limits
     memory: Any = None  # subclass-specific plan (the expert's)
+
+    def __deepcopy__(self, memo):
+        # Drake clones a Python abstract state with deepcopy before every unrestricted update
+        # and with every context copy; the expert's plan made that ~5% of an episode's wall time.
+        # Sharing an immutable value is what a deep copy of it would give.
+        return self
 
 
 class PolicyAdapterBase(LeafSystem):
@@ -188,7 +196,8 @@ def play_chunk(adapter: PolicyAdapterBase, policy: Policy, n_action_steps: int, 
     """
     if state.chunk is None or state.index >= min(n_action_steps, len(state.chunk)):
         result = policy.infer(adapter.observation(context))
-        chunk = np.asarray(result["actions"], float)
+        chunk = np.array(result["actions"], float)  # a copy, read-only: the state is shared
+        chunk.flags.writeable = False
         if chunk.ndim != 2 or chunk.shape[1] != adapter.action_dim or len(chunk) == 0:
             raise ValueError(f"policy returned actions of shape {chunk.shape}, expected "
                              f"(H>0, {adapter.action_dim})")

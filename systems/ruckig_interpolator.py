@@ -40,6 +40,13 @@ class _RuckigHandles:
         self.inp = InputParameter(n)
         self.memo_key: bytes | None = None
         self.memo_traj: Trajectory | None = None
+        # The last target that passed the limit check, as raw bytes and clipped: a 10 Hz policy
+        # holds its target for ten 100 Hz updates, so nine checks in ten repeat the last one.
+        self.checked_key: bytes | None = None
+        self.checked: np.ndarray | None = None
+        # (target, state) bytes of the last update that changed nothing and whose segment ends
+        # at rest: the same pair changes nothing again, whatever the time.
+        self.idle_key: bytes | None = None
 
 
 # pydrake keeps Python systems alive until interpreter exit, after which nanobind (ruckig's
@@ -151,16 +158,23 @@ class RuckigInterpolator(LeafSystem):
         return np.concatenate([q, z, z, q, z, [t, -np.inf, 0.0]])
 
     def _checked_target(self, q: np.ndarray) -> np.ndarray:
+        rk = self._rk
+        key = q.tobytes()
+        if key == rk.checked_key and q.shape == (self._n,):
+            return rk.checked
         if q.shape != (self._n,):
             raise ValueError(f"target must have shape ({self._n},), got {q.shape}")
-        return checked_joint_targets(q, self._q_lower, self._q_upper, who="RuckigInterpolator: target",
-                                     fix="the policy adapter must clip its targets to the joint "
-                                         "limits and send no NaN")
+        checked = checked_joint_targets(q, self._q_lower, self._q_upper, who="RuckigInterpolator: target",
+                                        fix="the policy adapter must clip its targets to the joint "
+                                            "limits and send no NaN")
+        checked.flags.writeable = False  # shared by every update that repeats this target
+        rk.checked_key, rk.checked = key, checked
+        return checked
 
     def _trajectory(self, x: np.ndarray) -> Trajectory:
         """Returns the segment's Ruckig trajectory (memoised)."""
         n = self._n
-        key = x[:5 * n].tobytes() + x[-1:].tobytes()
+        key = x.tobytes()  # t0 and t_change change only with the segment: no extra misses
         rk = self._rk
         if key == rk.memo_key:
             return rk.memo_traj
@@ -213,7 +227,11 @@ class RuckigInterpolator(LeafSystem):
     def _Update(self, context: Context, discrete_state: DiscreteValues) -> None:
         n, t = self._n, context.get_time()
         x = context.get_discrete_state_vector().value()
-        target = self._checked_target(self._target_port.Eval(context))
+        raw = self._target_port.Eval(context)
+        idle_key = raw.tobytes() + x.tobytes()
+        if idle_key == self._rk.idle_key:
+            return
+        target = self._checked_target(raw)
         p_target, v_target, t0, t_change = x[3 * n:4 * n], x[4 * n:5 * n], x[-3], x[-2]
         if np.max(np.abs(target - p_target)) > self._target_tolerance:
             gap = t - t_change
@@ -229,5 +247,7 @@ class RuckigInterpolator(LeafSystem):
             p, v, a = self._sample(x, t)
             x_new = np.concatenate([p, v, a, p_target, np.zeros(n), [t, t_change, 0.0]])
         else:
+            if not np.any(v_target != 0):
+                self._rk.idle_key = idle_key
             return
         discrete_state.set_value(self._state_index, x_new)

@@ -118,3 +118,23 @@ def test_bad_chunk_shape_raises():
     system, ctx = make(Bad())
     with pytest.raises(ValueError, match=r"expected \(H>0, 8\)"):
         tick(system, ctx, 0.0)
+
+
+def test_adapter_state_is_shared_between_contexts_and_never_edited():
+    # Drake deep-copies a Python abstract state for every update and context copy; the adapter's
+    # state is immutable, so the copy is the object itself, and its chunk is a read-only copy
+    # (the policy's own array stays writable).
+    import copy
+
+    policy = CountingPolicy()
+    returned = []
+    infer = policy.infer
+    policy.infer = lambda obs: returned.append(infer(obs)) or returned[-1]
+    system, ctx = make(policy)
+    tick(system, ctx, 0.0)
+    state = system.adapter_state(ctx)
+    assert copy.deepcopy(state) is state
+    assert not state.chunk.flags.writeable and returned[0]["actions"].flags.writeable
+    clone = ctx.Clone()
+    tick(system, clone, 0.3)  # the clone plays on; the original context keeps its own state
+    assert system.adapter_state(clone).index == 4 and system.adapter_state(ctx).index == 1

@@ -164,3 +164,26 @@ def test_deterministic():
     _, first = run(stream, 2.0)
     _, second = run(stream, 2.0)
     np.testing.assert_array_equal(first, second)
+
+
+def test_a_bad_target_after_a_long_hold_still_raises():
+    # Repeated targets skip the limit check and the idle updates (memoised on their bytes);
+    # a new bad target must still be checked.
+    system, context, target = make()
+    simulator = Simulator(system, context)
+    simulator.AdvanceTo(0.2)  # twenty idle updates at the same target
+    target.GetMutableData().set_value(np.array([0.0, 1.6, 0.0]))
+    with pytest.raises(ValueError, match=r"target\[1\] = 1\.6 is outside"):
+        simulator.AdvanceTo(0.25)
+
+
+def test_the_same_target_in_another_context_is_tracked_from_that_context():
+    # The idle memo is keyed by the state too: a second context at another position with the
+    # same target must still move (a memo keyed by the target alone would freeze it).
+    system, first, target = make()
+    Simulator(system, first).AdvanceTo(0.1)
+    second = system.CreateDefaultContext()
+    system.set_initial_position(second, [1.0, 1.0, 1.0])
+    system.get_input_port(0).FixValue(second, np.zeros(N))
+    Simulator(system, second).AdvanceTo(2.0)
+    np.testing.assert_allclose(system.get_output_port(0).Eval(second)[:N], np.zeros(N), atol=1e-9)
