@@ -346,3 +346,24 @@ def test_the_token_pointer_attends_within_each_view_and_ignores_the_token_order(
     torch.testing.assert_close(fast["actions"], slow["actions"], atol=1e-4, rtol=0)
     with pytest.raises(ConfigError, match="token_pointer attends over image tokens"):
         PrivilegedConfig(**{**base, "image_tokens": None, "token_fourier": 0}, lm=ObjectLMConfig(**lm, token_pointer=True))
+
+
+def test_a_geometry_pointer_hands_on_only_the_attended_image_points():
+    v, k, d = 3, 4, 7
+    emb = EmbodimentConfig("franka", 10, 10, action_frame="relative")
+    lm = dict(width=32, layers=1, heads=2, num_action_tokens=2, token_pointer=True)
+    base = dict(identities=tuple(CATEGORIES), image_tokens=(v, k, d), embodiment=emb, action_space="tcp",
+                slot_order="nearest", token_fourier=2,
+                decoder=DecoderConfig(prediction_type="sample", denoiser="mlp", horizon=8, mlp_width=32, mlp_depth=2),
+                n_action_steps=4)
+    tok = WordTokenizer.build([INSTRUCTION, "grabbing the red toy car"])
+    model = PixelDiVLA(PrivilegedConfig(**base, lm=ObjectLMConfig(**lm, pointer_values="geometry")), tok)
+    assert model.pointer_mlp[0].in_features == v * 3
+    g = torch.Generator().manual_seed(0)
+    obs, states = torch.rand(2, v * k * d, generator=g), torch.randn(2, 2, 32, generator=g)
+    picked, weights = model.point(states, obs)
+    # The attention's mix of each view's (u, v, score), nothing else of the tokens.
+    expected = (weights[..., None] * obs.reshape(2, v, k, d)[..., :3]).sum(2)
+    torch.testing.assert_close(picked, expected)
+    with pytest.raises(ConfigError, match="pointer_values must be one of"):
+        ObjectLMConfig(**lm, pointer_values="features")

@@ -82,6 +82,7 @@ class SlotPolicyTrainConfig:
     token_fourier: int = 0  # with tokens: Fourier bands of each token's (u, v) (PrivilegedConfig)
     subgoal_weight: float = 0.0  # the training-only subgoal head's weight (PrivilegedConfig; 0: none)
     token_pointer: bool = False  # with tokens and encoder "lm": the pointer skip (ObjectLMConfig)
+    pointer_values: str = "token"  # with token_pointer: what it hands on (ObjectLMConfig.pointer_values)
     stop_at: int | None = None  # end this call at that step of the schedule (resume later)
     progress: bool = True  # show the progress bar
 
@@ -105,6 +106,10 @@ class SlotPolicyTrainConfig:
         if self.token_pointer and (self.tokens is None or self.encoder != "lm"):
             raise UsageError("--token-pointer attends over image tokens from the LM's action tokens: it needs "
                              "--tokens and --encoder lm")
+        if self.pointer_values != "token" and not self.token_pointer:
+            raise UsageError("--pointer-values chooses what the pointer hands on: it needs --token-pointer")
+        if self.pointer_values not in ("token", "geometry"):
+            raise UsageError(f"--pointer-values must be token or geometry, got {self.pointer_values!r}")
         if self.token_fourier < 0:
             raise UsageError(f"--token-fourier must be >= 0, got {self.token_fourier}")
         if self.encoder == "lm" and self.slot_order != "nearest":
@@ -130,7 +135,8 @@ class SlotPolicyTrainConfig:
                 "init": None if self.init is None else str(Path(self.init).resolve()),
                 "tokens": None if self.tokens is None else str(Path(self.tokens).resolve()),
                 "token_fourier": self.token_fourier, "grad_accum": self.grad_accum,
-                "subgoal_weight": self.subgoal_weight, "token_pointer": self.token_pointer}
+                "subgoal_weight": self.subgoal_weight, "token_pointer": self.token_pointer,
+                "pointer_values": self.pointer_values}
 
 
 def added_later() -> dict:
@@ -144,7 +150,8 @@ def added_later() -> dict:
     legacy = {k: ADDED_LATER[(PrivilegedConfig, k)] for k in ("slot_order", "action_space")}
     legacy["denoiser"] = ADDED_LATER[(DecoderConfig, "denoiser")]
     legacy.update(hide_sorted=False, encoder="mlp", reasoning_injection=True, slot_skip=False, init=None,
-                  tokens=None, token_fourier=0, grad_accum=1, subgoal_weight=0.0, token_pointer=False)
+                  tokens=None, token_fourier=0, grad_accum=1, subgoal_weight=0.0, token_pointer=False,
+                  pointer_values="token")
     return legacy
 
 
@@ -303,7 +310,8 @@ def model_config(c: SlotPolicyTrainConfig, arrays: dict, absent_region):
                             absent_region=absent_region, image_tokens=arrays["image_tokens"],
                             token_fourier=c.token_fourier, subgoal_weight=c.subgoal_weight,
                             lm=ObjectLMConfig(reasoning_injection=c.reasoning_injection, slot_skip=c.slot_skip,
-                                              token_pointer=c.token_pointer)
+                                              token_pointer=c.token_pointer,
+                                              pointer_values=c.pointer_values)
                             if c.encoder == "lm" else None,
                             **({"embodiment": EmbodimentConfig("franka", TCP_DIM, TCP_DIM, action_frame="relative")}
                                if c.action_space == "tcp" else {}))

@@ -20,7 +20,8 @@ With ``lm.slot_skip`` the decoder's condition also adds an MLP over the flattene
 (a departure from the paper, whose decoder sees the scene only through the action tokens).
 With ``token_fourier`` each token's (u, v) also enters as Fourier features (both paths).
 With ``lm.token_pointer`` the action tokens' final states attend over each camera's image tokens
-and an MLP over the attended tokens adds to the condition (another departure: a pointer skip).
+and an MLP over the attended tokens adds to the condition (another departure: a pointer skip);
+with ``lm.pointer_values = "geometry"`` the MLP reads only the attended (u, v, score).
 """
 
 from __future__ import annotations
@@ -37,6 +38,8 @@ from .object_divla import ObjectDiVLA
 from .slot_config import PrivilegedConfig
 from .slot_policy import slot_encoder
 from .slots import expand_image_tokens
+
+POINTER_GEOMETRY = 3  # an image token's first entries: (u, v) in the view, the peak's score
 
 
 class PixelDiVLA(ObjectDiVLA):
@@ -57,7 +60,8 @@ class PixelDiVLA(ObjectDiVLA):
             dt = d + 4 * self.config.token_fourier
             self.pointer_key = nn.Linear(dt, width)
             self.pointer_query = nn.Linear(width, v * width)
-            self.pointer_mlp = slot_encoder(self.config, in_dim=v * dt)  # the skip's MLP over V attended tokens
+            values = POINTER_GEOMETRY if self.config.lm.pointer_values == "geometry" else dt
+            self.pointer_mlp = slot_encoder(self.config, in_dim=v * values)  # the skip's MLP over V attended values
         super()._build_last()
 
     def _build_last(self) -> None:  # called by ObjectDiVLA before this class's layers: wait for them
@@ -90,11 +94,13 @@ class PixelDiVLA(ObjectDiVLA):
 
     def point(self, action_states: torch.Tensor, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The pointer (lm.token_pointer): (B, K_a, width) action-token states and (B, obs_dim)
-        observations -> the attended token of each view (B, V, D') and the attention (B, V, K)."""
+        observations -> the attended values of each view (B, V, D'), the whole token or with
+        lm.pointer_values "geometry" its (u, v, score), and the attention (B, V, K)."""
         v, k, d = self.config.image_tokens
         dt, width, b = d + 4 * self.config.token_fourier, self.config.lm.width, obs.shape[0]
         t = expand_image_tokens(obs, self.config.image_tokens, self.config.token_fourier)[:, :v * k * dt]
         t = t.reshape(b, v, k, dt)
         query = self.pointer_query(action_states.mean(1)).reshape(b, v, 1, width)
         weights = torch.softmax((self.pointer_key(t) * query).sum(-1) / math.sqrt(width), dim=-1)
-        return (weights[..., None] * t).sum(2), weights
+        values = t[..., :POINTER_GEOMETRY] if self.config.lm.pointer_values == "geometry" else t
+        return (weights[..., None] * values).sum(2), weights

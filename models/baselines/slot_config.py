@@ -12,6 +12,7 @@ from .tcp import TCP_DIM
 
 SLOT_ORDERS = ("identity", "nearest")
 ACTION_SPACES = ("joint", "tcp")
+POINTER_VALUES = ("token", "geometry")  # ObjectLMConfig.pointer_values
 
 
 @dataclass
@@ -45,6 +46,12 @@ class ObjectLMConfig:
     # the action tokens carry it; the pointer hands the decoder where that object is in each view,
     # and it does not depend on the order of the tokens within a view.
     token_pointer: bool = False
+    # What the pointer hands on from each attended token: "token", all of it (its Fourier
+    # features too); "geometry", only its (u, v) and score. The choice (the attention's keys)
+    # reads whole tokens either way. A probe on cached tokens (docs/experiments/pixel_divla.md,
+    # "Where the closed-loop miss comes from") read an object's table xy to 1.2-1.7 cm from
+    # attended geometry and to 3.2-4.7 cm from attended whole tokens, which the MLP memorises.
+    pointer_values: str = "token"
 
     def __post_init__(self):
         if self.width % self.heads:
@@ -54,6 +61,8 @@ class ObjectLMConfig:
                               f">= 1, got {self}")
         if self.ntp_weight < 0:
             raise ConfigError(f"lm.ntp_weight must be >= 0, got {self.ntp_weight}")
+        if self.pointer_values not in POINTER_VALUES:
+            raise ConfigError(f"lm.pointer_values must be one of {POINTER_VALUES}, got {self.pointer_values!r}")
 
 
 @dataclass
@@ -191,4 +200,4 @@ ADDED_LATER.update({(PrivilegedConfig, "slot_order"): "identity", (PrivilegedCon
                      (PrivilegedConfig, "lm"): None, (PrivilegedConfig, "image_tokens"): None,
                      (PrivilegedConfig, "token_fourier"): 0, (PrivilegedConfig, "subgoal_weight"): 0.0,
                      (ObjectLMConfig, "state_token"): False, (ObjectLMConfig, "slot_skip"): False,
-                     (ObjectLMConfig, "token_pointer"): False})
+                     (ObjectLMConfig, "token_pointer"): False, (ObjectLMConfig, "pointer_values"): "token"})
