@@ -5,7 +5,8 @@ across them, and a paired, episode-level bootstrap interval of each difference.
         --arm DP=out/p0,out/p1,out/p2 [--markdown FILE] [--json FILE]
 
 Every directory is one `eval` run (``episodes.jsonl``) of one trained checkpoint. An arm's runs
-are its training seeds. Episodes are keyed by (setting, seed): the rate of an arm pools the
+are its training seeds. One checkpoint evaluated in pieces (say seeds 3000..3009, then
+3010..3019) is one run: join its directories with ``+`` (``--arm base=out/a+out/a2``). Episodes are keyed by (setting, seed): the rate of an arm pools the
 objects of all its runs, and a difference between two arms is bootstrapped by resampling the
 episode keys that both arms ran (the same resampled keys for both, so the pairing holds), each
 key carrying its objects summed over the arm's runs. One training run per arm cannot separate
@@ -103,9 +104,24 @@ def paired_difference(a: dict, b: dict, setting: str, *, n: int = BOOTSTRAP, see
             "p_two_sided": float(min(p, 1.0)), "holds": bool(lo > 0 or hi < 0)}
 
 
+def read_run(spec: str) -> list[dict]:
+    """One training run's episodes: an eval directory, or several joined with ``+`` (one
+    checkpoint evaluated in pieces); an episode in two pieces is an error."""
+    episodes, seen = [], {}
+    for part in spec.split("+"):
+        for e in read_episodes(part):
+            key = (e["setting"], int(e["seed"]))
+            if key in seen:
+                raise UsageError(f"{spec}: episode {key[0]} seed {key[1]} is in both {seen[key]} and {part}; "
+                                 "the pieces of one run must hold different episodes")
+            seen[key] = part
+            episodes.append(e)
+    return episodes
+
+
 def compare(arms: dict[str, list[str]], *, n_boot: int = BOOTSTRAP) -> dict:
     """Per setting: each arm's pooled rate, its runs' rates, and every pair's difference."""
-    loaded = {name: [read_episodes(d) for d in dirs] for name, dirs in arms.items()}
+    loaded = {name: [read_run(d) for d in dirs] for name, dirs in arms.items()}
     counts = {name: arm_counts(runs) for name, runs in loaded.items()}
     settings = sorted({k[0] for c in counts.values() for k in c["episodes"]})
     names = list(arms)
@@ -150,7 +166,8 @@ def parse_arms(values: list[str]) -> dict[str, list[str]]:
     for v in values:
         name, sep, dirs = v.partition("=")
         if not sep or not name or not dirs:
-            raise UsageError(f"--arm {v!r}: write NAME=DIR[,DIR...] (one eval --out directory per training seed)")
+            raise UsageError(f"--arm {v!r}: write NAME=DIR[,DIR...] (one eval --out directory per training seed; "
+                             "DIR+DIR for one checkpoint evaluated in pieces)")
         if name in arms:
             raise UsageError(f"--arm {name!r} is given twice")
         arms[name] = [d for d in dirs.split(",") if d]
@@ -162,7 +179,8 @@ def parse_arms(values: list[str]) -> dict[str, list[str]]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m divla_drake.compare", description=__doc__.split("\n\n")[0])
     p.add_argument("--arm", action="append", default=[], metavar="NAME=DIR[,DIR...]",
-                   help="an arm and its eval runs, one per training seed")
+                   help="an arm and its eval runs, one per training seed (DIR+DIR: one checkpoint "
+                        "evaluated in pieces)")
     p.add_argument("--bootstrap", type=int, default=BOOTSTRAP, help="bootstrap resamples")
     p.add_argument("--markdown", help="also write the tables to this file")
     p.add_argument("--json", help="also write the figures to this file")

@@ -39,3 +39,15 @@ def test_bad_arms_are_named(tmp_path, capsys):
     assert "NAME=DIR" in capsys.readouterr().err
     assert compare.main(["--arm", f"a={tmp_path}/none", "--arm", f"b={tmp_path}/none"]) == 2
     assert "no episodes.jsonl" in capsys.readouterr().err
+
+
+def test_one_checkpoint_evaluated_in_pieces_is_one_run(tmp_path, capsys):
+    first = _run(tmp_path, "a_3000", {s: 1 for s in range(10)})
+    later = _run(tmp_path, "a_3010", {s: 2 for s in range(10, 20)})
+    other = _run(tmp_path, "b", {s: 1 for s in range(20)})
+    r = compare.compare({"a": [f"{first}+{later}"], "b": [other]}, n_boot=500)["seen"]
+    assert r["arms"]["a"]["runs"] == 1 and r["arms"]["a"]["run_rates"] == [0.75]
+    assert r["arms"]["a"]["placed"] == 30 and r["differences"]["a - b"]["episodes"] == 20
+    # The same episode in two pieces is not one run evaluated in pieces.
+    assert compare.main(["--arm", f"a={first}+{first}", "--arm", f"b={other}"]) == 2
+    assert "in both" in capsys.readouterr().err
