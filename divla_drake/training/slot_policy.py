@@ -106,10 +106,8 @@ class SlotPolicyTrainConfig:
         if self.token_pointer and (self.tokens is None or self.encoder != "lm"):
             raise UsageError("--token-pointer attends over image tokens from the LM's action tokens: it needs "
                              "--tokens and --encoder lm")
-        if self.pointer_values != "token" and not self.token_pointer:
+        if self.pointer_values != "token" and not self.token_pointer:  # its values: ObjectLMConfig checks them
             raise UsageError("--pointer-values chooses what the pointer hands on: it needs --token-pointer")
-        if self.pointer_values not in ("token", "geometry"):
-            raise UsageError(f"--pointer-values must be token or geometry, got {self.pointer_values!r}")
         if self.token_fourier < 0:
             raise UsageError(f"--token-fourier must be >= 0, got {self.token_fourier}")
         if self.encoder == "lm" and self.slot_order != "nearest":
@@ -135,8 +133,7 @@ class SlotPolicyTrainConfig:
                 "init": None if self.init is None else str(Path(self.init).resolve()),
                 "tokens": None if self.tokens is None else str(Path(self.tokens).resolve()),
                 "token_fourier": self.token_fourier, "grad_accum": self.grad_accum,
-                "subgoal_weight": self.subgoal_weight, "token_pointer": self.token_pointer,
-                "pointer_values": self.pointer_values}
+                "subgoal_weight": self.subgoal_weight, "token_pointer": self.token_pointer, "pointer_values": self.pointer_values}
 
 
 def added_later() -> dict:
