@@ -90,6 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pointer-values", choices=("token", "geometry"), default="token",
                    help="with --token-pointer: what it hands the decoder from each attended token, all of it "
                         "or only its (u, v, score) (ObjectLMConfig.pointer_values)")
+    p.add_argument("--pointer-subgoal", action="store_true",
+                   help="with --token-pointer and --subgoal-weight: the subgoal head reads the pointer's attended "
+                        "values and the state, so its loss teaches the pointer where to look (not in the paper)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ckpt-every", type=int, default=1000)
     p.add_argument("--threads", type=int, default=2)
@@ -111,6 +114,7 @@ def main(argv: list[str] | None = None, parser: argparse.ArgumentParser | None =
             reasoning_injection=not args.no_reasoning_injection, slot_skip=args.slot_skip, init=args.init,
             tokens=args.tokens, token_fourier=args.token_fourier, subgoal_weight=args.subgoal_weight,
             token_pointer=args.token_pointer, pointer_values=args.pointer_values,
+            pointer_subgoal=args.pointer_subgoal,
             ckpt_every=args.ckpt_every,
             threads=args.threads, stop_at=args.stop_at))
     except (UsageError, DatasetError) as e:

@@ -367,3 +367,34 @@ def test_a_geometry_pointer_hands_on_only_the_attended_image_points():
     torch.testing.assert_close(picked, expected)
     with pytest.raises(ConfigError, match="pointer_values must be one of"):
         ObjectLMConfig(**lm, pointer_values="features")
+
+
+def test_a_pointer_subgoal_head_reads_the_attended_values_and_teaches_the_attention():
+    from divla_drake.models.common.tokenizer import collate_text
+
+    v, k, d = 3, 4, 7
+    emb = EmbodimentConfig("franka", 10, 10, action_frame="relative")
+    lm = dict(width=32, layers=1, heads=2, num_action_tokens=2, token_pointer=True, pointer_values="geometry")
+    base = dict(identities=tuple(CATEGORIES), image_tokens=(v, k, d), embodiment=emb, action_space="tcp",
+                slot_order="nearest", token_fourier=2, subgoal_weight=1.0,
+                decoder=DecoderConfig(prediction_type="sample", denoiser="mlp", horizon=8, mlp_width=32, mlp_depth=2),
+                n_action_steps=4)
+    tok = WordTokenizer.build([INSTRUCTION, "grabbing the red toy car"])
+    torch.manual_seed(0)
+    model = PixelDiVLA(PrivilegedConfig(**base, lm=ObjectLMConfig(**lm, pointer_subgoal=True)), tok)
+    assert model.subgoal_head[0].in_features == v * 3 + 10  # the attended (u, v, score) and the state
+    model.set_normalization(action={"min": [-1.0] * 10, "max": [1.0] * 10}, state={"min": [-1.0] * 10, "max": [1.0] * 10})
+    g = torch.Generator().manual_seed(0)
+    obs = torch.rand(2, v * k * d, generator=g)
+    batch = {"obs": obs, "state": torch.zeros(2, 10), "actions": torch.rand(2, 8, 10, generator=g) - 0.5,
+             "subgoal": torch.rand(2, 10, generator=g) - 0.5,
+             **collate_text(tok, [INSTRUCTION] * 2, ["grabbing the red toy car"] * 2, max_len=32, add_eos=True)}
+    out = model.compute_loss(batch, generator=torch.Generator().manual_seed(1))
+    assert float(out["subgoal_loss"]) > 0
+    out["subgoal_loss"].backward()  # its loss alone reaches the pointer's keys and the action tokens
+    assert model.pointer_key.weight.grad.abs().max() > 0 and model.action_tokens.grad.abs().max() > 0
+    with torch.no_grad():
+        pred = model.predict(obs, batch["state"], [INSTRUCTION] * 2, generator=torch.Generator().manual_seed(0))
+    assert pred["subgoal"].shape == (2, 10) and torch.isfinite(pred["subgoal"]).all()
+    with pytest.raises(ConfigError, match="pointer_subgoal .* needs lm.token_pointer and subgoal_weight"):
+        PrivilegedConfig(**{**base, "subgoal_weight": 0.0}, lm=ObjectLMConfig(**lm, pointer_subgoal=True))

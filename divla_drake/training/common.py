@@ -242,3 +242,25 @@ class TrainLog:
         if self.window and self.write:
             log_window(self.path, step, self.window, self.wall)
             self.window = []
+
+
+def load_init_weights(model, ema, path) -> None:
+    """Copies a checkpoint's weights into model and ema; only parameters the checkpoint lacks may
+    stay as initialised, and every tensor it has must fit."""
+    from safetensors.torch import load_file
+
+    from divla_drake.models.baselines.checkpoint import FILE_WEIGHTS
+
+    file = Path(path) / FILE_WEIGHTS
+    if not file.is_file():
+        raise UsageError(f"--init {path}: no {FILE_WEIGHTS}; pass a python -m divla_drake.privileged checkpoint")
+    weights = load_file(str(file))
+    own = model.state_dict()
+    bad = [k for k, v in weights.items() if k not in own or own[k].shape != v.shape]
+    if bad:
+        raise UsageError(f"--init {path}: tensors that do not fit this model (other options?): {bad[:5]}")
+    missing = sorted(set(own) - set(weights))
+    for m in (model, ema):
+        m.load_state_dict(weights, strict=False)
+    if missing:
+        print(f"--init {path}: freshly initialised: {missing}", file=sys.stderr)

@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +34,7 @@ from divla_drake.training.common import (
     check_at_least_one,
     cosine_schedule,
     ema_update,
+    load_init_weights,
     plot_losses,
     save_state,
 )
@@ -83,6 +83,7 @@ class SlotPolicyTrainConfig:
     subgoal_weight: float = 0.0  # the training-only subgoal head's weight (PrivilegedConfig; 0: none)
     token_pointer: bool = False  # with tokens and encoder "lm": the pointer skip (ObjectLMConfig)
     pointer_values: str = "token"  # with token_pointer: what it hands on (ObjectLMConfig.pointer_values)
+    pointer_subgoal: bool = False  # the subgoal head reads the pointer (ObjectLMConfig.pointer_subgoal)
     stop_at: int | None = None  # end this call at that step of the schedule (resume later)
     progress: bool = True  # show the progress bar
 
@@ -106,8 +107,10 @@ class SlotPolicyTrainConfig:
         if self.token_pointer and (self.tokens is None or self.encoder != "lm"):
             raise UsageError("--token-pointer attends over image tokens from the LM's action tokens: it needs "
                              "--tokens and --encoder lm")
-        if self.pointer_values != "token" and not self.token_pointer:  # its values: ObjectLMConfig checks them
-            raise UsageError("--pointer-values chooses what the pointer hands on: it needs --token-pointer")
+        if (self.pointer_values != "token" or self.pointer_subgoal) and not self.token_pointer:
+            raise UsageError("--pointer-values and --pointer-subgoal shape the pointer: they need --token-pointer")
+        if self.pointer_subgoal and not self.subgoal_weight > 0:  # (values: ObjectLMConfig checks them)
+            raise UsageError("--pointer-subgoal feeds the subgoal head from the pointer: it needs --subgoal-weight > 0")
         if self.token_fourier < 0:
             raise UsageError(f"--token-fourier must be >= 0, got {self.token_fourier}")
         if self.encoder == "lm" and self.slot_order != "nearest":
@@ -122,18 +125,18 @@ class SlotPolicyTrainConfig:
 
     def saved_options(self) -> dict:
         """The options train_state.pt and meta.json keep; a resumed run must give the same."""
-        return {"data": str(Path(self.data).resolve()), "steps": self.steps,
-                "batch_size": self.batch_size, "lr": self.lr, "warmup_steps": self.warmup_steps,
-                "weight_decay": self.weight_decay, "ema_power": self.ema_power, "seed": self.seed,
-                "hidden_dim": self.hidden_dim, "action_norm": self.action_norm,
-                "per_step_norm": self.per_step_norm, "velocity": self.velocity,
-                "slot_order": self.slot_order, "action_space": self.action_space,
-                "denoiser": self.denoiser, "hide_sorted": self.hide_sorted, "encoder": self.encoder,
+        return {"data": str(Path(self.data).resolve()), "steps": self.steps, "batch_size": self.batch_size,
+                "lr": self.lr, "warmup_steps": self.warmup_steps, "weight_decay": self.weight_decay,
+                "ema_power": self.ema_power, "seed": self.seed, "hidden_dim": self.hidden_dim,
+                "action_norm": self.action_norm, "per_step_norm": self.per_step_norm, "velocity": self.velocity,
+                "slot_order": self.slot_order, "action_space": self.action_space, "denoiser": self.denoiser,
+                "hide_sorted": self.hide_sorted, "encoder": self.encoder,
                 "reasoning_injection": self.reasoning_injection, "slot_skip": self.slot_skip,
                 "init": None if self.init is None else str(Path(self.init).resolve()),
                 "tokens": None if self.tokens is None else str(Path(self.tokens).resolve()),
                 "token_fourier": self.token_fourier, "grad_accum": self.grad_accum,
-                "subgoal_weight": self.subgoal_weight, "token_pointer": self.token_pointer, "pointer_values": self.pointer_values}
+                "subgoal_weight": self.subgoal_weight, "token_pointer": self.token_pointer,
+                "pointer_values": self.pointer_values, "pointer_subgoal": self.pointer_subgoal}
 
 
 def added_later() -> dict:
@@ -148,7 +151,7 @@ def added_later() -> dict:
     legacy["denoiser"] = ADDED_LATER[(DecoderConfig, "denoiser")]
     legacy.update(hide_sorted=False, encoder="mlp", reasoning_injection=True, slot_skip=False, init=None,
                   tokens=None, token_fourier=0, grad_accum=1, subgoal_weight=0.0, token_pointer=False,
-                  pointer_values="token")
+                  pointer_values="token", pointer_subgoal=False)
     return legacy
 
 
@@ -308,7 +311,7 @@ def model_config(c: SlotPolicyTrainConfig, arrays: dict, absent_region):
                             token_fourier=c.token_fourier, subgoal_weight=c.subgoal_weight,
                             lm=ObjectLMConfig(reasoning_injection=c.reasoning_injection, slot_skip=c.slot_skip,
                                               token_pointer=c.token_pointer,
-                                              pointer_values=c.pointer_values)
+                                              pointer_values=c.pointer_values, pointer_subgoal=c.pointer_subgoal)
                             if c.encoder == "lm" else None,
                             **({"embodiment": EmbodimentConfig("franka", TCP_DIM, TCP_DIM, action_frame="relative")}
                                if c.action_space == "tcp" else {}))
@@ -373,7 +376,7 @@ def build(c: SlotPolicyTrainConfig, config, arrays: dict, saved: dict | None, ac
     optimizer = adamw(model.parameters(), lr=c.lr, weight_decay=c.weight_decay)
     run = SlotRun(model, ema, optimizer, cosine_schedule(optimizer, c.warmup_steps, c.steps), text, accelerator=accelerator)
     if saved is None and c.init is not None:
-        _load_init(model, ema, c.init)
+        load_init_weights(model, ema, c.init)
     if saved is not None:
         model.load_state_dict(saved["model"])
         ema.load_state_dict(saved["ema"])
@@ -476,25 +479,3 @@ def run(spec: SlotPolicyTrainConfig | str | Path, /, **options) -> Path:
               f"{len(arrays['identities'])} identities; checkpoint {out}; log {out / LOG_FILE}")
     accelerator.wait_for_everyone()
     return out
-
-
-def _load_init(model, ema, path) -> None:
-    """Copies a checkpoint's weights into model and ema; only parameters the checkpoint lacks may
-    stay as initialised, and every tensor it has must fit."""
-    from safetensors.torch import load_file
-
-    from divla_drake.models.baselines.checkpoint import FILE_WEIGHTS
-
-    file = Path(path) / FILE_WEIGHTS
-    if not file.is_file():
-        raise UsageError(f"--init {path}: no {FILE_WEIGHTS}; pass a python -m divla_drake.privileged checkpoint")
-    weights = load_file(str(file))
-    own = model.state_dict()
-    bad = [k for k, v in weights.items() if k not in own or own[k].shape != v.shape]
-    if bad:
-        raise UsageError(f"--init {path}: tensors that do not fit this model (other options?): {bad[:5]}")
-    missing = sorted(set(own) - set(weights))
-    for m in (model, ema):
-        m.load_state_dict(weights, strict=False)
-    if missing:
-        print(f"--init {path}: freshly initialised: {missing}", file=sys.stderr)

@@ -85,6 +85,11 @@ class ObjectDiVLA(SlotPolicy):
         layers calls this after them), so the rest draw the same initialisation without it."""
         self.subgoal_head = self._subgoal_head()
 
+    def _subgoal_input(self, cond: torch.Tensor, h: torch.Tensor, text_end: int, obs: torch.Tensor,
+                       state_n: torch.Tensor) -> torch.Tensor:
+        """What the subgoal head reads: the decoder's condition (PixelDiVLA: or the pointer's values)."""
+        return cond
+
     # ------------------------------------------------------------------ the LM
     def _prefix(self, obs: torch.Tensor, state_n: torch.Tensor) -> torch.Tensor:
         """(B, obs_dim), normalized (B, S) state -> (B, P, d) object tokens, then one token of the
@@ -181,7 +186,7 @@ class ObjectDiVLA(SlotPolicy):
         actions = self._norm_actions(self._to_frame(batch["actions"], state))
         diff = self.decoder.loss(actions, batch.get("action_is_pad"), cond, state_n, reasoning, self._emb, generator,
                                  shard=shard)
-        sub = self._subgoal_loss(cond, batch, state)
+        sub = self._subgoal_loss(self._subgoal_input(cond, h, end, obs, state_n), batch, state)
         return {"loss": diff + self.config.lm.ntp_weight * ntp + self.config.subgoal_weight * sub,
                 "diffusion_loss": diff, "ntp_loss": ntp, "subgoal_loss": sub}
 
@@ -278,7 +283,7 @@ class ObjectDiVLA(SlotPolicy):
         out = {"actions": self._raw_actions(x, state), "reasoning_ids": ids,
                "reasoning": [self.tokenizer.decode(r) for r in ids]}
         if self.subgoal_head is not None:  # the training-only head's row, for open-loop checks
-            out["subgoal"] = self._raw_subgoal(cond, state)
+            out["subgoal"] = self._raw_subgoal(self._subgoal_input(cond, h, end, obs, state_n), state)
         return out
 
     def predict_action_chunk(self, obs, state, generator=None, instructions=None):

@@ -21,7 +21,8 @@ With ``lm.slot_skip`` the decoder's condition also adds an MLP over the flattene
 With ``token_fourier`` each token's (u, v) also enters as Fourier features (both paths).
 With ``lm.token_pointer`` the action tokens' final states attend over each camera's image tokens
 and an MLP over the attended tokens adds to the condition (another departure: a pointer skip);
-with ``lm.pointer_values = "geometry"`` the MLP reads only the attended (u, v, score).
+with ``lm.pointer_values = "geometry"`` the MLP reads only the attended (u, v, score), and with
+``lm.pointer_subgoal`` the training-only subgoal head reads them (and the state) too.
 """
 
 from __future__ import annotations
@@ -66,6 +67,20 @@ class PixelDiVLA(ObjectDiVLA):
 
     def _build_last(self) -> None:  # called by ObjectDiVLA before this class's layers: wait for them
         pass
+
+    def _subgoal_head(self) -> nn.Module | None:
+        if not self.config.lm.pointer_subgoal:
+            return super()._subgoal_head()
+        # lm.pointer_subgoal: from the V attended values and the normalized state.
+        h, emb = self.config.hidden_dim, self.config.embodiment
+        return nn.Sequential(nn.Linear(self.pointer_mlp[0].in_features + emb.state_dim, h), nn.Mish(),
+                             nn.Linear(h, emb.action_dim))
+
+    def _subgoal_input(self, cond, h, text_end, obs, state_n):
+        if not self.config.lm.pointer_subgoal:
+            return cond
+        picked, _ = self.point(h[:, text_end:].float(), obs)
+        return torch.cat([picked.flatten(1), state_n], 1)
 
     def _prefix(self, obs: torch.Tensor, state_n: torch.Tensor) -> torch.Tensor:
         v, k, d = self.config.image_tokens

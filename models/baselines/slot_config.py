@@ -52,6 +52,12 @@ class ObjectLMConfig:
     # "Where the closed-loop miss comes from") read an object's table xy to 1.2-1.7 cm from
     # attended geometry and to 3.2-4.7 cm from attended whole tokens, which the MLP memorises.
     pointer_values: str = "token"
+    # With token_pointer and PrivilegedConfig.subgoal_weight > 0: the training-only subgoal head
+    # reads the pointer's attended values and the state instead of the decoder's condition, so
+    # its loss teaches the attention to pick the tokens that say where the grasp is (the pointer,
+    # trained through the diffusion loss alone, attended to a detection of the phrase's category
+    # in 8-40% of held-out views).
+    pointer_subgoal: bool = False
 
     def __post_init__(self):
         if self.width % self.heads:
@@ -150,6 +156,9 @@ class PrivilegedConfig:
                               f"{self.token_fourier} with image_tokens={self.image_tokens}")
         if self.lm is not None and self.lm.token_pointer and self.image_tokens is None:
             raise ConfigError("lm.token_pointer attends over image tokens: it needs image_tokens")
+        if self.lm is not None and self.lm.pointer_subgoal and not (self.lm.token_pointer and self.subgoal_weight > 0):
+            raise ConfigError("lm.pointer_subgoal feeds the subgoal head from the pointer: it needs "
+                              "lm.token_pointer and subgoal_weight > 0")
         if not self.subgoal_weight >= 0:
             raise ConfigError(f"subgoal_weight must be >= 0, got {self.subgoal_weight}")
         if self.subgoal_weight > 0 and self.action_norm_per_step:
@@ -200,4 +209,5 @@ ADDED_LATER.update({(PrivilegedConfig, "slot_order"): "identity", (PrivilegedCon
                      (PrivilegedConfig, "lm"): None, (PrivilegedConfig, "image_tokens"): None,
                      (PrivilegedConfig, "token_fourier"): 0, (PrivilegedConfig, "subgoal_weight"): 0.0,
                      (ObjectLMConfig, "state_token"): False, (ObjectLMConfig, "slot_skip"): False,
-                     (ObjectLMConfig, "token_pointer"): False, (ObjectLMConfig, "pointer_values"): "token"})
+                     (ObjectLMConfig, "token_pointer"): False, (ObjectLMConfig, "pointer_values"): "token",
+                     (ObjectLMConfig, "pointer_subgoal"): False})
