@@ -1,0 +1,50 @@
+"""Where the token pointer looks on held-out home frames (teacher-forced): per view, the largest
+attention weight, and whether the most-attended token is a detection (score > 0.3) of the
+phrase's category. Usage: attention.py CKPT DATA"""
+import sys
+
+import numpy as np
+import torch
+
+from divla_drake.policies.resolve import resolve_policy
+from divla_drake.training.category_encoder import load_token_cache
+from divla_drake.training.slot_policy import build_arrays
+
+CATS = ["toy car", "knit glove", "stuffed toy", "hex key"]  # the encoder's category order
+spec, data = sys.argv[1], sys.argv[2]
+policy = resolve_policy(spec)
+model = policy.policy.model
+cfg = model.config
+arr = build_arrays(data, cfg.decoder.horizon, cfg.identities, progress=False, velocity_scale=cfg.velocity_scale,
+                   action_space=cfg.action_space, tokens=load_token_cache(data, policy.encoder.path))
+v, k, d = cfg.image_tokens
+grab = np.array([r.startswith("grabbing") for r in arr["reasoning"]])
+idx = np.flatnonzero(grab & (arr["where"][:, 1] <= 8))[:int(sys.argv[3]) if len(sys.argv) > 3 else 64]
+captured = []
+orig = model.point
+
+
+def point(states, obs):
+    out = orig(states, obs)
+    captured.append(out[1].detach())
+    return out
+
+
+model.point = point
+peak, hit = [], []
+for i in idx:
+    captured.clear()
+    with torch.no_grad():
+        model.predict(torch.from_numpy(arr["obs"][i:i + 1].copy()), torch.from_numpy(arr["state"][i:i + 1]),
+                      [arr["instruction"][i]], generator=torch.Generator().manual_seed(int(i)), reasoning=[arr["reasoning"][i]])
+    w = captured[-1][0].numpy()  # (V, K)
+    tok = arr["obs"][i, :v * k * d].reshape(v, k, d)
+    phrase = arr["reasoning"][i]
+    cat = next((c for c, name in enumerate(CATS) if name in phrase), None)  # stuffed toys go by name
+    for view in range(v):
+        j = int(w[view].argmax())
+        peak.append(w[view].max())
+        if cat is not None and view < 2:
+            hit.append(bool(tok[view, j, 2] > 0.3 and tok[view, j, 3:7].argmax() == cat))
+print(f"{spec}: {len(idx)} frames; max attention per view median {np.median(peak):.2f} (uniform {1 / k:.2f}); "
+      f"front/side argmax token is a detection of the phrase's category: {np.mean(hit):.0%}")
