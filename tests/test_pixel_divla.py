@@ -390,7 +390,7 @@ def test_a_pointer_subgoal_head_reads_the_attended_values_and_teaches_the_attent
              "subgoal": torch.rand(2, 10, generator=g) - 0.5,
              **collate_text(tok, [INSTRUCTION] * 2, ["grabbing the red toy car"] * 2, max_len=32, add_eos=True)}
     out = model.compute_loss(batch, generator=torch.Generator().manual_seed(1))
-    assert float(out["subgoal_loss"]) > 0
+    assert float(out["subgoal_loss"].detach()) > 0
     out["subgoal_loss"].backward()  # its loss alone reaches the pointer's keys and the action tokens
     assert model.pointer_key.weight.grad.abs().max() > 0 and model.action_tokens.grad.abs().max() > 0
     with torch.no_grad():
