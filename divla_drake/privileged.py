@@ -93,6 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pointer-subgoal", action="store_true",
                    help="with --token-pointer and --subgoal-weight: the subgoal head reads the pointer's attended "
                         "values and the state, so its loss teaches the pointer where to look (not in the paper)")
+    p.add_argument("--pointer-target-weight", type=float, default=0.0, metavar="W",
+                   help="with --token-pointer: weight of a training-only cross-entropy that teaches the pointer's "
+                        "attention the token of the object the phrase's grasp ends at, from the recorded poses "
+                        "(not in the paper; 0: none)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ckpt-every", type=int, default=1000)
     p.add_argument("--threads", type=int, default=2)
@@ -114,7 +118,7 @@ def main(argv: list[str] | None = None, parser: argparse.ArgumentParser | None =
             reasoning_injection=not args.no_reasoning_injection, slot_skip=args.slot_skip, init=args.init,
             tokens=args.tokens, token_fourier=args.token_fourier, subgoal_weight=args.subgoal_weight,
             token_pointer=args.token_pointer, pointer_values=args.pointer_values,
-            pointer_subgoal=args.pointer_subgoal,
+            pointer_subgoal=args.pointer_subgoal, pointer_target_weight=args.pointer_target_weight,
             ckpt_every=args.ckpt_every,
             threads=args.threads, stop_at=args.stop_at))
     except (UsageError, DatasetError) as e:

@@ -398,3 +398,102 @@ def test_a_pointer_subgoal_head_reads_the_attended_values_and_teaches_the_attent
     assert pred["subgoal"].shape == (2, 10) and torch.isfinite(pred["subgoal"]).all()
     with pytest.raises(ConfigError, match="pointer_subgoal .* needs lm.token_pointer and subgoal_weight"):
         PrivilegedConfig(**{**base, "subgoal_weight": 0.0}, lm=ObjectLMConfig(**lm, pointer_subgoal=True))
+
+
+def test_pointer_targets_pick_the_detection_of_the_object_the_phrase_ends_holding():
+    from divla_drake.kinematics import PandaKinematics
+    from divla_drake.perception.camera import camera_mounts, camera_poses, project
+    from divla_drake.training.category_encoder import pointer_targets
+
+    cameras = [c for c in load_scenario("sorting").cameras if c.parent == "world"]
+    X = PandaKinematics().fk(np.array([0.0, -0.4, 0.0, -2.2, 0.0, 1.8, 0.8]))
+    mounts = camera_mounts(cameras)
+    objects = np.array([[0.45, 0.10, 0.03], [0.55, -0.12, 0.03]])  # the second is the one grasped
+    uv = project(cameras, camera_poses(cameras, mounts, X), objects, crop_area=1.0)  # (V, 2 objects, 2)
+    assert not np.isnan(uv).any()
+    v, k = len(cameras), 3
+    tokens = np.zeros((3, v, k, 7), np.float32)
+    for view in range(v):  # token 0: object 0, token 2: object 1, token 1: a weak peak on object 1
+        tokens[:, view, 0, :2], tokens[:, view, 0, 2] = uv[view, 0], 0.9
+        tokens[:, view, 1, :2], tokens[:, view, 1, 2] = uv[view, 1], 0.1
+        tokens[:, view, 2, :2], tokens[:, view, 2, 2] = uv[view, 1] + 0.01, 0.8
+    tokens[2, 0, 2, :2] += 0.3  # sample 2: in view 0 the grasped object's detection is elsewhere
+    held = objects.copy()
+    held[1, 2] += 0.12  # at the phrase's end the grasped object is lifted, in the hand
+    tool_end = np.array([held[1] + [0, 0, 0.01], held[1] + [0, 0, 0.01], held[1] + [0, 0, 0.01]])
+    tool_end[1] = [0.2, 0.4, 0.3]  # sample 1: the phrase ends with nothing near the tool
+    out = pointer_targets(tokens, [X] * 3, np.stack([objects] * 3), np.stack([held] * 3), tool_end, cameras, mounts)
+    assert out.shape == (3, v)
+    assert out[0].tolist() == [2] * v  # the strong detection nearest the grasped object, not the weak one
+    assert out[1].tolist() == [-1] * v
+    assert out[2].tolist() == [-1] + [2] * (v - 1)
+
+
+def test_the_pointer_target_loss_is_the_attention_cross_entropy_and_teaches_the_pointer():
+    from divla_drake.models.common.tokenizer import collate_text
+
+    v, k, d = 3, 4, 7
+    emb = EmbodimentConfig("franka", 10, 10, action_frame="relative")
+    lm = dict(width=32, layers=1, heads=2, num_action_tokens=2, token_pointer=True, pointer_values="geometry")
+    base = dict(identities=tuple(CATEGORIES), image_tokens=(v, k, d), embodiment=emb, action_space="tcp",
+                slot_order="nearest", token_fourier=2,
+                decoder=DecoderConfig(prediction_type="sample", denoiser="mlp", horizon=8, mlp_width=32, mlp_depth=2),
+                n_action_steps=4)
+    tok = WordTokenizer.build([INSTRUCTION, "grabbing the red toy car"])
+    torch.manual_seed(0)
+    model = PixelDiVLA(PrivilegedConfig(**base, lm=ObjectLMConfig(**lm, pointer_target_weight=1.0)), tok)
+    model.set_normalization(action={"min": [-1.0] * 10, "max": [1.0] * 10}, state={"min": [-1.0] * 10, "max": [1.0] * 10})
+    g = torch.Generator().manual_seed(0)
+    obs = torch.rand(2, v * k * d, generator=g)
+    target = torch.tensor([[1, -1, 0], [3, 2, -1]])
+    batch = {"obs": obs, "state": torch.zeros(2, 10), "actions": torch.rand(2, 8, 10, generator=g) - 0.5,
+             "pointer_target": target,
+             **collate_text(tok, [INSTRUCTION] * 2, ["grabbing the red toy car"] * 2, max_len=32, add_eos=True)}
+    captured = []
+    point = model.point
+    model.point = lambda states, o: captured.append(point(states, o)) or captured[-1]
+    out = model.compute_loss(batch, generator=torch.Generator().manual_seed(1))
+    w = captured[-1][1]  # (B, V, K)
+    expected = -torch.log(torch.stack([w[0, 0, 1], w[0, 2, 0], w[1, 0, 3], w[1, 1, 2]])).mean()
+    torch.testing.assert_close(out["pointer_loss"], expected)
+    torch.testing.assert_close(out["loss"], out["diffusion_loss"] + 10 * out["ntp_loss"] + out["pointer_loss"])
+    model.point = point
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for _ in range(60):  # the loss alone moves the attention onto the targets
+        opt.zero_grad()
+        model.compute_loss(batch, generator=torch.Generator().manual_seed(1))["pointer_loss"].backward()
+        opt.step()
+    assert float(model.compute_loss(batch)["pointer_loss"].detach()) < 0.2 * float(expected.detach())
+    none = {**batch, "pointer_target": torch.full((2, 3), -1)}
+    assert float(model.compute_loss(none)["pointer_loss"].detach()) == 0.0
+    with pytest.raises(ValueError, match="needs batch\\['pointer_target'\\]"):
+        model.compute_loss({key: val for key, val in batch.items() if key != "pointer_target"})
+    with pytest.raises(ConfigError, match="pointer_target_weight supervises the pointer's attention"):
+        PrivilegedConfig(**base, lm=ObjectLMConfig(**{**lm, "token_pointer": False}, pointer_target_weight=1.0))
+    with pytest.raises(ConfigError, match="pointer_target_weight must be >= 0"):
+        ObjectLMConfig(**lm, pointer_target_weight=-1.0)
+
+
+def test_train_pixel_trains_the_pointer_target_loss_on_cached_tokens(expert_dir, tmp_path):
+    import shutil
+
+    from divla_drake import train_pixel
+    from divla_drake.training.category_encoder import cache_tokens, load_token_cache
+    from divla_drake.training.slot_policy import build_arrays
+
+    data = tmp_path / "data"
+    shutil.copytree(expert_dir, data)
+    _pipeline(tmp_path)
+    cache_tokens(tmp_path / "encoder", data, stride=2, threads=1)
+    arr = build_arrays(data, 8, progress=False, action_space="tcp", tokens=load_token_cache(data, tmp_path / "encoder"))
+    v, k, _ = arr["image_tokens"]
+    assert arr["pointer_target"].shape == (len(arr["obs"]), v)
+    assert arr["pointer_target"].min() >= -1 and arr["pointer_target"].max() < k
+    out = tmp_path / "run"
+    assert train_pixel.main(["--data", str(data), "--tokens", str(tmp_path / "encoder"), "--steps", "2",
+                             "--batch-size", "8", "--token-pointer", "--pointer-target-weight", "1",
+                             "--out", str(out)]) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["options"]["pointer_target_weight"] == 1.0 and meta["step"] == 2
+    policy = resolve_policy(f"{out}?encoder={tmp_path / 'encoder'}")
+    assert policy.policy.model.config.lm.pointer_target_weight == 1.0

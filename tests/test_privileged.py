@@ -406,6 +406,12 @@ def test_the_token_pointer_needs_image_tokens_and_the_lm(tmp_path):
     for kw in ({"encoder": "lm"}, {"tokens": tmp_path}):
         with pytest.raises(privileged.UsageError, match="--token-pointer .* needs --tokens and --encoder lm"):
             slot_policy.SlotPolicyTrainConfig(data=tmp_path, steps=4, out=tmp_path / "o", token_pointer=True, **kw)
-    with pytest.raises(privileged.UsageError, match="--pointer-values .* need --token-pointer"):
+    with pytest.raises(privileged.UsageError, match="--pointer-values, .* need --token-pointer"):
         slot_policy.SlotPolicyTrainConfig(data=tmp_path, steps=4, out=tmp_path / "o", tokens=tmp_path,
                                           encoder="lm", pointer_values="geometry")
+    with pytest.raises(privileged.UsageError, match="--pointer-target-weight shape the pointer: they need --token-pointer"):
+        slot_policy.SlotPolicyTrainConfig(data=tmp_path, steps=4, out=tmp_path / "o", tokens=tmp_path,
+                                          encoder="lm", pointer_target_weight=1.0)
+    with pytest.raises(privileged.UsageError, match="--pointer-target-weight must be >= 0"):
+        slot_policy.SlotPolicyTrainConfig(data=tmp_path, steps=4, out=tmp_path / "o", tokens=tmp_path,
+                                          encoder="lm", token_pointer=True, pointer_target_weight=-1.0)

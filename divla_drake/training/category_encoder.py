@@ -333,7 +333,7 @@ def token_cache_path(data_dir: str | Path, encoder_dir: str | Path) -> Path:
 
 def load_token_cache(data: str | Path, encoder: str | Path) -> dict:
     """The encoder's cached image tokens of ``data`` (python -m divla_drake.encoder cache):
-    ``tokens`` (N, V, K, D), ``files`` and ``ticks`` (N,) and the encoder's ``categories``."""
+    ``tokens`` (N, V, K, D), ``files`` and ``ticks`` (N,), the encoder's ``categories`` and ``cameras``."""
     from divla_drake.perception.category_encoder import EncoderLoadError, FrozenEncoder
 
     try:
@@ -346,7 +346,7 @@ def load_token_cache(data: str | Path, encoder: str | Path) -> dict:
                          f"divla_drake.encoder cache --encoder {encoder} --data {data}")
     with np.load(path) as z:
         return {"tokens": z["tokens"].astype(np.float32), "files": z["files"], "ticks": z["ticks"],
-                "fingerprint": str(z["fingerprint"]), "categories": list(enc.categories)}
+                "fingerprint": str(z["fingerprint"]), "categories": list(enc.categories), "cameras": enc.cameras}
 
 
 def token_rows(tokens: dict, ep: dict, data) -> tuple[np.ndarray, np.ndarray]:
@@ -358,6 +358,34 @@ def token_rows(tokens: dict, ep: dict, data) -> tuple[np.ndarray, np.ndarray]:
     ks = tokens["ticks"][rows]
     keep = ks >= ep["start"]
     return ks[keep], tokens["tokens"][rows[keep]]
+
+
+def pointer_targets(tokens: np.ndarray, X_tool: list, xyz: np.ndarray, xyz_end: np.ndarray, tool_end: np.ndarray,
+                    cameras, mounts, *, reach: float = 0.04, min_score: float = 0.3) -> np.ndarray:
+    """Per sample (N, V) the index of the image token (``tokens`` (N, V, K, D)) that detects the
+    object the sample's phrase is about, -1 where none: the object nearest the tool at the
+    phrase's end (``xyz_end`` (N, M, 3) objects and ``tool_end`` (N, 3) there; a grasp's phrase
+    ends with the object lifted in the hand), within ``reach``; in each view the detection (score
+    >= ``min_score``) nearest the object's projection (``xyz`` (N, M, 3) at the sample's tick, the
+    views at its tool pose ``X_tool`` (N of 4x4)), within MATCH_CELLS of the encoder's grid."""
+    n, v, k = tokens.shape[:3]
+    out = np.full((n, v), -1, np.int64)
+    radius = np.array([MATCH_CELLS * 4 / c.width for c in cameras])  # the grid is a quarter of the view
+    for i in range(n):
+        d_end = np.linalg.norm(xyz_end[i] - tool_end[i], axis=1)
+        j = int(np.argmin(d_end))
+        if d_end[j] > reach:
+            continue
+        uv = project(cameras, camera_poses(cameras, mounts, X_tool[i]), xyz[i, j:j + 1], crop_area=1.0)[:, 0]
+        for view in range(v):
+            if np.isnan(uv[view]).any():
+                continue
+            d = np.linalg.norm(tokens[i, view, :, :2] - uv[view], axis=1)
+            d[tokens[i, view, :, 2] < min_score] = np.inf
+            best = int(np.argmin(d))
+            if d[best] <= radius[view]:
+                out[i, view] = best
+    return out
 
 
 def cache_tokens(encoder_dir, data_dir, *, stride: int = 2, threads: int = 1, batch: int = 16,

@@ -84,6 +84,7 @@ class SlotPolicyTrainConfig:
     token_pointer: bool = False  # with tokens and encoder "lm": the pointer skip (ObjectLMConfig)
     pointer_values: str = "token"  # with token_pointer: what it hands on (ObjectLMConfig.pointer_values)
     pointer_subgoal: bool = False  # the subgoal head reads the pointer (ObjectLMConfig.pointer_subgoal)
+    pointer_target_weight: float = 0.0  # the pointer's attention loss (ObjectLMConfig.pointer_target_weight)
     stop_at: int | None = None  # end this call at that step of the schedule (resume later)
     progress: bool = True  # show the progress bar
 
@@ -107,8 +108,11 @@ class SlotPolicyTrainConfig:
         if self.token_pointer and (self.tokens is None or self.encoder != "lm"):
             raise UsageError("--token-pointer attends over image tokens from the LM's action tokens: it needs "
                              "--tokens and --encoder lm")
-        if (self.pointer_values != "token" or self.pointer_subgoal) and not self.token_pointer:
-            raise UsageError("--pointer-values and --pointer-subgoal shape the pointer: they need --token-pointer")
+        if (self.pointer_values != "token" or self.pointer_subgoal or self.pointer_target_weight) and not self.token_pointer:
+            raise UsageError("--pointer-values, --pointer-subgoal and --pointer-target-weight shape the pointer: "
+                             "they need --token-pointer")
+        if not self.pointer_target_weight >= 0:
+            raise UsageError(f"--pointer-target-weight must be >= 0, got {self.pointer_target_weight!r}")
         if self.pointer_subgoal and not self.subgoal_weight > 0:  # (values: ObjectLMConfig checks them)
             raise UsageError("--pointer-subgoal feeds the subgoal head from the pointer: it needs --subgoal-weight > 0")
         if self.token_fourier < 0:
@@ -136,7 +140,8 @@ class SlotPolicyTrainConfig:
                 "tokens": None if self.tokens is None else str(Path(self.tokens).resolve()),
                 "token_fourier": self.token_fourier, "grad_accum": self.grad_accum,
                 "subgoal_weight": self.subgoal_weight, "token_pointer": self.token_pointer,
-                "pointer_values": self.pointer_values, "pointer_subgoal": self.pointer_subgoal}
+                "pointer_values": self.pointer_values, "pointer_subgoal": self.pointer_subgoal,
+                "pointer_target_weight": self.pointer_target_weight}
 
 
 def added_later() -> dict:
@@ -151,7 +156,7 @@ def added_later() -> dict:
     legacy["denoiser"] = ADDED_LATER[(DecoderConfig, "denoiser")]
     legacy.update(hide_sorted=False, encoder="mlp", reasoning_injection=True, slot_skip=False, init=None,
                   tokens=None, token_fourier=0, grad_accum=1, subgoal_weight=0.0, token_pointer=False,
-                  pointer_values="token", pointer_subgoal=False)
+                  pointer_values="token", pointer_subgoal=False, pointer_target_weight=0.0)
     return legacy
 
 
@@ -175,7 +180,8 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
                  tokens: dict | None = None) -> dict:
     """Every training sample of ``data`` in memory: obs (N, F), state (N, S), actions (N, H, D),
     action_is_pad (N, H), subgoal (N, D) (the action row at the end of each sample's phrase),
-    velocity (N, S), instruction and reasoning (N strings each), the
+    velocity (N, S), instruction and reasoning (N strings each), pointer_target (N, V) with tokens
+    (training/category_encoder.py :func:`pointer_targets`; else None), the
     identities (their slot order), and the EpisodeDataset they come from (its normalization
     statistics) with its fingerprint. ``velocity_scale``: "data" (each joint's velocity std), given
     scales, or None (no velocity in obs); the scales used are returned as ``velocity_scale``.
@@ -208,9 +214,12 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
         velocity_scale = tuple(float(s) for s in np.maximum(v.std(0), 1e-3))
     kin = PandaKinematics()  # the arm's base is the world origin in every station
     obs, state, actions, pad, velocity, instruction, reasoning, subgoal = [], [], [], [], [], [], [], []
-    where = []  # (episode, tick) of each sample
+    where, pointer = [], []  # (episode, tick) of each sample; with tokens the pointer's targets
     from divla_drake.models.baselines.tcp import tcp_vector
-    from divla_drake.training.category_encoder import token_rows
+    from divla_drake.perception.camera import camera_mounts
+    from divla_drake.training.category_encoder import pointer_targets, token_rows
+
+    mounts = None if tokens is None else camera_mounts(tokens["cameras"])
 
     tcp = action_space == "tcp"
     for e, (ep, (names, xyz, R, vel)) in enumerate(zip(ds.episodes, poses)):
@@ -223,6 +232,9 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
         X_tool = [kin.fk(ep["state"][k][:7]) for k in ks]
         if tokens is not None:
             obs += [token_observation(t, vel[k], velocity_scale) for k, t in zip(ks, ep_tokens)]
+            ends = ep["subtask_end"][ks]
+            tool_end = np.array([kin.fk(ep["state"][k][:7])[:3, 3] for k in ends])
+            pointer.append(pointer_targets(ep_tokens, X_tool, xyz[ks], xyz[ends], tool_end, tokens["cameras"], mounts))
         else:
             obs += [observation_vector(identities, names, xyz[k], R[k], X, vel[k], velocity_scale, absent_region)
                     for k, X in zip(ks, X_tool)]
@@ -242,7 +254,8 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
             "velocity": np.concatenate(velocity), "velocity_scale": velocity_scale,
             "instruction": instruction, "reasoning": reasoning, "where": np.array(where, np.int64).reshape(-1, 2),
             "identities": list(identities), "fingerprint": ds.fingerprint(), "dataset": ds,
-            "image_tokens": None if tokens is None else tuple(tokens["tokens"].shape[1:])}
+            "image_tokens": None if tokens is None else tuple(tokens["tokens"].shape[1:]),
+            "pointer_target": np.concatenate(pointer) if pointer else None}
 
 
 def prepare(c: SlotPolicyTrainConfig):
@@ -311,7 +324,8 @@ def model_config(c: SlotPolicyTrainConfig, arrays: dict, absent_region):
                             token_fourier=c.token_fourier, subgoal_weight=c.subgoal_weight,
                             lm=ObjectLMConfig(reasoning_injection=c.reasoning_injection, slot_skip=c.slot_skip,
                                               token_pointer=c.token_pointer,
-                                              pointer_values=c.pointer_values, pointer_subgoal=c.pointer_subgoal)
+                                              pointer_values=c.pointer_values, pointer_subgoal=c.pointer_subgoal,
+                                              pointer_target_weight=c.pointer_target_weight)
                             if c.encoder == "lm" else None,
                             **({"embodiment": EmbodimentConfig("franka", TCP_DIM, TCP_DIM, action_frame="relative")}
                                if c.action_space == "tcp" else {}))
@@ -411,7 +425,8 @@ def train_loop(c: SlotPolicyTrainConfig, run: SlotRun, arrays: dict, checkpoint)
     from divla_drake.policies.slot_policy import trim_left_pad
     from divla_drake.training.parallel import shard_of, train_step
 
-    keys = ("obs", "state", "actions", "action_is_pad") + (("subgoal",) if c.subgoal_weight > 0 else ())
+    keys = ("obs", "state", "actions", "action_is_pad") + (("subgoal",) if c.subgoal_weight > 0 else ()) \
+        + (("pointer_target",) if c.pointer_target_weight > 0 else ())
     tensors = {k: torch.from_numpy(np.ascontiguousarray(arrays[k])) for k in keys}
     n, text, model, acc, device = len(tensors["obs"]), run.text, run.model, run.accelerator, next(run.model.parameters()).device
 

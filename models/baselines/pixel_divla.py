@@ -22,7 +22,9 @@ With ``token_fourier`` each token's (u, v) also enters as Fourier features (both
 With ``lm.token_pointer`` the action tokens' final states attend over each camera's image tokens
 and an MLP over the attended tokens adds to the condition (another departure: a pointer skip);
 with ``lm.pointer_values = "geometry"`` the MLP reads only the attended (u, v, score), and with
-``lm.pointer_subgoal`` the training-only subgoal head reads them (and the state) too.
+``lm.pointer_subgoal`` the training-only subgoal head reads them (and the state) too; with
+``lm.pointer_target_weight`` a training-only cross-entropy teaches the attention which token
+detects the object the grasp ends at.
 """
 
 from __future__ import annotations
@@ -81,6 +83,20 @@ class PixelDiVLA(ObjectDiVLA):
             return cond
         picked, _ = self.point(h[:, text_end:].float(), obs)
         return torch.cat([picked.flatten(1), state_n], 1)
+
+    def _pointer_loss(self, h, text_end, obs, batch):
+        if not self.config.lm.pointer_target_weight > 0:
+            return super()._pointer_loss(h, text_end, obs, batch)
+        if "pointer_target" not in batch:
+            raise ValueError(f"lm.pointer_target_weight={self.config.lm.pointer_target_weight} needs "
+                             f"batch['pointer_target'] (B, V): each view's index of the target object's token, -1 none")
+        _, weights = self.point(h[:, text_end:].float(), obs)
+        target = batch["pointer_target"].long()
+        keep = target >= 0
+        if not bool(keep.any()):
+            return weights.new_zeros(())
+        picked = weights.gather(2, target.clamp(min=0)[..., None])[..., 0]
+        return -torch.log(picked[keep].clamp(min=1e-8)).mean()
 
     def _prefix(self, obs: torch.Tensor, state_n: torch.Tensor) -> torch.Tensor:
         v, k, d = self.config.image_tokens

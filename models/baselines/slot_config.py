@@ -58,6 +58,13 @@ class ObjectLMConfig:
     # trained through the diffusion loss alone, attended to a detection of the phrase's category
     # in 8-40% of held-out views).
     pointer_subgoal: bool = False
+    # With token_pointer: the weight of a training-only cross-entropy on the pointer's attention
+    # (0: none). Its target in each view is the image token that detects the object the phrase's
+    # grasp ends at (training/category_encoder.py pointer_targets, from the recorded poses); the
+    # trainer's ``pointer_target`` (B, V), -1 where no token does. Through the diffusion loss alone
+    # the pointer looked at the phrase's category in 8-43% of held-out views; a probe whose
+    # attention was taught where to look read the object's position to 1.2-2.0 cm.
+    pointer_target_weight: float = 0.0
 
     def __post_init__(self):
         if self.width % self.heads:
@@ -69,6 +76,8 @@ class ObjectLMConfig:
             raise ConfigError(f"lm.ntp_weight must be >= 0, got {self.ntp_weight}")
         if self.pointer_values not in POINTER_VALUES:
             raise ConfigError(f"lm.pointer_values must be one of {POINTER_VALUES}, got {self.pointer_values!r}")
+        if not self.pointer_target_weight >= 0:
+            raise ConfigError(f"lm.pointer_target_weight must be >= 0, got {self.pointer_target_weight}")
 
 
 @dataclass
@@ -156,6 +165,8 @@ class PrivilegedConfig:
                               f"{self.token_fourier} with image_tokens={self.image_tokens}")
         if self.lm is not None and self.lm.token_pointer and self.image_tokens is None:
             raise ConfigError("lm.token_pointer attends over image tokens: it needs image_tokens")
+        if self.lm is not None and self.lm.pointer_target_weight > 0 and not self.lm.token_pointer:
+            raise ConfigError("lm.pointer_target_weight supervises the pointer's attention: it needs lm.token_pointer")
         if self.lm is not None and self.lm.pointer_subgoal and not (self.lm.token_pointer and self.subgoal_weight > 0):
             raise ConfigError("lm.pointer_subgoal feeds the subgoal head from the pointer: it needs "
                               "lm.token_pointer and subgoal_weight > 0")
@@ -210,4 +221,4 @@ ADDED_LATER.update({(PrivilegedConfig, "slot_order"): "identity", (PrivilegedCon
                      (PrivilegedConfig, "token_fourier"): 0, (PrivilegedConfig, "subgoal_weight"): 0.0,
                      (ObjectLMConfig, "state_token"): False, (ObjectLMConfig, "slot_skip"): False,
                      (ObjectLMConfig, "token_pointer"): False, (ObjectLMConfig, "pointer_values"): "token",
-                     (ObjectLMConfig, "pointer_subgoal"): False})
+                     (ObjectLMConfig, "pointer_subgoal"): False, (ObjectLMConfig, "pointer_target_weight"): 0.0})

@@ -1,6 +1,8 @@
 """Where the token pointer looks on held-out home frames (teacher-forced): per view, the largest
 attention weight, and whether the most-attended token is a detection (score > 0.3) of the
-phrase's category. Usage: attention.py CKPT DATA"""
+phrase's category, and whether it is the token that detects the object the grasp ends holding
+(training/category_encoder.py pointer_targets, the --pointer-target-weight label) where one does.
+Usage: attention.py CKPT DATA [FRAMES]"""
 import sys
 
 import numpy as np
@@ -31,7 +33,7 @@ def point(states, obs):
 
 
 model.point = point
-peak, hit = [], []
+peak, hit, on_target = [], [], []
 for i in idx:
     captured.clear()
     with torch.no_grad():
@@ -46,5 +48,8 @@ for i in idx:
         peak.append(w[view].max())
         if cat is not None and view < 2:
             hit.append(bool(tok[view, j, 2] > 0.3 and tok[view, j, 3:7].argmax() == cat))
+        if arr["pointer_target"][i, view] >= 0:
+            on_target.append(j == arr["pointer_target"][i, view])
 print(f"{spec}: {len(idx)} frames; max attention per view median {np.median(peak):.2f} (uniform {1 / k:.2f}); "
-      f"front/side argmax token is a detection of the phrase's category: {np.mean(hit):.0%}")
+      f"front/side argmax token is a detection of the phrase's category: {np.mean(hit):.0%}; "
+      f"argmax is the grasped object's token: {np.mean(on_target):.0%} of {len(on_target)} labelled views")
