@@ -87,9 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--token-pointer", action="store_true",
                    help="with --tokens: the action tokens attend over each camera's image tokens and the "
                         "attended ones also condition the decoder (a pointer skip; not in the paper)")
-    p.add_argument("--pointer-values", choices=("token", "geometry"), default="token",
-                   help="with --token-pointer: what it hands the decoder from each attended token, all of it "
-                        "or only its (u, v, score) (ObjectLMConfig.pointer_values)")
+    p.add_argument("--pointer-values", choices=("token", "geometry", "geometry_feature"), default="token",
+                   help="with --token-pointer: what it hands the decoder from each attended token, all of it, "
+                        "only its (u, v, score), or those and the encoder's feature (ObjectLMConfig.pointer_values)")
     p.add_argument("--pointer-subgoal", action="store_true",
                    help="with --token-pointer and --subgoal-weight: the subgoal head reads the pointer's attended "
                         "values and the state, so its loss teaches the pointer where to look (not in the paper)")

@@ -349,7 +349,7 @@ def test_the_token_pointer_attends_within_each_view_and_ignores_the_token_order(
 
 
 def test_a_geometry_pointer_hands_on_only_the_attended_image_points():
-    v, k, d = 3, 4, 7
+    v, k, d = 3, 4, 10  # (u, v, score), 4 category scores, a 3-wide feature
     emb = EmbodimentConfig("franka", 10, 10, action_frame="relative")
     lm = dict(width=32, layers=1, heads=2, num_action_tokens=2, token_pointer=True)
     base = dict(identities=tuple(CATEGORIES), image_tokens=(v, k, d), embodiment=emb, action_space="tcp",
@@ -364,6 +364,13 @@ def test_a_geometry_pointer_hands_on_only_the_attended_image_points():
     picked, weights = model.point(states, obs)
     # The attention's mix of each view's (u, v, score), nothing else of the tokens.
     expected = (weights[..., None] * obs.reshape(2, v, k, d)[..., :3]).sum(2)
+    torch.testing.assert_close(picked, expected)
+    # geometry_feature: the (u, v, score) and the encoder's feature (after the 4 category scores).
+    model = PixelDiVLA(PrivilegedConfig(**base, lm=ObjectLMConfig(**lm, pointer_values="geometry_feature")), tok)
+    assert model.pointer_mlp[0].in_features == v * 6
+    picked, weights = model.point(states, obs)
+    t = obs.reshape(2, v, k, d)
+    expected = (weights[..., None] * torch.cat([t[..., :3], t[..., 3 + len(CATEGORIES):]], -1)).sum(2)
     torch.testing.assert_close(picked, expected)
     with pytest.raises(ConfigError, match="pointer_values must be one of"):
         ObjectLMConfig(**lm, pointer_values="features")

@@ -63,9 +63,14 @@ class PixelDiVLA(ObjectDiVLA):
             dt = d + 4 * self.config.token_fourier
             self.pointer_key = nn.Linear(dt, width)
             self.pointer_query = nn.Linear(width, v * width)
-            values = POINTER_GEOMETRY if self.config.lm.pointer_values == "geometry" else dt
+            values = {"geometry": POINTER_GEOMETRY, "geometry_feature": POINTER_GEOMETRY + self._feature_dim(),
+                      "token": dt}[self.config.lm.pointer_values]
             self.pointer_mlp = slot_encoder(self.config, in_dim=v * values)  # the skip's MLP over V attended values
         super()._build_last()
+
+    def _feature_dim(self) -> int:
+        """The encoder's feature width in a token: after (u, v, score) and the category scores."""
+        return self.config.image_tokens[2] - POINTER_GEOMETRY - len(self.config.identities)
 
     def _build_last(self) -> None:  # called by ObjectDiVLA before this class's layers: wait for them
         pass
@@ -126,12 +131,19 @@ class PixelDiVLA(ObjectDiVLA):
     def point(self, action_states: torch.Tensor, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The pointer (lm.token_pointer): (B, K_a, width) action-token states and (B, obs_dim)
         observations -> the attended values of each view (B, V, D'), the whole token or with
-        lm.pointer_values "geometry" its (u, v, score), and the attention (B, V, K)."""
+        lm.pointer_values "geometry" its (u, v, score) ("geometry_feature": and the encoder's
+        feature), and the attention (B, V, K)."""
         v, k, d = self.config.image_tokens
         dt, width, b = d + 4 * self.config.token_fourier, self.config.lm.width, obs.shape[0]
         t = expand_image_tokens(obs, self.config.image_tokens, self.config.token_fourier)[:, :v * k * dt]
         t = t.reshape(b, v, k, dt)
         query = self.pointer_query(action_states.mean(1)).reshape(b, v, 1, width)
         weights = torch.softmax((self.pointer_key(t) * query).sum(-1) / math.sqrt(width), dim=-1)
-        values = t[..., :POINTER_GEOMETRY] if self.config.lm.pointer_values == "geometry" else t
+        kind = self.config.lm.pointer_values
+        if kind == "geometry":
+            values = t[..., :POINTER_GEOMETRY]
+        elif kind == "geometry_feature":
+            values = torch.cat([t[..., :POINTER_GEOMETRY], t[..., d - self._feature_dim():d]], -1)
+        else:
+            values = t
         return (weights[..., None] * values).sum(2), weights

@@ -12,7 +12,7 @@ from .tcp import TCP_DIM
 
 SLOT_ORDERS = ("identity", "nearest")
 ACTION_SPACES = ("joint", "tcp")
-POINTER_VALUES = ("token", "geometry")  # ObjectLMConfig.pointer_values
+POINTER_VALUES = ("token", "geometry", "geometry_feature")  # ObjectLMConfig.pointer_values
 
 
 @dataclass
@@ -51,6 +51,10 @@ class ObjectLMConfig:
     # reads whole tokens either way. A probe on cached tokens (docs/experiments/pixel_divla.md,
     # "Where the closed-loop miss comes from") read an object's table xy to 1.2-1.7 cm from
     # attended geometry and to 3.2-4.7 cm from attended whole tokens, which the MLP memorises.
+    # "geometry_feature": the (u, v, score) and the encoder's feature (without the category
+    # scores and Fourier features), which carries the object's yaw in the view (the encoder's
+    # rotation head reads it): with the attention taught where to look (pointer_target_weight),
+    # the geometry-only pointer closed within 1.5 cm of objects but at the wrong grasp yaw.
     pointer_values: str = "token"
     # With token_pointer and PrivilegedConfig.subgoal_weight > 0: the training-only subgoal head
     # reads the pointer's attended values and the state instead of the decoder's condition, so
