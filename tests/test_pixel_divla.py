@@ -302,16 +302,21 @@ def test_the_subgoal_head_is_built_last_trains_the_lm_and_needs_its_target():
         PrivilegedConfig(**base, subgoal_weight=-1.0)
 
 
+def _token_config(v: int, k: int, d: int, **extra) -> dict:
+    """PrivilegedConfig fields (all but lm) of a tiny pixel DiVLA over V x K image tokens of width D."""
+    return dict(identities=tuple(CATEGORIES), image_tokens=(v, k, d),
+                embodiment=EmbodimentConfig("franka", 10, 10, action_frame="relative"), action_space="tcp",
+                slot_order="nearest", token_fourier=2,
+                decoder=DecoderConfig(prediction_type="sample", denoiser="mlp", horizon=8, mlp_width=32, mlp_depth=2),
+                n_action_steps=4, **extra)
+
+
 def test_the_token_pointer_attends_within_each_view_and_ignores_the_token_order():
     from divla_drake.models.common.tokenizer import collate_text
 
     v, k, d = 3, 4, 5
-    emb = EmbodimentConfig("franka", 10, 10, action_frame="relative")
     lm = dict(width=32, layers=1, heads=2, num_action_tokens=2)
-    base = dict(identities=tuple(CATEGORIES), image_tokens=(v, k, d), embodiment=emb, action_space="tcp",
-                slot_order="nearest", token_fourier=2,
-                decoder=DecoderConfig(prediction_type="sample", denoiser="mlp", horizon=8, mlp_width=32, mlp_depth=2),
-                n_action_steps=4)
+    base = _token_config(v, k, d)
     tok = WordTokenizer.build([INSTRUCTION, "grabbing the red toy car"])
     torch.manual_seed(0)
     plain = PixelDiVLA(PrivilegedConfig(**base, lm=ObjectLMConfig(**lm)), tok)
@@ -350,12 +355,8 @@ def test_the_token_pointer_attends_within_each_view_and_ignores_the_token_order(
 
 def test_a_geometry_pointer_hands_on_only_the_attended_image_points():
     v, k, d = 3, 4, 10  # (u, v, score), 4 category scores, a 3-wide feature
-    emb = EmbodimentConfig("franka", 10, 10, action_frame="relative")
     lm = dict(width=32, layers=1, heads=2, num_action_tokens=2, token_pointer=True)
-    base = dict(identities=tuple(CATEGORIES), image_tokens=(v, k, d), embodiment=emb, action_space="tcp",
-                slot_order="nearest", token_fourier=2,
-                decoder=DecoderConfig(prediction_type="sample", denoiser="mlp", horizon=8, mlp_width=32, mlp_depth=2),
-                n_action_steps=4)
+    base = _token_config(v, k, d)
     tok = WordTokenizer.build([INSTRUCTION, "grabbing the red toy car"])
     model = PixelDiVLA(PrivilegedConfig(**base, lm=ObjectLMConfig(**lm, pointer_values="geometry")), tok)
     assert model.pointer_mlp[0].in_features == v * 3
@@ -380,12 +381,8 @@ def test_a_pointer_subgoal_head_reads_the_attended_values_and_teaches_the_attent
     from divla_drake.models.common.tokenizer import collate_text
 
     v, k, d = 3, 4, 7
-    emb = EmbodimentConfig("franka", 10, 10, action_frame="relative")
     lm = dict(width=32, layers=1, heads=2, num_action_tokens=2, token_pointer=True, pointer_values="geometry")
-    base = dict(identities=tuple(CATEGORIES), image_tokens=(v, k, d), embodiment=emb, action_space="tcp",
-                slot_order="nearest", token_fourier=2, subgoal_weight=1.0,
-                decoder=DecoderConfig(prediction_type="sample", denoiser="mlp", horizon=8, mlp_width=32, mlp_depth=2),
-                n_action_steps=4)
+    base = _token_config(v, k, d, subgoal_weight=1.0)
     tok = WordTokenizer.build([INSTRUCTION, "grabbing the red toy car"])
     torch.manual_seed(0)
     model = PixelDiVLA(PrivilegedConfig(**base, lm=ObjectLMConfig(**lm, pointer_subgoal=True)), tok)
@@ -440,12 +437,8 @@ def test_the_pointer_target_loss_is_the_attention_cross_entropy_and_teaches_the_
     from divla_drake.models.common.tokenizer import collate_text
 
     v, k, d = 3, 4, 7
-    emb = EmbodimentConfig("franka", 10, 10, action_frame="relative")
     lm = dict(width=32, layers=1, heads=2, num_action_tokens=2, token_pointer=True, pointer_values="geometry")
-    base = dict(identities=tuple(CATEGORIES), image_tokens=(v, k, d), embodiment=emb, action_space="tcp",
-                slot_order="nearest", token_fourier=2,
-                decoder=DecoderConfig(prediction_type="sample", denoiser="mlp", horizon=8, mlp_width=32, mlp_depth=2),
-                n_action_steps=4)
+    base = _token_config(v, k, d)
     tok = WordTokenizer.build([INSTRUCTION, "grabbing the red toy car"])
     torch.manual_seed(0)
     model = PixelDiVLA(PrivilegedConfig(**base, lm=ObjectLMConfig(**lm, pointer_target_weight=1.0)), tok)

@@ -233,7 +233,8 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
         if tokens is not None:
             obs += [token_observation(t, vel[k], velocity_scale) for k, t in zip(ks, ep_tokens)]
             ends = ep["subtask_end"][ks]
-            tool_end = np.array([kin.fk(ep["state"][k][:7])[:3, 3] for k in ends])
+            end_ticks, row = np.unique(ends, return_inverse=True)  # one FK per phrase end, not per sample
+            tool_end = np.array([kin.fk(ep["state"][k][:7])[:3, 3] for k in end_ticks])[row]
             pointer.append(pointer_targets(ep_tokens, X_tool, xyz[ks], xyz[ends], tool_end, tokens["cameras"], mounts))
         else:
             obs += [observation_vector(identities, names, xyz[k], R[k], X, vel[k], velocity_scale, absent_region)
