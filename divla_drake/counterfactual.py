@@ -129,7 +129,7 @@ def run(policy_spec: str, data: str | Path, *, frames: int = 200, seed: int = 0)
     from divla_drake.policies.pixel import PixelPolicy
     from divla_drake.policies.resolve import resolve_policy
     from divla_drake.training.category_encoder import load_token_cache
-    from divla_drake.training.slot_policy import build_arrays
+    from divla_drake.training.slot_arrays import build_arrays
 
     policy = resolve_policy(policy_spec)
     if not isinstance(policy, PixelPolicy) or policy.policy.model.config.lm is None:

@@ -41,7 +41,7 @@ def run_tokens(spec: str, data: str | Path, *, mode: str, samples: int = 150, se
     from divla_drake.policies.pixel import PixelPolicy
     from divla_drake.policies.resolve import PolicyLoadError, resolve_policy
     from divla_drake.training.category_encoder import load_token_cache
-    from divla_drake.training.slot_policy import build_arrays
+    from divla_drake.training.slot_arrays import build_arrays
 
     if mode not in MODES:
         raise UsageError(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")

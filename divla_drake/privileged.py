@@ -87,15 +87,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--token-pointer", action="store_true",
                    help="with --tokens: the action tokens attend over each camera's image tokens and the "
                         "attended ones also condition the decoder (a pointer skip; not in the paper)")
-    p.add_argument("--pointer-values", choices=("token", "geometry", "geometry_feature"), default="token",
+    p.add_argument("--pointer-values", choices=("token", "geometry", "geometry_feature", "geometry_yaw"), default="token",
                    help="with --token-pointer: what it hands the decoder from each attended token, all of it, "
-                        "only its (u, v, score), or those and the encoder's feature (ObjectLMConfig.pointer_values)")
+                        "only its (u, v, score), those and the encoder's feature, or those and a learned "
+                        "yaw map's two numbers (ObjectLMConfig.pointer_values)")
     p.add_argument("--pointer-subgoal", action="store_true",
                    help="with --token-pointer and --subgoal-weight: the subgoal head reads the pointer's attended "
                         "values and the state, so its loss teaches the pointer where to look (not in the paper)")
     p.add_argument("--pointer-target-weight", type=float, default=0.0, metavar="W",
                    help="with --token-pointer: weight of a training-only cross-entropy that teaches the pointer's "
                         "attention the token of the object the phrase's grasp ends at, from the recorded poses "
+                        "(not in the paper; 0: none)")
+    p.add_argument("--pointer-yaw-weight", type=float, default=0.0, metavar="W",
+                   help="with --pointer-values geometry_yaw: weight of a training-only squared error that teaches "
+                        "the yaw map the labelled object's double-angle yaw in each view, from the recorded poses "
                         "(not in the paper; 0: none)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ckpt-every", type=int, default=1000)
@@ -119,6 +124,7 @@ def main(argv: list[str] | None = None, parser: argparse.ArgumentParser | None =
             tokens=args.tokens, token_fourier=args.token_fourier, subgoal_weight=args.subgoal_weight,
             token_pointer=args.token_pointer, pointer_values=args.pointer_values,
             pointer_subgoal=args.pointer_subgoal, pointer_target_weight=args.pointer_target_weight,
+            pointer_yaw_weight=args.pointer_yaw_weight,
             ckpt_every=args.ckpt_every,
             threads=args.threads, stop_at=args.stop_at))
     except (UsageError, DatasetError) as e:

@@ -288,7 +288,7 @@ def test_the_subgoal_head_is_built_last_trains_the_lm_and_needs_its_target():
     batch["subgoal"] = torch.rand(4, 10, generator=g) - 0.5
     out = sub.compute_loss(batch, generator=torch.Generator().manual_seed(1))
     base_loss = plain.compute_loss(batch, generator=torch.Generator().manual_seed(1))["loss"]
-    assert float(out["subgoal_loss"]) > 0
+    assert float(out["subgoal_loss"].detach()) > 0
     torch.testing.assert_close(out["loss"], base_loss + out["subgoal_loss"])
     # Its gradient reaches the LM's image-token input: it teaches the LM where the grasp is.
     out["subgoal_loss"].backward()
@@ -407,7 +407,8 @@ def test_a_pointer_subgoal_head_reads_the_attended_values_and_teaches_the_attent
 def test_pointer_targets_pick_the_detection_of_the_object_the_phrase_ends_holding():
     from divla_drake.kinematics import PandaKinematics
     from divla_drake.perception.camera import camera_mounts, camera_poses, project
-    from divla_drake.training.category_encoder import pointer_targets
+    from divla_drake.perception.rotation import yaw_features
+    from divla_drake.training.category_encoder import pointer_targets, pointer_yaws
 
     cameras = [c for c in load_scenario("sorting").cameras if c.parent == "world"]
     X = PandaKinematics().fk(np.array([0.0, -0.4, 0.0, -2.2, 0.0, 1.8, 0.8]))
@@ -431,6 +432,15 @@ def test_pointer_targets_pick_the_detection_of_the_object_the_phrase_ends_holdin
     assert out[0].tolist() == [2] * v  # the strong detection nearest the grasped object, not the weak one
     assert out[1].tolist() == [-1] * v
     assert out[2].tolist() == [-1] + [2] * (v - 1)
+    # The yaw labels: the grasped object's double-angle yaw in each labelled view, 0 elsewhere.
+    c, s_ = np.cos(0.7), np.sin(0.7)
+    R = np.stack([np.eye(3), [[c, -s_, 0], [s_, c, 0], [0, 0, 1]]])  # object 1 turned 0.7 rad
+    yaw = pointer_yaws(out, [X] * 3, np.stack([R] * 3), np.stack([held] * 3), tool_end, cameras, mounts)
+    want = yaw_features(R[1:], camera_poses(cameras, mounts, X))[:, 0, 2:]  # (V, 2)
+    np.testing.assert_allclose(yaw[0], want, atol=1e-6)
+    assert not yaw[1].any() and not yaw[2, 0].any()
+    np.testing.assert_allclose(yaw[2, 1:], want[1:], atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(yaw[0], axis=1), 1.0, atol=1e-6)
 
 
 def test_the_pointer_target_loss_is_the_attention_cross_entropy_and_teaches_the_pointer():
@@ -474,12 +484,58 @@ def test_the_pointer_target_loss_is_the_attention_cross_entropy_and_teaches_the_
         ObjectLMConfig(**lm, pointer_target_weight=-1.0)
 
 
+def test_a_yaw_pointer_hands_on_a_learned_yaw_and_its_loss_teaches_it():
+    from divla_drake.models.common.tokenizer import collate_text
+
+    v, k, d = 3, 4, 10  # (u, v, score), 4 category scores, a 3-wide feature
+    lm = dict(width=32, layers=1, heads=2, num_action_tokens=2, token_pointer=True, pointer_values="geometry_yaw")
+    base = _token_config(v, k, d)
+    tok = WordTokenizer.build([INSTRUCTION, "grabbing the red toy car"])
+    torch.manual_seed(0)
+    model = PixelDiVLA(PrivilegedConfig(**base, lm=ObjectLMConfig(**lm, pointer_target_weight=1.0,
+                                                                   pointer_yaw_weight=1.0)), tok)
+    assert model.pointer_mlp[0].in_features == v * 5 and model.pointer_yaw.in_features == 3 + v
+    model.set_normalization(action={"min": [-1.0] * 10, "max": [1.0] * 10}, state={"min": [-1.0] * 10, "max": [1.0] * 10})
+    g = torch.Generator().manual_seed(0)
+    obs = torch.rand(2, v * k * d, generator=g)
+    t = obs.reshape(2, v, k, d)
+    # The attended values: each view's (u, v, score) and the yaw map of its feature and view.
+    picked, weights = model.point(torch.randn(2, 2, 32, generator=g), obs)
+    onehot = torch.eye(v)[None, :, None].expand(2, v, k, v)
+    yaw = model.pointer_yaw(torch.cat([t[..., 3 + len(CATEGORIES):], onehot], -1))
+    torch.testing.assert_close(picked, (weights[..., None] * torch.cat([t[..., :3], yaw], -1)).sum(2))
+    # The loss: the squared error of the labelled tokens' yaw maps against the labels.
+    target = torch.tensor([[1, -1, 0], [3, 2, -1]])
+    label = torch.nn.functional.normalize(torch.randn(2, v, 2, generator=g), dim=-1)
+    batch = {"obs": obs, "state": torch.zeros(2, 10), "actions": torch.rand(2, 8, 10, generator=g) - 0.5,
+             "pointer_target": target, "pointer_yaw": label,
+             **collate_text(tok, [INSTRUCTION] * 2, ["grabbing the red toy car"] * 2, max_len=32, add_eos=True)}
+    out = model.compute_loss(batch, generator=torch.Generator().manual_seed(1))
+    rows = [(0, 0, 1), (0, 2, 0), (1, 0, 3), (1, 1, 2)]
+    expected = torch.stack([((yaw[b, view, i] - label[b, view]) ** 2).sum() for b, view, i in rows]).mean()
+    torch.testing.assert_close(out["yaw_loss"], expected)
+    torch.testing.assert_close(out["loss"], out["diffusion_loss"] + 10 * out["ntp_loss"] + out["pointer_loss"]
+                               + out["yaw_loss"])
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    for _ in range(100):  # its loss alone fits the map to the labels
+        opt.zero_grad()
+        model.compute_loss(batch, generator=torch.Generator().manual_seed(1))["yaw_loss"].backward()
+        opt.step()
+    assert float(model.compute_loss(batch)["yaw_loss"].detach()) < 0.2 * float(expected.detach())
+    with pytest.raises(ValueError, match="needs batch\\['pointer_yaw'\\]"):
+        model.compute_loss({key: val for key, val in batch.items() if key != "pointer_yaw"})
+    with pytest.raises(ConfigError, match="pointer_yaw_weight teaches the pointer's yaw map: it needs"):
+        ObjectLMConfig(**{**lm, "pointer_values": "geometry"}, pointer_yaw_weight=1.0)
+    with pytest.raises(ConfigError, match="pointer_yaw_weight must be >= 0"):
+        ObjectLMConfig(**lm, pointer_yaw_weight=-1.0)
+
+
 def test_train_pixel_trains_the_pointer_target_loss_on_cached_tokens(expert_dir, tmp_path):
     import shutil
 
     from divla_drake import train_pixel
     from divla_drake.training.category_encoder import cache_tokens, load_token_cache
-    from divla_drake.training.slot_policy import build_arrays
+    from divla_drake.training.slot_arrays import build_arrays
 
     data = tmp_path / "data"
     shutil.copytree(expert_dir, data)
@@ -489,11 +545,18 @@ def test_train_pixel_trains_the_pointer_target_loss_on_cached_tokens(expert_dir,
     v, k, _ = arr["image_tokens"]
     assert arr["pointer_target"].shape == (len(arr["obs"]), v)
     assert arr["pointer_target"].min() >= -1 and arr["pointer_target"].max() < k
+    labelled = arr["pointer_target"] >= 0  # (the tiny encoder may detect nothing: pointer_yaws' own test has values)
+    assert arr["pointer_yaw"].shape == (len(arr["obs"]), v, 2)
+    np.testing.assert_allclose(np.linalg.norm(arr["pointer_yaw"][labelled], axis=-1), 1.0, atol=1e-5)
+    assert not arr["pointer_yaw"][~labelled].any()
     out = tmp_path / "run"
     assert train_pixel.main(["--data", str(data), "--tokens", str(tmp_path / "encoder"), "--steps", "2",
                              "--batch-size", "8", "--token-pointer", "--pointer-target-weight", "1",
+                             "--pointer-values", "geometry_yaw", "--pointer-yaw-weight", "1",
                              "--out", str(out)]) == 0
     meta = json.loads((out / "meta.json").read_text())
     assert meta["options"]["pointer_target_weight"] == 1.0 and meta["step"] == 2
+    assert meta["options"]["pointer_yaw_weight"] == 1.0
     policy = resolve_policy(f"{out}?encoder={tmp_path / 'encoder'}")
     assert policy.policy.model.config.lm.pointer_target_weight == 1.0
+    assert policy.policy.model.config.lm.pointer_yaw_weight == 1.0

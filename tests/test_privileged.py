@@ -10,7 +10,7 @@ from divla_drake import privileged
 from divla_drake.data.poses import read_object_poses
 from divla_drake.models.baselines.slots import OBJECT_FEATURES, WORKSPACE_HI, WORKSPACE_LO
 from divla_drake.policies import slot_policy as slot_runtime
-from divla_drake.training import common, slot_policy
+from divla_drake.training import common, slot_arrays, slot_policy
 
 
 @pytest.fixture(autouse=True)
@@ -25,7 +25,7 @@ def _run(data, out, **kw):
 
 @pytest.mark.slow
 def test_observations_hold_the_recorded_object_poses(expert_dir):
-    arrays = slot_policy.build_arrays(expert_dir, 16, progress=False)
+    arrays = slot_arrays.build_arrays(expert_dir, 16, progress=False)
     n = len(arrays["obs"])
     assert arrays["obs"].shape == (n, len(arrays["identities"]) * OBJECT_FEATURES)
     assert arrays["actions"].shape == (n, 16, 8) and arrays["state"].shape == (n, 8)
@@ -119,7 +119,7 @@ def test_the_station_hands_it_the_plants_object_poses_and_renders_no_camera():
 
 @pytest.mark.slow
 def test_velocity_option_adds_the_scaled_joint_velocities_to_the_observation(expert_dir, tmp_path):
-    arrays = slot_policy.build_arrays(expert_dir, 16, progress=False, velocity_scale="data")
+    arrays = slot_arrays.build_arrays(expert_dir, 16, progress=False, velocity_scale="data")
     scale = np.array(arrays["velocity_scale"])
     assert scale.shape == (8,) and (scale > 0).all()
     np.testing.assert_allclose(arrays["obs"][:, -8:], np.clip(arrays["velocity"] / scale, -5, 5), rtol=1e-6)
@@ -142,8 +142,8 @@ def test_velocity_option_adds_the_scaled_joint_velocities_to_the_observation(exp
 @pytest.mark.slow
 def test_hide_sorted_drops_the_object_once_it_lies_in_the_box(expert_dir, tmp_path):
     region = slot_runtime.sorted_region()
-    seen = slot_policy.build_arrays(expert_dir, 16, progress=False)["obs"]
-    hidden = slot_policy.build_arrays(expert_dir, 16, progress=False, absent_region=region)["obs"]
+    seen = slot_arrays.build_arrays(expert_dir, 16, progress=False)["obs"]
+    hidden = slot_arrays.build_arrays(expert_dir, 16, progress=False, absent_region=region)["obs"]
     present = hidden[:, 0] == 1.0
     # The expert sorts the one object: present until it lies in its sector, then absent to the end.
     assert present[0] and not present[-1] and seen[-1, 0] == 1.0
@@ -184,8 +184,8 @@ def test_tool_pose_chunks_are_learned_from_joint_recordings_and_played_as_joint_
     from divla_drake.kinematics import PandaKinematics
 
     kin = PandaKinematics()
-    arrays = slot_policy.build_arrays(expert_dir, 16, progress=False, action_space="tcp")
-    joint = slot_policy.build_arrays(expert_dir, 16, progress=False)
+    arrays = slot_arrays.build_arrays(expert_dir, 16, progress=False, action_space="tcp")
+    joint = slot_arrays.build_arrays(expert_dir, 16, progress=False)
     assert arrays["state"].shape[1] == 10 and arrays["actions"].shape[2] == 10
     np.testing.assert_array_equal(arrays["obs"], joint["obs"])
     np.testing.assert_allclose(arrays["actions"][..., 9], joint["actions"][..., 7], atol=1e-7)  # widths
@@ -220,8 +220,8 @@ def test_a_recovery_episode_that_ended_before_its_handover_adds_no_samples(exper
     shutil.copy(expert_dir / entry["file"], data / late["file"])
     (data / "index.jsonl").write_text(json.dumps(entry) + "\n" + json.dumps(late) + "\n")
     for space in ("joint", "tcp"):
-        alone = slot_policy.build_arrays(expert_dir, 16, progress=False, action_space=space)
-        both = slot_policy.build_arrays(data, 16, progress=False, action_space=space)
+        alone = slot_arrays.build_arrays(expert_dir, 16, progress=False, action_space=space)
+        both = slot_arrays.build_arrays(data, 16, progress=False, action_space=space)
         assert len(both["obs"]) == len(alone["obs"]) == len(both["state"]) == len(both["actions"])
         np.testing.assert_array_equal(both["actions"], alone["actions"])
 
@@ -288,7 +288,7 @@ def test_divla_over_object_tokens_trains_on_the_subtask_phrases_resumes_exactly_
     header, *rows = (tmp_path / "whole" / "train_log.csv").read_text().splitlines()
     loss, diff, ntp = (float(v) for v in rows[-1].split(",")[1:4])
     assert ntp > 0 and loss == pytest.approx(diff + 10 * ntp, rel=1e-3)  # L = L_diff + 10 L_ntp
-    arrays = slot_policy.build_arrays(expert_dir, 16, progress=False)
+    arrays = slot_arrays.build_arrays(expert_dir, 16, progress=False)
     assert len(arrays["reasoning"]) == len(arrays["obs"]) and "" not in set(arrays["reasoning"])
     policy = slot_runtime.PrivilegedPolicy.from_checkpoint(tmp_path / "whole")
     X = np.eye(4)
@@ -372,7 +372,7 @@ def test_resume_refuses_a_changed_option_and_reads_runs_saved_before_newer_optio
 
 
 def test_the_subgoal_head_learns_the_row_at_each_phrases_end_and_adds_its_loss(expert_dir, tmp_path):
-    arrays = slot_policy.build_arrays(expert_dir, 16, progress=False, action_space="tcp")
+    arrays = slot_arrays.build_arrays(expert_dir, 16, progress=False, action_space="tcp")
     sub, where, reasoning = arrays["subgoal"], arrays["where"], np.array(arrays["reasoning"])
     assert sub.shape == (len(arrays["obs"]), arrays["actions"].shape[2])
     ends = np.flatnonzero(np.r_[(reasoning[1:] != reasoning[:-1]) | (where[1:, 0] != where[:-1, 0]), True])
@@ -409,9 +409,16 @@ def test_the_token_pointer_needs_image_tokens_and_the_lm(tmp_path):
     with pytest.raises(privileged.UsageError, match="--pointer-values, .* need --token-pointer"):
         slot_policy.SlotPolicyTrainConfig(data=tmp_path, steps=4, out=tmp_path / "o", tokens=tmp_path,
                                           encoder="lm", pointer_values="geometry")
-    with pytest.raises(privileged.UsageError, match="--pointer-target-weight shape the pointer: they need --token-pointer"):
+    for kw in ({"pointer_target_weight": 1.0}, {"pointer_yaw_weight": 1.0}):
+        with pytest.raises(privileged.UsageError, match="--pointer-yaw-weight shape the pointer: they need --token-pointer"):
+            slot_policy.SlotPolicyTrainConfig(data=tmp_path, steps=4, out=tmp_path / "o", tokens=tmp_path,
+                                              encoder="lm", **kw)
+    for flag in ("target", "yaw"):
+        with pytest.raises(privileged.UsageError, match=f"--pointer-{flag}-weight must be >= 0"):
+            slot_policy.SlotPolicyTrainConfig(data=tmp_path, steps=4, out=tmp_path / "o", tokens=tmp_path, encoder="lm",
+                                              token_pointer=True, pointer_values="geometry_yaw",
+                                              **{f"pointer_{flag}_weight": -1.0})
+    with pytest.raises(privileged.UsageError, match="--pointer-yaw-weight .* needs --pointer-values geometry_yaw"):
         slot_policy.SlotPolicyTrainConfig(data=tmp_path, steps=4, out=tmp_path / "o", tokens=tmp_path,
-                                          encoder="lm", pointer_target_weight=1.0)
-    with pytest.raises(privileged.UsageError, match="--pointer-target-weight must be >= 0"):
-        slot_policy.SlotPolicyTrainConfig(data=tmp_path, steps=4, out=tmp_path / "o", tokens=tmp_path,
-                                          encoder="lm", token_pointer=True, pointer_target_weight=-1.0)
+                                          encoder="lm", token_pointer=True, pointer_values="geometry",
+                                          pointer_yaw_weight=1.0)

@@ -34,7 +34,7 @@ from divla_drake.data.poses import read_object_poses  # noqa: E402
 from divla_drake.objects import BY_NAME, CATEGORIES  # noqa: E402
 from divla_drake.perception.camera import camera_mounts, camera_poses, project  # noqa: E402
 from divla_drake.perception.labels import identity  # noqa: E402
-from divla_drake.perception.rotation import rotation_features  # noqa: E402
+from divla_drake.perception.rotation import rotation_features, yaw_features  # noqa: E402
 
 ENCODER_FILE = "encoder.pt"
 LOG_FIELDS = ["step", "loss", "focal", "offset", "colour", "rot", "lr", "wall_s"]
@@ -360,21 +360,27 @@ def token_rows(tokens: dict, ep: dict, data) -> tuple[np.ndarray, np.ndarray]:
     return ks[keep], tokens["tokens"][rows[keep]]
 
 
+def held_objects(xyz_end: np.ndarray, tool_end: np.ndarray, reach: float = 0.04) -> np.ndarray:
+    """Per sample the object its phrase is about, -1 where none: the object nearest the tool at the
+    phrase's end (``xyz_end`` (N, M, 3) objects and ``tool_end`` (N, 3) there; a grasp's phrase
+    ends with the object lifted in the hand), within ``reach``."""
+    d = np.linalg.norm(xyz_end - tool_end[:, None], axis=2)
+    j = np.argmin(d, axis=1)
+    return np.where(d[np.arange(len(j)), j] <= reach, j, -1)
+
+
 def pointer_targets(tokens: np.ndarray, X_tool: list, xyz: np.ndarray, xyz_end: np.ndarray, tool_end: np.ndarray,
                     cameras, mounts, *, reach: float = 0.04, min_score: float = 0.3) -> np.ndarray:
     """Per sample (N, V) the index of the image token (``tokens`` (N, V, K, D)) that detects the
-    object the sample's phrase is about, -1 where none: the object nearest the tool at the
-    phrase's end (``xyz_end`` (N, M, 3) objects and ``tool_end`` (N, 3) there; a grasp's phrase
-    ends with the object lifted in the hand), within ``reach``; in each view the detection (score
-    >= ``min_score``) nearest the object's projection (``xyz`` (N, M, 3) at the sample's tick, the
-    views at its tool pose ``X_tool`` (N of 4x4)), within MATCH_CELLS of the encoder's grid."""
+    object the sample's phrase is about (:func:`held_objects`), -1 where none: in each view the
+    detection (score >= ``min_score``) nearest the object's projection (``xyz`` (N, M, 3) at the
+    sample's tick, the views at its tool pose ``X_tool`` (N of 4x4)), within MATCH_CELLS of the
+    encoder's grid."""
     n, v, k = tokens.shape[:3]
     out = np.full((n, v), -1, np.int64)
     radius = np.array([MATCH_CELLS * 4 / c.width for c in cameras])  # the grid is a quarter of the view
-    for i in range(n):
-        d_end = np.linalg.norm(xyz_end[i] - tool_end[i], axis=1)
-        j = int(np.argmin(d_end))
-        if d_end[j] > reach:
+    for i, j in enumerate(held_objects(xyz_end, tool_end, reach)):
+        if j < 0:
             continue
         uv = project(cameras, camera_poses(cameras, mounts, X_tool[i]), xyz[i, j:j + 1], crop_area=1.0)[:, 0]
         for view in range(v):
@@ -385,6 +391,21 @@ def pointer_targets(tokens: np.ndarray, X_tool: list, xyz: np.ndarray, xyz_end: 
             best = int(np.argmin(d))
             if d[best] <= radius[view]:
                 out[i, view] = best
+    return out
+
+
+def pointer_yaws(target: np.ndarray, X_tool: list, R: np.ndarray, xyz_end: np.ndarray, tool_end: np.ndarray,
+                 cameras, mounts, *, reach: float = 0.04) -> np.ndarray:
+    """Per sample (N, V, 2) the double-angle yaw (cos 2d, sin 2d) of the object its phrase is about
+    (:func:`held_objects`; ``R`` (N, M, 3, 3) the objects' rotations at the sample's tick) relative
+    to each view's heading at the tool pose ``X_tool``, where ``target`` (:func:`pointer_targets`)
+    labels a token; 0 elsewhere (the loss keeps only labelled views). A parallel grasp is the same
+    both ways, so only the double angle is learnable."""
+    out = np.zeros(target.shape + (2,), np.float32)
+    for i, j in enumerate(held_objects(xyz_end, tool_end, reach)):
+        if j >= 0 and (target[i] >= 0).any():
+            yf = yaw_features(R[i, j][None], camera_poses(cameras, mounts, X_tool[i]))[:, 0]  # (V, 4)
+            out[i] = np.where((target[i] >= 0)[:, None], yf[:, 2:], 0.0)
     return out
 
 

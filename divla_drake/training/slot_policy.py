@@ -23,8 +23,6 @@ import numpy as np
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from divla_drake.cli import UsageError, check_out_dir
-from divla_drake.perception.geometry import quat_to_matrix
-from divla_drake.perception.labels import identity
 from divla_drake.training.common import (
     LOG_FILE,
     PLOT_FILE,
@@ -38,6 +36,7 @@ from divla_drake.training.common import (
     plot_losses,
     save_state,
 )
+from divla_drake.training.slot_arrays import build_arrays
 
 STATE_FILE = "train_state.pt"
 ENCODERS = ("mlp", "lm")
@@ -85,6 +84,7 @@ class SlotPolicyTrainConfig:
     pointer_values: str = "token"  # with token_pointer: what it hands on (ObjectLMConfig.pointer_values)
     pointer_subgoal: bool = False  # the subgoal head reads the pointer (ObjectLMConfig.pointer_subgoal)
     pointer_target_weight: float = 0.0  # the pointer's attention loss (ObjectLMConfig.pointer_target_weight)
+    pointer_yaw_weight: float = 0.0  # the pointer's yaw-map loss (ObjectLMConfig.pointer_yaw_weight)
     stop_at: int | None = None  # end this call at that step of the schedule (resume later)
     progress: bool = True  # show the progress bar
 
@@ -108,11 +108,15 @@ class SlotPolicyTrainConfig:
         if self.token_pointer and (self.tokens is None or self.encoder != "lm"):
             raise UsageError("--token-pointer attends over image tokens from the LM's action tokens: it needs "
                              "--tokens and --encoder lm")
-        if (self.pointer_values != "token" or self.pointer_subgoal or self.pointer_target_weight) and not self.token_pointer:
-            raise UsageError("--pointer-values, --pointer-subgoal and --pointer-target-weight shape the pointer: "
-                             "they need --token-pointer")
-        if not self.pointer_target_weight >= 0:
-            raise UsageError(f"--pointer-target-weight must be >= 0, got {self.pointer_target_weight!r}")
+        if (self.pointer_values != "token" or self.pointer_subgoal or self.pointer_target_weight
+                or self.pointer_yaw_weight) and not self.token_pointer:
+            raise UsageError("--pointer-values, --pointer-subgoal, --pointer-target-weight and --pointer-yaw-weight "
+                             "shape the pointer: they need --token-pointer")
+        for flag, w in (("target", self.pointer_target_weight), ("yaw", self.pointer_yaw_weight)):
+            if not w >= 0:
+                raise UsageError(f"--pointer-{flag}-weight must be >= 0, got {w!r}")
+        if self.pointer_yaw_weight and self.pointer_values != "geometry_yaw":
+            raise UsageError("--pointer-yaw-weight teaches the pointer's yaw map: it needs --pointer-values geometry_yaw")
         if self.pointer_subgoal and not self.subgoal_weight > 0:  # (values: ObjectLMConfig checks them)
             raise UsageError("--pointer-subgoal feeds the subgoal head from the pointer: it needs --subgoal-weight > 0")
         if self.token_fourier < 0:
@@ -141,7 +145,7 @@ class SlotPolicyTrainConfig:
                 "token_fourier": self.token_fourier, "grad_accum": self.grad_accum,
                 "subgoal_weight": self.subgoal_weight, "token_pointer": self.token_pointer,
                 "pointer_values": self.pointer_values, "pointer_subgoal": self.pointer_subgoal,
-                "pointer_target_weight": self.pointer_target_weight}
+                "pointer_target_weight": self.pointer_target_weight, "pointer_yaw_weight": self.pointer_yaw_weight}
 
 
 def added_later() -> dict:
@@ -156,7 +160,8 @@ def added_later() -> dict:
     legacy["denoiser"] = ADDED_LATER[(DecoderConfig, "denoiser")]
     legacy.update(hide_sorted=False, encoder="mlp", reasoning_injection=True, slot_skip=False, init=None,
                   tokens=None, token_fourier=0, grad_accum=1, subgoal_weight=0.0, token_pointer=False,
-                  pointer_values="token", pointer_subgoal=False, pointer_target_weight=0.0)
+                  pointer_values="token", pointer_subgoal=False, pointer_target_weight=0.0,
+                  pointer_yaw_weight=0.0)
     return legacy
 
 
@@ -173,90 +178,6 @@ class SlotRun:
     wall: float = 0.0
     accelerator: object = None  # the run's accelerate.Accelerator (training/parallel.py)
     module: object = None  # parallel.LossForward(model), prepared (DDP across processes)
-
-
-def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool = True,
-                 velocity_scale=None, action_space: str = "joint", absent_region=None,
-                 tokens: dict | None = None) -> dict:
-    """Every training sample of ``data`` in memory: obs (N, F), state (N, S), actions (N, H, D),
-    action_is_pad (N, H), subgoal (N, D) (the action row at the end of each sample's phrase),
-    velocity (N, S), instruction and reasoning (N strings each), pointer_target (N, V) with tokens
-    (training/category_encoder.py :func:`pointer_targets`; else None), the
-    identities (their slot order), and the EpisodeDataset they come from (its normalization
-    statistics) with its fingerprint. ``velocity_scale``: "data" (each joint's velocity std), given
-    scales, or None (no velocity in obs); the scales used are returned as ``velocity_scale``.
-
-    ``tokens`` (training/category_encoder.py :func:`load_token_cache`): obs are the cached image tokens of the ticks it holds
-    (and only those ticks are samples), the identities the encoder's categories."""
-
-    from divla_drake.data.dataset import NO_IMAGES, EpisodeDataset, chunk_ticks, recorded_cameras
-    from divla_drake.kinematics import PandaKinematics
-    from divla_drake.policies.slot_policy import observation_vector, tcp_rows, token_observation
-
-    # The ticks, states and actions only: no frame is decoded (image_size is only fingerprinted).
-    ds = EpisodeDataset(data, image_size=96, camera_names=recorded_cameras(data), horizon=horizon,
-                        cache=NO_IMAGES, progress=progress)
-    poses = []
-    for ep in ds.episodes:
-        # The dataset decoded the poses and velocities with the rest of each file.
-        op, jv = ep["object_poses"], ep["joint_velocity"]
-        if not len(op["t"]):
-            raise UsageError(f"{ds.data_dir / ep['file']} has no object poses; re-collect it")
-        t, names, xyz, quat = op["t"], list(op["names"]), op["poses"][..., :3], op["poses"][..., 3:]
-        i = np.clip(np.searchsorted(t, ep["t"] + 1e-6, side="right") - 1, 0, len(t) - 1)
-        j = np.clip(np.searchsorted(jv["t"], ep["t"] + 1e-6, side="right") - 1, 0, None)
-        poses.append((names, xyz[i], quat_to_matrix(quat[i]), np.asarray(jv["velocity"], np.float32)[j]))
-    if identities is None:
-        identities = tokens["categories"] if tokens is not None else \
-            sorted({identity(n) for names, _, _, _ in poses for n in names})
-    if isinstance(velocity_scale, str) and velocity_scale == "data":
-        v = np.concatenate([vel[ep["start"]:] for ep, (_, _, _, vel) in zip(ds.episodes, poses)])
-        velocity_scale = tuple(float(s) for s in np.maximum(v.std(0), 1e-3))
-    kin = PandaKinematics()  # the arm's base is the world origin in every station
-    obs, state, actions, pad, velocity, instruction, reasoning, subgoal = [], [], [], [], [], [], [], []
-    where, pointer = [], []  # (episode, tick) of each sample; with tokens the pointer's targets
-    from divla_drake.models.baselines.tcp import tcp_vector
-    from divla_drake.perception.camera import camera_mounts
-    from divla_drake.training.category_encoder import pointer_targets, token_rows
-
-    mounts = None if tokens is None else camera_mounts(tokens["cameras"])
-
-    tcp = action_space == "tcp"
-    for e, (ep, (names, xyz, R, vel)) in enumerate(zip(ds.episodes, poses)):
-        n = len(ep["t"])
-        ks = np.arange(ep["start"], n)
-        if tokens is not None:
-            ks, ep_tokens = token_rows(tokens, ep, data)
-        if not len(ks):  # a recovery episode that ended before its handover: no expert labels
-            continue
-        X_tool = [kin.fk(ep["state"][k][:7]) for k in ks]
-        if tokens is not None:
-            obs += [token_observation(t, vel[k], velocity_scale) for k, t in zip(ks, ep_tokens)]
-            ends = ep["subtask_end"][ks]
-            end_ticks, row = np.unique(ends, return_inverse=True)  # one FK per phrase end, not per sample
-            tool_end = np.array([kin.fk(ep["state"][k][:7])[:3, 3] for k in end_ticks])[row]
-            pointer.append(pointer_targets(ep_tokens, X_tool, xyz[ks], xyz[ends], tool_end, tokens["cameras"], mounts))
-        else:
-            obs += [observation_vector(identities, names, xyz[k], R[k], X, vel[k], velocity_scale, absent_region)
-                    for k, X in zip(ks, X_tool)]
-        # Tool rows once per tick, before chunking (each tick's action is in up to H chunks).
-        state.append(tcp_vector(np.array(X_tool), ep["state"][ks, 7]) if tcp else ep["state"][ks])
-        velocity.append(vel[ks])
-        where += [(e, int(k)) for k in ks]
-        instruction += [ep["instruction"]] * len(ks)
-        reasoning += [str(r) for r in ep["reasoning"][ks]]
-        ep_actions = tcp_rows(kin, ep["actions"]) if tcp else ep["actions"]
-        actions.append(ep_actions[chunk_ticks(ks, n, horizon)])
-        subgoal.append(ep_actions[ep["subtask_end"][ks]])
-        pad.append(ks[:, None] + np.arange(horizon) >= n)
-    state, actions = np.concatenate(state).astype(np.float32), np.concatenate(actions).astype(np.float32)
-    return {"obs": np.stack(obs), "state": state, "actions": actions, "action_is_pad": np.concatenate(pad),
-            "subgoal": np.concatenate(subgoal).astype(np.float32),
-            "velocity": np.concatenate(velocity), "velocity_scale": velocity_scale,
-            "instruction": instruction, "reasoning": reasoning, "where": np.array(where, np.int64).reshape(-1, 2),
-            "identities": list(identities), "fingerprint": ds.fingerprint(), "dataset": ds,
-            "image_tokens": None if tokens is None else tuple(tokens["tokens"].shape[1:]),
-            "pointer_target": np.concatenate(pointer) if pointer else None}
 
 
 def prepare(c: SlotPolicyTrainConfig):
@@ -326,7 +247,8 @@ def model_config(c: SlotPolicyTrainConfig, arrays: dict, absent_region):
                             lm=ObjectLMConfig(reasoning_injection=c.reasoning_injection, slot_skip=c.slot_skip,
                                               token_pointer=c.token_pointer,
                                               pointer_values=c.pointer_values, pointer_subgoal=c.pointer_subgoal,
-                                              pointer_target_weight=c.pointer_target_weight)
+                                              pointer_target_weight=c.pointer_target_weight,
+                                              pointer_yaw_weight=c.pointer_yaw_weight)
                             if c.encoder == "lm" else None,
                             **({"embodiment": EmbodimentConfig("franka", TCP_DIM, TCP_DIM, action_frame="relative")}
                                if c.action_space == "tcp" else {}))
@@ -427,7 +349,8 @@ def train_loop(c: SlotPolicyTrainConfig, run: SlotRun, arrays: dict, checkpoint)
     from divla_drake.training.parallel import shard_of, train_step
 
     keys = ("obs", "state", "actions", "action_is_pad") + (("subgoal",) if c.subgoal_weight > 0 else ()) \
-        + (("pointer_target",) if c.pointer_target_weight > 0 else ())
+        + (("pointer_target",) if c.pointer_target_weight > 0 or c.pointer_yaw_weight > 0 else ()) \
+        + (("pointer_yaw",) if c.pointer_yaw_weight > 0 else ())
     tensors = {k: torch.from_numpy(np.ascontiguousarray(arrays[k])) for k in keys}
     n, text, model, acc, device = len(tensors["obs"]), run.text, run.model, run.accelerator, next(run.model.parameters()).device
 

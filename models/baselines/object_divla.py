@@ -94,6 +94,10 @@ class ObjectDiVLA(SlotPolicy):
         """The training-only loss on the pointer's attention (PixelDiVLA); 0 here."""
         return h.new_zeros((), dtype=torch.float32)
 
+    def _yaw_loss(self, obs: torch.Tensor, batch: dict) -> torch.Tensor:
+        """The training-only loss on the pointer's yaw map (PixelDiVLA); 0 here."""
+        return obs.new_zeros((), dtype=torch.float32)
+
     # ------------------------------------------------------------------ the LM
     def _prefix(self, obs: torch.Tensor, state_n: torch.Tensor) -> torch.Tensor:
         """(B, obs_dim), normalized (B, S) state -> (B, P, d) object tokens, then one token of the
@@ -168,7 +172,8 @@ class ObjectDiVLA(SlotPolicy):
         this process's part of a data-parallel batch (models/common/data_parallel.py). With a
         subgoal head (PrivilegedConfig.subgoal_weight; ``subgoal`` (B, D) raw rows in the batch)
         ``loss`` adds subgoal_weight * ``subgoal_loss``, and with lm.pointer_target_weight (PixelDiVLA;
-        ``pointer_target`` (B, V) in the batch) that weight * ``pointer_loss``."""
+        ``pointer_target`` (B, V) in the batch) that weight * ``pointer_loss``, and with
+        lm.pointer_yaw_weight (``pointer_yaw`` (B, V, 2) too) that weight * ``yaw_loss``."""
         obs, state = batch["obs"].float(), batch["state"].float()
         self._check(obs, state)
         ids, mask, labels = batch["input_ids"], batch["attention_mask"], batch["labels"]
@@ -192,10 +197,11 @@ class ObjectDiVLA(SlotPolicy):
         diff = self.decoder.loss(actions, batch.get("action_is_pad"), cond, state_n, reasoning, self._emb, generator,
                                  shard=shard)
         sub = self._subgoal_loss(self._subgoal_input(cond, h, end, obs, state_n), batch, state)
-        point = self._pointer_loss(h, end, obs, batch)
+        point, yaw = self._pointer_loss(h, end, obs, batch), self._yaw_loss(obs, batch)
         return {"loss": diff + self.config.lm.ntp_weight * ntp + self.config.subgoal_weight * sub
-                + self.config.lm.pointer_target_weight * point,
-                "diffusion_loss": diff, "ntp_loss": ntp, "subgoal_loss": sub, "pointer_loss": point}
+                + self.config.lm.pointer_target_weight * point + self.config.lm.pointer_yaw_weight * yaw,
+                "diffusion_loss": diff, "ntp_loss": ntp, "subgoal_loss": sub, "pointer_loss": point,
+                "yaw_loss": yaw}
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()

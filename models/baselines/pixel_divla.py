@@ -24,7 +24,9 @@ and an MLP over the attended tokens adds to the condition (another departure: a 
 with ``lm.pointer_values = "geometry"`` the MLP reads only the attended (u, v, score), and with
 ``lm.pointer_subgoal`` the training-only subgoal head reads them (and the state) too; with
 ``lm.pointer_target_weight`` a training-only cross-entropy teaches the attention which token
-detects the object the grasp ends at.
+detects the object the grasp ends at; with ``lm.pointer_values = "geometry_yaw"`` each token also
+hands on two numbers that a linear map makes of its encoder feature and view, which
+``lm.pointer_yaw_weight`` teaches to be the object's double-angle yaw in the view.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from .slot_policy import slot_encoder
 from .slots import expand_image_tokens
 
 POINTER_GEOMETRY = 3  # an image token's first entries: (u, v) in the view, the peak's score
+POINTER_YAW = 2  # the yaw map's outputs: cos 2d, sin 2d of the object's yaw in the view
 
 
 class PixelDiVLA(ObjectDiVLA):
@@ -58,13 +61,15 @@ class PixelDiVLA(ObjectDiVLA):
         self.view_emb = nn.Embedding(v, width)  # which camera a token comes from
         self.slot_in.apply(init_weights)
         self.view_emb.apply(init_weights)
-        self.pointer_key = self.pointer_query = self.pointer_mlp = None
+        self.pointer_key = self.pointer_query = self.pointer_mlp = self.pointer_yaw = None
         if self.config.lm.token_pointer:
             dt = d + 4 * self.config.token_fourier
             self.pointer_key = nn.Linear(dt, width)
             self.pointer_query = nn.Linear(width, v * width)
+            if self.config.lm.pointer_values == "geometry_yaw":  # one map for all views: feature + view one-hot
+                self.pointer_yaw = nn.Linear(self._feature_dim() + v, POINTER_YAW)
             values = {"geometry": POINTER_GEOMETRY, "geometry_feature": POINTER_GEOMETRY + self._feature_dim(),
-                      "token": dt}[self.config.lm.pointer_values]
+                      "geometry_yaw": POINTER_GEOMETRY + POINTER_YAW, "token": dt}[self.config.lm.pointer_values]
             self.pointer_mlp = slot_encoder(self.config, in_dim=v * values)  # the skip's MLP over V attended values
         super()._build_last()
 
@@ -103,6 +108,35 @@ class PixelDiVLA(ObjectDiVLA):
         picked = weights.gather(2, target.clamp(min=0)[..., None])[..., 0]
         return -torch.log(picked[keep].clamp(min=1e-8)).mean()
 
+    def _yaw_loss(self, obs, batch):
+        if not self.config.lm.pointer_yaw_weight > 0:
+            return super()._yaw_loss(obs, batch)
+        for key, shape in (("pointer_target", "(B, V): each view's index of the target object's token, -1 none"),
+                           ("pointer_yaw", "(B, V, 2): the object's cos 2d, sin 2d in each labelled view")):
+            if key not in batch:
+                raise ValueError(f"lm.pointer_yaw_weight={self.config.lm.pointer_yaw_weight} needs batch[{key!r}] "
+                                 f"{shape}")
+        target = batch["pointer_target"].long()
+        keep = target >= 0
+        if not bool(keep.any()):
+            return obs.new_zeros(())
+        yaw = self.token_yaws(self.view_tokens(obs))  # (B, V, K, 2)
+        picked = yaw.gather(2, target.clamp(min=0)[..., None, None].expand(-1, -1, 1, POINTER_YAW))[:, :, 0]
+        return ((picked - batch["pointer_yaw"].float()) ** 2).sum(-1)[keep].mean()
+
+    def token_yaws(self, t: torch.Tensor) -> torch.Tensor:
+        """The yaw map (lm.pointer_values "geometry_yaw") of (B, V, K, D') expanded tokens -> (B, V, K, 2)."""
+        v, k, d = self.config.image_tokens
+        onehot = torch.eye(v, dtype=t.dtype, device=t.device)[None, :, None].expand(t.shape[0], v, k, v)
+        return self.pointer_yaw(torch.cat([t[..., d - self._feature_dim():d], onehot], -1))
+
+    def view_tokens(self, obs: torch.Tensor) -> torch.Tensor:
+        """(B, obs_dim) observations -> the image tokens with their Fourier features (B, V, K, D')."""
+        v, k, d = self.config.image_tokens
+        dt = d + 4 * self.config.token_fourier
+        t = expand_image_tokens(obs, self.config.image_tokens, self.config.token_fourier)[:, :v * k * dt]
+        return t.reshape(obs.shape[0], v, k, dt)
+
     def _prefix(self, obs: torch.Tensor, state_n: torch.Tensor) -> torch.Tensor:
         v, k, d = self.config.image_tokens
         d += 4 * self.config.token_fourier
@@ -132,11 +166,9 @@ class PixelDiVLA(ObjectDiVLA):
         """The pointer (lm.token_pointer): (B, K_a, width) action-token states and (B, obs_dim)
         observations -> the attended values of each view (B, V, D'), the whole token or with
         lm.pointer_values "geometry" its (u, v, score) ("geometry_feature": and the encoder's
-        feature), and the attention (B, V, K)."""
-        v, k, d = self.config.image_tokens
-        dt, width, b = d + 4 * self.config.token_fourier, self.config.lm.width, obs.shape[0]
-        t = expand_image_tokens(obs, self.config.image_tokens, self.config.token_fourier)[:, :v * k * dt]
-        t = t.reshape(b, v, k, dt)
+        feature; "geometry_yaw": and the yaw map's two numbers), and the attention (B, V, K)."""
+        v, d, width, b = self.config.image_tokens[0], self.config.image_tokens[2], self.config.lm.width, obs.shape[0]
+        t = self.view_tokens(obs)
         query = self.pointer_query(action_states.mean(1)).reshape(b, v, 1, width)
         weights = torch.softmax((self.pointer_key(t) * query).sum(-1) / math.sqrt(width), dim=-1)
         kind = self.config.lm.pointer_values
@@ -144,6 +176,8 @@ class PixelDiVLA(ObjectDiVLA):
             values = t[..., :POINTER_GEOMETRY]
         elif kind == "geometry_feature":
             values = torch.cat([t[..., :POINTER_GEOMETRY], t[..., d - self._feature_dim():d]], -1)
+        elif kind == "geometry_yaw":
+            values = torch.cat([t[..., :POINTER_GEOMETRY], self.token_yaws(t)], -1)
         else:
             values = t
         return (weights[..., None] * values).sum(2), weights

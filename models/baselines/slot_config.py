@@ -12,7 +12,7 @@ from .tcp import TCP_DIM
 
 SLOT_ORDERS = ("identity", "nearest")
 ACTION_SPACES = ("joint", "tcp")
-POINTER_VALUES = ("token", "geometry", "geometry_feature")  # ObjectLMConfig.pointer_values
+POINTER_VALUES = ("token", "geometry", "geometry_feature", "geometry_yaw")  # ObjectLMConfig.pointer_values
 
 
 @dataclass
@@ -55,6 +55,10 @@ class ObjectLMConfig:
     # scores and Fourier features), which carries the object's yaw in the view (the encoder's
     # rotation head reads it): with the attention taught where to look (pointer_target_weight),
     # the geometry-only pointer closed within 1.5 cm of objects but at the wrong grasp yaw.
+    # "geometry_yaw": the (u, v, score) and two numbers a linear map (shared by the views) makes
+    # of each token's encoder feature and view, taught by pointer_yaw_weight to be the object's
+    # double-angle yaw in that view (cos 2d, sin 2d): a ridge probe decoded it to 9 deg median
+    # on held-out views, where the whole feature (16 numbers) let the MLP memorise.
     pointer_values: str = "token"
     # With token_pointer and PrivilegedConfig.subgoal_weight > 0: the training-only subgoal head
     # reads the pointer's attended values and the state instead of the decoder's condition, so
@@ -69,6 +73,11 @@ class ObjectLMConfig:
     # the pointer looked at the phrase's category in 8-43% of held-out views; a probe whose
     # attention was taught where to look read the object's position to 1.2-2.0 cm.
     pointer_target_weight: float = 0.0
+    # With pointer_values "geometry_yaw": the weight of a training-only squared error between the
+    # yaw map of each labelled token (the pointer target's) and the object's double-angle yaw in
+    # that view, from the recorded poses (the trainer's ``pointer_yaw`` (B, V, 2)). 0: the map
+    # learns only through the diffusion loss.
+    pointer_yaw_weight: float = 0.0
 
     def __post_init__(self):
         if self.width % self.heads:
@@ -82,6 +91,11 @@ class ObjectLMConfig:
             raise ConfigError(f"lm.pointer_values must be one of {POINTER_VALUES}, got {self.pointer_values!r}")
         if not self.pointer_target_weight >= 0:
             raise ConfigError(f"lm.pointer_target_weight must be >= 0, got {self.pointer_target_weight}")
+        if not self.pointer_yaw_weight >= 0:
+            raise ConfigError(f"lm.pointer_yaw_weight must be >= 0, got {self.pointer_yaw_weight}")
+        if self.pointer_yaw_weight > 0 and self.pointer_values != "geometry_yaw":
+            raise ConfigError("lm.pointer_yaw_weight teaches the pointer's yaw map: it needs "
+                              f"lm.pointer_values 'geometry_yaw', got {self.pointer_values!r}")
 
 
 @dataclass
@@ -225,4 +239,5 @@ ADDED_LATER.update({(PrivilegedConfig, "slot_order"): "identity", (PrivilegedCon
                      (PrivilegedConfig, "token_fourier"): 0, (PrivilegedConfig, "subgoal_weight"): 0.0,
                      (ObjectLMConfig, "state_token"): False, (ObjectLMConfig, "slot_skip"): False,
                      (ObjectLMConfig, "token_pointer"): False, (ObjectLMConfig, "pointer_values"): "token",
-                     (ObjectLMConfig, "pointer_subgoal"): False, (ObjectLMConfig, "pointer_target_weight"): 0.0})
+                     (ObjectLMConfig, "pointer_subgoal"): False, (ObjectLMConfig, "pointer_target_weight"): 0.0,
+                     (ObjectLMConfig, "pointer_yaw_weight"): 0.0})

@@ -68,8 +68,8 @@ def test_it_learns_to_name_the_object_and_to_reach_where_it_lies():
         text = collate_text(TOKENIZER, [INSTRUCTION] * 64, names, max_len=16)
         out = model.compute_loss({"obs": obs, "state": torch.zeros(64, 8), "actions": actions, **text},
                                  generator=gen)
-        assert set(out) == {"loss", "diffusion_loss", "ntp_loss", "subgoal_loss", "pointer_loss"}
-        assert float(out["subgoal_loss"]) == float(out["pointer_loss"]) == 0.0  # the paper's loss
+        assert set(out) == {"loss", "diffusion_loss", "ntp_loss", "subgoal_loss", "pointer_loss", "yaw_loss"}
+        assert float(out["subgoal_loss"]) == float(out["pointer_loss"]) == float(out["yaw_loss"]) == 0.0  # the paper's loss
         torch.testing.assert_close(out["loss"], out["diffusion_loss"] + 10.0 * out["ntp_loss"])
         opt.zero_grad()
         out["loss"].backward()

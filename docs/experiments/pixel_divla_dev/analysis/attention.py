@@ -2,6 +2,8 @@
 attention weight, and whether the most-attended token is a detection (score > 0.3) of the
 phrase's category, and whether it is the token that detects the object the grasp ends holding
 (training/category_encoder.py pointer_targets, the --pointer-target-weight label) where one does.
+With a yaw pointer (--pointer-values geometry_yaw) also the yaw map's error on every labelled
+held-out view: the decoded double-angle yaw against the object's (pointer_yaws), mod 180 deg.
 Usage: attention.py CKPT DATA [FRAMES]"""
 import sys
 
@@ -10,7 +12,7 @@ import torch
 
 from divla_drake.policies.resolve import resolve_policy
 from divla_drake.training.category_encoder import load_token_cache
-from divla_drake.training.slot_policy import build_arrays
+from divla_drake.training.slot_arrays import build_arrays
 
 CATS = ["toy car", "knit glove", "stuffed toy", "hex key"]  # the encoder's category order
 spec, data = sys.argv[1], sys.argv[2]
@@ -53,3 +55,15 @@ for i in idx:
 print(f"{spec}: {len(idx)} frames; max attention per view median {np.median(peak):.2f} (uniform {1 / k:.2f}); "
       f"front/side argmax token is a detection of the phrase's category: {np.mean(hit):.0%}; "
       f"argmax is the grasped object's token: {np.mean(on_target):.0%} of {len(on_target)} labelled views")
+if model.pointer_yaw is not None:
+    rows, views = np.nonzero(arr["pointer_target"] >= 0)
+    with torch.no_grad():
+        t = model.view_tokens(torch.from_numpy(arr["obs"][rows].copy()))
+        yaw = model.token_yaws(t)[torch.arange(len(rows)), torch.from_numpy(views),
+                                  torch.from_numpy(arr["pointer_target"][rows, views])].numpy()
+    label = arr["pointer_yaw"][rows, views]
+    err = np.degrees(np.abs((np.arctan2(yaw[:, 1], yaw[:, 0]) - np.arctan2(label[:, 1], label[:, 0]) + np.pi)
+                            % (2 * np.pi) - np.pi)) / 2
+    print(f"yaw map on {len(err)} labelled views: median error {np.median(err):.0f} deg, within 15 deg "
+          f"{np.mean(err <= 15):.0%}; per view median " + ", ".join(
+              f"{np.median(err[views == view]):.0f}" for view in range(v) if (views == view).any()))
