@@ -443,6 +443,16 @@ def test_pointer_targets_pick_the_detection_of_the_object_the_phrase_ends_holdin
     np.testing.assert_allclose(np.linalg.norm(yaw[0], axis=1), 1.0, atol=1e-6)
 
 
+def _fit_alone(model, batch: dict, key: str, *, lr: float, steps: int) -> float:
+    """``steps`` Adam steps on the loss term ``key`` of ``model.compute_loss`` alone; its value after."""
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    for _ in range(steps):
+        opt.zero_grad()
+        model.compute_loss(batch, generator=torch.Generator().manual_seed(1))[key].backward()
+        opt.step()
+    return float(model.compute_loss(batch)[key].detach())
+
+
 def test_the_pointer_target_loss_is_the_attention_cross_entropy_and_teaches_the_pointer():
     from divla_drake.models.common.tokenizer import collate_text
 
@@ -468,12 +478,8 @@ def test_the_pointer_target_loss_is_the_attention_cross_entropy_and_teaches_the_
     torch.testing.assert_close(out["pointer_loss"], expected)
     torch.testing.assert_close(out["loss"], out["diffusion_loss"] + 10 * out["ntp_loss"] + out["pointer_loss"])
     model.point = point
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    for _ in range(60):  # the loss alone moves the attention onto the targets
-        opt.zero_grad()
-        model.compute_loss(batch, generator=torch.Generator().manual_seed(1))["pointer_loss"].backward()
-        opt.step()
-    assert float(model.compute_loss(batch)["pointer_loss"].detach()) < 0.2 * float(expected.detach())
+    # The loss alone moves the attention onto the targets.
+    assert _fit_alone(model, batch, "pointer_loss", lr=3e-3, steps=60) < 0.2 * float(expected.detach())
     none = {**batch, "pointer_target": torch.full((2, 3), -1)}
     assert float(model.compute_loss(none)["pointer_loss"].detach()) == 0.0
     with pytest.raises(ValueError, match="needs batch\\['pointer_target'\\]"):
@@ -516,12 +522,8 @@ def test_a_yaw_pointer_hands_on_a_learned_yaw_and_its_loss_teaches_it():
     torch.testing.assert_close(out["yaw_loss"], expected)
     torch.testing.assert_close(out["loss"], out["diffusion_loss"] + 10 * out["ntp_loss"] + out["pointer_loss"]
                                + out["yaw_loss"])
-    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
-    for _ in range(100):  # its loss alone fits the map to the labels
-        opt.zero_grad()
-        model.compute_loss(batch, generator=torch.Generator().manual_seed(1))["yaw_loss"].backward()
-        opt.step()
-    assert float(model.compute_loss(batch)["yaw_loss"].detach()) < 0.2 * float(expected.detach())
+    # Its loss alone fits the map to the labels.
+    assert _fit_alone(model, batch, "yaw_loss", lr=1e-2, steps=100) < 0.2 * float(expected.detach())
     with pytest.raises(ValueError, match="needs batch\\['pointer_yaw'\\]"):
         model.compute_loss({key: val for key, val in batch.items() if key != "pointer_yaw"})
     with pytest.raises(ConfigError, match="pointer_yaw_weight teaches the pointer's yaw map: it needs"):
