@@ -155,6 +155,9 @@ def test_sorting_and_vqa_default_to_the_pixel_divla_on_views_state_and_instructi
     cfg = policy.policy.model.config
     assert cfg.image_tokens is not None and cfg.absent_region is None
     assert cfg.lm.reasoning_injection and cfg.lm.ntp_weight == 10.0
+    # The recipe its model card documents: the yaw pointer over Fourier-coded image tokens, no joint velocities.
+    assert cfg.lm.token_pointer and cfg.lm.pointer_values == "geometry_yaw"
+    assert cfg.token_fourier == 6 and cfg.velocity_scale is None
     assert policy.encoder.camera_names == ["front", "side", "wrist"]
     policy.reset(0)
     views = {c: np.zeros((224, 224, 3), np.uint8) for c in ("front", "side", "wrist")}
@@ -218,6 +221,8 @@ def test_the_pixel_comparison_arms_share_the_defaults_encoder_data_and_budget(na
         assert cfg.lm is None
     else:
         assert cfg.lm.reasoning_injection is injection and cfg.lm.slot_skip and cfg.lm.ntp_weight == 10.0
+        assert cfg.lm.token_pointer and cfg.lm.pointer_values == "geometry_yaw"
+    assert cfg.token_fourier == 6 and cfg.velocity_scale is None
     default_dir, _ = read_pipeline(divla_eval.DIVLA_CHECKPOINT, {})
     meta, default = read_metadata(policy_dir), read_metadata(default_dir)
     for key in ("step", "samples"):
