@@ -224,6 +224,35 @@ def test_token_fourier_features_resolve_a_token_coordinate_and_reach_both_paths(
         PrivilegedConfig(**{**base, "image_tokens": None}, token_fourier=2)
 
 
+def test_the_token_cache_of_a_grown_directory_reuses_its_ticks_and_computes_the_new_ones(expert_dir, tmp_path):
+    import shutil
+
+    from divla_drake.training.category_encoder import cache_tokens
+
+    data = tmp_path / "data"
+    shutil.copytree(expert_dir, data)
+    _pipeline(tmp_path)
+    path = cache_tokens(tmp_path / "encoder", data, stride=4, threads=1)
+    with np.load(path) as z:
+        fresh, n_old = z["tokens"].copy(), len(z["files"])
+        marked = {k: z[k] for k in z.files}
+    assert np.abs(fresh).max() > 0
+    # Mark the cached ticks (zeros) to tell a reused tick from a recomputed one.
+    np.savez(path, **{**marked, "tokens": np.zeros_like(fresh)})
+    # The directory grows by a second episode (collect resuming into it with new seeds).
+    entry = json.loads((data / "index.jsonl").read_text().splitlines()[0])
+    copy = {**entry, "file": "seen_seed999999.mcap", "seed": 999999}
+    shutil.copy(data / entry["file"], data / copy["file"])
+    with open(data / "index.jsonl", "a") as f:
+        f.write(json.dumps(copy) + "\n")
+    cache_tokens(tmp_path / "encoder", data, stride=4, threads=1)
+    with np.load(path) as z:
+        files, tokens = z["files"], z["tokens"]
+    assert len(files) == 2 * n_old and (files == copy["file"]).sum() == n_old
+    assert not tokens[files == entry["file"]].any()  # reused, not recomputed
+    np.testing.assert_array_equal(tokens[files == copy["file"]], fresh)  # the new episode's, computed
+
+
 def test_openloop_scores_a_pixel_pipeline_on_its_cached_tokens(expert_dir, tmp_path, capsys):
     import shutil
 

@@ -412,7 +412,8 @@ def pointer_yaws(target: np.ndarray, X_tool: list, R: np.ndarray, xyz_end: np.nd
 def cache_tokens(encoder_dir, data_dir, *, stride: int = 2, threads: int = 1, batch: int = 16,
                  progress: bool = True) -> Path:
     """Writes the frozen encoder's tokens of every ``stride``-th tick of ``data_dir`` (module
-    docstring); returns the file. An existing cache of the same encoder and data is kept."""
+    docstring); returns the file. An existing cache of the same encoder and data is kept; of a
+    directory that has grown since, its ticks are reused and only the new ones computed."""
     import torch
     from tqdm import tqdm
 
@@ -425,17 +426,28 @@ def cache_tokens(encoder_dir, data_dir, *, stride: int = 2, threads: int = 1, ba
     ds = EpisodeDataset(data_dir, image_size=enc.cameras[0].width, camera_names=[c.name for c in enc.cameras],
                         cache="jpeg", progress=progress)
     fingerprint = json.dumps(ds.fingerprint(), sort_keys=True)
+    samples = kept_samples(ds, stride)
+    files = np.array([ds.episodes[e]["file"] for e in samples[:, 0]])
+    tokens = np.zeros((len(samples), len(enc.cameras), enc.net.tokens_per_view, enc.net.token_dim), np.float16)
+    todo = np.ones(len(samples), bool)
     if path.is_file():
         with np.load(path) as old:
             if str(old["fingerprint"]) == fingerprint and int(old["stride"]) == stride:
                 return path
-    samples = kept_samples(ds, stride)
-    tokens = np.zeros((len(samples), len(enc.cameras), enc.net.tokens_per_view, enc.net.token_dim), np.float16)
-    for s in tqdm(range(0, len(samples), batch), desc="tokens", unit="batch", disable=not progress):
-        idx = range(s, min(s + batch, len(samples)))
+            # Episodes added to the directory (collect resumes into it): the ticks the old cache
+            # holds are kept (the same encoder, by the file's name), only the new ones computed.
+            have = {(f, int(k)): i for i, (f, k) in enumerate(zip(old["files"].tolist(), old["ticks"].tolist()))}
+            hit = [(j, have[(f, int(k))]) for j, (f, k) in enumerate(zip(files.tolist(), samples[:, 1].tolist()))
+                   if (f, int(k)) in have]
+            if hit:
+                j, i = map(np.array, zip(*hit))
+                tokens[j] = old["tokens"][i]
+                todo[j] = False
+    pending = np.flatnonzero(todo)
+    for s in tqdm(range(0, len(pending), batch), desc="tokens", unit="batch", disable=not progress):
+        idx = pending[s:s + batch]
         views = torch.stack([ds.views(*samples[i]) for i in idx])
-        tokens[s:s + len(idx)] = enc.net.tokens(views).numpy()
-    files = np.array([ds.episodes[e]["file"] for e in samples[:, 0]])
+        tokens[idx] = enc.net.tokens(views).numpy()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".part.npz")
     np.savez(tmp, tokens=tokens, files=files, ticks=samples[:, 1], stride=stride, fingerprint=fingerprint)
