@@ -120,6 +120,30 @@ def test_a_pixel_pipeline_acts_on_the_views_state_and_instruction_alone(tmp_path
         policy.infer(obs)
 
 
+def test_the_ddim_steps_option_samples_in_that_many_steps_on_its_own_copy(tmp_path):
+    cameras = _pipeline(tmp_path)
+    rng = np.random.default_rng(0)
+    obs = {"images": {c.name: rng.integers(0, 255, (224, 224, 3), dtype=np.uint8) for c in cameras},
+           "state": np.array([0.1, -0.4, 0.0, -2.3, 0.0, 2.0, 0.8, 0.04]), "instruction": INSTRUCTION,
+           "joint_state": np.zeros(18)}
+    trained = resolve_policy(str(tmp_path))
+    fast = resolve_policy(f"{tmp_path}?ddim_steps=3")
+    assert fast.policy.model is not trained.policy.model
+    assert trained.policy.model.config.decoder.num_inference_steps == 10
+    calls = []
+    for policy in (trained, fast):
+        dec = policy.policy.model.decoder
+        dec.denoise = lambda *a, _f=dec.denoise, **k: calls.append(1) or _f(*a, **k)
+        policy.reset(0)
+        out = policy.infer(obs)
+        del dec.denoise
+        assert np.isfinite(out["actions"]).all()
+    assert len(calls) == 10 + 3
+    for bad in ("0", "2.5", "1000"):
+        with pytest.raises(PolicyLoadError, match="ddim_steps must be a whole number in \\[1, 100\\]"):
+            resolve_policy(f"{tmp_path}?ddim_steps={bad}")
+
+
 def test_a_pixel_checkpoint_without_its_encoder_is_named(tmp_path):
     _pipeline(tmp_path)
     with pytest.raises(PolicyLoadError, match="reads image tokens: pass its encoder"):

@@ -33,9 +33,9 @@ def _load_checkpoint_policy(path: str):
 @lru_cache(maxsize=4)
 def _load_privileged_policy(path: str, position_noise: float = 0.0, yaw_noise: float = 0.0,
                             localizer: str | None = None, track: float = 1.0, hold: float = 1.0,
-                            encoder: str | None = None):
+                            encoder: str | None = None, ddim_steps: float | None = None):
     policy = PrivilegedPolicy.from_checkpoint(path, position_noise=position_noise, yaw_noise=yaw_noise,
-                                              hold=hold)
+                                              hold=hold, ddim_steps=ddim_steps)
     if policy.model.config.image_tokens is not None or encoder is not None:
         return _pixel_policy(path, policy, encoder, localizer, position_noise or yaw_noise)
     if localizer is None:
@@ -76,7 +76,7 @@ def _pixel_policy(path: str, policy, encoder: str | None, localizer: str | None,
 
 # Options a checkpoint path takes as a query string ("ckpt/x?position_noise=0.02"), per kind;
 # all are numbers but the localizer and the encoder, paths.
-PRIVILEGED_OPTIONS = ("position_noise", "yaw_noise", "localizer", "track", "hold", "encoder")
+PRIVILEGED_OPTIONS = ("position_noise", "yaw_noise", "localizer", "track", "hold", "encoder", "ddim_steps")
 PATH_OPTIONS = ("localizer", "encoder")
 
 
@@ -141,7 +141,8 @@ def resolve_policy(spec: str):
     axis, and of SIGMA rad about the vertical, fixed per object and episode, on the object poses it
     sees; or ``PATH?localizer=LOC``: the poses estimated from the camera views by the localizer
     LOC, divla_drake/localizer.py, instead of the true ones, kept across queries unless
-    ``&track=0``). Anything else (an object with ``infer(obs)``, built in
+    ``&track=0``; ``&ddim_steps=K`` samples the chunk in K DDIM steps instead of the trained
+    count, trading the decoder's time against its outputs). Anything else (an object with ``infer(obs)``, built in
     a notebook or a test) is passed on as it is.
     """
     if not isinstance(spec, (str, Path)):

@@ -91,6 +91,18 @@ def trim_left_pad(text: dict) -> dict:
 
 
 
+def set_ddim_steps(model, steps: float) -> None:
+    """Makes ``model``'s decoder sample in ``steps`` DDIM steps (the ``ddim_steps`` policy option)."""
+    import dataclasses
+
+    cfg = model.config.decoder
+    if not (float(steps).is_integer() and 1 <= steps <= cfg.num_train_timesteps):
+        raise ValueError(f"ddim_steps must be a whole number in [1, {cfg.num_train_timesteps}] (the "
+                         f"trained diffusion steps), got {steps}; the checkpoint's own is {cfg.num_inference_steps}")
+    # The decoder holds the same config object: both read the new count.
+    cfg.num_inference_steps = dataclasses.replace(cfg, num_inference_steps=int(steps)).num_inference_steps
+
+
 class PrivilegedPolicy:
     """A trained privileged policy as an ``infer(obs)`` policy that also reads ``obs["object_poses"]``
     ({body name: X_WO (4, 4)}), which systems/privileged_policy_system.py provides."""
@@ -122,11 +134,16 @@ class PrivilegedPolicy:
         self._episode_seed, self._errors = int(seed), {}
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, **noise) -> PrivilegedPolicy:
-        """noise: ``position_noise`` and ``yaw_noise`` (see the constructor)."""
+    def from_checkpoint(cls, path: str | Path, *, ddim_steps: float | None = None, **noise) -> PrivilegedPolicy:
+        """noise: ``position_noise``, ``yaw_noise`` and ``hold`` (see the constructor);
+        ``ddim_steps``: sample in that many DDIM steps instead of the checkpoint's count (this
+        freshly loaded model only)."""
         from divla_drake.models.baselines.checkpoint import load_privileged
 
-        return cls(load_privileged(path), **noise)
+        model = load_privileged(path)
+        if ddim_steps is not None:
+            set_ddim_steps(model, ddim_steps)
+        return cls(model, **noise)
 
     def pose_error(self, name: str) -> tuple[np.ndarray, float]:
         """The perception error of body ``name`` in this episode: a position offset (3,) and a yaw
