@@ -275,6 +275,22 @@ def test_the_token_cache_of_a_grown_directory_reuses_its_ticks_and_computes_the_
     assert len(files) == 2 * n_old and (files == copy["file"]).sum() == n_old
     assert not tokens[files == entry["file"]].any()  # reused, not recomputed
     np.testing.assert_array_equal(tokens[files == copy["file"]], fresh)  # the new episode's, computed
+    # A recovery episode the learner finished before its handover: no expert tick, none cached,
+    # and the trainer's arrays skip it instead of calling the cache incomplete.
+    from divla_drake.training.category_encoder import load_token_cache
+    from divla_drake.training.slot_arrays import build_arrays
+
+    done = {**entry, "file": "seen_seed999998_recovery.mcap", "seed": 999998, "kind": "recovery",
+            "lead": "ckpt", "expert_from_s": 1e3}
+    shutil.copy(data / entry["file"], data / done["file"])
+    with open(data / "index.jsonl", "a") as f:
+        f.write(json.dumps(done) + "\n")
+    cache_tokens(tmp_path / "encoder", data, stride=4, threads=1)
+    with np.load(path) as z:
+        assert done["file"] not in set(z["files"].tolist()) and len(z["files"]) == 2 * n_old
+    arr = build_arrays(data, 8, progress=False, action_space="tcp", tokens=load_token_cache(data, tmp_path / "encoder"))
+    used = {arr["dataset"].episodes[e]["file"] for e in arr["where"][:, 0].tolist()}
+    assert len(arr["obs"]) == 2 * n_old and used == {entry["file"], copy["file"]}
 
 
 def test_openloop_scores_a_pixel_pipeline_on_its_cached_tokens(expert_dir, tmp_path, capsys):

@@ -352,6 +352,9 @@ def load_token_cache(data: str | Path, encoder: str | Path) -> dict:
 def token_rows(tokens: dict, ep: dict, data) -> tuple[np.ndarray, np.ndarray]:
     """The ticks of episode ``ep`` that the cache holds (from its settle on) and their tokens."""
     rows = np.flatnonzero(tokens["files"] == ep["file"])
+    if not len(rows) and ep["start"] >= len(ep["t"]):
+        # A recovery episode the learner finished before its handover has no expert tick to cache.
+        return np.zeros(0, np.int64), tokens["tokens"][:0]
     if not len(rows):
         raise UsageError(f"the token cache of {data} lacks {ep['file']}: re-run python -m divla_drake.encoder "
                          f"cache after collecting into it")
