@@ -100,14 +100,19 @@ def _pipeline(tmp_path):
     return cameras
 
 
+def _views_obs(cameras, seed: int) -> dict:
+    """Random views of the station's cameras, a fixed arm state at rest and the instruction."""
+    rng = np.random.default_rng(seed)
+    return {"images": {c.name: rng.integers(0, 255, (224, 224, 3), dtype=np.uint8) for c in cameras},
+            "state": np.array([0.1, -0.4, 0.0, -2.3, 0.0, 2.0, 0.8, 0.04]), "instruction": INSTRUCTION,
+            "joint_state": np.zeros(18)}
+
+
 def test_a_pixel_pipeline_acts_on_the_views_state_and_instruction_alone(tmp_path):
     cameras = _pipeline(tmp_path)
     policy = resolve_policy(str(tmp_path))
     assert isinstance(policy, PixelPolicy) and policy.observes_object_poses is False
-    rng = np.random.default_rng(0)
-    obs = {"images": {c.name: rng.integers(0, 255, (224, 224, 3), dtype=np.uint8) for c in cameras},
-           "state": np.array([0.1, -0.4, 0.0, -2.3, 0.0, 2.0, 0.8, 0.04]), "instruction": INSTRUCTION,
-           "joint_state": np.zeros(18)}
+    obs = _views_obs(cameras, seed=0)
     policy.reset(0)
     out = policy.infer(obs)
     assert out["actions"].shape == (8, 8) and np.isfinite(out["actions"]).all()
@@ -122,10 +127,7 @@ def test_a_pixel_pipeline_acts_on_the_views_state_and_instruction_alone(tmp_path
 
 def test_the_ddim_steps_option_samples_in_that_many_steps_on_its_own_copy(tmp_path):
     cameras = _pipeline(tmp_path)
-    rng = np.random.default_rng(0)
-    obs = {"images": {c.name: rng.integers(0, 255, (224, 224, 3), dtype=np.uint8) for c in cameras},
-           "state": np.array([0.1, -0.4, 0.0, -2.3, 0.0, 2.0, 0.8, 0.04]), "instruction": INSTRUCTION,
-           "joint_state": np.zeros(18)}
+    obs = _views_obs(cameras, seed=0)
     trained = resolve_policy(str(tmp_path))
     fast = resolve_policy(f"{tmp_path}?ddim_steps=3")
     assert fast.policy.model is not trained.policy.model
@@ -189,10 +191,7 @@ def test_a_pixel_pipeline_is_served_and_answers_as_in_process(tmp_path):
     from divla_drake.systems.remote_policy import RemotePolicy
 
     cameras = _pipeline(tmp_path)
-    rng = np.random.default_rng(1)
-    obs = {"images": {c.name: rng.integers(0, 255, (224, 224, 3), dtype=np.uint8) for c in cameras},
-           "state": np.array([0.1, -0.4, 0.0, -2.3, 0.0, 2.0, 0.8, 0.04]), "instruction": INSTRUCTION,
-           "joint_state": np.zeros(18)}
+    obs = _views_obs(cameras, seed=1)
     local = resolve_policy(str(tmp_path))
     server = serve.PolicyServer.from_checkpoint(tmp_path, port=0)
     with server.running() as url, RemotePolicy(url, timeout_s=60) as client:

@@ -93,14 +93,12 @@ def trim_left_pad(text: dict) -> dict:
 
 def set_ddim_steps(model, steps: float) -> None:
     """Makes ``model``'s decoder sample in ``steps`` DDIM steps (the ``ddim_steps`` policy option)."""
-    import dataclasses
-
     cfg = model.config.decoder
     if not (float(steps).is_integer() and 1 <= steps <= cfg.num_train_timesteps):
         raise ValueError(f"ddim_steps must be a whole number in [1, {cfg.num_train_timesteps}] (the "
                          f"trained diffusion steps), got {steps}; the checkpoint's own is {cfg.num_inference_steps}")
     # The decoder holds the same config object: both read the new count.
-    cfg.num_inference_steps = dataclasses.replace(cfg, num_inference_steps=int(steps)).num_inference_steps
+    cfg.num_inference_steps = int(steps)
 
 
 class PrivilegedPolicy:
