@@ -97,6 +97,7 @@ def _index_entry(rec: dict, file: str | None) -> dict:
         "ok": bool(ok),
         **({"kind": "recovery", "lead": rec["lead"], "expert_from_s": rec.get("expert_from_s")}
            if rec.get("lead") is not None else {}),
+        **({"unlabelled_s": rec["unlabelled_s"]} if rec.get("unlabelled_s") else {}),
     }
 
 

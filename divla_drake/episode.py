@@ -116,6 +116,24 @@ def _simulate(simulator, station, monitor_ctx, approach: _ClosestApproach, swap)
     return trace, error
 
 
+def _unlabelled_fields(policy_system, scenario) -> dict:
+    """A corrective demonstration's deliberate errors (ScriptedExpert hover_error) as
+    ``unlabelled_s`` runs of tick times, which training skips; {} for any other episode."""
+    times = policy_system.unlabelled_times() if hasattr(policy_system, "unlabelled_times") else []
+    return {"unlabelled_s": tick_intervals(times, 1.0 / scenario.policy_rate_hz)} if times else {}
+
+
+def tick_intervals(times, period: float) -> list[list[float]]:
+    """Sorted tick times as [first, last] runs of consecutive ticks (`period` s apart)."""
+    runs: list[list[float]] = []
+    for t in times:
+        if runs and t - runs[-1][1] <= 1.5 * period:
+            runs[-1][1] = float(t)
+        else:
+            runs.append([float(t), float(t)])
+    return runs
+
+
 def _recording_metadata(scenario, seed, policy, instruction, placed) -> dict:
     """The MCAP "episode" record: what was run, the objects' labels, and which physics ran it
     (the sorting physics changed on 2026-12-24: docs/experiments/contact.md)."""
@@ -201,6 +219,7 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
                                         [o.display for o in library()])
         sim_time = context.get_time()
         lead_fields = {"lead": str(lead), "expert_from_s": round(expert_from, 4)} if lead is not None else {}
+        lead_fields |= _unlabelled_fields(station.policy, scenario)
         if station.recorder is not None:
             station.recorder.close(outcomes={o["body"]: o["outcome"] for o in objects},
                                    metadata=_recording_metadata(scenario, seed, policy, station.instruction, placed)

@@ -286,6 +286,10 @@ class SortingScenario(StationScenario):
     # rests still instead of rocking on one hopping corner point and sinking 8-15 mm; false is
     # the physics every run before 2026-12-24 used (docs/experiments/contact.md).
     object_feet: bool = True
+    # Corrective demonstrations: [lo, hi] metres by which the expert's hover misses each object
+    # in the table plane before it corrects on the way down (ScriptedExpert hover_error; the error
+    # ticks are never labels). [0, 0]: exact hovers, as in every evaluation scenario.
+    expert_hover_error: list[float] = field(default_factory=lambda: [0.0, 0.0])
 
     TASK = "sorting"
     SETTINGS = SORTING_SETTINGS
@@ -300,6 +304,10 @@ class SortingScenario(StationScenario):
             raise ScenarioError(f"expert_order={self.expert_order!r} must be 'nearest', 'highest' or "
                                 "empty (by setting)")
         check_range(self, "variety", 0.0, 1.0)
+        lo, hi = self.expert_hover_error
+        if not 0.0 <= lo <= hi <= 0.1:
+            raise ScenarioError(f"expert_hover_error={self.expert_hover_error} must be [lo, hi] metres with "
+                                "0 <= lo <= hi <= 0.1, e.g. [0.015, 0.06]; [0, 0] for exact hovers")
         if self.variety > 0 and self.split != "seen":
             raise ScenarioError(f"variety={self.variety} needs a seen setting (seen, cluttered_seen), not "
                                 f"{self.setting!r}: procedural instances are training data")

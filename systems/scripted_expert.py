@@ -13,6 +13,11 @@ the expert reacts to objects that moved (clutter, a slipped grasp).
 learned policy drives until `handover_time`, then the expert takes over from wherever that left
 the arm, so the recorded demonstration starts in a state the learner reaches and the expert
 does not.
+
+`hover_error=(lo, hi)` makes it a corrective demonstrator: each grasp's approach ends a seeded
+lo..hi metres off in the table plane, descends part of the way there, and then corrects along a
+straight line to the grasp, as a learner that misjudged the object would have to. The ticks of
+the deliberate error are listed by `unlabelled_times()`, so that training never learns them.
 """
 
 from __future__ import annotations
@@ -67,6 +72,7 @@ class ExpertMemory:
     attempts: tuple = ()  # per object
     finished: tuple = ()  # per object: True once placed or given up
     z_before_lift: float = 0.0
+    unlabelled: int = 0  # leading queue items that are a deliberate error (hover_error), not labels
 
 
 def min_jerk(s: np.ndarray) -> np.ndarray:
@@ -93,7 +99,8 @@ class ScriptedExpert(PolicyAdapterBase):
     def __init__(self, *, kinematics, targets: Sequence[ExpertTarget],
                  region_at: Callable[[RigidTransform], str | None], order: str = "highest",
                  done_phrase: str = "all items are sorted", X_WBase: RigidTransform | None = None,
-                 v_nominal: float = 1.0, cartesian_speed: float = 0.2, **kwargs):
+                 v_nominal: float = 1.0, cartesian_speed: float = 0.2,
+                 hover_error: tuple[float, float] = (0.0, 0.0), error_seed: int = 0, **kwargs):
         """
         Args:
             targets: the objects to move, each with where it goes and what to say.
@@ -106,6 +113,9 @@ class ScriptedExpert(PolicyAdapterBase):
                 that drifts towards another object sees a state the rule explains; "listed"
                 keeps the order of `targets` (sequential instructions).
             done_phrase: the reasoning once nothing is left.
+            hover_error: (lo, hi) metres; > 0 makes each approach hover that far off in a seeded
+                direction and descend up to half way before correcting (module docstring).
+            error_seed: the episode's seed, from which each grasp's error is drawn.
         """
         super().__init__(**kwargs)
         if order not in ORDERS:
@@ -118,6 +128,11 @@ class ScriptedExpert(PolicyAdapterBase):
         self._X_BaseW = (X_WBase or RigidTransform()).inverse()
         self._v_nominal = float(v_nominal)
         self._cart_speed = float(cartesian_speed)
+        lo, hi = (float(v) for v in hover_error)
+        if not 0.0 <= lo <= hi <= 0.1:
+            raise ValueError(f"hover_error={hover_error!r} must be (lo, hi) metres with 0 <= lo <= hi <= 0.1")
+        self._hover_error, self._error_seed = (lo, hi), int(error_seed)
+        self._unlabelled_times: set[float] = set()
         self.body_poses_port = self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))
         self._lead = None
         self._lead_bodies: list[tuple[int, str]] = []
@@ -248,12 +263,16 @@ class ScriptedExpert(PolicyAdapterBase):
             descend = self._cartesian_move(q_pre, p + [0, 0, PREGRASP_HEIGHT], p, yaw, OPEN_WIDTH, reasoning)
             if descend is None:
                 return self._give_up(mem, i, q, width)
+            wrong = self._erroneous_approach(q, width, p, yaw, reasoning, (i, mem.attempts[i]))
+            if wrong is not None:
+                approach, descend = wrong
             # The interpolator limits the finger gap to the Franka Hand's speed, so the close takes
             # as long as the hand needs; then hold while the grip force builds up.
             close = self._gripper(descend[-1][0][:7], OPEN_WIDTH, CLOSED_WIDTH, reasoning, CLOSE_TIME)
             hold = close[-1:] * 3
-            return dataclasses.replace(mem, queue=approach + descend + close + hold, phase="lift",
-                                       current=i, z_before_lift=float(poses[t.body_index].translation()[2]))
+            return dataclasses.replace(mem, queue=approach + descend + close + hold, phase="lift", current=i,
+                                       z_before_lift=float(poses[t.body_index].translation()[2]),
+                                       unlabelled=len(approach) if wrong is not None else 0)
         t = self._targets[mem.current]
         X_obj = poses[t.body_index]
         p_obj = X_obj.translation()
@@ -299,6 +318,31 @@ class ScriptedExpert(PolicyAdapterBase):
             return dataclasses.replace(mem, queue=((np.append(q, width), place),), phase="select",
                                        attempts=tuple(attempts), finished=tuple(finished))
         raise AssertionError(f"unknown expert phase {mem.phase!r}")
+
+    def _erroneous_approach(self, q, width, p, yaw, reasoning, key) -> tuple[tuple, tuple] | None:
+        """(approach, descend) of a corrective demonstration, or None (no hover_error, or the
+        erroneous hover is out of reach): the approach goes to a hover off by a seeded error and
+        down a seeded share of the way (the deliberate error), the descent corrects from there
+        straight to the grasp point `p`."""
+        lo, hi = self._hover_error
+        if hi <= 0.0:
+            return None
+        rng = np.random.default_rng([self._error_seed, *key, 29])
+        r, angle, down = rng.uniform(lo, hi), rng.uniform(0.0, 2 * np.pi), rng.uniform(0.0, 0.5)
+        hover = p + [r * np.cos(angle), r * np.sin(angle), PREGRASP_HEIGHT]
+        low = hover - [0.0, 0.0, down * PREGRASP_HEIGHT]
+        q_hover = self._ik(hover, yaw, q)
+        drop = None if q_hover is None else self._cartesian_move(q_hover, hover, low, yaw, OPEN_WIDTH, reasoning)
+        if drop is None:
+            return None
+        correct = self._cartesian_move(drop[-1][0][:7], low, p, yaw, OPEN_WIDTH, reasoning)
+        if correct is None:
+            return None
+        return self._joint_move(q, q_hover, width, OPEN_WIDTH, reasoning) + drop, correct
+
+    def unlabelled_times(self) -> list[float]:
+        """Sim times (s) of the ticks whose outputs were a deliberate error (hover_error), sorted."""
+        return sorted(self._unlabelled_times)
 
     def _give_up(self, mem: ExpertMemory, i: int, q, width) -> ExpertMemory:
         finished = list(mem.finished)
@@ -353,4 +397,8 @@ class ScriptedExpert(PolicyAdapterBase):
             if guard > 8:
                 raise RuntimeError("ScriptedExpert planned 8 empty subtasks in a row; this is a bug")
         (action, reasoning), rest = mem.queue[0], mem.queue[1:]
-        return action, dataclasses.replace(state, reasoning=reasoning, memory=dataclasses.replace(mem, queue=rest))
+        if mem.unlabelled > 0:
+            # A log beside the context, not in it: it only names ticks; it never changes an output.
+            self._unlabelled_times.add(round(float(context.get_time()), 6))
+        mem = dataclasses.replace(mem, queue=rest, unlabelled=max(0, mem.unlabelled - 1))
+        return action, dataclasses.replace(state, reasoning=reasoning, memory=mem)

@@ -137,3 +137,23 @@ def test_bad_input_is_one_line_and_exit_2(argv, message, capsys, tmp_path):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err
     assert not (tmp_path / "index.jsonl").exists()
+
+
+@pytest.mark.slow
+def test_corrective_demonstration_lists_its_error_ticks_and_the_dataset_skips_them(tmp_path):
+    from divla_drake.data.dataset import EpisodeDataset
+
+    summary = collect.run("sorting", episodes=1, settings="seen", seed=ONE_OBJECT_SEED, out=tmp_path,
+                          scenario_name="sorting_variety_corrective", progress=False, quiet=True)
+    assert summary["ok"] == 1, (tmp_path / "index.jsonl").read_text()
+    entry = json.loads((tmp_path / "index.jsonl").read_text())
+    runs = entry["unlabelled_s"]  # one object: one erroneous approach, from the first tick on
+    assert len(runs) == 1 and runs[0][0] == pytest.approx(SortingScenario().settle_time, abs=0.11)
+    assert 1.0 < runs[0][1] - runs[0][0] < 4.0
+    data = EpisodeDataset(tmp_path, image_size=32, cache="none", progress=False)
+    ep = data.episodes[0]
+    t = ep["t"][data.samples[:, 1]]
+    assert not ((t >= runs[0][0] - 1e-6) & (t <= runs[0][1] + 1e-6)).any()
+    n_error = int(((ep["t"] >= runs[0][0] - 1e-6) & (ep["t"] <= runs[0][1] + 1e-6)).sum())
+    assert n_error == round((runs[0][1] - runs[0][0]) * 10) + 1
+    assert len(data) == len(ep["t"]) - ep["start"] - n_error

@@ -289,3 +289,11 @@ def test_bad_input_is_one_line_and_exit_2(case, message, tmp_path, capsys):
     assert [p.name for p in tmp_path.iterdir() if p.name != "data"] == (["out"] if case == "out_not_empty" else [])
     if case == "out_not_empty":
         assert [p.name for p in out.iterdir()] == ["keep.txt"]
+
+
+def test_a_corrective_demonstration_is_refused_with_the_reason(tmp_path):
+    from divla_drake.data.lerobot import ExportError, read_frames
+
+    entry = {"file": "seen_seed1.mcap", "unlabelled_s": [[0.6, 2.8]]}
+    with pytest.raises(ExportError, match="corrective demonstration.*no per-frame label mask"):
+        read_frames(tmp_path, entry, ["front"])

@@ -68,6 +68,12 @@ def test_variety_replaces_objects_by_instances_of_their_category_and_keeps_the_r
     assert 0.3 < replaced / sum(len(sample_layout(base, s).objects) for s in range(100000, 100030)) < 0.7
     with pytest.raises(ScenarioError, match="variety=0.5 needs a seen setting"):
         mixed.replace(setting="mixed").validate()
+    # The corrective scenario draws the same layouts; only its expert's hovers differ.
+    corrective = load_scenario("sorting", name="sorting_variety_corrective")
+    assert corrective.expert_hover_error == [0.015, 0.06] and base.expert_hover_error == [0.0, 0.0]
+    assert all(sample_layout(corrective, s) == sample_layout(mixed, s) for s in range(100000, 100010))
+    with pytest.raises(ScenarioError, match=r"expert_hover_error=\[0.05, 0.01\] must be"):
+        corrective.replace(expert_hover_error=[0.05, 0.01]).validate()
 
 
 def test_encoder_targets_peak_at_each_visible_object_of_its_category():

@@ -23,7 +23,10 @@ t + half a policy period: the last action sample and the last reasoning change a
 time. The settle period (before the policy starts, the action stays at its initial value) is
 skipped: samples start at the first tick whose action differs from the recorded initial one.
 A recovery episode (``collect --recovery-from``; its index line has ``expert_from_s``) starts at
-the handover instead, so the learner's actions and reasoning before it are never labels.
+the handover instead, so the learner's actions and reasoning before it are never labels. A
+corrective demonstration (a scenario's ``expert_hover_error``; its index line has
+``unlabelled_s``, runs of [first, last] tick times) skips the ticks of its deliberate errors
+(:func:`labelled_ticks`).
 
 Caching. Decoding an MCAP episode (protobuf + JPEG) takes ~0.3 s per 10 s of episode, far too slow
 per sample, so each episode is decoded ONCE into a cache in ``{data_dir}/cache/`` (rebuilt when
@@ -53,7 +56,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset
 
-from divla_drake.data.index import IndexLineError, read_index
+from divla_drake.data.index import IndexLineError, label_start, labelled_ticks, read_index
 from divla_drake.models.divla.configuration import TRAIN_CROP_AREA
 from divla_drake.models.divla.vision import crop_size
 
@@ -146,16 +149,6 @@ def episode_arrays(episode: dict, camera_names: Sequence[str]) -> dict:
     return {"t": t, "state": np.asarray(js["position"], np.float32)[i_state], "actions": actions,
             "reasoning": reasoning, "instruction": episode["instruction"] or "",
             "start": int(moved[0]) if moved.size else 0}
-
-
-def label_start(t: np.ndarray, start: int, entry: dict) -> int:
-    """The first tick whose labels are the expert's: ``start`` (the settle period's end), or the
-    handover of a recovery episode (its index line's ``expert_from_s``), whichever is later."""
-    if entry.get("expert_from_s") is None:
-        return int(start)
-    # A recovery episode (collect --recovery-from): the learner's ticks before the handover
-    # carry its own actions and reasoning, not the expert's.
-    return max(int(start), int(np.searchsorted(t, float(entry["expert_from_s"]) - 1e-6)))
 
 
 def _raw_jpegs(path: Path, camera_names: Sequence[str]) -> dict[str, list[bytes]]:
@@ -363,8 +356,9 @@ class EpisodeDataset(Dataset):
                 self.episodes.append({key: meta[key] for key in meta.files} | {"file": entry["file"]})
         for ep, entry in zip(self.episodes, self.entries):
             ep["start"], ep["instruction"] = label_start(ep["t"], ep["start"], entry), str(ep["instruction"])
+            ep["unlabelled"] = [tuple(map(float, run)) for run in entry.get("unlabelled_s") or ()]
             ep["subtask_end"] = subtask_ends(ep["reasoning"])
-        pairs = [(e, k) for e, ep in enumerate(self.episodes) for k in range(ep["start"], len(ep["t"]))]
+        pairs = [(e, int(k)) for e, ep in enumerate(self.episodes) for k in labelled_ticks(ep)]
         if not pairs:
             raise DatasetError(f"{self.data_dir}: the episodes hold no ticks after their settle period")
         self.samples = np.array(pairs, np.int64)  # (N, 2): episode, tick

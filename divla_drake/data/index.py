@@ -1,9 +1,12 @@
-"""The episode index of a collected data directory (``index.jsonl``) and the episode files' names."""
+"""The episode index of a collected data directory (``index.jsonl``), the episode files' names,
+and which of an episode's ticks its index line makes training labels."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+
+import numpy as np
 
 INDEX_FILE = "index.jsonl"
 
@@ -62,3 +65,23 @@ def _short(value) -> str:
 
 def episode_filename(setting: str, seed: int, kind: str = "expert") -> str:
     return f"{setting}_seed{seed}.mcap" if kind == "expert" else f"{setting}_seed{seed}_{kind}.mcap"
+
+
+def label_start(t: np.ndarray, start: int, entry: dict) -> int:
+    """The first tick whose labels are the expert's: ``start`` (the settle period's end), or the
+    handover of a recovery episode (its index line's ``expert_from_s``), whichever is later."""
+    if entry.get("expert_from_s") is None:
+        return int(start)
+    # A recovery episode (collect --recovery-from): the learner's ticks before the handover
+    # carry its own actions and reasoning, not the expert's.
+    return max(int(start), int(np.searchsorted(t, float(entry["expert_from_s"]) - 1e-6)))
+
+
+def labelled_ticks(ep: dict) -> np.ndarray:
+    """The ticks of episode ``ep`` (a dataset episode, after :func:`label_start`) that are samples:
+    from its label start on, less those inside its ``unlabelled`` runs of tick times."""
+    t = np.asarray(ep["t"], float)
+    keep = np.arange(len(t)) >= ep["start"]
+    for t0, t1 in ep.get("unlabelled", ()):
+        keep &= ~((t >= t0 - 1e-6) & (t <= t1 + 1e-6))
+    return np.flatnonzero(keep)

@@ -49,10 +49,10 @@ import numpy as np
 from divla_drake.data.dataset import (
     DatasetError,
     episode_arrays,
-    label_start,
     load_index,
     recorded_cameras,
 )
+from divla_drake.data.index import label_start
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000  # files per chunk folder
@@ -86,6 +86,11 @@ def read_frames(data_dir: Path, entry: dict, cameras: Sequence[str]) -> dict:
     from divla_drake.systems.mcap_recorder import read_episode
 
     path = data_dir / entry["file"]
+    if entry.get("unlabelled_s"):
+        # LeRobot's frames are all labels; a corrective demonstration's deliberate errors are not.
+        raise ExportError(f"{path} is a corrective demonstration (its index line lists unlabelled_s ticks), "
+                          f"and LeRobotDataset has no per-frame label mask; export a directory collected "
+                          f"without expert_hover_error")
     try:
         episode = read_episode(path)
         arrays = episode_arrays(episode, cameras)

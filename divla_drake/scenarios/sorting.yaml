@@ -42,3 +42,10 @@ sorting_highest_first:
 sorting_variety:
   <<: *sorting
   variety: 0.5
+
+# Corrective demonstrations on the same layouts: each hover misses its object by 1.5-6 cm and the
+# expert corrects on the way down (the error's ticks are not labels; docs/experiments/pixel_divla.md).
+sorting_variety_corrective:
+  <<: *sorting
+  variety: 0.5
+  expert_hover_error: [0.015, 0.06]

@@ -30,6 +30,7 @@ import numpy as np
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from divla_drake.cli import UsageError, check_out_dir  # noqa: E402
+from divla_drake.data.index import labelled_ticks  # noqa: E402
 from divla_drake.data.poses import read_object_poses  # noqa: E402
 from divla_drake.objects import BY_NAME, CATEGORIES  # noqa: E402
 from divla_drake.perception.camera import camera_mounts, camera_poses, project  # noqa: E402
@@ -359,7 +360,7 @@ def token_rows(tokens: dict, ep: dict, data) -> tuple[np.ndarray, np.ndarray]:
         raise UsageError(f"the token cache of {data} lacks {ep['file']}: re-run python -m divla_drake.encoder "
                          f"cache after collecting into it")
     ks = tokens["ticks"][rows]
-    keep = ks >= ep["start"]
+    keep = np.isin(ks, labelled_ticks(ep))
     return ks[keep], tokens["tokens"][rows[keep]]
 
 

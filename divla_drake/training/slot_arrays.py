@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from divla_drake.cli import UsageError
+from divla_drake.data.index import labelled_ticks
 from divla_drake.perception.geometry import quat_to_matrix
 from divla_drake.perception.labels import identity
 
@@ -63,7 +64,7 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
     tcp = action_space == "tcp"
     for e, (ep, (names, xyz, R, vel)) in enumerate(zip(ds.episodes, poses)):
         n = len(ep["t"])
-        ks = np.arange(ep["start"], n)
+        ks = labelled_ticks(ep)
         if tokens is not None:
             ks, ep_tokens = token_rows(tokens, ep, data)
         if not len(ks):  # a recovery episode that ended before its handover: no expert labels

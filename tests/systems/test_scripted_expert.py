@@ -41,14 +41,14 @@ def kinematics():
     return PandaKinematics()
 
 
-def make(kinematics, targets=(CAR,), poses=(X_CAR,), order="highest", start_time=0.0):
+def make(kinematics, targets=(CAR,), poses=(X_CAR,), order="highest", start_time=0.0, **kwargs):
     """The expert with its inputs fixed: one camera, the arm at home, the objects at `poses`."""
     rig = PandaRig()
     lower, upper = rig.action_limits()
     system = ScriptedExpert(kinematics=kinematics, targets=list(targets), region_at=region_at, order=order,
                             done_phrase="all items are sorted", camera_names=["front"], state_dim=16,
                             action_lower=lower, action_upper=upper, initial_action=rig.home_action(),
-                            period=PERIOD, start_time=start_time)
+                            period=PERIOD, start_time=start_time, **kwargs)
     ctx = system.CreateDefaultContext()
     system.GetInputPort("front_image").FixValue(ctx, AbstractValue.Make(ImageRgba8U(8, 6)))
     system.GetInputPort("joint_state").FixValue(ctx, np.append(rig.home_action(), np.zeros(8)))
@@ -137,6 +137,41 @@ def test_approaches_the_pregrasp_pose_then_closes_at_the_object(kinematics):
     assert actions[-1, 7] == CLOSED_WIDTH
     assert np.linalg.norm(tcp(kinematics, actions[-1]) - grasp) < 0.005
     assert set(reasonings) == {"grabbing the red toy car"}
+
+
+def test_a_corrective_approach_hovers_off_then_corrects_to_the_grasp(kinematics):
+    system, ctx, _ = make(kinematics, hover_error=(0.04, 0.04), error_seed=7)
+    actions, reasonings = run(system, ctx, 60)
+    times = system.unlabelled_times()
+    grasp = X_CAR.translation()
+    # The deliberate error: consecutive ticks from the first of the approach, ending 4 cm off in
+    # the table plane and no lower than half the pregrasp height. (The fixed object never lifts,
+    # so a retry, with its own error, follows within the 60 ticks.)
+    k = np.round(np.array(times) / PERIOD).astype(int)
+    k = k[:int(np.argmax(np.diff(k) > 1)) + 1]
+    assert k[0] == 0 and np.array_equal(k, np.arange(len(k))) and len(k) >= 6
+    assert len(times) > len(k)
+    end = tcp(kinematics, actions[k[-1]])
+    assert np.hypot(*(end[:2] - grasp[:2])) == pytest.approx(0.04, abs=2e-3)
+    assert grasp[2] + 0.5 * PREGRASP_HEIGHT - 1e-3 <= end[2] <= grasp[2] + PREGRASP_HEIGHT + 1e-3
+    # Then the labelled correction reaches the grasp point, and the fingers close there.
+    closing = int(np.argmax(actions[:, 7] < OPEN_WIDTH - 1e-3))
+    assert closing > k[-1]
+    np.testing.assert_allclose(tcp(kinematics, actions[closing]), grasp, atol=3e-3)
+    assert set(reasonings[:closing]) == {"grabbing the red toy car"}
+    # The error is the episode seed's: the same seed repeats it, another moves it.
+    again, ctx2, _ = make(kinematics, hover_error=(0.04, 0.04), error_seed=7)
+    np.testing.assert_array_equal(run(again, ctx2, 60)[0], actions)
+    other, ctx3, _ = make(kinematics, hover_error=(0.04, 0.04), error_seed=8)
+    assert np.abs(run(other, ctx3, 60)[0][k[-1]] - actions[k[-1]]).max() > 1e-3
+
+
+def test_exact_hovers_have_no_unlabelled_ticks_and_a_bad_error_range_is_refused(kinematics):
+    system, ctx, _ = make(kinematics)
+    run(system, ctx, 30)
+    assert system.unlabelled_times() == []
+    with pytest.raises(ValueError, match="hover_error"):
+        make(kinematics, hover_error=(0.05, 0.01))
 
 
 def test_a_lifted_object_is_carried_to_its_place(kinematics):
