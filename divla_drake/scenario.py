@@ -290,6 +290,9 @@ class SortingScenario(StationScenario):
     # in the table plane before it corrects on the way down (ScriptedExpert hover_error; the error
     # ticks are never labels). [0, 0]: exact hovers, as in every evaluation scenario.
     expert_hover_error: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    # With expert_hover_error: the seeded share of grasps that err (the others hover exactly, so
+    # their approaches stay labels); 1: every grasp.
+    expert_error_share: float = 1.0
 
     TASK = "sorting"
     SETTINGS = SORTING_SETTINGS
@@ -308,6 +311,7 @@ class SortingScenario(StationScenario):
         if not 0.0 <= lo <= hi <= 0.1:
             raise ScenarioError(f"expert_hover_error={self.expert_hover_error} must be [lo, hi] metres with "
                                 "0 <= lo <= hi <= 0.1, e.g. [0.015, 0.06]; [0, 0] for exact hovers")
+        check_range(self, "expert_error_share", 0.0, 1.0)
         if self.variety > 0 and self.split != "seen":
             raise ScenarioError(f"variety={self.variety} needs a seen setting (seen, cluttered_seen), not "
                                 f"{self.setting!r}: procedural instances are training data")

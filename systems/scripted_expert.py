@@ -100,7 +100,8 @@ class ScriptedExpert(PolicyAdapterBase):
                  region_at: Callable[[RigidTransform], str | None], order: str = "highest",
                  done_phrase: str = "all items are sorted", X_WBase: RigidTransform | None = None,
                  v_nominal: float = 1.0, cartesian_speed: float = 0.2,
-                 hover_error: tuple[float, float] = (0.0, 0.0), error_seed: int = 0, **kwargs):
+                 hover_error: tuple[float, float] = (0.0, 0.0), error_share: float = 1.0, error_seed: int = 0,
+                 **kwargs):
         """
         Args:
             targets: the objects to move, each with where it goes and what to say.
@@ -115,6 +116,8 @@ class ScriptedExpert(PolicyAdapterBase):
             done_phrase: the reasoning once nothing is left.
             hover_error: (lo, hi) metres; > 0 makes each approach hover that far off in a seeded
                 direction and descend up to half way before correcting (module docstring).
+            error_share: with hover_error, the seeded share of grasps that err (the others'
+                approaches stay labels).
             error_seed: the episode's seed, from which each grasp's error is drawn.
         """
         super().__init__(**kwargs)
@@ -131,7 +134,9 @@ class ScriptedExpert(PolicyAdapterBase):
         lo, hi = (float(v) for v in hover_error)
         if not 0.0 <= lo <= hi <= 0.1:
             raise ValueError(f"hover_error={hover_error!r} must be (lo, hi) metres with 0 <= lo <= hi <= 0.1")
-        self._hover_error, self._error_seed = (lo, hi), int(error_seed)
+        if not 0.0 <= error_share <= 1.0:
+            raise ValueError(f"error_share={error_share!r} must be in [0, 1]")
+        self._hover_error, self._error_share, self._error_seed = (lo, hi), float(error_share), int(error_seed)
         self._unlabelled_times: set[float] = set()
         self.body_poses_port = self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))
         self._lead = None
@@ -329,6 +334,8 @@ class ScriptedExpert(PolicyAdapterBase):
             return None
         rng = np.random.default_rng([self._error_seed, *key, 29])
         r, angle, down = rng.uniform(lo, hi), rng.uniform(0.0, 2 * np.pi), rng.uniform(0.0, 0.5)
+        if rng.random() >= self._error_share:  # drawn last: a share of 1 errs as before it existed
+            return None
         hover = p + [r * np.cos(angle), r * np.sin(angle), PREGRASP_HEIGHT]
         low = hover - [0.0, 0.0, down * PREGRASP_HEIGHT]
         q_hover = self._ik(hover, yaw, q)

@@ -74,6 +74,10 @@ def test_variety_replaces_objects_by_instances_of_their_category_and_keeps_the_r
     assert all(sample_layout(corrective, s) == sample_layout(mixed, s) for s in range(100000, 100010))
     with pytest.raises(ScenarioError, match=r"expert_hover_error=\[0.05, 0.01\] must be"):
         corrective.replace(expert_hover_error=[0.05, 0.01]).validate()
+    assert corrective.expert_error_share == 1.0
+    assert load_scenario("sorting", name="sorting_variety_corrective_half").expert_error_share == 0.5
+    with pytest.raises(ScenarioError, match="expert_error_share"):
+        corrective.replace(expert_error_share=2.0).validate()
 
 
 def test_encoder_targets_peak_at_each_visible_object_of_its_category():

@@ -49,3 +49,11 @@ sorting_variety_corrective:
   <<: *sorting
   variety: 0.5
   expert_hover_error: [0.015, 0.06]
+
+# The same with half the grasps erring, so that half the approaches stay labels (every approach of
+# sorting_variety_corrective is a deliberate error, which made the first approach worse).
+sorting_variety_corrective_half:
+  <<: *sorting
+  variety: 0.5
+  expert_hover_error: [0.015, 0.06]
+  expert_error_share: 0.5

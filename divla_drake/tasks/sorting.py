@@ -35,7 +35,8 @@ def build_scene(plant, scenario: SortingScenario, layout, variant=None) -> TaskS
                 place_phrase=f"placing the {spec.display} in the {category_phrase(spec.category)} sector"))
         return ScriptedExpert(kinematics=kinematics, targets=targets, region_at=region_at,
                               order=scenario.resolved_expert_order, done_phrase="all items are sorted",
-                              hover_error=tuple(scenario.expert_hover_error), error_seed=layout.seed, **kwargs)
+                              hover_error=tuple(scenario.expert_hover_error),
+                              error_share=scenario.expert_error_share, error_seed=layout.seed, **kwargs)
 
     return TaskScene(bodies=bodies, goals=layout_goals(layout), region_at=region_at,
                      make_expert=make_expert)

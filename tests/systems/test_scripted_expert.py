@@ -166,12 +166,26 @@ def test_a_corrective_approach_hovers_off_then_corrects_to_the_grasp(kinematics)
     assert np.abs(run(other, ctx3, 60)[0][k[-1]] - actions[k[-1]]).max() > 1e-3
 
 
+def test_an_error_share_makes_a_seeded_part_of_the_grasps_err(kinematics):
+    erred = []
+    for seed in range(12):
+        system, ctx, _ = make(kinematics, hover_error=(0.04, 0.04), error_share=0.5, error_seed=seed)
+        actions, _ = run(system, ctx, 12)
+        erred.append(bool(system.unlabelled_times()) and system.unlabelled_times()[0] == 0.0)
+    assert 0 < sum(erred) < len(erred)
+    system, ctx, _ = make(kinematics, hover_error=(0.04, 0.04), error_share=0.0, error_seed=7)
+    run(system, ctx, 30)
+    assert system.unlabelled_times() == []
+
+
 def test_exact_hovers_have_no_unlabelled_ticks_and_a_bad_error_range_is_refused(kinematics):
     system, ctx, _ = make(kinematics)
     run(system, ctx, 30)
     assert system.unlabelled_times() == []
     with pytest.raises(ValueError, match="hover_error"):
         make(kinematics, hover_error=(0.05, 0.01))
+    with pytest.raises(ValueError, match="error_share"):
+        make(kinematics, hover_error=(0.01, 0.05), error_share=1.5)
 
 
 def test_a_lifted_object_is_carried_to_its_place(kinematics):
