@@ -116,11 +116,13 @@ def _simulate(simulator, station, monitor_ctx, approach: _ClosestApproach, swap)
     return trace, error
 
 
-def _unlabelled_fields(policy_system, scenario) -> dict:
-    """A corrective demonstration's deliberate errors (ScriptedExpert hover_error) as
-    ``unlabelled_s`` runs of tick times, which training skips; {} for any other episode."""
+def _label_fields(lead, expert_from, policy_system, scenario) -> dict:
+    """What training needs to know of a demonstration's labels: a recovery episode's lead and
+    handover, a corrective one's deliberate errors (ScriptedExpert hover_error) as ``unlabelled_s``
+    runs of tick times, which training skips; {} for a plain episode."""
+    out = {"lead": str(lead), "expert_from_s": round(expert_from, 4)} if lead is not None else {}
     times = policy_system.unlabelled_times() if hasattr(policy_system, "unlabelled_times") else []
-    return {"unlabelled_s": tick_intervals(times, 1.0 / scenario.policy_rate_hz)} if times else {}
+    return out | ({"unlabelled_s": tick_intervals(times, 1.0 / scenario.policy_rate_hz)} if times else {})
 
 
 def tick_intervals(times, period: float) -> list[list[float]]:
@@ -218,12 +220,11 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
         grounding = reasoning_grounding(trace, [p.spec.display for p in placed],
                                         [o.display for o in library()])
         sim_time = context.get_time()
-        lead_fields = {"lead": str(lead), "expert_from_s": round(expert_from, 4)} if lead is not None else {}
-        lead_fields |= _unlabelled_fields(station.policy, scenario)
+        label_fields = _label_fields(lead, expert_from, station.policy, scenario)
         if station.recorder is not None:
             station.recorder.close(outcomes={o["body"]: o["outcome"] for o in objects},
                                    metadata=_recording_metadata(scenario, seed, policy, station.instruction, placed)
-                                   | lead_fields)
+                                   | label_fields)
         return {
             "seed": int(seed),
             "task": scenario.task,
@@ -240,7 +241,7 @@ def run_episode(scenario: StationScenario, seed: int, policy: str = "expert", *,
             "reasoning_grounding": grounding,
             "sim_time_s": round(sim_time, 4),
             "wall_time_s": round(time.perf_counter() - t_wall, 3),
-            **lead_fields,
+            **label_fields,
             "policy_queries": state.queries,
             "nan_actions": state.nan_actions,
             "clipped_actions": state.clipped_actions,

@@ -64,9 +64,10 @@ def build_arrays(data: str | Path, horizon: int, identities=None, progress: bool
     tcp = action_space == "tcp"
     for e, (ep, (names, xyz, R, vel)) in enumerate(zip(ds.episodes, poses)):
         n = len(ep["t"])
-        ks = labelled_ticks(ep)
         if tokens is not None:
-            ks, ep_tokens = token_rows(tokens, ep, data)
+            ks, ep_tokens = token_rows(tokens, ep, data)  # the labelled ticks that the cache holds
+        else:
+            ks = labelled_ticks(ep)
         if not len(ks):  # a recovery episode that ended before its handover: no expert labels
             continue
         X_tool = [kin.fk(ep["state"][k][:7]) for k in ks]
